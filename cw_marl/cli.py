@@ -1,0 +1,145 @@
+"""The ``cw-marl`` command line: thin shells over the library.
+
+Bad input exits with code 2 and one line naming the field and its allowed range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def _floats(text: str) -> float | list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or a comma-separated list, got {text!r}") from None
+    return values[0] if len(values) == 1 else values
+
+
+def _ints(text: str) -> int | list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or a comma-separated list, got {text!r}") from None
+    return values[0] if len(values) == 1 else values
+
+
+def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring") -> None:
+    """The environment flags shared by ``solve``, ``compare``, ``train`` ... (per-user lists allowed)."""
+    g = p.add_argument_group("environment")
+    g.add_argument("--topology", default=default_topology, help="two_user | line | ring")
+    g.add_argument("--n-users", type=int, default=None, help="number of users (line, ring)")
+    g.add_argument("--travel-slots", type=_ints, default=2, help="slots per edge (n), or one per edge")
+    g.add_argument("--p", type=_floats, default=0.2, help="P(0->1), one value or one per user")
+    g.add_argument("--q", type=_floats, default=0.8, help="P(1->1), one value or one per user")
+    g.add_argument("--reward", type=float, default=1.0, help="reward R per served active user")
+    g.add_argument("--n-uavs", type=int, default=1)
+    g.add_argument("--gamma", type=float, default=0.9, help="discount factor in (0, 1)")
+
+
+def world_from_args(args: argparse.Namespace, **overrides):
+    from cw_marl.model.config import make_world
+
+    kw = dict(topology=args.topology, n_users=args.n_users, travel_slots=args.travel_slots, p=args.p, q=args.q,
+              reward=args.reward, n_uavs=args.n_uavs)
+    kw.update(overrides)
+    return make_world(**kw)
+
+
+def check_gamma(gamma: float) -> float:
+    from cw_marl.model.validation import check_real
+
+    return check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
+
+
+def emit(obj: dict, as_json: bool, text: str | None = None) -> None:
+    if as_json:
+        print(json.dumps(obj, indent=2, default=_jsonable))
+    else:
+        print(text if text is not None else "\n".join(f"{k}: {v}" for k, v in obj.items()))
+
+
+def _jsonable(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+# ----------------------------------------------------------------------------- subcommands
+def cmd_bench(args: argparse.Namespace) -> None:
+    from cw_marl import bench
+
+    if args.target == "env":
+        pz_best, pz_median = bench.best_of(args.repeats, lambda: bench.bench_pettingzoo(slots=args.slots or 20_000))
+        core_best, core_median = bench.best_of(args.repeats,
+                                               lambda: bench.bench_batched_core(slots=args.slots or 500))
+        out = {"pettingzoo_slots_per_s": round(pz_best), "batched_env_slots_per_s": round(core_best),
+               "median": {"pettingzoo_slots_per_s": round(pz_median), "batched_env_slots_per_s": round(core_median)},
+               "repeats": args.repeats, "setup": "ring N=8, one UAV, travel_slots=2; batched core B=4096"}
+    else:
+        raise CliError(f"bench target must be one of {', '.join(BENCH_TARGETS)}, got {args.target!r}")
+    emit(out, args.json)
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from cw_marl.evaluate import evaluate
+    from cw_marl.model.config import make_world
+    from cw_marl.policies.baselines import AlwaysStay, RandomPolicy, RoundRobin
+
+    world = make_world("ring", 5, 2, 0.2, 0.8)
+    gamma = 0.9
+    print(f"cw-marl demo: ring of {world.n_users} users, travel_slots=2, p=0.2, q=0.8, gamma={gamma}, "
+          f"one UAV from the standard start")
+    rows = [evaluate(world, pol, gamma, episodes=args.episodes, seed=0)
+            for pol in (AlwaysStay(), RoundRobin(), RandomPolicy(seed=1))]
+    print(f"{'policy':<14}{'mean return':>12}{'95% CI':>10}{'hit rate':>10}   ({rows[0].episodes} episodes, "
+          f"{rows[0].horizon} slots, common random numbers)")
+    for r in rows:
+        print(f"{r.policy:<14}{r.mean_return:>12.4f}{r.ci95:>10.4f}{r.hit_rate:>10.4f}")
+
+
+BENCH_TARGETS = ("env",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cw-marl", description="Chase or wait: UAVs, hidden Markov users, "
+                                     "exact solvers and learners.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("bench", help="throughput benchmarks (numbers for docs/PERFORMANCE.md)")
+    p.add_argument("target", help=" | ".join(BENCH_TARGETS))
+    p.add_argument("--slots", type=int, default=None, help="slots to time per run (default per target)")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported, the median beside it")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
+    p.add_argument("--episodes", type=int, default=2000)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except (ValueError, CliError) as exc:
+        print(f"cw-marl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

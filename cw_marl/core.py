@@ -1,0 +1,320 @@
+"""The batched dynamics core: ``B`` environment copies x ``N`` users x ``M`` UAVs, one slot per step.
+
+This module is the only place the transition rules live; every adapter, solver check and evaluator calls it.
+
+Timing of one slot ``t`` (Section 2.2):
+
+1. Each UAV hovering over user ``z`` has observed ``x_t`` of ``z``. Its action is a target user: ``z``
+   (stay) or a neighbour ``j`` (move). A UAV in flight must "continue": its action is its target.
+2. Reward (eq. 6): ``R`` to a UAV that stays over an active user. If several UAVs stay over the same active
+   user, the user is served once and the UAV with the lowest index gets ``R`` (the others get 0).
+3. A move toward ``j`` over an edge of ``n`` slots starts now: slots ``t .. t+n-1`` carry no reward and,
+   after ``t``, no observation; the UAV hovers over ``j`` from slot ``t + n`` on.
+4. Users' chains advance to ``t + 1`` (``P(0->1) = p_j``, ``P(1->1) = q_j``).
+5. Memory: every UAV's ``k_since_seen`` grows by one for users it has seen; a hovering UAV then observes
+   its covered user (``last_seen = x_{t+1}``, ``k_since_seen = 0``). ``-1`` in both means "never observed".
+
+Randomness: per copy and slot, one raw 64-bit draw from a ``numpy.random.Generator`` (so the PettingZoo
+adapter can use its ``np_random``) seeds a SplitMix64 stream that gives each user its uniform; the
+numba kernel does all the per-slot work (numpy alone measured ~17M env-slots/s here, below the 20M target).
+Throughput on this 2-core machine (``cw-marl bench env``): see ``docs/PERFORMANCE.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from cw_marl.model.config import WorldConfig
+
+NEVER = -1  # last_seen / k_since_seen value for a user a UAV has never observed
+
+
+@numba.njit(cache=True)
+def _first_illegal(actions, position, remaining, legal):  # pragma: no cover - compiled
+    """Index ``b * M + m`` of the first illegal action, or -1."""
+    B, M = actions.shape
+    N = legal.shape[0]
+    for b in range(B):
+        for m in range(M):
+            a = actions[b, m]
+            if remaining[b, m] > 0:
+                if a != position[b, m]:
+                    return b * M + m
+            elif a < 0 or a >= N or legal[position[b, m], a] == 0:
+                return b * M + m
+    return -1
+
+
+@numba.njit(inline="always")
+def _splitmix64(state):  # pragma: no cover - compiled
+    """One SplitMix64 step: returns (new state, 53-bit uniform in [0, 1))."""
+    state = state + np.uint64(0x9E3779B97F4A7C15)
+    z = state
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return state, (z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@numba.njit(cache=True)
+def _step_kernel(actions, seeds, user_state, position, origin, remaining, edge_slots, last_seen,
+                 k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward,
+                 user_service):  # pragma: no cover
+    """Validate every action first (returns the flat index of the first illegal one, changing nothing),
+    then advance every copy one slot and return -1."""
+    bad = _first_illegal(actions, position, remaining, legal)
+    if bad >= 0:
+        return bad
+    B, N = user_state.shape
+    M = position.shape[1]
+    for b in range(B):
+        for j in range(N):
+            user_service[b, j] = 0.0
+        # 1-3: rewards and departures, decided on the state of slot t
+        for m in range(M):
+            uav_reward[b, m] = 0.0
+            if remaining[b, m] > 0:
+                continue
+            z = position[b, m]
+            a = actions[b, m]
+            if a == z:
+                if user_state[b, z] == 1 and user_service[b, z] == 0.0:
+                    uav_reward[b, m] = reward
+                    user_service[b, z] = reward
+            else:
+                n = travel[z, a]
+                origin[b, m] = z
+                position[b, m] = a
+                remaining[b, m] = n
+                edge_slots[b, m] = n
+        # 4: users' chains advance to t + 1 (one SplitMix64 stream per copy and slot)
+        state = seeds[b]
+        for j in range(N):
+            state, u = _splitmix64(state)
+            threshold = q[j] if user_state[b, j] == 1 else p[j]
+            user_state[b, j] = 1 if u < threshold else 0
+        # 5: flight progress and memory
+        for m in range(M):
+            if remaining[b, m] > 0:
+                remaining[b, m] -= 1
+                if remaining[b, m] == 0:
+                    origin[b, m] = position[b, m]
+            for j in range(N):
+                k = k_since_seen[b, m, j]
+                k_since_seen[b, m, j] = k + (k >= 0)
+            if remaining[b, m] == 0:
+                z = position[b, m]
+                last_seen[b, m, z] = user_state[b, z]
+                k_since_seen[b, m, z] = 0
+                covered[b, m] = user_state[b, z]
+            else:
+                covered[b, m] = -1
+        slot[b] += 1
+    return -1
+
+
+@numba.njit(cache=True)
+def _mask_kernel(position, remaining, legal, out):  # pragma: no cover - compiled
+    B, M = position.shape
+    N = legal.shape[0]
+    for b in range(B):
+        for m in range(M):
+            z = position[b, m]
+            flying = remaining[b, m] > 0
+            for j in range(N):
+                out[b, m, j] = (j == z) if flying else legal[z, j]
+
+
+@numba.njit(cache=True)
+def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memory, out):  # pragma: no cover
+    B, M = position.shape
+    N = last_seen.shape[2]
+    for b in range(B):
+        for m in range(M):
+            z = position[b, m]
+            for j in range(N):
+                out[b, m, j] = 1.0 if j == z else 0.0
+            flying = remaining[b, m] > 0
+            out[b, m, N] = 1.0 if flying else 0.0
+            out[b, m, N + 1] = remaining[b, m]
+            out[b, m, N + 2] = 1.0 if covered[b, m] == 1 else 0.0
+            if memory:
+                for j in range(N):
+                    k = k_since_seen[b, m, j]
+                    seen = k >= 0
+                    out[b, m, N + 3 + j] = 1.0 if seen else 0.0
+                    out[b, m, 2 * N + 3 + j] = last_seen[b, m, j] if seen else 0.0
+                    out[b, m, 3 * N + 3 + j] = k if seen else 0.0
+
+
+
+@dataclass
+class StepResult:
+    """What one slot produced: ``uav_reward [B, M]`` and ``user_service [B, N]`` (float32)."""
+
+    uav_reward: np.ndarray
+    user_service: np.ndarray
+
+
+class BatchedCore:
+    """State of ``batch_size`` copies of one world, advanced in place by :meth:`step`.
+
+    State arrays (batch dimension first):
+
+    - ``user_state [B, N]`` int8: ``x`` of every user in the current slot (hidden from the UAVs);
+    - ``position [B, M]``: the user a UAV hovers over, or its flight target while in flight;
+    - ``origin [B, M]``: the user it left (equal to ``position`` while hovering);
+    - ``remaining [B, M]``: slots until arrival (0 = hovering); ``edge_slots [B, M]``: length of the flight;
+    - ``last_seen [B, M, N]`` int8 and ``k_since_seen [B, M, N]`` int32: each UAV's memory ``(u, k)``
+      of each user, ``-1`` = never observed;
+    - ``covered [B, M]`` int8: state of the user under each hovering UAV (what it observes), -1 in flight;
+    - ``slot [B]``: slots since reset.
+    """
+
+    def __init__(self, world: WorldConfig, batch_size: int, rng: np.random.Generator | None = None):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size}")
+        self.world = world
+        self.batch_size = B = int(batch_size)
+        N, M = world.n_users, world.n_uavs
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self._action_shape = (B, M)
+        self._reward32 = np.float32(world.reward)
+        self._p = np.ascontiguousarray(world.activity.p)
+        self._q = np.ascontiguousarray(world.activity.q)
+        self._travel = np.ascontiguousarray(world.topology.travel)
+        self._legal = np.ascontiguousarray(world.topology.stay_or_neighbour)
+        self.user_state = np.zeros((B, N), dtype=np.int8)
+        self.position = np.zeros((B, M), dtype=np.int64)
+        self.origin = np.zeros((B, M), dtype=np.int64)
+        self.remaining = np.zeros((B, M), dtype=np.int64)
+        self.edge_slots = np.zeros((B, M), dtype=np.int64)
+        self.last_seen = np.full((B, M, N), NEVER, dtype=np.int8)
+        self.k_since_seen = np.full((B, M, N), NEVER, dtype=np.int32)
+        self.covered = np.full((B, M), -1, dtype=np.int8)
+        self.slot = np.zeros(B, dtype=np.int64)
+        self._uav_reward = np.zeros((B, M), dtype=np.float32)
+        self._user_service = np.zeros((B, N), dtype=np.float32)
+        self.reset()
+
+    @property
+    def rng(self) -> np.random.Generator:
+        """The generator behind the users' chains (assign a new one to reseed)."""
+        return self._rng
+
+    @rng.setter
+    def rng(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._raw = rng.bit_generator.random_raw
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, mask: np.ndarray | None = None, user_state: np.ndarray | None = None) -> None:
+        """Standard start for the copies in ``mask`` (all if None).
+
+        Slot 0, UAV ``m`` over user ``floor(m N / M)``, users drawn from ``b_H`` (eq. 5), no memory but the
+        covered users. ``user_state`` (``[B, N]`` of 0/1) overrides the draw, e.g. for evaluators that start
+        from a given belief. One ``[B, N]`` uniform draw happens either way, so the random stream does not
+        depend on which copies are reset.
+        """
+        B, N = self.batch_size, self.world.n_users
+        uniforms = self.rng.random((B, N))
+        sel = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(B)
+        if user_state is None:
+            drawn = (uniforms < self.world.activity.b_H).astype(np.int8)
+        else:
+            drawn = np.asarray(user_state, dtype=np.int8).reshape(B, N)
+        start = self.world.start_positions()
+        self.user_state[sel] = drawn[sel]
+        self.position[sel] = start
+        self.origin[sel] = start
+        self.remaining[sel] = 0
+        self.edge_slots[sel] = 0
+        self.slot[sel] = 0
+        last = np.full((int(sel.sum()), self.world.n_uavs, N), NEVER, dtype=np.int8)
+        k = np.full(last.shape, NEVER, dtype=np.int32)
+        m_idx = np.arange(self.world.n_uavs)
+        last[:, m_idx, start] = drawn[sel][:, start]
+        k[:, m_idx, start] = 0
+        self.last_seen[sel] = last
+        self.k_since_seen[sel] = k
+        self.covered[sel] = drawn[sel][:, start]
+
+    # ------------------------------------------------------------------- step
+    def action_mask(self) -> np.ndarray:
+        """``[B, M, N]`` int8: legal targets. Hovering: stay or a neighbour; in flight: only the target."""
+        out = np.empty((self.batch_size, self.world.n_uavs, self.world.n_users), dtype=np.int8)
+        _mask_kernel(self.position, self.remaining, self._legal, out)
+        return out
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Advance every copy one slot. ``actions [B, M]``: the target user of each UAV.
+
+        Raises ``ValueError`` (and changes nothing) if any action is outside its action mask.
+        """
+        actions = np.asarray(actions)
+        if actions.dtype != np.int64 or actions.shape != self._action_shape:
+            actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(self._action_shape)
+        bad = _step_kernel(actions, self._raw(self.batch_size), self.user_state, self.position, self.origin,
+                           self.remaining, self.edge_slots, self.last_seen, self.k_since_seen, self.covered,
+                           self.slot, self._p, self._q, self._travel, self._legal, self._reward32,
+                           self._uav_reward, self._user_service)
+        if bad >= 0:
+            b, m = divmod(int(bad), self.world.n_uavs)
+            legal = np.flatnonzero(self.action_mask()[b, m]).tolist()
+            where = f"copy {b}, " if self.batch_size > 1 else ""
+            raise ValueError(f"action of uav_{m} ({where}slot {int(self.slot[b])}) is {int(actions[b, m])}, "
+                             f"outside its action mask: allowed targets are {legal}")
+        return StepResult(self._uav_reward.copy(), self._user_service.copy())
+
+    # ----------------------------------------------------------- observations
+    @property
+    def hovering(self) -> np.ndarray:
+        return self.remaining == 0
+
+    def covered_state(self) -> np.ndarray:
+        """``[B, M]`` int8: state of the user under each hovering UAV, -1 in flight (a copy)."""
+        return self.covered.copy()
+
+    def observations(self, mode: str | None = None) -> np.ndarray:
+        """``[B, M, D]`` float32 observation vectors (layout: :func:`observation_layout`).
+
+        ``"local"``: one-hot of the hovered user (the target in flight), in-flight flag, slots to arrival,
+        covered user active. ``"memory"`` appends, per user, seen-ever flag, last observed state ``u`` and
+        slots since observed ``k`` (0 for never-seen users): the paper's refined state (Section 5.1).
+        """
+        mode = mode or self.world.obs_mode
+        N = self.world.n_users
+        out = np.empty((self.batch_size, self.world.n_uavs, observation_size(N, mode)), dtype=np.float32)
+        _observe_kernel(self.position, self.remaining, self.covered, self.last_seen, self.k_since_seen,
+                        mode == "memory", out)
+        return out
+
+
+def observation_size(n_users: int, mode: str) -> int:
+    return n_users + 3 + (3 * n_users if mode == "memory" else 0)
+
+
+def observation_layout(n_users: int, mode: str) -> dict[str, slice]:
+    """Named slices of the observation vector (for policies and for docs)."""
+    N = n_users
+    layout = {"position": slice(0, N), "in_flight": slice(N, N + 1), "slots_to_arrival": slice(N + 1, N + 2),
+              "covered_active": slice(N + 2, N + 3)}
+    if mode == "memory":
+        layout.update(seen=slice(N + 3, 2 * N + 3), last_seen=slice(2 * N + 3, 3 * N + 3),
+                      k_since_seen=slice(3 * N + 3, 4 * N + 3))
+    return layout
+
+
+def observation_bounds(world: WorldConfig, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of every observation entry (for the Box spaces)."""
+    N = world.n_users
+    size = observation_size(N, mode)
+    low = np.zeros(size, dtype=np.float32)
+    high = np.ones(size, dtype=np.float32)
+    high[N + 1] = max(1, int(world.topology.travel.max()))
+    if mode == "memory":
+        high[3 * N + 3:] = world.max_slots
+    return low, high

@@ -1,0 +1,91 @@
+"""Batched torchrl ``EnvBase`` over the core: ``batch_size=[B]``, nested ``"uav"`` keys, action mask in the spec.
+
+Layout (``M`` UAVs, ``N`` users, ``D`` observation size)::
+
+    ("uav", "observation")  float32 [B, M, D]      ("uav", "action_mask")  bool [B, M, N]
+    ("uav", "action")       int64   [B, M]         ("uav", "reward")       float32 [B, M, 1]
+    "done", "terminated", "truncated"  bool [B, 1] (truncation at ``max_slots``; nothing terminates)
+
+The action spec's mask follows the current ``action_mask`` after every reset and step, so ``rand_action``
+and ``check_env_specs`` only draw legal actions. Stepping an illegal action raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import torch
+from gymnasium.utils import seeding
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from cw_marl.core import BatchedCore, observation_bounds
+from cw_marl.model.config import WorldConfig, make_world
+
+
+class ChaseOrWaitTorchEnv(EnvBase):
+    """``B`` copies of one world (keywords of :func:`cw_marl.make_world`) as a batched torchrl env."""
+
+    def __init__(self, batch_size: int = 256, seed: int | None = None, world: WorldConfig | None = None,
+                 **world_kwargs):
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        self.world = world if world is not None else make_world(**world_kwargs)
+        super().__init__(batch_size=torch.Size([batch_size]), device="cpu")
+        B, M, N = batch_size, self.world.n_uavs, self.world.n_users
+        self.core = BatchedCore(self.world, B)
+        self._set_seed(seed)  # the first reset after seeding makes the first draw, as in the PettingZoo env
+        low, high = observation_bounds(self.world, self.world.obs_mode)
+        D = low.shape[0]
+        self.observation_spec = Composite(
+            uav=Composite(
+                observation=Bounded(torch.from_numpy(low).expand(B, M, D), torch.from_numpy(high).expand(B, M, D),
+                                    shape=(B, M, D), dtype=torch.float32),
+                action_mask=Binary(n=N, shape=(B, M, N), dtype=torch.bool),
+                shape=(B, M)),
+            shape=(B,))
+        self.action_spec = Composite(uav=Composite(action=Categorical(N, shape=(B, M), dtype=torch.int64),
+                                                   shape=(B, M)), shape=(B,))
+        self.reward_spec = Composite(uav=Composite(reward=Unbounded(shape=(B, M, 1), dtype=torch.float32),
+                                                   shape=(B, M)), shape=(B,))
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(B, 1), dtype=torch.bool),
+            terminated=Categorical(2, shape=(B, 1), dtype=torch.bool),
+            truncated=Categorical(2, shape=(B, 1), dtype=torch.bool),
+            shape=(B,))
+        self._action_leaf = self.full_action_spec["uav", "action"]
+
+    # ------------------------------------------------------------------ torchrl API
+    def _set_seed(self, seed: int | None) -> None:
+        self.core.rng, _ = seeding.np_random(seed)
+
+    def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        mask = torch.from_numpy(self.core.action_mask().astype(bool))
+        self._action_leaf.update_mask(mask)
+        return torch.from_numpy(self.core.observations()), mask
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset_mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            reset_mask = tensordict.get("_reset").reshape(self.batch_size).cpu().numpy()
+        self.core.reset(reset_mask)
+        obs, mask = self._observe()
+        B = self.batch_size[0]
+        false = torch.zeros(B, 1, dtype=torch.bool)
+        return TensorDict({"uav": self._uav_td(obs=obs, mask=mask), "done": false,
+                           "terminated": false.clone(), "truncated": false.clone()}, batch_size=self.batch_size)
+
+    def _uav_td(self, obs: torch.Tensor, mask: torch.Tensor, reward: torch.Tensor | None = None) -> TensorDict:
+        entries = {"observation": obs, "action_mask": mask}
+        if reward is not None:
+            entries["reward"] = reward
+        return TensorDict(entries, batch_size=(self.batch_size[0], self.world.n_uavs))
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get(("uav", "action")).cpu().numpy()
+        result = self.core.step(actions)
+        obs, mask = self._observe()
+        truncated = torch.from_numpy(self.core.slot >= self.world.max_slots).reshape(-1, 1)
+        reward = torch.from_numpy(result.uav_reward).unsqueeze(-1)
+        return TensorDict({"uav": self._uav_td(obs, mask, reward),
+                           "done": truncated.clone(), "terminated": torch.zeros_like(truncated),
+                           "truncated": truncated}, batch_size=self.batch_size)
