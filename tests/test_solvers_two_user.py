@@ -1,0 +1,97 @@
+"""The closed form (Sections 3-4, 4.5) against value iteration on the belief MDP: the oracle."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cw_marl.model import make_world
+from cw_marl.solvers import closed_form as cf
+from cw_marl.solvers.belief_mdp import digit_of, memory_cap_for
+from cw_marl.solvers.value_iteration import solve, two_user_thresholds
+
+
+def _vi(p, q, n, gamma, reward=1.0):
+    world = make_world("two_user", travel_slots=n, p=p, q=q, reward=reward)
+    K = memory_cap_for(world, 1e-13)
+    return solve(world, gamma, K, tolerance=1e-10)
+
+
+def _draws(count, seed):
+    rng = np.random.default_rng(seed)
+    for i in range(count):
+        n = int(rng.integers(1, 7))
+        gamma = float(rng.uniform(0.5, 0.97))
+        if i % 2 == 0:  # identical users
+            p = float(rng.uniform(0.02, 0.48))
+            q = float(rng.uniform(0.52, 0.98))
+            yield [p, p], [q, q], n, gamma
+        else:
+            yield (rng.uniform(0.02, 0.48, 2).tolist(), rng.uniform(0.52, 0.98, 2).tolist(), n, gamma)
+
+
+def test_closed_form_agrees_with_value_iteration_on_500_random_draws():
+    mismatches = []
+    regimes = {"always_move": 0, "wait_to_move": 0, "always_stay": 0}
+    for p, q, n, gamma in _draws(500, seed=2026):
+        vi = _vi(p, q, n, gamma)
+        k_vi, reg_vi = two_user_thresholds(vi)
+        sol = cf.solve_two_user(p, q, n, gamma)
+        k_cf = [None if k == math.inf else int(k) for k in sol.k_th]
+        reg_cf = [sol.regime(0), sol.regime(1)]
+        for r in reg_cf:
+            regimes[r] += 1
+        K = vi.space.K
+        vals_vi = np.array([[vi.V[c, digit_of(0, n, K), x] for x in (0, 1)] for c in (0, 1)])
+        err = max(abs(vi.value_stationary() - sol.value_stationary()),
+                  float(np.abs(vals_vi - sol.arrival_values).max()))
+        if k_vi != k_cf or reg_vi != reg_cf or err > 1e-6:
+            mismatches.append((p, q, n, gamma, k_vi, k_cf, reg_vi, reg_cf, err))
+    assert not mismatches, mismatches[:5]
+    assert min(regimes.values()) >= 30, regimes  # the draws exercise every regime
+
+
+def test_closed_form_values_agree_along_k():
+    p, q, n, gamma = 0.1, 0.9, 3, 0.9
+    vi = _vi(p, q, n, gamma)
+    sol = cf.solve_two_user(p, q, n, gamma)
+    K = vi.space.K
+    for k in range(n, 40):
+        for x in (0, 1):
+            assert sol.value(0, x, k) == pytest.approx(vi.V[0, digit_of(0, k, K), x], abs=1e-8)
+
+
+def test_fig7_setting_numbers():
+    """Fig. 7 setting (n=3, p=0.1, q=0.9, gamma=0.9): k_th = 4, the optimum 5.4642 from the standard start."""
+    vi = _vi(0.1, 0.9, 3, 0.9)
+    K = vi.space.K
+    q3 = vi.q_values(0, 0, digit_of(0, 3, K))[0]
+    q4 = vi.q_values(0, 0, digit_of(0, 4, K))[0]
+    assert q3[0] == pytest.approx(3.5308, abs=1e-4) and q3[1] == pytest.approx(3.5113, abs=1e-4)
+    assert q4[1] - q4[0] == pytest.approx(0.0030, abs=1e-4)
+    assert vi.value_stationary() == pytest.approx(5.4642, abs=1e-4)
+    assert cf.solve_two_user(0.1, 0.9, 3, 0.9).k_th == (4, 4)
+
+
+def test_fig4_regimes_by_travel_time():
+    regimes = [cf.solve_two_user(0.1, 0.9, n, 0.9).regime(0) for n in range(1, 8)]
+    assert regimes == ["always_move"] * 2 + ["wait_to_move"] * 2 + ["always_stay"] * 3
+
+
+def test_printed_eq30_matches_the_always_stay_condition():
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        p, q, n, g = rng.uniform(0.02, 0.48), rng.uniform(0.52, 0.98), int(rng.integers(1, 8)), rng.uniform(0.5, 0.97)
+        bh = p / (1 - q + p)
+        stay = cf.solve_two_user(p, q, n, g).regime(0) == "always_stay"
+        assert stay == (bh < cf.b_hat_H_printed(p, g, n))
+
+
+def test_printed_eqs_36_37_give_case_ii_values():
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        p, q, n, g = rng.uniform(0.02, 0.48), rng.uniform(0.52, 0.98), int(rng.integers(1, 8)), rng.uniform(0.5, 0.97)
+        pr = cf.TwoUserProblem.make(p, q, n, g)
+        A, B = cf.threshold_values(pr, (n, n))[0]  # always move: Case II values
+        assert A == pytest.approx(cf.v0_bL_printed(p, q, g, n), rel=1e-9)
+        assert B == pytest.approx(cf.rho_printed(p, q, g, n) * A, rel=1e-9)
