@@ -56,3 +56,32 @@ def bench_batched_core(n_users: int = 8, batch_size: int = 4096, slots: int = 50
     for _ in range(slots):
         core.step(act())
     return slots * batch_size / (time.perf_counter() - t0)
+
+
+def bench_solve(include_n6: bool = True) -> dict:
+    """Closed form per parameter point (two users) and value iteration on rings (p=0.2, q=0.8, n=2, gamma=0.9)."""
+    from cw_marl.solvers.closed_form import solve_two_user
+    from cw_marl.solvers.value_iteration import solve
+
+    rng = np.random.default_rng(0)
+    points = [(rng.uniform(0.02, 0.48, 2), rng.uniform(0.52, 0.98, 2), int(rng.integers(1, 7)),
+               rng.uniform(0.5, 0.97)) for _ in range(400)]
+    solve_two_user(0.1, 0.9, 3, 0.9)
+    t0 = time.perf_counter()
+    for p, q, n, g in points:
+        solve_two_user(p, q, n, g)
+    per_point = (time.perf_counter() - t0) / len(points)
+    out: dict = {"closed_form_ms_per_point": round(per_point * 1e3, 4)}
+    solve(make_world("ring", 3, 2, 0.2, 0.8), 0.9, 4, tolerance=1e-3)  # compile / load the kernels
+    cases = [(4, 24), (5, 12)] + ([(6, 12)] if include_n6 else [])
+    for N, K in cases:
+        world = make_world("ring", N, 2, 0.2, 0.8)
+        sol = solve(world, 0.9, K, tolerance=1e-6)
+        out[f"ring{N}_K{K}"] = {"solve_seconds": round(sol.solve_seconds, 3), "states": sol.space.n_states,
+                                "sweeps": sol.sweeps, "error_bound": sol.error_bound,
+                                "value_stationary": sol.value_stationary()}
+    import resource
+
+    out["peak_rss_gib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)
+    out["setup"] = "ring p=0.2 q=0.8 travel_slots=2 gamma=0.9, tolerance 1e-6; closed form: 400 random points"
+    return out

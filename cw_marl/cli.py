@@ -87,6 +87,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = {"pettingzoo_slots_per_s": round(pz_best), "batched_env_slots_per_s": round(core_best),
                "median": {"pettingzoo_slots_per_s": round(pz_median), "batched_env_slots_per_s": round(core_median)},
                "repeats": args.repeats, "setup": "ring N=8, one UAV, travel_slots=2; batched core B=4096"}
+    elif args.target == "solve":
+        out = bench.bench_solve(include_n6=not args.quick)
     else:
         raise CliError(f"bench target must be one of {', '.join(BENCH_TARGETS)}, got {args.target!r}")
     emit(out, args.json)
@@ -109,7 +111,35 @@ def cmd_demo(args: argparse.Namespace) -> None:
         print(f"{r.policy:<14}{r.mean_return:>12.4f}{r.ci95:>10.4f}{r.hit_rate:>10.4f}")
 
 
-BENCH_TARGETS = ("env",)
+def cmd_solve(args: argparse.Namespace) -> None:
+    from cw_marl.solvers.api import solve_world, to_builtin
+
+    gamma = check_gamma(args.gamma)
+    world = world_from_args(args)
+    if args.memory_cap is not None and world.n_users == 2 and args.method in (None, "closed_form"):
+        if args.method == "closed_form":
+            raise CliError("--memory-cap applies to value iteration only (the closed form needs no cap)")
+    if args.memory_cap is not None and args.method is None and world.n_users == 2:
+        args.method = "value_iteration"
+    out = to_builtin(solve_world(world, gamma, method=args.method, memory_cap=args.memory_cap,
+                                 tolerance=args.tolerance, progress=not args.json))
+    text = "\n".join(f"{k:>17}: {v}" for k, v in out.items())
+    emit(out, args.json, text)
+
+
+def cmd_figures(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl.viz.results_doc import write_section
+    from cw_marl.viz.two_user_figures import two_user_section
+
+    docs = Path(args.docs)
+    write_section(docs / "RESULTS.md", "two_user_figures", two_user_section(docs / "figures"))
+    print(f"wrote {docs / 'figures'}/fig4_b_th_vs_n.png, fig5_k_th.png, fig6_two_thresholds.png and the "
+          f"two-user section of {docs / 'RESULTS.md'}")
+
+
+BENCH_TARGETS = ("env", "solve")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,8 +151,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("target", help=" | ".join(BENCH_TARGETS))
     p.add_argument("--slots", type=int, default=None, help="slots to time per run (default per target)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported, the median beside it")
+    p.add_argument("--quick", action="store_true", help="solve: skip the ring N=6 case (about a minute)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("solve", help="exact optimum: closed form (two users) or value iteration (small graphs)")
+    add_world_flags(p, default_topology="two_user")
+    p.add_argument("--method", choices=["closed_form", "value_iteration"], default=None,
+                   help="default: closed_form for two users, value_iteration otherwise")
+    p.add_argument("--memory-cap", type=int, default=None, help="K: memory cap of value iteration")
+    p.add_argument("--tolerance", type=float, default=1e-9, help="value iteration: bound on |V - V*|")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("figures", help="reproduce the paper's figures as PNGs with their numbers in RESULTS.md")
+    p.add_argument("--docs", default="docs", help="docs folder (figures go to DOCS/figures)")
+    p.set_defaults(func=cmd_figures)
 
     p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
     p.add_argument("--episodes", type=int, default=2000)

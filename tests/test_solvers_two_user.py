@@ -95,3 +95,55 @@ def test_printed_eqs_36_37_give_case_ii_values():
         A, B = cf.threshold_values(pr, (n, n))[0]  # always move: Case II values
         assert A == pytest.approx(cf.v0_bL_printed(p, q, g, n), rel=1e-9)
         assert B == pytest.approx(cf.rho_printed(p, q, g, n) * A, rel=1e-9)
+
+
+def _random_problem(rng, identical):
+    n, g = int(rng.integers(1, 8)), float(rng.uniform(0.5, 0.97))
+    if identical:
+        p, q = float(rng.uniform(0.02, 0.48)), float(rng.uniform(0.52, 0.98))
+        return [p, p], [q, q], n, g
+    return rng.uniform(0.02, 0.48, 2).tolist(), rng.uniform(0.52, 0.98, 2).tolist(), n, g
+
+
+def test_case_boundaries_b_hat_H_and_b_hat_L_classify_every_regime():
+    rng = np.random.default_rng(3)
+    for i in range(400):
+        p, q, n, g = _random_problem(rng, identical=i % 2 == 0)
+        sol = cf.solve_two_user(p, q, n, g)
+        pr = sol.problem
+        for c in (0, 1):
+            u = 1 - c
+            assert (sol.regime(c) == "always_stay") == (pr.b_H(u) < cf.b_hat_H(sol, c))
+            if sol.regime(c) != "always_stay":
+                assert (sol.regime(c) == "always_move") == (pr.b_L(u) > cf.b_hat_L(sol, c))
+        if p[0] == p[1] and q[0] == q[1] and sol.regime(0) == "always_stay":  # eq. (30) assumes Case I values
+            assert cf.b_hat_H(sol, 0) == pytest.approx(cf.b_hat_H_printed(p[0], g, n), rel=1e-9)
+
+
+def test_printed_eq40_equals_the_derived_belief_threshold():
+    rng = np.random.default_rng(4)
+    checked = 0
+    for _ in range(600):
+        p, q, n, g = _random_problem(rng, identical=True)
+        sol = cf.solve_two_user(p, q, n, g)
+        if sol.regime(0) != "wait_to_move":
+            continue
+        A, B = sol.arrival_values[1]
+        assert cf.b_th_printed(p[0], q[0], g, n, A, B) == pytest.approx(sol.b_th_raw[1], abs=1e-12)
+        checked += 1
+    assert checked >= 30
+
+
+def test_printed_eq38_is_not_the_indifference_belief_but_classifies_case_ii_alike():
+    """Documented in docs/theory.md: eq. (38) as typeset in our copy gives another number than the
+    derived b-hat_L, yet the test ``b_L > b-hat_L`` it implies agreed with the exact regime on every draw."""
+    rng = np.random.default_rng(5)
+    diffs = []
+    for _ in range(600):
+        p, q, n, g = _random_problem(rng, identical=True)
+        sol = cf.solve_two_user(p, q, n, g)
+        printed = cf.b_hat_L_printed(p[0], q[0], g, n)
+        if sol.regime(0) != "always_stay":
+            assert (sol.regime(0) == "always_move") == (sol.problem.b_L(1) > printed)
+        diffs.append(abs(printed - cf.b_hat_L(sol, 0)))
+    assert np.median(diffs) > 1e-3

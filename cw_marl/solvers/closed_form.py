@@ -75,15 +75,15 @@ def _stay_sums(pr: TwoUserProblem, c: int, m: float) -> tuple[np.ndarray, np.nda
     return S, g**m * Pi + (g * lam) ** m * I_Pi
 
 
-def _move_region_values(pr: TwoUserProblem, c: int, k: float) -> np.ndarray:
-    """``[2, 3]``: rows ``W_c(0, k)``, ``W_c(1, k)`` as ``const + a A_u + b B_u`` (eqs. 32-35), valid for
-    ``k >= kappa_c`` (row 0) and ``k >= kappa_c - 1`` (row 1)."""
+def _move_region_values(pr: TwoUserProblem, c: int, b: float) -> np.ndarray:
+    """``[2, 3]``: rows ``V(c, 0, b)``, ``V(c, 1, b)`` as ``const + a A_u + b B_u`` in the move region
+    (eqs. 32-35, with ``b`` the belief about ``u``); row 0 needs ``b >= b_th``, row 1 ``T_u(b) >= b_th``."""
     u = 1 - c
     g, n, R = pr.gamma, pr.travel_slots, pr.reward
     qc, lam_u, bh_u = pr.q[c], pr.lam(u), pr.b_H(u)
-    b_next = pr.beta(u, k + n)
+    b_next = bh_u - lam_u**n * (bh_u - b)  # T_u^n(b)
     row0 = np.array([0.0, g**n * (1 - b_next), g**n * b_next])
-    tail = 0.0 if k == INF else bh_u * lam_u ** (k + 1 + n) / (1 - g * qc * lam_u)
+    tail = (bh_u - b) * lam_u ** (n + 1) / (1 - g * qc * lam_u)
     f = g ** (n + 1) * (1 - qc)
     row1 = np.array([R / (1 - g * qc), f * ((1 - bh_u) / (1 - g * qc) + tail), f * (bh_u / (1 - g * qc) - tail)])
     return np.stack([row0, row1])
@@ -97,7 +97,7 @@ def arrival_values_affine(pr: TwoUserProblem, c: int, kappa: float) -> np.ndarra
         S, _ = _stay_sums(pr, c, INF)
         return np.column_stack([S @ r, np.zeros(2), np.zeros(2)])
     S, Gm = _stay_sums(pr, c, kappa - n)
-    W = _move_region_values(pr, c, kappa)
+    W = _move_region_values(pr, c, pr.beta(1 - c, kappa))
     out = Gm @ W
     out[:, 0] += S @ r
     return out
@@ -178,23 +178,43 @@ class ClosedFormSolution:
     def value(self, c: int, x: int, k: float) -> float:
         """Optimal ``V(c, x, beta_u(k))``: covered ``c`` in state ``x``, ``u`` seen idle ``k >= n`` slots ago
         (``k = inf``: belief ``b_H``, e.g. never seen)."""
+        return self.value_at_belief(c, x, self.problem.beta(1 - c, k))
+
+    def value_at_belief(self, c: int, x: int, b: float) -> float:
+        """Optimal ``V(c, x, b)`` for any belief ``b`` about the uncovered user in ``[0, 1]``.
+
+        Stay ``m`` slots while the belief ``T^i(b)`` is below ``b_th`` (eqs. 42-43), then the move-region
+        form (eqs. 32-35); ``m = 0`` when already past the threshold. Beliefs above ``b_H`` fall toward
+        ``b_H`` and never cross a threshold from below, so they are in the move region if ``b_H`` is.
+        """
         pr = self.problem
         u = 1 - c
-        kappa = self.k_th[c]
-        vals_u = self.arrival_values[u]
-        if kappa == INF:
+        r = np.array([0.0, pr.reward])
+        if self.k_th[c] == INF:
             S, _ = _stay_sums(pr, c, INF)
-            return float((S @ np.array([0.0, pr.reward]))[x])
-        if k >= kappa - 1 or k == INF:
-            if x == 1 or k >= kappa:
-                row = _move_region_values(pr, c, k)[x]
-                return float(row[0] + row[1:] @ vals_u)
-        # waiting: k < kappa (x = 0) or k < kappa - 1 (x = 1)
-        m = kappa - k
-        S, Gm = _stay_sums(pr, c, m)
-        W = _move_region_values(pr, c, kappa)
+            return float((S @ r)[x])
+        b_th = self.b_th_raw[u]
+        lam, bh = pr.lam(u), pr.b_H(u)
+        # stays needed: x = 0 moves once the belief is >= b_th; x = 1 uses the move form once T(b) >= b_th
+        def crossing(start: float) -> int:
+            if start >= b_th:
+                return 0
+            # smallest m with bh - lam^m (bh - start) >= b_th
+            m = math.ceil(math.log((bh - b_th) / (bh - start)) / math.log(lam) - 1e-12)
+            while bh - lam**m * (bh - start) < b_th:
+                m += 1
+            while m > 0 and bh - lam ** (m - 1) * (bh - start) >= b_th:
+                m -= 1
+            return m
+        m = crossing(b) if x == 0 else max(0, crossing(b) - 1)
+        vals_u = self.arrival_values[u]
+        b_m = bh - lam**m * (bh - b)
+        W = _move_region_values(pr, c, b_m)
         w = W[:, 0] + W[:, 1:] @ vals_u
-        return float((S @ np.array([0.0, pr.reward]) + Gm @ w)[x])
+        if m == 0:
+            return float(w[x])
+        S, Gm = _stay_sums(pr, c, m)
+        return float((S @ r + Gm @ w)[x])
 
     def value_stationary(self) -> float:
         """From the standard start: UAV over A, ``x ~ b_H^A``, B never seen (belief ``b_H^B``)."""
@@ -249,6 +269,29 @@ def solve_two_user(p, q, travel_slots: int, gamma: float, reward: float = 1.0) -
     b_th = tuple(min(max(raw[c], pr.b_L(1 - c)), pr.b_H(1 - c)) for c in (0, 1))
     # report b_th indexed by the uncovered user
     return ClosedFormSolution(pr, kappa, (b_th[1], b_th[0]), (raw[1], raw[0]), X, it)
+
+
+def b_hat_H(sol: ClosedFormSolution, c: int) -> float:  # noqa: N802
+    """Case I boundary for covered ``c`` (eqs. 29-30 generalised): staying at ``b = b_H^u`` is optimal iff
+    ``b_H^u < b-hat_H``. With ``V_stay`` the never-move values at ``c`` (eqs. 23-24) and the optimal arrival
+    values at ``u``: ``b-hat_H = (V_stay(0) / gamma^n - A_u) / (B_u - A_u)``; for identical users in Case I this
+    is the printed eq. (30) (elsewhere the values differ but the classification is the same)."""
+    pr = sol.problem
+    S, _ = _stay_sums(pr, c, INF)
+    v_stay0 = (S @ np.array([0.0, pr.reward]))[0]
+    A, B = sol.arrival_values[1 - c]
+    return float((v_stay0 / pr.gamma**pr.travel_slots - A) / (B - A))
+
+
+def b_hat_L(sol: ClosedFormSolution, c: int) -> float:  # noqa: N802
+    """Case II boundary for covered ``c`` (eq. 38, derived): moving at ``b_L^u`` is optimal iff
+    ``b_L^u > b-hat_L``. It is the indifference belief (:func:`indifference_belief`) under the values of
+    "always move from ``c``" (``kappa_c = n``) with the other side's optimal threshold."""
+    pr = sol.problem
+    kappa = [sol.k_th[0], sol.k_th[1]]
+    kappa[c] = pr.travel_slots
+    X = threshold_values(pr, tuple(kappa))
+    return indifference_belief(pr, c, X[1 - c])
 
 
 # ----------------------------------------------------------------------------- printed formulas

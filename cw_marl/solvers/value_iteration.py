@@ -269,7 +269,7 @@ def solve(world: WorldConfig, gamma: float, memory_cap: int, tolerance: float = 
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(desc="value iteration", unit="sweep", leave=False)
+        bar = tqdm(desc="value iteration", unit="sweep", leave=False, disable=None)
     factor = gamma / (1.0 - gamma)
     sweeps = 0
     bound = np.inf

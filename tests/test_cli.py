@@ -1,0 +1,65 @@
+"""The command line: stable JSON, one-line errors with exit code 2."""
+
+import json
+
+import pytest
+
+from cw_marl.cli import main
+
+
+def run(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_solve_two_user_json(capsys):
+    rc, out, _ = run(capsys, "solve", "--topology", "two_user", "--travel-slots", "3", "--p", "0.1", "--q", "0.9",
+                     "--gamma", "0.9", "--reward", "1", "--json")
+    assert rc == 0
+    d = json.loads(out)
+    assert d["method"] == "closed_form"
+    assert d["regime"] == ["wait_to_move", "wait_to_move"] and d["k_th"] == [4, 4]
+    assert set(d) >= {"b_th", "b_L", "b_H", "value_stationary"}
+    assert d["value_stationary"] == pytest.approx(5.4642, abs=1e-4)
+
+
+def test_solve_two_user_value_iteration_agrees(capsys):
+    rc, out, _ = run(capsys, "solve", "--p", "0.2,0.15", "--q", "0.8,0.85", "--travel-slots", "2",
+                     "--method", "value_iteration", "--json")
+    vi = json.loads(out)
+    rc2, out2, _ = run(capsys, "solve", "--p", "0.2,0.15", "--q", "0.8,0.85", "--travel-slots", "2", "--json")
+    cf = json.loads(out2)
+    assert rc == rc2 == 0
+    assert vi["regime"] == cf["regime"] and vi["k_th"] == cf["k_th"]
+    assert vi["value_stationary"] == pytest.approx(cf["value_stationary"], abs=1e-6)
+
+
+def test_solve_ring_json(capsys):
+    rc, out, _ = run(capsys, "solve", "--topology", "ring", "--n-users", "4", "--memory-cap", "8", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["method"] == "value_iteration" and d["memory_cap"] == 8
+    assert set(d) >= {"value_stationary", "cap_error", "solve_seconds"}
+    assert d["cap_error"] == pytest.approx(0.6**8)
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["solve", "--p", "1.5"], "p must lie in"),
+    (["solve", "--p", "0.5", "--q", "0.4"], "q must be greater than p"),
+    (["solve", "--topology", "ring", "--n-users", "1"], "n_users"),
+    (["solve", "--travel-slots", "0"], "travel_slots"),
+    (["solve", "--topology", "hexagon"], "topology"),
+    (["solve", "--topology", "ring", "--n-users", "3", "--p", "0.1,0.2"], "p has 2 values"),
+    (["solve", "--gamma", "1.0"], "gamma must lie in"),
+    (["solve", "--topology", "ring", "--n-users", "6", "--memory-cap", "50"], "GiB"),
+    (["solve", "--topology", "ring", "--n-users", "12"], "too large for exact solution"),
+])
+def test_bad_input_is_one_line_exit_2(capsys, argv, field):
+    rc, out, err = run(capsys, *argv)
+    assert rc == 2
+    assert field in err and len(err.strip().splitlines()) == 1
+
+
+def test_demo_runs(capsys):
+    rc, out, _ = run(capsys, "demo", "--episodes", "200")
+    assert rc == 0 and "round_robin" in out
