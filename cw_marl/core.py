@@ -59,60 +59,73 @@ def _splitmix64(state):  # pragma: no cover - compiled
     return state, (z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
+@numba.njit(inline="always")
+def advance_copy(b, actions, rng_state, user_state, position, origin, remaining, edge_slots, last_seen,
+                 k_since_seen, covered, slot, p, q, travel, reward, uav_reward, user_service):  # pragma: no cover
+    """The transition rules: advance copy ``b`` one slot under legal ``actions[b]``.
+
+    ``rng_state`` seeds the copy's SplitMix64 stream for this slot; the advanced state is returned so a
+    caller (the tabular learner's fused kernel) can keep drawing from the same stream.
+    """
+    N = user_state.shape[1]
+    M = position.shape[1]
+    for j in range(N):
+        user_service[b, j] = 0.0
+    # 1-3: rewards and departures, decided on the state of slot t
+    for m in range(M):
+        uav_reward[b, m] = 0.0
+        if remaining[b, m] > 0:
+            continue
+        z = position[b, m]
+        a = actions[b, m]
+        if a == z:
+            if user_state[b, z] == 1 and user_service[b, z] == 0.0:
+                uav_reward[b, m] = reward
+                user_service[b, z] = reward
+        else:
+            n = travel[z, a]
+            origin[b, m] = z
+            position[b, m] = a
+            remaining[b, m] = n
+            edge_slots[b, m] = n
+    # 4: users' chains advance to t + 1
+    state = rng_state
+    for j in range(N):
+        state, u = _splitmix64(state)
+        threshold = q[j] if user_state[b, j] == 1 else p[j]
+        user_state[b, j] = 1 if u < threshold else 0
+    # 5: flight progress and memory
+    for m in range(M):
+        if remaining[b, m] > 0:
+            remaining[b, m] -= 1
+            if remaining[b, m] == 0:
+                origin[b, m] = position[b, m]
+        for j in range(N):
+            k = k_since_seen[b, m, j]
+            k_since_seen[b, m, j] = k + (k >= 0)
+        if remaining[b, m] == 0:
+            z = position[b, m]
+            last_seen[b, m, z] = user_state[b, z]
+            k_since_seen[b, m, z] = 0
+            covered[b, m] = user_state[b, z]
+        else:
+            covered[b, m] = -1
+    slot[b] += 1
+    return state
+
+
 @numba.njit(cache=True)
 def _step_kernel(actions, seeds, user_state, position, origin, remaining, edge_slots, last_seen,
                  k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward,
                  user_service):  # pragma: no cover
     """Validate every action first (returns the flat index of the first illegal one, changing nothing),
-    then advance every copy one slot and return -1."""
+    then advance every copy one slot (one raw draw per copy seeds its uniforms) and return -1."""
     bad = _first_illegal(actions, position, remaining, legal)
     if bad >= 0:
         return bad
-    B, N = user_state.shape
-    M = position.shape[1]
-    for b in range(B):
-        for j in range(N):
-            user_service[b, j] = 0.0
-        # 1-3: rewards and departures, decided on the state of slot t
-        for m in range(M):
-            uav_reward[b, m] = 0.0
-            if remaining[b, m] > 0:
-                continue
-            z = position[b, m]
-            a = actions[b, m]
-            if a == z:
-                if user_state[b, z] == 1 and user_service[b, z] == 0.0:
-                    uav_reward[b, m] = reward
-                    user_service[b, z] = reward
-            else:
-                n = travel[z, a]
-                origin[b, m] = z
-                position[b, m] = a
-                remaining[b, m] = n
-                edge_slots[b, m] = n
-        # 4: users' chains advance to t + 1 (one SplitMix64 stream per copy and slot)
-        state = seeds[b]
-        for j in range(N):
-            state, u = _splitmix64(state)
-            threshold = q[j] if user_state[b, j] == 1 else p[j]
-            user_state[b, j] = 1 if u < threshold else 0
-        # 5: flight progress and memory
-        for m in range(M):
-            if remaining[b, m] > 0:
-                remaining[b, m] -= 1
-                if remaining[b, m] == 0:
-                    origin[b, m] = position[b, m]
-            for j in range(N):
-                k = k_since_seen[b, m, j]
-                k_since_seen[b, m, j] = k + (k >= 0)
-            if remaining[b, m] == 0:
-                z = position[b, m]
-                last_seen[b, m, z] = user_state[b, z]
-                k_since_seen[b, m, z] = 0
-                covered[b, m] = user_state[b, z]
-            else:
-                covered[b, m] = -1
-        slot[b] += 1
+    for b in range(user_state.shape[0]):
+        advance_copy(b, actions, seeds[b], user_state, position, origin, remaining, edge_slots, last_seen,
+                     k_since_seen, covered, slot, p, q, travel, reward, uav_reward, user_service)
     return -1
 
 
