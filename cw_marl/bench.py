@@ -85,3 +85,30 @@ def bench_solve(include_n6: bool = True) -> dict:
     out["peak_rss_gib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)
     out["setup"] = "ring p=0.2 q=0.8 travel_slots=2 gamma=0.9, tolerance 1e-6; closed form: 400 random points"
     return out
+
+
+def bench_tabular(updates: int = 100_000_000) -> dict:
+    """Q-updates/s, two users (Fig. 7 setting: n = 3, p = 0.1, q = 0.9, K = 12, eps = 0.5), 4,096 streams:
+    one table on one core, and two independent tables (2 x 2,048 streams, two seeds) on both cores."""
+    from cw_marl.learners.tabular import TabularConfig, TabularQLearner, train_independent
+
+    world = make_world("two_user", travel_slots=3, p=0.1, q=0.9)
+    out: dict = {}
+    for sched in ("paper", "robust"):
+        one = TabularQLearner(world, TabularConfig(memory_cap=12, epsilon=0.5, streams=4096, seed=0, lr_schedule=sched))
+        one.train(1000)
+        t0 = time.perf_counter()
+        one.train(updates)
+        single = updates / (time.perf_counter() - t0)
+        pair = [TabularQLearner(world, TabularConfig(memory_cap=12, epsilon=0.5, streams=2048, seed=s,
+                                                     lr_schedule=sched)) for s in (0, 1)]
+        for learner in pair:
+            learner.train(1000)
+        t0 = time.perf_counter()
+        train_independent(pair, updates // 2, workers=2)
+        both = updates / (time.perf_counter() - t0)
+        out[sched] = {"one_table_updates_per_s": round(single), "two_tables_updates_per_s": round(both)}
+    out["updates_per_s"] = out["paper"]["two_tables_updates_per_s"]
+    out["setup"] = ("two users, n=3, p=0.1, q=0.9, K=12, eps=0.5, 4096 streams; updates_per_s: two independent "
+                    "tables (2 seeds x 2048 streams) on the 2 cores, paper schedule")
+    return out

@@ -87,6 +87,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = {"pettingzoo_slots_per_s": round(pz_best), "batched_env_slots_per_s": round(core_best),
                "median": {"pettingzoo_slots_per_s": round(pz_median), "batched_env_slots_per_s": round(core_median)},
                "repeats": args.repeats, "setup": "ring N=8, one UAV, travel_slots=2; batched core B=4096"}
+    elif args.target == "tabular":
+        out = bench.bench_tabular()
     elif args.target == "solve":
         out = bench.bench_solve(include_n6=not args.quick)
     else:
@@ -139,7 +141,45 @@ def cmd_figures(args: argparse.Namespace) -> None:
           f"two-user section of {docs / 'RESULTS.md'}")
 
 
-BENCH_TARGETS = ("env", "solve")
+def cmd_tabular(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl.evaluate import evaluate
+    from cw_marl.learners import thresholds as th
+    from cw_marl.learners.tabular import TabularConfig, TabularQLearner
+    from cw_marl.learners.tabular_policy import TabularPolicy, exact_return
+    from cw_marl.solvers.api import default_memory_cap
+
+    gamma = check_gamma(args.gamma)
+    world = world_from_args(args)
+    cfg = TabularConfig(gamma=gamma, memory_cap=args.memory_cap, epsilon=args.epsilon, lr_schedule=args.lr_schedule,
+                        streams=args.streams, seed=args.seed)
+    learner = TabularQLearner(world, cfg)
+    learner.train(args.iterations, progress=not args.json)
+    greedy = learner.greedy()
+    out_path = Path(args.out) if args.out else Path("models") / (
+        f"tabular_{world.topology.name}{world.n_users}_K{cfg.memory_cap}_{cfg.lr_schedule}_seed{cfg.seed}.npz")
+    learner.save(out_path)
+    ev = evaluate(world, TabularPolicy(world, greedy, cfg.memory_cap), gamma, episodes=args.episodes, seed=args.seed)
+    decide = th.table_decider(world, greedy, cfg.memory_cap)
+    out: dict = {"k_th": None}
+    if world.n_users == 2:
+        out["k_th"] = th.two_user_k_th(decide, int(world.topology.travel[0, 1]), cfg.memory_cap)
+    elif world.topology.name == "line" and world.n_users == 3:
+        out["threshold_rule"] = {"above_A": th.line3_above_a(decide, int(world.topology.travel[0, 1]), cfg.memory_cap),
+                                 "above_B": th.line3_above_b(decide, int(world.topology.travel[0, 1]), cfg.memory_cap)}
+    elif world.topology.name == "ring":
+        out["threshold_rule"] = th.ring_rule(decide, world, cfg.memory_cap)
+    out.update(eval_return=ev.mean_return, eval_ci95=ev.ci95, eval_episodes=ev.episodes, updates=learner.updates,
+               updates_per_s=learner.updates_per_s, table_size=learner.table_size, model=str(out_path))
+    K_vi = max(cfg.memory_cap, default_memory_cap(world))
+    if world.n_users * 2 * (2 * K_vi - 1) ** (world.n_users - 1) <= 5e6:
+        exact = exact_return(world, gamma, greedy, cfg.memory_cap, solver_cap=K_vi)
+        out["exact_return"] = exact.value_stationary()
+    emit(out, args.json)
+
+
+BENCH_TARGETS = ("env", "solve", "tabular")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,6 +207,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("figures", help="reproduce the paper's figures as PNGs with their numbers in RESULTS.md")
     p.add_argument("--docs", default="docs", help="docs folder (figures go to DOCS/figures)")
     p.set_defaults(func=cmd_figures)
+
+    p = sub.add_parser("tabular", help="the paper's refined Q-learning (Algorithm 1) on any small topology")
+    add_world_flags(p, default_topology="two_user")
+    p.add_argument("--memory-cap", type=int, default=12, help="K: k is truncated at K")
+    p.add_argument("--epsilon", type=float, default=0.5, help="exploration probability")
+    p.add_argument("--iterations", type=int, default=100_000_000, help="Q-updates")
+    p.add_argument("--lr-schedule", choices=["paper", "robust"], default="paper")
+    p.add_argument("--streams", type=int, default=4096, help="parallel environment copies feeding the table")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=4096, help="Monte Carlo episodes for eval_return")
+    p.add_argument("--out", default=None, help="where to save the table (default models/tabular_*.npz)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_tabular)
 
     p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
     p.add_argument("--episodes", type=int, default=2000)

@@ -22,9 +22,8 @@ Throughput on this 2-core machine (``cw-marl bench env``): see ``docs/PERFORMANC
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import functools
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numba
@@ -63,7 +62,7 @@ def _splitmix64(state):  # pragma: no cover - compiled
     return state, np.int64(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def transition_kernels(n_users: int, n_uavs: int) -> SimpleNamespace:
     """The transition rules compiled for ``n_users`` users and ``n_uavs`` UAVs.
 

@@ -93,7 +93,7 @@ def check_table_fits(world: WorldConfig, memory_cap: int, limit_bytes: float = D
 
 
 # ----------------------------------------------------------------------------- the fused kernel
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def learning_kernel(n_users: int, n_actions: int, robust: bool, lr_exponent: float):
     """The fused stream kernel for ``n_users`` users (one UAV), built on the core's ``advance_copy``.
 
