@@ -17,11 +17,12 @@ reason: at the threshold the exact ``Q_M - Q_S`` is a few thousandths, and with 
 in ``Q`` falls only like ``N^-1/4`` (docs/RESULTS.md measures both on the same seeds).
 
 Streams: ``B`` copies of the world from the batched core, stepped by the core's own transition function
-(``advance_copy`` of :func:`cw_marl.core.transition_kernels`) inside one numba kernel. A decision is updated when its stream reaches
-its next decision state (one slot after a stay, ``n`` after a move: a stream flies the rest of a move in the same pass). **Streams updating the same
-``(nu, a)``:** updates are applied one at a time in stream order, each with the count and value left by the
-previous one: exactly the sequential algorithm run on the interleaved streams (no averaging or summing of
-simultaneous TD errors). The kernel is single-threaded, so a seed gives the same table bit for bit.
+(``advance_copy`` of :func:`cw_marl.core.transition_kernels`) inside one numba kernel. A decision is
+updated when its stream reaches its next decision state (one slot after a stay, ``n`` after a move: a
+stream flies the rest of a move in the same pass). **Streams updating the same ``(nu, a)``:** updates
+are applied one at a time in stream order, each with the count and value left by the previous one:
+exactly the sequential algorithm run on the interleaved streams (no averaging or summing of simultaneous
+TD errors). The kernel is single-threaded, so a seed gives the same table bit for bit.
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ from pathlib import Path
 
 def write_section(path: Path, name: str, body: str) -> None:
     begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
-    text = path.read_text() if path.exists() else "# Results\n\nEvery number here comes from a command in this repository, named beside it.\n"
+    header = "# Results\n\nEvery number here comes from a command in this repository, named beside it.\n"
+    text = path.read_text() if path.exists() else header
     block = f"{begin}\n{body.rstrip()}\n{end}"
     if begin in text and end in text:
         head, rest = text.split(begin, 1)

@@ -50,7 +50,8 @@ def fig4(out_dir: Path) -> str:
     fig.tight_layout()
     fig.savefig(out_dir / "fig4_b_th_vs_n.png", dpi=120)
     plt.close(fig)
-    lines = ["| n | regime (closed form) | b_th | b_L | b_H | k_th | regime, k_th (value iteration) | V stationary (closed form / VI) |",
+    lines = ["| n | regime (closed form) | b_th | b_L | b_H | k_th | regime, k_th (value iteration) "
+             "| V stationary (closed form / VI) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r[0]} | {r[1]} | {r[2]:.4f} | {r[4]:.4f} | {r[5]:.4f} | {_k(r[6])} | {r[7]}, {_k(r[8])} | "
