@@ -136,9 +136,17 @@ def cmd_figures(args: argparse.Namespace) -> None:
     from cw_marl.viz.two_user_figures import two_user_section
 
     docs = Path(args.docs)
-    write_section(docs / "RESULTS.md", "two_user_figures", two_user_section(docs / "figures"))
-    print(f"wrote {docs / 'figures'}/fig4_b_th_vs_n.png, fig5_k_th.png, fig6_two_thresholds.png and the "
-          f"two-user section of {docs / 'RESULTS.md'}")
+    parts = ["two_user", "tabular"] if args.only is None else [args.only]
+    if "two_user" in parts:
+        write_section(docs / "RESULTS.md", "two_user_figures", two_user_section(docs / "figures"))
+        print(f"wrote {docs / 'figures'}/fig4_b_th_vs_n.png, fig5_k_th.png, fig6_two_thresholds.png and the "
+              f"two-user section of {docs / 'RESULTS.md'}")
+    if "tabular" in parts:
+        from cw_marl.viz.tabular_figures import tabular_section
+
+        write_section(docs / "RESULTS.md", "tabular_figures", tabular_section(docs / "figures", quick=args.quick))
+        print(f"wrote {docs / 'figures'}/fig7_return_vs_belief.png, fig8_convergence.png, fig9_ring_wait.png and "
+              f"the tabular section of {docs / 'RESULTS.md'}")
 
 
 def cmd_tabular(args: argparse.Namespace) -> None:
@@ -206,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("figures", help="reproduce the paper's figures as PNGs with their numbers in RESULTS.md")
     p.add_argument("--docs", default="docs", help="docs folder (figures go to DOCS/figures)")
+    p.add_argument("--only", choices=["two_user", "tabular"], default=None,
+                   help="one part: two_user (Figs. 4-6, seconds) or tabular (Figs. 7-9, Tables 2-3, ~10 min)")
+    p.add_argument("--quick", action="store_true", help="tabular part with 1/20 of the updates (a smoke run)")
     p.set_defaults(func=cmd_figures)
 
     p = sub.add_parser("tabular", help="the paper's refined Q-learning (Algorithm 1) on any small topology")
