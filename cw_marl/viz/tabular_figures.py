@@ -147,6 +147,31 @@ def seeds_study(out: Path, paper_updates: int, robust_updates: int, seeds: int =
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------- Section 4.5, learned
+def non_identical_grid(updates: int) -> str:
+    """The two thresholds of Section 4.5 learned on a grid of q^B (q^A = 0.8, p = 1 - q, n = 2)."""
+    qbs = [0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95]
+    worlds = [make_world("two_user", travel_slots=2, p=[0.2, 1 - qb], q=[0.8, qb]) for qb in qbs]
+    learners = [TabularQLearner(w, TabularConfig(memory_cap=12, lr_schedule="robust", seed=0)) for w in worlds]
+    train_independent(learners, updates)
+    lines = ["| q^B | learned k_th over idle A, idle B (robust, K = 12) | exact (closed form) | return % of optimum |",
+             "|---|---|---|---|"]
+    agree = 0
+    for qb, w, learner in zip(qbs, worlds, learners, strict=True):
+        g = learner.greedy()
+        learned = th.two_user_k_th(th.table_decider(w, g, 12), 2, 12)
+        exact = [None if k == math.inf else int(k) for k in solve_two_user([0.2, 1 - qb], [0.8, qb], 2, GAMMA).k_th]
+        # the exact k_th may exceed the table's cap K = 12: then the table can only say "never (within K)"
+        exact_in_cap = [k if (k is not None and k <= 12) else None for k in exact]
+        agree += learned == exact_in_cap
+        v = exact_return(w, GAMMA, g, 12).value_stationary()
+        v_star = solve(w, GAMMA, default_memory_cap(w), tolerance=1e-10).value_stationary()
+        lines.append(f"| {qb} | {learned} | {exact} | {100 * v / v_star:.2f} |")
+    lines.append("")
+    lines.append(f"Learned thresholds equal the exact ones (within the cap) at {agree} of {len(qbs)} grid points.")
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------- Tables 2-3
 def tables23(updates: int) -> str:
     qs = [0.78, 0.79, 0.80, 0.81]
@@ -241,13 +266,18 @@ def fig9(out: Path, updates: int) -> str:
 def tabular_section(out: Path, quick: bool = False) -> str:
     out.mkdir(parents=True, exist_ok=True)
     scale = 0.05 if quick else 1.0
-    steps = tqdm(total=5, desc="tabular figures", unit="part", disable=None)
-    f7 = fig7(out, int(2e8 * scale)); steps.update()
-    f8 = fig8(out, int(1e8 * scale)); steps.update()
-    seeds = seeds_study(out, int(1e8 * scale), int(1e9 * scale)); steps.update()
-    t23 = tables23(int(5e8 * scale)); steps.update()
-    f9 = fig9(out, int(5e8 * scale)); steps.update()
-    steps.close()
+    parts = {
+        "f7": lambda: fig7(out, int(2e8 * scale)),
+        "f8": lambda: fig8(out, int(1e8 * scale)),
+        "seeds": lambda: seeds_study(out, int(1e8 * scale), int(1e9 * scale)),
+        "grid": lambda: non_identical_grid(int(2e8 * scale)),
+        "t23": lambda: tables23(int(5e8 * scale)),
+        "f9": lambda: fig9(out, int(5e8 * scale)),
+    }
+    done = {}
+    for name, make in tqdm(parts.items(), desc="tabular figures", unit="part", disable=None):
+        done[name] = make()
+    f7, f8, seeds, grid, t23, f9 = (done[k] for k in parts)
     return f"""## Refined tabular Q-learning (Section 5)
 
 Made by `cw-marl figures` ({'quick mode: 1/20 of the updates' if quick else 'full run'}). The learner is
@@ -270,6 +300,12 @@ MDP), not a Monte Carlo estimate.
 ### The two learning-rate schedules on 10 seeds (Fig. 7 setting)
 
 {seeds}
+
+### Non-identical users (Section 4.5): the two thresholds learned on a grid of q^B
+
+q^A = 0.8, p^A = 0.2, p^B = 1 - q^B, n = 2, gamma = 0.9; 2e8 updates per point (1e7 in quick mode).
+
+{grid}
 
 {t23}
 
