@@ -14,9 +14,11 @@ Timing of one slot ``t`` (Section 2.2):
 5. Memory: every UAV's ``k_since_seen`` grows by one for users it has seen; a hovering UAV then observes
    its covered user (``last_seen = x_{t+1}``, ``k_since_seen = 0``). ``-1`` in both means "never observed".
 
-Randomness: per copy and slot, one raw 64-bit draw from a ``numpy.random.Generator`` (so the PettingZoo
-adapter can use its ``np_random``) seeds a SplitMix64 stream that gives each user its uniform; the
-numba kernel does all the per-slot work (numpy alone measured ~17M env-slots/s here, below the 20M target).
+Randomness: each copy has its own SplitMix64 stream, seeded at reset by one raw 64-bit draw from a
+``numpy.random.Generator`` (so the PettingZoo adapter can use its ``np_random``). A copy's users' states
+depend only on its seed and its slot count, never on the actions or on other copies: policies evaluated
+with one seed see the same user trajectories, and slot-level and decision-level stepping agree. A numba
+kernel does all the per-slot work (numpy alone measured ~17M env-slots/s here, below the 20M target).
 Throughput on this 2-core machine (``cw-marl bench env``): see ``docs/PERFORMANCE.md``.
 """
 
@@ -69,7 +71,8 @@ def transition_kernels(n_users: int, n_uavs: int) -> SimpleNamespace:
     ``N`` and ``M`` are compile-time constants of the returned kernels: numba then unrolls the tiny per-user
     and per-UAV loops, which measured 2.5x faster than loops with run-time bounds. Each ``(N, M)`` compiles
     once and is cached on disk. Returns ``advance_copy`` (one copy, one slot: *the* rules, also called by
-    the tabular learner's fused kernel) and ``step`` (validate, then advance every copy).
+    the tabular learner's fused kernel), ``step`` (validate, then advance every active copy one slot),
+    ``decision`` (one UAV: advance each copy through one whole decision) and ``initial`` (first states).
     """
     N = int(n_users)
     M = int(n_uavs)
@@ -128,20 +131,59 @@ def transition_kernels(n_users: int, n_uavs: int) -> SimpleNamespace:
         return state
 
     @numba.njit(cache=True)
-    def step_kernel(actions, seeds, user_state, position, origin, remaining, edge_slots, last_seen,
-                     k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward,
-                     user_service):  # pragma: no cover
+    def step_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
+                    k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward,
+                    user_service):  # pragma: no cover
         """Validate every action first (returns the flat index of the first illegal one, changing nothing),
-        then advance every copy one slot (one raw draw per copy seeds its uniforms) and return -1."""
+        then advance every copy one slot on its own random stream and return -1."""
         bad = _first_illegal(actions, position, remaining, legal)
         if bad >= 0:
             return bad
         for b in range(user_state.shape[0]):
-            advance_copy(b, actions, seeds[b], user_state, position, origin, remaining, edge_slots, last_seen,
-                         k_since_seen, covered, slot, p, q, travel, reward, uav_reward, user_service)
+            stream[b] = advance_copy(b, actions, stream[b], user_state, position, origin, remaining, edge_slots,
+                                     last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
+                                     user_service)
         return -1
 
-    return SimpleNamespace(advance_copy=advance_copy, step=step_kernel)
+    @numba.njit(cache=True)
+    def decision_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
+                        k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward, user_service,
+                        slots_out):  # pragma: no cover
+        """One decision per copy (one UAV): the slot of the action, then the rest of a flight. Returns the
+        first illegal action's index or -1; ``slots_out[b]`` gets the slots the decision took (1 or n)."""
+        bad = _first_illegal(actions, position, remaining, legal)
+        if bad >= 0:
+            return bad
+        for b in range(user_state.shape[0]):
+            state = advance_copy(b, actions, stream[b], user_state, position, origin, remaining, edge_slots,
+                                 last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
+                                 user_service)
+            r = uav_reward[b, 0]
+            n = 1
+            while remaining[b, 0] > 0:
+                actions[b, 0] = position[b, 0]
+                state = advance_copy(b, actions, state, user_state, position, origin, remaining, edge_slots,
+                                     last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
+                                     user_service)
+                n += 1
+            uav_reward[b, 0] = r
+            stream[b] = state
+            slots_out[b] = n
+        return -1
+
+    @numba.njit(cache=True)
+    def initial_kernel(stream, selected, b_h, user_state):  # pragma: no cover - compiled
+        """Seeded streams of the selected copies draw their users' first states from ``b_H``."""
+        for b in range(user_state.shape[0]):
+            if selected[b]:
+                state = stream[b]
+                for j in range(N):
+                    state, u = _splitmix64(state)
+                    user_state[b, j] = u < b_h[j]
+                stream[b] = state
+
+    return SimpleNamespace(advance_copy=advance_copy, step=step_kernel, decision=decision_kernel,
+                           initial=initial_kernel)
 
 
 @numba.njit(cache=True)
@@ -224,6 +266,8 @@ class BatchedCore:
         self.last_seen = np.full((B, M, N), NEVER, dtype=np.int8)
         self.k_since_seen = np.full((B, M, N), NEVER, dtype=np.int32)
         self.covered = np.full((B, M), -1, dtype=np.int8)
+        self.stream = np.zeros(B, dtype=np.uint64)  # each copy's SplitMix64 state
+        self._slots = np.zeros(B, dtype=np.int64)
         self.slot = np.zeros(B, dtype=np.int64)
         self._uav_reward = np.zeros((B, M), dtype=np.float32)
         self._user_service = np.zeros((B, N), dtype=np.float32)
@@ -244,16 +288,17 @@ class BatchedCore:
         """Standard start for the copies in ``mask`` (all if None).
 
         Slot 0, UAV ``m`` over user ``floor(m N / M)``, users drawn from ``b_H`` (eq. 5), no memory but the
-        covered users. ``user_state`` (``[B, N]`` of 0/1) overrides the draw, e.g. for evaluators that start
-        from a given belief. One ``[B, N]`` uniform draw happens either way, so the random stream does not
-        depend on which copies are reset.
+        covered users. Each reset copy gets a fresh 64-bit seed from :attr:`rng` for its own SplitMix64
+        stream, from which its users' first states and all later transitions are drawn. ``user_state``
+        (``[B, N]`` of 0/1) overrides the first states, e.g. for evaluators that start from a given belief.
         """
         B, N = self.batch_size, self.world.n_users
-        uniforms = self.rng.random((B, N))
         sel = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(B)
-        if user_state is None:
-            drawn = (uniforms < self.world.activity.b_H).astype(np.int8)
-        else:
+        seeds = self._raw(B)  # B draws whatever the mask: the Generator's stream does not depend on it
+        self.stream[sel] = seeds[sel]
+        drawn = self.user_state.copy()
+        self._kernels.initial(self.stream, sel, self.world.activity.b_H, drawn)
+        if user_state is not None:
             drawn = np.asarray(user_state, dtype=np.int8).reshape(B, N)
         start = self.world.start_positions()
         self.user_state[sel] = drawn[sel]
@@ -286,17 +331,34 @@ class BatchedCore:
         actions = np.asarray(actions)
         if actions.dtype != np.int64 or actions.shape != self._action_shape:
             actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(self._action_shape)
-        bad = self._kernels.step(actions, self._raw(self.batch_size), self.user_state, self.position, self.origin,
-                           self.remaining, self.edge_slots, self.last_seen, self.k_since_seen, self.covered,
-                           self.slot, self._p, self._q, self._travel, self._legal, self._reward32,
-                           self._uav_reward, self._user_service)
+        bad = self._kernels.step(actions, self.stream, *self._state_args())
+        self._raise_if_illegal(bad, actions)
+        return StepResult(self._uav_reward.copy(), self._user_service.copy())
+
+    def step_decision(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One UAV: advance each copy through one whole decision (the action's slot and, for a move, the
+        flight). Returns ``(uav_reward [B], slots [B])``: the decision's reward (only a stay earns one) and
+        the slots it took, 1 or the edge's ``n``, for ``gamma ** slots`` discounting (eq. 12)."""
+        if self.world.n_uavs != 1:
+            raise ValueError(f"decision-level steps need n_uavs = 1 (got {self.world.n_uavs}): with several "
+                             "UAVs decisions fall in different slots")
+        actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(self._action_shape).copy()
+        bad = self._kernels.decision(actions, self.stream, *self._state_args(), self._slots)
+        self._raise_if_illegal(bad, actions)
+        return self._uav_reward[:, 0].copy(), self._slots.copy()
+
+    def _state_args(self) -> tuple:
+        return (self.user_state, self.position, self.origin, self.remaining, self.edge_slots, self.last_seen,
+                self.k_since_seen, self.covered, self.slot, self._p, self._q, self._travel, self._legal,
+                self._reward32, self._uav_reward, self._user_service)
+
+    def _raise_if_illegal(self, bad: int, actions: np.ndarray) -> None:
         if bad >= 0:
             b, m = divmod(int(bad), self.world.n_uavs)
             legal = np.flatnonzero(self.action_mask()[b, m]).tolist()
             where = f"copy {b}, " if self.batch_size > 1 else ""
             raise ValueError(f"action of uav_{m} ({where}slot {int(self.slot[b])}) is {int(actions[b, m])}, "
                              f"outside its action mask: allowed targets are {legal}")
-        return StepResult(self._uav_reward.copy(), self._user_service.copy())
 
     # ----------------------------------------------------------- observations
     @property

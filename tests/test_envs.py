@@ -135,3 +135,39 @@ def test_render_ansi():
     env.reset(seed=0)
     env.step({"uav_0": 1})
     assert "uav_0 0->1" in env.render()
+
+
+def test_decision_level_env_specs_and_slots():
+    env = ChaseOrWaitTorchEnv(batch_size=8, seed=0, decision_level=True, topology="ring", n_users=5,
+                              travel_slots=3, max_slots=40)
+    check_env_specs(env)
+    td = env.rollout(30, break_when_any_done=False)
+    slots = td["next", "slots"]
+    moved = td["uav", "action"] != td["uav", "observation"][..., :5].argmax(-1)
+    assert torch.all(slots[moved[..., 0]] == 3) and torch.all(slots[~moved[..., 0]] == 1)
+    with pytest.raises(ValueError, match="n_uavs = 1"):
+        ChaseOrWaitTorchEnv(batch_size=2, decision_level=True, n_uavs=2, topology="ring", n_users=4)
+
+
+def test_slot_level_and_decision_level_views_give_the_same_returns():
+    """A copy's users depend only on its seed and slot count, so a deterministic policy sees the same
+    trajectory in both views: per-episode discounted returns agree to float precision."""
+    from cw_marl.core import BatchedCore
+    from cw_marl.model import make_world
+    from cw_marl.policies.baselines import RoundRobin
+
+    world = make_world("ring", 5, [1, 2, 3, 2, 1], [0.1, 0.3, 0.2, 0.05, 0.25], 0.8)
+    gamma, T = 0.9, 120
+    policy = RoundRobin(k_th=2)
+    slot_core = BatchedCore(world, 64, np.random.default_rng(9))
+    dec_core = BatchedCore(world, 64, np.random.default_rng(9))
+    slot_ret = np.zeros(64)
+    for t in range(T):
+        slot_ret += gamma**t * slot_core.step(policy.act(slot_core)).uav_reward[:, 0]
+    dec_ret = np.zeros(64)
+    elapsed = np.zeros(64, dtype=np.int64)
+    while elapsed.min() < T:
+        r, slots = dec_core.step_decision(policy.act(dec_core))
+        dec_ret += np.where(elapsed < T, gamma**elapsed * r, 0.0)
+        elapsed += slots
+    np.testing.assert_allclose(slot_ret, dec_ret, rtol=1e-6, atol=1e-6)

@@ -8,6 +8,11 @@ Layout (``M`` UAVs, ``N`` users, ``D`` observation size)::
 
 The action spec's mask follows the current ``action_mask`` after every reset and step, so ``rand_action``
 and ``check_env_specs`` only draw legal actions. Stepping an illegal action raises ``ValueError``.
+
+``decision_level=True`` (one UAV): a step is one decision, a stay (1 slot) or a whole flight (``n``
+slots, eq. 12); ``"slots"`` (int64 ``[B, 1]``) says how many slots it took, so returns are discounted by
+``gamma ** slots``. Slot level (the default) steps one slot, with "continue" forced in flight. Both views
+run the same core and give the same returns (``tests/test_envs.py``).
 """
 
 from __future__ import annotations
@@ -26,10 +31,13 @@ class ChaseOrWaitTorchEnv(EnvBase):
     """``B`` copies of one world (keywords of :func:`cw_marl.make_world`) as a batched torchrl env."""
 
     def __init__(self, batch_size: int = 256, seed: int | None = None, world: WorldConfig | None = None,
-                 **world_kwargs):
+                 decision_level: bool = False, **world_kwargs):
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         self.world = world if world is not None else make_world(**world_kwargs)
+        if decision_level and self.world.n_uavs != 1:
+            raise ValueError(f"decision_level needs n_uavs = 1 (got {self.world.n_uavs})")
+        self.decision_level = bool(decision_level)
         super().__init__(batch_size=torch.Size([batch_size]), device="cpu")
         B, M, N = batch_size, self.world.n_uavs, self.world.n_users
         self.core = BatchedCore(self.world, B)
@@ -42,6 +50,7 @@ class ChaseOrWaitTorchEnv(EnvBase):
                                     shape=(B, M, D), dtype=torch.float32),
                 action_mask=Binary(n=N, shape=(B, M, N), dtype=torch.bool),
                 shape=(B, M)),
+            **({"slots": Unbounded(shape=(B, 1), dtype=torch.int64)} if decision_level else {}),
             shape=(B,))
         self.action_spec = Composite(uav=Composite(action=Categorical(N, shape=(B, M), dtype=torch.int64),
                                                    shape=(B, M)), shape=(B,))
@@ -71,8 +80,11 @@ class ChaseOrWaitTorchEnv(EnvBase):
         obs, mask = self._observe()
         B = self.batch_size[0]
         false = torch.zeros(B, 1, dtype=torch.bool)
-        return TensorDict({"uav": self._uav_td(obs=obs, mask=mask), "done": false,
-                           "terminated": false.clone(), "truncated": false.clone()}, batch_size=self.batch_size)
+        out = {"uav": self._uav_td(obs=obs, mask=mask), "done": false, "terminated": false.clone(),
+               "truncated": false.clone()}
+        if self.decision_level:
+            out["slots"] = torch.zeros(B, 1, dtype=torch.int64)
+        return TensorDict(out, batch_size=self.batch_size)
 
     def _uav_td(self, obs: torch.Tensor, mask: torch.Tensor, reward: torch.Tensor | None = None) -> TensorDict:
         entries = {"observation": obs, "action_mask": mask}
@@ -82,10 +94,16 @@ class ChaseOrWaitTorchEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get(("uav", "action")).cpu().numpy()
-        result = self.core.step(actions)
+        extra = {}
+        if self.decision_level:
+            r, slots = self.core.step_decision(actions)
+            reward = torch.from_numpy(r).reshape(-1, 1, 1)
+            extra["slots"] = torch.from_numpy(slots).reshape(-1, 1)
+        else:
+            reward = torch.from_numpy(self.core.step(actions).uav_reward).unsqueeze(-1)
         obs, mask = self._observe()
+        # a decision under way when max_slots is reached completes first (episodes may run n - 1 slots over)
         truncated = torch.from_numpy(self.core.slot >= self.world.max_slots).reshape(-1, 1)
-        reward = torch.from_numpy(result.uav_reward).unsqueeze(-1)
-        return TensorDict({"uav": self._uav_td(obs, mask, reward),
-                           "done": truncated.clone(), "terminated": torch.zeros_like(truncated),
-                           "truncated": truncated}, batch_size=self.batch_size)
+        return TensorDict({"uav": self._uav_td(obs, mask, reward), "done": truncated.clone(),
+                           "terminated": torch.zeros_like(truncated), "truncated": truncated, **extra},
+                          batch_size=self.batch_size)

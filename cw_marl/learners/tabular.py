@@ -226,10 +226,8 @@ class TabularQLearner:
             if config.lr_schedule == "robust":
                 self.Qbar[z, :, :, 1 + self.degree[z]:] = -np.inf
         B = config.streams
-        ss = np.random.SeedSequence(config.seed)
-        core_rng, stream_rng = (np.random.default_rng(s) for s in ss.spawn(2))
-        self.core = BatchedCore(world, B, core_rng)
-        self.rng = stream_rng.integers(0, 2**63, size=B, dtype=np.uint64)
+        # each stream draws its users' transitions and its exploration from its own core stream
+        self.core = BatchedCore(world, B, np.random.default_rng(np.random.SeedSequence(config.seed)))
         self.pending_z = np.zeros(B, dtype=np.int64)
         self.pending_s = np.full(B, -1, dtype=np.int64)  # -1: no decision pending yet
         self.pending_x = np.zeros(B, dtype=np.int64)
@@ -263,7 +261,7 @@ class TabularQLearner:
             t0 = time.perf_counter()
             kernel = learning_kernel(self.world.n_users, self.Q.shape[-1], cfg.lr_schedule == "robust",
                                      cfg.lr_exponent)
-            done, slots = kernel(n, self.Q, self.Qbar, self.counts, self.rng, self.pending_z, self.pending_s,
+            done, slots = kernel(n, self.Q, self.Qbar, self.counts, c.stream, self.pending_z, self.pending_s,
                                  self.pending_x, self.pending_a,
                                  self.pending_r, self.pending_n, self.actions, c.user_state, c.position, c.origin,
                                  c.remaining, c.edge_slots, c.last_seen, c.k_since_seen, c.covered, c.slot,
