@@ -7,8 +7,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
+
+# torchrl logs INFO lines to stdout at import; keep stdout for results (--json) and send its log to stderr
+os.environ.setdefault("TORCHRL_CONSOLE_STREAM", "stderr")
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import numpy as np
 
@@ -187,6 +192,43 @@ def cmd_tabular(args: argparse.Namespace) -> None:
     emit(out, args.json)
 
 
+def cmd_train(args: argparse.Namespace) -> None:
+    from cw_marl.learners.dqn import DQNConfig
+    from cw_marl.learners.dqn_train import TrainingError, load_config, train
+
+    if args.config:
+        run, world, cfg = load_config(args.config)
+    else:
+        cfg = DQNConfig(gamma=check_gamma(args.gamma), seed=args.seed)
+        world = world_from_args(args, obs_mode="local", max_slots=cfg.max_slots)
+        run = f"{world.topology.name}{world.n_users}_cli_seed{args.seed}"
+    if args.minutes is not None:
+        from cw_marl.model.validation import check_real
+
+        check_real("minutes", args.minutes, 0.0, 1e6, low_open=True)
+    try:
+        res = train(world, cfg, args.run or run, minutes=args.minutes, resume=args.resume, out=args.out,
+                    progress=not args.json)
+    except TrainingError as exc:
+        raise CliError(str(exc)) from None
+    out = {"run": res.run, "model": str(res.model_path), "frames": res.frames, "slots": res.slots,
+           "updates": res.updates, "best_eval_return": res.best_eval, "seconds": round(res.seconds, 1),
+           "slots_per_s": round(res.slots / max(res.seconds, 1e-9)), "stopped_by": res.stopped_by}
+    emit(out, args.json)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from cw_marl.evaluate import evaluate
+    from cw_marl.learners.dqn_policy import load_policy
+
+    policy = load_policy(args.model)
+    world = policy.world
+    ev = evaluate(world, policy.batched, policy.config.gamma, episodes=args.episodes, seed=args.seed)
+    out = {"model": args.model, "mean_return": ev.mean_return, "ci95": ev.ci95, "episodes": ev.episodes,
+           "horizon_slots": ev.horizon, "gamma": policy.config.gamma, "hit_rate": ev.hit_rate}
+    emit(out, args.json)
+
+
 BENCH_TARGETS = ("env", "solve", "tabular")
 
 
@@ -231,6 +273,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="where to save the table (default models/tabular_*.npz)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tabular)
+
+    p = sub.add_parser("train", help="train the recurrent DQN (a TOML config from train/, or env flags)")
+    p.add_argument("--config", default=None, help="train/<name>.toml; without it the env flags below are used")
+    add_world_flags(p)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    p.add_argument("--out", default=None, help="model path (default models/<run>.pt)")
+    p.add_argument("--run", default=None, help="run name (default: the config's name)")
+    p.add_argument("--resume", action="store_true", help="continue from logs/<run>/last.pt")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="mean discounted return of a checkpoint from the standard start")
+    p.add_argument("--model", required=True)
+    p.add_argument("--episodes", type=int, default=20_000)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (common random numbers)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
     p.add_argument("--episodes", type=int, default=2000)

@@ -1,0 +1,275 @@
+"""Recurrent deep Q-network on torchrl's parts, readable top to bottom (CleanRL style).
+
+The UAV sees only its "local" observation; a GRU learns what to remember. Training is **decision level**
+(the torchrl env with ``decision_level=True``): a step is a stay (1 slot) or a whole flight (``n``
+slots), and the TD target discounts by ``gamma ** slots`` (eq. 12). The deployed policy acts slot by slot
+(:mod:`cw_marl.learners.dqn_policy`): in flight it continues without touching its memory, so both views
+are the same MDP (``tests/test_envs.py`` checks the returns agree).
+
+Network: features -> MLP encoder -> ``GRUModule`` -> MLP head -> Q-values -> ``QValueModule`` (action mask)
+-> ``EGreedyModule`` (annealed, legal actions only). Features at a decision: the local observation plus
+the slots the previous decision took (so the GRU can count time).
+
+Replay: ``LazyTensorStorage(ndim=2)`` of ``[time, env]`` with ``SliceSampler`` over whole trajectories
+(``traj`` = one episode of one env copy). Each stored step keeps the GRU state it was collected with;
+a sampled slice starts from that stored state and its first ``burn_in`` steps refresh the state without
+entering the loss (R2D2). Double DQN: the online net picks the next action, the target net (soft-updated
+copy) values it, both masked with the *next* state's action mask. The last step of a slice has no next
+step inside the slice and is not trained on; episodes only end by truncation, so every target bootstraps.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Categorical, LazyTensorStorage, ReplayBuffer, SliceSampler
+from torchrl.modules import MLP, EGreedyModule, GRUModule, QValueModule, set_recurrent_mode
+
+from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import check_int, check_real
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Every hyper-parameter of the learner (a ``[learner]`` table in the TOML configs)."""
+
+    gamma: float = 0.9
+    batch_envs: int = 256                 # parallel env copies (B)
+    steps_per_collect: int = 8            # decisions per copy between updates (8 x 256 = 2,048 frames)
+    updates_per_collect: int = 2
+    learning_starts: int = 20_000         # frames (decisions) before the first update
+    replay_frames: int = 400_000
+    slice_len: int = 32
+    slices_per_batch: int = 64
+    burn_in: int = 8
+    lr: float = 1e-3
+    grad_clip: float = 10.0
+    tau: float = 0.01                     # soft target update per gradient step
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_frames: int = 500_000
+    encoder: int = 64
+    hidden: int = 64
+    head: int = 64
+    total_frames: int = 3_000_000         # decisions; --minutes stops earlier
+    eval_every_frames: int = 200_000
+    eval_episodes: int = 2_000
+    max_slots: int = 200                  # training episode length in slots
+    seed: int = 0
+
+    def validated(self) -> DQNConfig:
+        check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
+        for name in ("batch_envs", "steps_per_collect", "updates_per_collect", "replay_frames", "slice_len",
+                     "slices_per_batch", "eps_frames", "encoder", "hidden", "head", "total_frames",
+                     "eval_every_frames", "eval_episodes", "max_slots"):
+            check_int(name, getattr(self, name), 1)
+        check_int("learning_starts", self.learning_starts, 0)
+        check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
+        check_int("seed", self.seed, 0)
+        check_real("lr", self.lr, 0.0, 1.0, low_open=True)
+        check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
+        check_real("tau", self.tau, 0.0, 1.0, low_open=True)
+        check_real("eps_start", self.eps_start, 0.0, 1.0)
+        check_real("eps_end", self.eps_end, 0.0, self.eps_start)
+        return self
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DQNConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown learner key(s) {unknown}; known keys: {sorted(known)}")
+        return cls(**d).validated()
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def feature_size(n_users: int) -> int:
+    """Local observation at a decision (one-hot position, in-flight flag, slots to arrival, covered active)
+    plus the slots the previous decision took (scaled by the longest edge)."""
+    return n_users + 3 + 1
+
+
+def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int) -> torch.Tensor:
+    """``[..., D] local obs`` and ``[...] slots of the previous decision`` -> network input."""
+    return torch.cat([obs, (elapsed.float() / n_max).unsqueeze(-1)], dim=-1)
+
+
+class QNetwork(nn.Module):
+    """The recurrent Q-network as torchrl modules; :meth:`policy` adds the Q-value and exploration heads."""
+
+    def __init__(self, n_users: int, cfg: DQNConfig):
+        super().__init__()
+        self.n_users = n_users
+        self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users), out_features=cfg.encoder,
+                                            num_cells=[], activate_last_layer=True, activation_class=nn.ReLU),
+                                        in_keys=["features"], out_keys=["embed"])
+        self.gru = GRUModule(input_size=cfg.encoder, hidden_size=cfg.hidden, in_keys=["embed", "recurrent_state"],
+                             out_keys=["memory", ("next", "recurrent_state")])
+        self.head = TensorDictModule(MLP(in_features=cfg.hidden, out_features=n_users, num_cells=[cfg.head],
+                                         activation_class=nn.ReLU),
+                                     in_keys=["memory"], out_keys=["action_value"])
+        spec = Categorical(n_users)
+        self.qvalue = QValueModule(action_value_key="action_value", action_mask_key="action_mask", spec=spec)
+        self.values = TensorDictSequential(self.encoder, self.gru, self.head)
+        self.greedy = TensorDictSequential(self.values, self.qvalue)
+
+    def exploring(self, cfg: DQNConfig) -> tuple[TensorDictSequential, EGreedyModule]:
+        egreedy = EGreedyModule(Categorical(self.n_users), eps_init=cfg.eps_start, eps_end=cfg.eps_end,
+                                annealing_num_steps=cfg.eps_frames, action_mask_key="action_mask")
+        return TensorDictSequential(self.greedy, egreedy), egreedy
+
+
+
+def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
+    """Q-values ``[S, L, N]`` of a batch of slices, in recurrent mode from each slice's stored state."""
+    td = batch.select("features", "recurrent_state", "is_init").clone(False)
+    with set_recurrent_mode(True):
+        td = net.values(td)
+    return td["action_value"]
+
+
+def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) -> tuple[torch.Tensor, dict]:
+    """Double-DQN loss over slices ``[S, L]``: steps ``burn_in .. L-2`` (each needs its next step)."""
+    q = sequence_q_values(net, batch)
+    with torch.no_grad():
+        q_next_online = q.detach()[:, 1:]
+        q_next_target = sequence_q_values(target, batch)[:, 1:]
+        next_mask = batch["action_mask"][:, 1:]
+        a_star = q_next_online.masked_fill(~next_mask, -torch.inf).argmax(dim=-1, keepdim=True)
+        v_next = q_next_target.gather(-1, a_star).squeeze(-1)
+        disc = cfg.gamma ** batch["slots"][:, :-1].float()
+        y = batch["reward"][:, :-1] + disc * v_next
+    q_taken = q[:, :-1].gather(-1, batch["action"][:, :-1].unsqueeze(-1)).squeeze(-1)
+    sl = slice(cfg.burn_in, None)
+    loss = nn.functional.smooth_l1_loss(q_taken[:, sl], y[:, sl])
+    return loss, {"q_mean": float(q_taken[:, sl].detach().mean())}
+
+
+def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for pt, po in zip(target.parameters(), online.parameters(), strict=True):
+            pt.lerp_(po, tau)
+
+
+def make_replay(cfg: DQNConfig) -> ReplayBuffer:
+    return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_frames, ndim=2),
+                        sampler=SliceSampler(slice_len=cfg.slice_len, traj_key="traj", strict_length=True),
+                        batch_size=cfg.slice_len * cfg.slices_per_batch)
+
+
+def reshape_slices(sample: TensorDict, cfg: DQNConfig) -> TensorDict:
+    """SliceSampler returns ``[S * L]``; the recurrent loss wants ``[S, L]``.
+
+    In recurrent mode ``GRUModule`` starts each slice (and each piece after an ``is_init``) from the
+    stored ``recurrent_state`` of its first step, which is the state the collector used there (zero at
+    an episode start), so ``is_init`` only needs to mark real episode starts."""
+    batch = sample.reshape(cfg.slices_per_batch, cfg.slice_len)
+    batch["is_init"] = batch["episode_start"].unsqueeze(-1)
+    return batch
+
+
+@dataclass
+class Collector:
+    """Steps the batched decision-level env with the exploring policy and keeps the GRU state."""
+
+    env: object
+    net: QNetwork
+    policy: TensorDictSequential
+    hidden: int
+    n_max: int
+
+    def __post_init__(self) -> None:
+        B = self.env.batch_size[0]
+        td = self.env.reset()
+        self.obs = td["uav", "observation"][:, 0]
+        self.mask = td["uav", "action_mask"][:, 0]
+        self.elapsed = torch.zeros(B, dtype=torch.int64)
+        self.state = torch.zeros(B, 1, self.hidden)
+        self.start = torch.ones(B, 1, dtype=torch.bool)
+        self.episode = torch.arange(B, dtype=torch.int64)
+        self.next_episode = B
+        self.episode_return = torch.zeros(B)
+        self.discount = torch.ones(B)
+
+    @torch.no_grad()
+    def collect(self, steps: int, gamma: float) -> TensorDict:
+        B = self.env.batch_size[0]
+        rows = []
+        for _ in range(steps):
+            feats = features(self.obs, self.elapsed, self.n_max)
+            td = TensorDict({"features": feats, "action_mask": self.mask, "recurrent_state": self.state,
+                             "is_init": self.start}, batch_size=[B])
+            td = self.policy(td)
+            action = td["action"]
+            step_in = TensorDict({("uav", "action"): action.unsqueeze(-1)}, batch_size=[B])
+            out = self.env.step(step_in)["next"]
+            reward = out["uav", "reward"][:, 0, 0]
+            slots = out["slots"][:, 0]
+            done = out["done"][:, 0]
+            rows.append(TensorDict({"features": feats, "action_mask": self.mask, "action": action,
+                                    "reward": reward, "slots": slots, "recurrent_state": self.state,
+                                    "episode_start": self.start[:, 0], "traj": self.episode.clone(),
+                                    ("next", "done"): done.unsqueeze(-1),
+                                    ("next", "truncated"): done.unsqueeze(-1)}, batch_size=[B]))
+            self.state = td["next", "recurrent_state"]
+            self.obs = out["uav", "observation"][:, 0]
+            self.mask = out["uav", "action_mask"][:, 0]
+            self.elapsed = slots
+            self.start = torch.zeros(B, 1, dtype=torch.bool)
+            if done.any():  # truncation: start new episodes in those copies
+                reset = self.env.reset(TensorDict({"_reset": done.unsqueeze(-1)}, batch_size=[B]))
+                self.obs = torch.where(done[:, None], reset["uav", "observation"][:, 0], self.obs)
+                self.mask = torch.where(done[:, None], reset["uav", "action_mask"][:, 0], self.mask)
+                self.elapsed = torch.where(done, 0, self.elapsed)
+                self.state = torch.where(done[:, None, None], 0.0, self.state)
+                self.start = done.unsqueeze(-1).clone()
+                n_new = int(done.sum())
+                self.episode[done] = torch.arange(self.next_episode, self.next_episode + n_new)
+                self.next_episode += n_new
+        return torch.stack(rows, dim=1)  # [B, T]
+
+
+def n_max_of(world: WorldConfig) -> int:
+    return max(1, int(world.topology.travel.max()))
+
+
+def check_target_recompute(net: QNetwork, batch: TensorDict) -> float:
+    """Largest gap between recurrent-mode Q-values of slices and a step-by-step recompute from the same
+    stored state (resetting where an episode starts): 0 up to float error when the hidden state is right."""
+    q_seq = sequence_q_values(net, batch)
+    S, L = batch.batch_size
+    state = batch["recurrent_state"][:, 0]
+    worst = 0.0
+    with torch.no_grad():
+        for t in range(L):
+            td = TensorDict({"features": batch["features"][:, t], "recurrent_state": state,
+                             "is_init": batch["is_init"][:, t]}, batch_size=[S])
+            td = net.values(td)
+            worst = max(worst, float((td["action_value"] - q_seq[:, t]).abs().max()))
+            state = td["next", "recurrent_state"]
+    return worst
+
+
+def copy_network(net: QNetwork) -> QNetwork:
+    target = copy.deepcopy(net)
+    for p in target.parameters():
+        p.requires_grad_(False)
+    return target
+
+
+def seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def epsilon_at(cfg: DQNConfig, frames: int) -> float:
+    frac = min(1.0, frames / cfg.eps_frames)
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)

@@ -1,0 +1,210 @@
+"""The recurrent DQN: hidden-state handling, checkpoints, the policy API, configs and robustness."""
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import cw_marl
+from cw_marl.cli import main
+from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+from cw_marl.learners.dqn import (
+    Collector,
+    DQNConfig,
+    QNetwork,
+    check_target_recompute,
+    make_replay,
+    n_max_of,
+    reshape_slices,
+)
+from cw_marl.learners.dqn_policy import read_checkpoint, save_checkpoint
+from cw_marl.learners.dqn_train import TrainingError, load_config, train
+from cw_marl.model import make_world
+
+WORLD = make_world("ring", 4, 2, [0.1, 0.2, 0.15, 0.3], [0.9, 0.8, 0.85, 0.75], max_slots=40)
+TINY = DQNConfig(batch_envs=16, steps_per_collect=8, learning_starts=256, replay_frames=4096, slice_len=16,
+                 slices_per_batch=8, burn_in=4, total_frames=1024, eval_every_frames=512, eval_episodes=64,
+                 max_slots=40, eps_frames=2000)
+
+
+def _filled_replay(cfg=TINY, steps=48):
+    net = QNetwork(4, cfg)
+    policy, _ = net.exploring(cfg)
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=0, world=WORLD, decision_level=True)
+    col = Collector(env, net, policy, cfg.hidden, n_max_of(WORLD))
+    rb = make_replay(cfg)
+    for _ in range(steps // 8):
+        rb.extend(col.collect(8, cfg.gamma))
+    return net, rb
+
+
+def test_sequence_q_values_equal_a_step_by_step_recompute():
+    net, rb = _filled_replay()
+    torch.manual_seed(0)
+    for _ in range(3):
+        batch = reshape_slices(rb.sample(), TINY)
+        assert batch["episode_start"].any() or True
+        assert check_target_recompute(net, batch) < 1e-5
+
+
+def test_slices_stay_inside_one_trajectory_and_follow_time():
+    _, rb = _filled_replay()
+    batch = reshape_slices(rb.sample(), TINY)
+    traj = batch["traj"]
+    assert torch.all(traj == traj[:, :1])
+    # an episode start can only be the first step of a slice (slices never cross trajectories)
+    assert not batch["episode_start"][:, 1:].any()
+
+
+def test_collector_state_is_the_one_the_policy_used():
+    net, rb = _filled_replay()
+    batch = reshape_slices(rb.sample(), TINY)
+    # stored states at episode starts are zero: the GRU starts every episode from scratch
+    starts = batch["episode_start"]
+    if starts.any():
+        assert torch.all(batch["recurrent_state"][starts] == 0)
+
+
+def test_train_writes_metrics_checkpoints_and_the_policy_api_drives_pettingzoo(tmp_path):
+    res = train(WORLD, TINY, "tiny", models_dir=tmp_path / "models", logs_dir=tmp_path / "logs", progress=False)
+    assert res.model_path.exists() and (tmp_path / "logs" / "tiny" / "last.pt").exists()
+    rows = (tmp_path / "logs" / "tiny" / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("frames,slots,updates") and len(rows) >= 3
+    blob = torch.load(res.model_path, weights_only=True)
+    assert blob["format_version"] == 1 and blob["world"]["n_users"] == 4 and "gamma" in blob["learner"]
+    policy = cw_marl.load_policy(res.model_path)
+    env = cw_marl.ChaseOrWaitEnv(**policy.env_config)
+    obs, _ = env.reset(seed=1)
+    policy.reset(seed=1)
+    while env.agents:
+        actions = policy.act(obs)
+        assert obs["uav_0"]["action_mask"][actions["uav_0"]] == 1
+        obs, *_ = env.step(actions)
+
+
+def test_pettingzoo_policy_matches_the_batched_form():
+    """The slot-level PettingZoo loop and the batched evaluator take the same actions."""
+    from cw_marl.core import BatchedCore
+    from cw_marl.learners.dqn_policy import DQNBatchedPolicy, LoadedPolicy
+
+    net = QNetwork(4, TINY)
+    tmp = Path("/tmp/cw_marl_test_policy.pt")
+    save_checkpoint(tmp, WORLD, TINY, net)
+    pol = LoadedPolicy(tmp)
+    env = cw_marl.ChaseOrWaitEnv(**pol.env_config)
+    obs, _ = env.reset(seed=5)
+    core = BatchedCore(WORLD, 1, np.random.default_rng(0))
+    core.rng = env.np_random
+    batched = DQNBatchedPolicy(WORLD, pol.net)
+    batched.reset(core)
+    for _ in range(40):
+        a_pz = pol.act(obs)["uav_0"]
+        a_b = int(batched.act(env.core)[0, 0])
+        assert a_pz == a_b
+        obs, *_ = env.step({"uav_0": a_pz})
+
+
+def test_bad_checkpoints_are_refused(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a readable cw-marl checkpoint"):
+        cw_marl.load_policy(bad)
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a cw-marl-dqn checkpoint"):
+        cw_marl.load_policy(tmp_path / "other.pt")
+    net = QNetwork(4, TINY)
+    path = save_checkpoint(tmp_path / "ok.pt", WORLD, TINY, net)
+    blob = torch.load(path, weights_only=True)
+    blob["format_version"] = 0
+    torch.save(blob, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="format version 0"):
+        cw_marl.load_policy(tmp_path / "old.pt")
+    blob["format_version"] = 1
+    blob["world"]["n_users"] = 5
+    blob["world"]["p"] = [0.1] * 5
+    blob["world"]["q"] = [0.9] * 5
+    torch.save(blob, tmp_path / "other_topology.pt")
+    with pytest.raises(ValueError, match="do not fit"):
+        cw_marl.load_policy(tmp_path / "other_topology.pt")
+    pol = cw_marl.load_policy(path)
+    with pytest.raises(ValueError, match="trained on a ring of 4"):
+        pol.batched.check_world(make_world("ring", 5, 2))
+    assert read_checkpoint(path)["format"] == "cw-marl-dqn"
+
+
+def test_config_with_an_unknown_key_is_refused(tmp_path):
+    cfg = Path("train/ring4_hetero.toml").read_text()
+    (tmp_path / "bad.toml").write_text(cfg.replace("tau = 0.01", "tau = 0.01\nlearning_rat = 0.1"))
+    with pytest.raises(ValueError, match="unknown learner key.*learning_rat"):
+        load_config(tmp_path / "bad.toml")
+    (tmp_path / "bad_env.toml").write_text(cfg.replace("reward = 1.0", "reward = 1.0\nspeed = 3"))
+    with pytest.raises(ValueError, match=r"unknown \[env\] key"):
+        load_config(tmp_path / "bad_env.toml")
+    rc = main(["train", "--config", str(tmp_path / "bad.toml")])
+    assert rc == 2
+
+
+@pytest.mark.parametrize("name", ["ring4_hetero", "ring5_hotcold", "ring4_far", "ring16_hetero"])
+def test_shipped_configs_load(name):
+    run, world, cfg = load_config(f"train/{name}.toml")
+    assert run == name and world.obs_mode == "local" and cfg.gamma == 0.9
+
+
+def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    import cw_marl.learners.dqn_train as dt
+
+    calls = {"n": 0}
+    real = dt.td_loss
+
+    def flaky(*a, **k):
+        calls["n"] += 1
+        loss, info = real(*a, **k)
+        return (loss * math.nan if calls["n"] > 3 else loss), info
+
+    monkeypatch.setattr(dt, "td_loss", flaky)
+    cfg = DQNConfig(**{**TINY.to_dict(), "total_frames": 4096, "eval_every_frames": 128})
+    with pytest.raises(TrainingError, match="loss became nan"):
+        train(WORLD, cfg, "nan", models_dir=tmp_path / "m", logs_dir=tmp_path / "l", progress=False)
+    assert (tmp_path / "m" / "nan.pt").exists()
+    cw_marl.load_policy(tmp_path / "m" / "nan.pt")
+
+
+def test_resume_after_a_kill(tmp_path):
+    cfg_text = Path("train/ring4_hetero.toml").read_text()
+    for key, value in (("total_frames = 3000000", "total_frames = 400000"),
+                       ("eval_every_frames = 200000", "eval_every_frames = 8192"),
+                       ("learning_starts = 20000", "learning_starts = 2048"),
+                       ("eval_episodes = 2000", "eval_episodes = 64"), ("batch_envs = 256", "batch_envs = 64")):
+        cfg_text = cfg_text.replace(key, value)
+    cfg = tmp_path / "resume.toml"
+    cfg.write_text(cfg_text.replace('name = "ring4_hetero"', 'name = "resume_test"'))
+    cmd = [sys.executable, "-m", "cw_marl.cli", "train", "--config", str(cfg), "--out", str(tmp_path / "m.pt"),
+           "--json"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    last = tmp_path / "logs" / "resume_test" / "last.pt"
+    deadline = time.time() + 240
+    while not last.exists() and time.time() < deadline:
+        time.sleep(0.5)
+    assert last.exists(), "no checkpoint appeared"
+    time.sleep(2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    frames_before = int(torch.load(last, weights_only=True)["frames"])
+    assert 0 < frames_before < 400000
+    short = cfg.read_text().replace("total_frames = 400000", f"total_frames = {frames_before + 4096}")
+    cfg.write_text(short)
+    # the learner config changed (total_frames), so resuming must refuse it...
+    out = subprocess.run(cmd + ["--resume"], cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 2 and "another env or learner config" in out.stderr
+    # ...and with the same config it continues from the saved counters
+    cfg.write_text(cfg_text.replace('name = "ring4_hetero"', 'name = "resume_test"'))
+    out = subprocess.run(cmd + ["--resume", "--minutes", "0.05"], cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["frames"] > frames_before
