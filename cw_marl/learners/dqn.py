@@ -61,13 +61,14 @@ class DQNConfig:
     eval_every_frames: int = 200_000
     eval_episodes: int = 2_000
     max_slots: int = 200                  # training episode length in slots
+    torch_threads: int = 1                # 1 measured fastest here: the 2 cores also run the env
     seed: int = 0
 
     def validated(self) -> DQNConfig:
         check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
         for name in ("batch_envs", "steps_per_collect", "updates_per_collect", "replay_frames", "slice_len",
                      "slices_per_batch", "eps_frames", "encoder", "hidden", "head", "total_frames",
-                     "eval_every_frames", "eval_episodes", "max_slots"):
+                     "eval_every_frames", "eval_episodes", "max_slots", "torch_threads"):
             check_int(name, getattr(self, name), 1)
         check_int("learning_starts", self.learning_starts, 0)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 2)

@@ -92,6 +92,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
     model_path = Path(out) if out else Path(models_dir) / f"{run}.pt"
     last_path = log_dir / "last.pt"
     seed_everything(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
     net = QNetwork(world.n_users, cfg)
     target = copy_network(net)
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
