@@ -223,10 +223,32 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
     policy = load_policy(args.model)
     world = policy.world
-    ev = evaluate(world, policy.batched, policy.config.gamma, episodes=args.episodes, seed=args.seed)
+    gamma = policy.config.gamma
+    ev = evaluate(world, policy.batched, gamma, episodes=args.episodes, seed=args.seed)
     out = {"model": args.model, "mean_return": ev.mean_return, "ci95": ev.ci95, "episodes": ev.episodes,
-           "horizon_slots": ev.horizon, "gamma": policy.config.gamma, "hit_rate": ev.hit_rate}
+           "horizon_slots": ev.horizon, "gamma": gamma, "hit_rate": ev.hit_rate}
+    if args.vs_optimal:
+        out.update(versus_optimal(world, gamma, ev, args.episodes, args.seed))
     emit(out, args.json)
+
+
+def versus_optimal(world, gamma: float, ev, episodes: int, seed: int) -> dict:
+    """The exact optimum (value iteration) beside a Monte Carlo evaluation, and the ratio of the two Monte
+    Carlo means on common random numbers with a paired (delta-method) 95% CI."""
+    from cw_marl.evaluate import evaluate
+    from cw_marl.policies.optimal import TablePolicy
+    from cw_marl.solvers.api import default_memory_cap
+    from cw_marl.solvers.value_iteration import solve
+
+    sol = solve(world, gamma, default_memory_cap(world), tolerance=1e-7)
+    opt = evaluate(world, TablePolicy(sol), gamma, episodes=episodes, seed=seed)
+    ratio = ev.mean_return / opt.mean_return
+    # Var(X/Y) ~ (1/my^2) Var(X - r Y) for paired samples
+    d = ev.returns - ratio * opt.returns
+    ci = 1.96 * d.std(ddof=1) / np.sqrt(episodes) / opt.mean_return
+    return {"optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,
+            "ratio_to_optimal": ratio, "ratio_ci95": float(ci), "memory_cap": sol.memory_cap,
+            "cap_error": sol.cap_error}
 
 
 BENCH_TARGETS = ("env", "solve", "tabular")
@@ -289,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True)
     p.add_argument("--episodes", type=int, default=20_000)
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (common random numbers)")
+    p.add_argument("--vs-optimal", action="store_true",
+                   help="also evaluate the exact optimum on the same seeds and report the ratio with its CI")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 

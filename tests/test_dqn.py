@@ -151,10 +151,12 @@ def test_config_with_an_unknown_key_is_refused(tmp_path):
     assert rc == 2
 
 
-@pytest.mark.parametrize("name", ["ring4_hetero", "ring5_hotcold", "ring4_far", "ring16_hetero"])
+@pytest.mark.parametrize("name", ["ring4_hetero", "ring5_hotcold", "ring4_far", "ring16_hetero",
+                                  "ring5_hotcold_memory_gru", "ring5_hotcold_memory_mlp"])
 def test_shipped_configs_load(name):
     run, world, cfg = load_config(f"train/{name}.toml")
-    assert run == name and world.obs_mode == "local" and cfg.gamma == 0.9
+    assert run == name and cfg.gamma == 0.9
+    assert world.obs_mode == ("memory" if "memory" in name else "local")
 
 
 def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
@@ -208,3 +210,15 @@ def test_resume_after_a_kill(tmp_path):
     out = subprocess.run(cmd + ["--resume", "--minutes", "0.05"], cwd=tmp_path, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["frames"] > frames_before
+
+
+@pytest.mark.parametrize("network", ["gru", "mlp"])
+def test_memory_observation_variants_train_and_act(tmp_path, network):
+    world = make_world("ring", 4, 2, 0.2, 0.8, obs_mode="memory", max_slots=40)
+    cfg = DQNConfig(**{**TINY.to_dict(), "network": network})
+    res = train(world, cfg, f"abl_{network}", models_dir=tmp_path, logs_dir=tmp_path, progress=False)
+    pol = cw_marl.load_policy(res.model_path)
+    env = cw_marl.ChaseOrWaitEnv(**pol.env_config)
+    obs, _ = env.reset(seed=0)
+    for _ in range(20):
+        obs, *_ = env.step(pol.act(obs))

@@ -32,7 +32,7 @@ from torchrl.data import Categorical, LazyTensorStorage, ReplayBuffer, SliceSamp
 from torchrl.modules import MLP, EGreedyModule, GRUModule, QValueModule, set_recurrent_mode
 
 from cw_marl.model.config import WorldConfig
-from cw_marl.model.validation import check_int, check_real
+from cw_marl.model.validation import check_choice, check_int, check_real
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,7 @@ class DQNConfig:
     eval_episodes: int = 2_000
     max_slots: int = 200                  # training episode length in slots
     torch_threads: int = 1                # 1 measured fastest here: the 2 cores also run the env
+    network: str = "gru"                  # "gru" (recurrent) or "mlp" (no memory: the ablation)
     seed: int = 0
 
     def validated(self) -> DQNConfig:
@@ -73,6 +74,7 @@ class DQNConfig:
         check_int("learning_starts", self.learning_starts, 0)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
         check_int("seed", self.seed, 0)
+        check_choice("network", self.network, ("gru", "mlp"))
         check_real("lr", self.lr, 0.0, 1.0, low_open=True)
         check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
         check_real("tau", self.tau, 0.0, 1.0, low_open=True)
@@ -92,34 +94,47 @@ class DQNConfig:
         return asdict(self)
 
 
-def feature_size(n_users: int) -> int:
-    """Local observation at a decision (one-hot position, in-flight flag, slots to arrival, covered active)
-    plus the slots the previous decision took (scaled by the longest edge)."""
-    return n_users + 3 + 1
+#: memory-mode ``k`` features are divided by this (and clipped at 1): slots since seen, in "long ago" units
+K_SCALE = 50.0
 
 
-def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int) -> torch.Tensor:
-    """``[..., D] local obs`` and ``[...] slots of the previous decision`` -> network input."""
+def feature_size(n_users: int, obs_mode: str = "local") -> int:
+    """The observation at a decision (local: one-hot position, in-flight flag, slots to arrival, covered
+    active; memory adds seen, u and k per user) plus the slots the previous decision took."""
+    return n_users + 3 + (3 * n_users if obs_mode == "memory" else 0) + 1
+
+
+def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str = "local") -> torch.Tensor:
+    """``[..., D]`` observation and ``[...]`` slots of the previous decision -> network input."""
+    if obs_mode == "memory":  # the k block (last N entries) in "long ago" units
+        N = (obs.shape[-1] - 3) // 4
+        obs = obs.clone()
+        obs[..., 3 * N + 3:] = (obs[..., 3 * N + 3:] / K_SCALE).clamp(max=1.0)
     return torch.cat([obs, (elapsed.float() / n_max).unsqueeze(-1)], dim=-1)
 
 
 class QNetwork(nn.Module):
     """The recurrent Q-network as torchrl modules; :meth:`policy` adds the Q-value and exploration heads."""
 
-    def __init__(self, n_users: int, cfg: DQNConfig):
+    def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local"):
         super().__init__()
         self.n_users = n_users
-        self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users), out_features=cfg.encoder,
+        self.recurrent = cfg.network == "gru"
+        self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode), out_features=cfg.encoder,
                                             num_cells=[], activate_last_layer=True, activation_class=nn.ReLU),
                                         in_keys=["features"], out_keys=["embed"])
-        self.gru = GRUModule(input_size=cfg.encoder, hidden_size=cfg.hidden, in_keys=["embed", "recurrent_state"],
-                             out_keys=["memory", ("next", "recurrent_state")])
-        self.head = TensorDictModule(MLP(in_features=cfg.hidden, out_features=n_users, num_cells=[cfg.head],
+        if self.recurrent:
+            self.gru = GRUModule(input_size=cfg.encoder, hidden_size=cfg.hidden,
+                                 in_keys=["embed", "recurrent_state"], out_keys=["memory", ("next", "recurrent_state")])
+        head_in = cfg.hidden if self.recurrent else cfg.encoder
+        self.head = TensorDictModule(MLP(in_features=head_in, out_features=n_users, num_cells=[cfg.head],
                                          activation_class=nn.ReLU),
-                                     in_keys=["memory"], out_keys=["action_value"])
+                                     in_keys=["memory" if self.recurrent else "embed"], out_keys=["action_value"])
         spec = Categorical(n_users)
         self.qvalue = QValueModule(action_value_key="action_value", action_mask_key="action_mask", spec=spec)
-        self.values = TensorDictSequential(self.encoder, self.gru, self.head)
+        parts = (self.encoder, self.gru, self.head) if self.recurrent else (self.encoder, self.head)
+        self.values = TensorDictSequential(*parts)
+        self.hidden_size = cfg.hidden
         self.greedy = TensorDictSequential(self.values, self.qvalue)
 
     def exploring(self, cfg: DQNConfig) -> tuple[TensorDictSequential, EGreedyModule]:
@@ -186,6 +201,7 @@ class Collector:
     policy: TensorDictSequential
     hidden: int
     n_max: int
+    obs_mode: str = "local"
 
     def __post_init__(self) -> None:
         B = self.env.batch_size[0]
@@ -205,7 +221,7 @@ class Collector:
         B = self.env.batch_size[0]
         rows = []
         for _ in range(steps):
-            feats = features(self.obs, self.elapsed, self.n_max)
+            feats = features(self.obs, self.elapsed, self.n_max, self.obs_mode)
             td = TensorDict({"features": feats, "action_mask": self.mask, "recurrent_state": self.state,
                              "is_init": self.start}, batch_size=[B])
             td = self.policy(td)
@@ -220,7 +236,7 @@ class Collector:
                                     "episode_start": self.start[:, 0], "traj": self.episode.clone(),
                                     ("next", "done"): done.unsqueeze(-1),
                                     ("next", "truncated"): done.unsqueeze(-1)}, batch_size=[B]))
-            self.state = td["next", "recurrent_state"]
+            self.state = td.get(("next", "recurrent_state"), self.state)
             self.obs = out["uav", "observation"][:, 0]
             self.mask = out["uav", "action_mask"][:, 0]
             self.elapsed = slots
@@ -255,7 +271,7 @@ def check_target_recompute(net: QNetwork, batch: TensorDict) -> float:
                              "is_init": batch["is_init"][:, t]}, batch_size=[S])
             td = net.values(td)
             worst = max(worst, float((td["action_value"] - q_seq[:, t]).abs().max()))
-            state = td["next", "recurrent_state"]
+            state = td.get(("next", "recurrent_state"), state)
     return worst
 
 

@@ -56,7 +56,7 @@ def read_checkpoint(path: str | Path) -> dict:
 def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tuple[WorldConfig, DQNConfig, QNetwork]:
     world = make_world(**blob["world"])
     cfg = DQNConfig.from_dict(blob["learner"])
-    net = QNetwork(world.n_users, cfg)
+    net = QNetwork(world.n_users, cfg, world.obs_mode)
     try:
         net.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -78,7 +78,8 @@ class DQNBatchedPolicy:
         self.net = net
         self.n_max = n_max_of(world)
         self.travel = world.topology.travel
-        self.hidden_size = net.gru.gru.hidden_size
+        self.hidden_size = net.hidden_size
+        self.obs_mode = world.obs_mode
 
     def check_world(self, world: WorldConfig) -> None:
         if world.n_users != self.world.n_users or not np.array_equal(world.topology.travel, self.travel):
@@ -98,13 +99,13 @@ class DQNBatchedPolicy:
         """Actions ``[B]`` and Q-values ``[B, N]`` for local observations ``[B, D]`` and masks ``[B, N]``;
         only the copies in ``deciding`` advance their memory."""
         B = obs.shape[0]
-        feats = features(torch.from_numpy(obs), self.elapsed, self.n_max)
+        feats = features(torch.from_numpy(obs), self.elapsed, self.n_max, self.obs_mode)
         td = TensorDict({"features": feats, "action_mask": torch.from_numpy(mask.astype(bool)),
                          "recurrent_state": self.state, "is_init": self.first}, batch_size=[B])
         td = self.net.greedy(td)
         action = td["action"].numpy()
         dec = torch.from_numpy(deciding)
-        self.state = torch.where(dec[:, None, None], td["next", "recurrent_state"], self.state)
+        self.state = torch.where(dec[:, None, None], td.get(("next", "recurrent_state"), self.state), self.state)
         stay = action == position
         took = np.where(stay, 1, self.travel[position, action])
         self.elapsed = torch.where(dec, torch.from_numpy(took), self.elapsed)
@@ -112,7 +113,7 @@ class DQNBatchedPolicy:
         return np.where(deciding, action, position), td["action_value"].numpy()
 
     def act(self, core: BatchedCore) -> np.ndarray:
-        obs = core.observations("local")[:, 0]
+        obs = core.observations(self.obs_mode)[:, 0]
         mask = core.action_mask()[:, 0]
         pos = core.position[:, 0]
         actions, _ = self.act_arrays(obs, mask, pos, core.remaining[:, 0] == 0)
@@ -131,7 +132,7 @@ class LoadedPolicy:
         blob = read_checkpoint(path)
         self.path = Path(path)
         self.world, self.config, self.net = network_from_checkpoint(blob, path)
-        self.env_config = dict(self.world.env_kwargs(), obs_mode="local")
+        self.env_config = self.world.env_kwargs()
         self.metadata = {k: blob[k] for k in blob if k not in ("model", "target", "optimizer", "rng")}
         self.batched = DQNBatchedPolicy(self.world, self.net)
         self._n = self.world.n_users
@@ -151,8 +152,9 @@ class LoadedPolicy:
         obs = np.asarray(o["observation"], dtype=np.float32)
         mask = np.asarray(o["action_mask"])
         N = self._n
-        if obs.shape != (N + 3,):
-            raise ValueError(f"observation of uav_0 must have length {N + 3} (local mode, N={N}), "
+        D = N + 3 if self.world.obs_mode == "local" else 4 * N + 3
+        if obs.shape != (D,):
+            raise ValueError(f"observation of uav_0 must have length {D} ({self.world.obs_mode} mode, N={N}), "
                              f"got shape {obs.shape}")
         if mask.shape != (N,) or not mask.any():
             raise ValueError(f"action_mask of uav_0 must have length {N} with at least one legal action")

@@ -35,7 +35,7 @@ from cw_marl.learners.dqn import (
 from cw_marl.learners.dqn_policy import DQNBatchedPolicy, read_checkpoint, save_checkpoint
 from cw_marl.model.config import WorldConfig, make_world
 
-ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward")
+ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode")
 
 
 class TrainingError(RuntimeError):
@@ -59,7 +59,7 @@ def load_config(path: str | Path) -> tuple[str, WorldConfig, DQNConfig]:
     if bad_env:
         raise ValueError(f"{path}: unknown [env] key(s) {bad_env}; allowed: {list(ENV_KEYS)}")
     learner = DQNConfig.from_dict(dict(raw.get("learner", {})))
-    world = make_world(**env, obs_mode="local", max_slots=learner.max_slots)
+    world = make_world(**{"obs_mode": "local", **env}, max_slots=learner.max_slots)
     return str(raw.get("name", path.stem)), world, learner
 
 
@@ -93,7 +93,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
     last_path = log_dir / "last.pt"
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
-    net = QNetwork(world.n_users, cfg)
+    net = QNetwork(world.n_users, cfg, world.obs_mode)
     target = copy_network(net)
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     frames = slots = updates = 0
@@ -113,7 +113,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
     env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed + frames, world=world, decision_level=True)
     policy, egreedy = net.exploring(cfg)
     egreedy.eps.fill_(epsilon_at(cfg, frames))
-    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world))
+    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode)
     replay = make_replay(cfg)
     metrics_path = log_dir / "metrics.csv"
     new_file = not metrics_path.exists() or not resume

@@ -173,11 +173,21 @@ def non_identical_grid(updates: int) -> str:
 
 
 # ----------------------------------------------------------------------------- Tables 2-3
+TABLES_NOTE = """**Learned vs exact.** Compare the columns: our learner lands close to the paper's *learned*
+numbers, while the exact optimum (value iteration, memory cap 40, cap error below 1e-9) differs. Over
+idle A the optimal rule depends on k_B alone (its k_B threshold is the two-user k_th whatever k_C is: the
+exact staircase is flat, and its "k_C^th" is just the smallest reachable k_C, 2n = 4); over idle B the
+optimal rule moves toward C soon after arrival. The dependence on k_C in the learned tables most likely
+sits in states the epsilon-greedy streams rarely visit (over A with C seen recently; over B with C only a
+little older than A), where Q-values keep their early bias; the last column of Table 2 shows what it
+costs in return."""
+
+
 def tables23(updates: int) -> str:
     qs = [0.78, 0.79, 0.80, 0.81]
     K = 12
     lines2 = ["| q | learned {k_B^th, k_C^th} (robust) | exact {k_B^th, k_C^th} (value iteration) | paper | "
-              "two users: exact k_th | paper |", "|---|---|---|---|---|---|"]
+              "two users: exact k_th | paper | learned return, % of optimum |", "|---|---|---|---|---|---|---|"]
     lines3 = ["| q | learned k_C^th (robust) | exact k_C^th | moves toward the older neighbour (exact) | paper | "
               "two users: exact k_th |", "|---|---|---|---|---|---|"]
     paper2 = {0.78: "{3, 9}", 0.79: "{3, 5}", 0.80: "{2, 8}", 0.81: "{2, 4}"}
@@ -194,35 +204,43 @@ def tables23(updates: int) -> str:
         la, ea = th.line3_above_a(dl, 2, K), th.line3_above_a(de, 2, 30)
         lb, eb = th.line3_above_b(dl, 2, K), th.line3_above_b(de, 2, 30)
         two = solve_two_user(1 - q, q, 2, GAMMA).k_th[0]
+        ratio = exact_return(w, GAMMA, learner.greedy(), K, solver_cap=40).value_stationary() / exact.value_stationary()
         lines2.append(f"| {q} | {{{_k(la['k_B_th'])}, {_k(la['k_C_th'])}}} | {{{_k(ea['k_B_th'])}, "
-                      f"{_k(ea['k_C_th'])}}} | {paper2[q]} | {_k(two)} | {paper_two[q]} |")
+                      f"{_k(ea['k_C_th'])}}} | {paper2[q]} | {_k(two)} | {paper_two[q]} | {100 * ratio:.2f} |")
         lines3.append(f"| {q} | {_k(lb['k_C_th'])} | {_k(eb['k_C_th'])} | {eb['moves_toward_older']:.2f} | 6 | "
                       f"{_k(two)} |")
     return ("### Table 2: line A-B-C, UAV over idle A (n = 2, gamma = 0.9, p = 1 - q, K = 12)\n\n"
             "Moves to B once k_B >= k_B^th and k_C >= k_C^th (the corner of the staircase; exact with cap 40).\n\n"
             + "\n".join(lines2) + "\n\n### Table 3: UAV over idle B, C seen longer ago than A\n\n"
-            "k_C^th: the smallest k_C (> k_A) at which it moves to C.\n\n" + "\n".join(lines3))
+            "k_C^th: the smallest k_C (> k_A) at which it moves to C.\n\n" + "\n".join(lines3)
+            + "\n\n" + TABLES_NOTE)
 
 
 # ----------------------------------------------------------------------------- Fig. 9
 def _waits(world, policy, episodes=512, slots=300):
-    """Slots a UAV waited over an idle user before leaving it (Fig. 9's k-hat), from simulation: the
-    count of consecutive idle slots it stayed over the user it then left (0 = left at once)."""
+    """Fig. 9's k-hat from simulation: for each departure from an idle user, the consecutive idle slots the
+    UAV stayed over it first (0 = left at once). Returns (all departures, departures from a user that was
+    already idle on arrival): the second is the waiting threshold the paper describes."""
     from cw_marl.core import BatchedCore
 
     core = BatchedCore(world, episodes, np.random.default_rng(0))
     policy.reset(core)
     waiting = np.zeros(episodes, dtype=np.int64)
-    waits: list[int] = []
+    since_arrival = np.ones(episodes, dtype=bool)  # the current idle stretch began on arrival
+    all_waits: list[int] = []
+    arrival_waits: list[int] = []
     for _ in range(slots):
         a = policy.act(core)
         hovering = core.remaining[:, 0] == 0
         idle = core.covered[:, 0] == 0
         leave = hovering & (a[:, 0] != core.position[:, 0])
-        waits.extend(waiting[leave & idle].tolist())
+        all_waits.extend(waiting[leave & idle].tolist())
+        arrival_waits.extend(waiting[leave & idle & since_arrival].tolist())
+        since_arrival = np.where(hovering & ~idle, False, since_arrival)
+        since_arrival = np.where(~hovering | leave, True, since_arrival)
         waiting = np.where(hovering & idle & ~leave, waiting + 1, 0)
         core.step(a)
-    return np.array(waits)
+    return np.array(all_waits), np.array(arrival_waits)
 
 
 def fig9(out: Path, updates: int) -> str:
@@ -231,30 +249,30 @@ def fig9(out: Path, updates: int) -> str:
     Ns_exact = [2, 3, 4, 5, 6]
     Ns_learn = [3, 4]
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    lines = ["| q | N | exact: median wait (slots) | learned: median wait | exact: moves toward older neighbour | "
-             "learned |", "|---|---|---|---|---|---|"]
+    lines = ["| q | N | exact: median wait, user idle on arrival (slots) | learned | exact: median wait, all "
+             "departures | exact: moves toward older neighbour | learned |", "|---|---|---|---|---|---|---|"]
     for q in qs:
         med_exact, med_learn = [], []
         for N in Ns_exact:
             w = make_world("ring", N, 2, 1 - q, q)
             K_vi = default_memory_cap(w) if N == 2 else (K if N <= 5 else 8)
             sol = solve(w, GAMMA, K_vi, tolerance=1e-7)
-            we = _waits(w, TablePolicy(sol))
+            we_all, we = _waits(w, TablePolicy(sol))
             med_exact.append(float(np.median(we)) if we.size else np.nan)
             older = "-" if N == 2 else f"{th.ring_rule(th.solution_decider(sol), w, K_vi)['moves_toward_older']:.2f}"
-            row = [f"{med_exact[-1]:.0f}", "-", older, "-"]
+            row = [f"{med_exact[-1]:.0f}", "-", f"{np.median(we_all):.0f}" if we_all.size else "-", older, "-"]
             if N in Ns_learn:
                 learner = _train(w, [TabularConfig(memory_cap=K, lr_schedule="robust", seed=0)], updates)[0]
-                wl = _waits(w, TabularPolicy(w, learner.greedy(), K))
+                _, wl = _waits(w, TabularPolicy(w, learner.greedy(), K))
                 med_learn.append(float(np.median(wl)) if wl.size else np.nan)
                 rule_l = th.ring_rule(th.table_decider(w, learner.greedy(), K), w, K)
                 row[1] = f"{med_learn[-1]:.0f}"
-                row[3] = f"{rule_l['moves_toward_older']:.2f}" if rule_l["moves_toward_older"] is not None else "-"
+                row[4] = f"{rule_l['moves_toward_older']:.2f}" if rule_l["moves_toward_older"] is not None else "-"
             lines.append(f"| {q} | {N} | " + " | ".join(row) + " |")
         ax.plot(Ns_exact, med_exact, "o-", label=f"exact, q = 1-p = {q}")
         ax.plot(Ns_learn, med_learn, "x--", label=f"Q-learning K=12, q = {q}")
     ax.set_xlabel("number of users on the ring")
-    ax.set_ylabel("median wait over an idle user before moving (slots)")
+    ax.set_ylabel("median wait before moving, user idle on arrival (slots)")
     ax.set_title("Fig. 9: ring, n=2, $\\gamma$=0.9, p=1-q")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -312,8 +330,9 @@ q^A = 0.8, p^A = 0.2, p^B = 1 - q^B, n = 2, gamma = 0.9; 2e8 updates per point (
 ### Fig. 9: ring, waiting time over an idle user vs number of users
 
 Fig. 9's quantity is the wait over an idle user (`k-hat`), not the `k` of the thresholds above; we measure
-it by simulating the policy from the standard start (512 copies, 300 slots) and report the median wait
-before a move.
+it by simulating the policy from the standard start (512 copies, 300 slots): the median wait before
+leaving a user that was idle when the UAV arrived (the paper's threshold), and over all departures from
+idle users (after a user that was served turns idle the UAV usually leaves at once).
 
 ![Fig. 9](figures/fig9_ring_wait.png)
 

@@ -1,0 +1,89 @@
+"""Policy families searched for their best member: memoryless rules and round-robin threshold rules.
+
+Searches rank candidates by Monte Carlo return on common random numbers (one seed for all); the winner
+should then be re-evaluated on a fresh seed, since picking the best of many on one seed flatters it.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from cw_marl.core import BatchedCore
+from cw_marl.evaluate import evaluate
+from cw_marl.model.config import WorldConfig
+from cw_marl.policies.baselines import RoundRobin
+
+
+class MemorylessPolicy:
+    """Action from the position and the covered user's state only: ``table[z, x]`` is a target user."""
+
+    name = "memoryless"
+
+    def __init__(self, table: np.ndarray):
+        self.table = np.asarray(table, dtype=np.int64)
+
+    def reset(self, core: BatchedCore) -> None:
+        legal = core.world.topology.stay_or_neighbour
+        z = np.arange(core.world.n_users)
+        if not np.all(legal[z[:, None], self.table]):
+            raise ValueError("memoryless table holds a target that is no neighbour")
+
+    def act(self, core: BatchedCore) -> np.ndarray:
+        pos = core.position[:, 0]
+        x = np.maximum(core.covered[:, 0], 0)
+        return np.where(core.remaining[:, 0] > 0, pos, self.table[pos, x])[:, None]
+
+
+def best_memoryless(world: WorldConfig, gamma: float, episodes: int = 2000, seed: int = 0,
+                    exhaustive_limit: int = 3000) -> tuple[np.ndarray, float]:
+    """Best ``a(z, x)`` with "stay over an active user" (Lemma 1) and, over an idle user, stay or one
+    neighbour: exhaustive when there are at most ``exhaustive_limit`` rules, else coordinate ascent from
+    "move clockwise". Returns the table and its return on the search seed."""
+    N = world.n_users
+    options = [[z, *world.topology.neighbours(z).tolist()] for z in range(N)]
+    n_rules = int(np.prod([len(o) for o in options]))
+
+    def make_table(idle_targets) -> np.ndarray:
+        table = np.empty((N, 2), dtype=np.int64)
+        table[:, 0] = idle_targets  # x = 0: the chosen target (possibly itself)
+        table[:, 1] = np.arange(N)  # x = 1: stay
+        return table
+
+    def score(idle_targets) -> float:
+        return evaluate(world, MemorylessPolicy(make_table(idle_targets)), gamma, episodes=episodes,
+                        seed=seed).mean_return
+
+    if n_rules <= exhaustive_limit:
+        best = max(itertools.product(*options), key=score)
+    else:
+        best = [o[1] for o in options]  # move to the first neighbour
+        improved = True
+        current = score(best)
+        while improved:
+            improved = False
+            for z in range(N):
+                for t in options[z]:
+                    cand = list(best)
+                    cand[z] = t
+                    v = score(cand)
+                    if v > current + 1e-12:
+                        best, current, improved = cand, v, True
+    return make_table(best), score(best)
+
+
+def best_round_robin_threshold(world: WorldConfig, gamma: float, k_max: int = 12, episodes: int = 2000,
+                               seed: int = 0) -> tuple[RoundRobin, float]:
+    """The threshold rule of the tabular issue on a graph: stay over an active user; from an idle one
+    move toward the neighbour seen longest ago once it was last seen ``k >= k_th`` slots ago. Searched
+    over ``k_th`` in ``0..k_max`` and both tie-breaks."""
+    best, best_v = None, -np.inf
+    for tie in ("low", "high"):
+        for k in range(k_max + 1):
+            pol = RoundRobin(k_th=k, tie_break=tie)
+            v = evaluate(world, pol, gamma, episodes=episodes, seed=seed).mean_return
+            if v > best_v:
+                best, best_v = pol, v
+    best.name = "threshold"
+    return best, best_v
