@@ -141,7 +141,7 @@ def cmd_figures(args: argparse.Namespace) -> None:
     from cw_marl.viz.two_user_figures import two_user_section
 
     docs = Path(args.docs)
-    parts = ["two_user", "tabular"] if args.only is None else [args.only]
+    parts = ["two_user", "tabular", "dqn"] if args.only is None else [args.only]
     if "two_user" in parts:
         write_section(docs / "RESULTS.md", "two_user_figures", two_user_section(docs / "figures"))
         print(f"wrote {docs / 'figures'}/fig4_b_th_vs_n.png, fig5_k_th.png, fig6_two_thresholds.png and the "
@@ -152,6 +152,11 @@ def cmd_figures(args: argparse.Namespace) -> None:
         write_section(docs / "RESULTS.md", "tabular_figures", tabular_section(docs / "figures", quick=args.quick))
         print(f"wrote {docs / 'figures'}/fig7_return_vs_belief.png, fig8_convergence.png, fig9_ring_wait.png and "
               f"the tabular section of {docs / 'RESULTS.md'}")
+    if "dqn" in parts:
+        from cw_marl.viz.dqn_results import dqn_section
+
+        write_section(docs / "RESULTS.md", "dqn_results", dqn_section(Path(args.models)))
+        print(f"wrote the recurrent DQN section of {docs / 'RESULTS.md'}")
 
 
 def cmd_tabular(args: argparse.Namespace) -> None:
@@ -278,8 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("figures", help="reproduce the paper's figures as PNGs with their numbers in RESULTS.md")
     p.add_argument("--docs", default="docs", help="docs folder (figures go to DOCS/figures)")
-    p.add_argument("--only", choices=["two_user", "tabular"], default=None,
-                   help="one part: two_user (Figs. 4-6, seconds) or tabular (Figs. 7-9, Tables 2-3, ~10 min)")
+    p.add_argument("--only", choices=["two_user", "tabular", "dqn"], default=None,
+                   help="one part: two_user (Figs. 4-6, seconds), tabular (Figs. 7-9, Tables 2-3, ~13 min) or "
+                        "dqn (the shipped checkpoints against the optimum and the baselines, ~5 min)")
+    p.add_argument("--models", default="models", help="dqn part: folder of the shipped checkpoints")
     p.add_argument("--quick", action="store_true", help="tabular part with 1/20 of the updates (a smoke run)")
     p.set_defaults(func=cmd_figures)
 

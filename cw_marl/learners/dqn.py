@@ -57,7 +57,7 @@ class DQNConfig:
     encoder: int = 64
     hidden: int = 64
     head: int = 64
-    total_frames: int = 3_000_000         # decisions; --minutes stops earlier
+    total_frames: int = 10_000_000        # decisions; --minutes stops earlier
     eval_every_frames: int = 200_000
     eval_episodes: int = 2_000
     max_slots: int = 200                  # training episode length in slots
