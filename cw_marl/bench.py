@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -111,4 +112,47 @@ def bench_tabular(updates: int = 100_000_000) -> dict:
     out["updates_per_s"] = out["paper"]["two_tables_updates_per_s"]
     out["setup"] = ("two users, n=3, p=0.1, q=0.9, K=12, eps=0.5, 4096 streams; updates_per_s: two independent "
                     "tables (2 seeds x 2048 streams) on the 2 cores, paper schedule")
+    return out
+
+
+def bench_train(frames: int = 300_000) -> dict:
+    """Recurrent DQN training throughput on the ring4_hetero config (B = 256 copies): decisions/s and env
+    slots/s of the whole loop (collection, replay, updates), gradient steps/s, and one gradient step's time
+    with 1 and with 2 PyTorch threads."""
+    import tempfile
+    from dataclasses import replace
+
+    import torch
+
+    from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+    from cw_marl.learners.dqn import Collector, QNetwork, copy_network, make_replay, n_max_of, reshape_slices, td_loss
+    from cw_marl.learners.dqn_train import load_config, train
+
+    _, world, cfg = load_config(Path(__file__).resolve().parent.parent / "train" / "ring4_hetero.toml")
+    cfg = replace(cfg, total_frames=frames, eval_every_frames=frames, eval_episodes=256)
+    with tempfile.TemporaryDirectory() as tmp:
+        res = train(world, cfg, "bench", models_dir=tmp, logs_dir=tmp, progress=False)
+    out = {"frames_per_s": round(res.frames / res.seconds), "env_slots_per_s": round(res.slots / res.seconds),
+           "updates_per_s": round(res.updates / res.seconds, 1), "batch_envs": cfg.batch_envs}
+    net = QNetwork(world.n_users, cfg)
+    target = copy_network(net)
+    policy, _ = net.exploring(cfg)
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=0, world=world, decision_level=True)
+    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world))
+    replay = make_replay(cfg)
+    for _ in range(8):
+        replay.extend(collector.collect(cfg.steps_per_collect, cfg.gamma))
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        times = []
+        for _ in range(6):
+            batch = reshape_slices(replay.sample(), cfg)
+            t0 = time.perf_counter()
+            loss, _ = td_loss(net, target, batch, cfg)
+            loss.backward()
+            times.append(time.perf_counter() - t0)
+        out[f"gradient_step_ms_{threads}_threads"] = round(1e3 * float(np.median(times[1:])), 1)
+    torch.set_num_threads(1)
+    out["setup"] = (f"train/ring4_hetero.toml, {frames:,} decisions from scratch (learning starts at "
+                    f"{cfg.learning_starts:,}); gradient step: 64 slices x 32 decisions")
     return out

@@ -92,6 +92,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = {"pettingzoo_slots_per_s": round(pz_best), "batched_env_slots_per_s": round(core_best),
                "median": {"pettingzoo_slots_per_s": round(pz_median), "batched_env_slots_per_s": round(core_median)},
                "repeats": args.repeats, "setup": "ring N=8, one UAV, travel_slots=2; batched core B=4096"}
+    elif args.target == "train":
+        out = bench.bench_train()
     elif args.target == "tabular":
         out = bench.bench_tabular()
     elif args.target == "solve":
@@ -256,7 +258,7 @@ def versus_optimal(world, gamma: float, ev, episodes: int, seed: int) -> dict:
             "cap_error": sol.cap_error}
 
 
-BENCH_TARGETS = ("env", "solve", "tabular")
+BENCH_TARGETS = ("env", "solve", "tabular", "train")
 
 
 def build_parser() -> argparse.ArgumentParser:
