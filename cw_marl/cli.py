@@ -104,16 +104,33 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
+    """The main job on embedded defaults: a shipped recurrent DQN against the exact optimum and baselines."""
+    from pathlib import Path
+
     from cw_marl.evaluate import evaluate
+    from cw_marl.learners.dqn_policy import load_policy
     from cw_marl.model.config import make_world
     from cw_marl.policies.baselines import AlwaysStay, RandomPolicy, RoundRobin
+    from cw_marl.policies.optimal import TablePolicy
+    from cw_marl.solvers.api import default_memory_cap
+    from cw_marl.solvers.value_iteration import solve
 
-    world = make_world("ring", 5, 2, 0.2, 0.8)
-    gamma = 0.9
-    print(f"cw-marl demo: ring of {world.n_users} users, travel_slots=2, p=0.2, q=0.8, gamma={gamma}, "
-          f"one UAV from the standard start")
-    rows = [evaluate(world, pol, gamma, episodes=args.episodes, seed=0)
-            for pol in (AlwaysStay(), RoundRobin(), RandomPolicy(seed=1))]
+    model = Path(args.model)
+    if model.exists():
+        dqn = load_policy(model)
+        world, gamma = dqn.world, dqn.config.gamma
+        policies = [dqn.batched]
+        label = f"{model} ({world.topology.name}, N={world.n_users})"
+    else:
+        world, gamma = make_world("ring", 4, 2, [0.1, 0.2, 0.15, 0.3], [0.9, 0.8, 0.85, 0.75]), 0.9
+        policies = []
+        label = f"no checkpoint at {model}: baselines only"
+    print(f"cw-marl demo: {label}; gamma={gamma}, one UAV from the standard start")
+    sol = solve(world, gamma, default_memory_cap(world), tolerance=1e-7)
+    print(f"exact optimum (value iteration, memory cap {sol.memory_cap}, cap error {sol.cap_error:.1e}): "
+          f"{sol.value_stationary():.4f} ({sol.space.n_states:,} states, {sol.solve_seconds:.1f} s)")
+    policies += [TablePolicy(sol), RoundRobin(), AlwaysStay(), RandomPolicy(seed=1)]
+    rows = [evaluate(world, pol, gamma, episodes=args.episodes, seed=0) for pol in policies]
     print(f"{'policy':<14}{'mean return':>12}{'95% CI':>10}{'hit rate':>10}   ({rows[0].episodes} episodes, "
           f"{rows[0].horizon} slots, common random numbers)")
     for r in rows:
@@ -326,7 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
-    p.add_argument("--episodes", type=int, default=2000)
+    p.add_argument("--episodes", type=int, default=4000)
+    p.add_argument("--model", default="models/ring4_hetero.pt", help="the shipped checkpoint to show")
     p.set_defaults(func=cmd_demo)
     return parser
 
