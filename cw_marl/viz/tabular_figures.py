@@ -7,22 +7,19 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from tqdm import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from cw_marl.learners import thresholds as th  # noqa: E402
-from cw_marl.learners.tabular import TabularConfig, TabularQLearner, train_independent  # noqa: E402
-from cw_marl.learners.tabular_policy import TabularPolicy, exact_return  # noqa: E402
-from cw_marl.model import make_world  # noqa: E402
-from cw_marl.policies.optimal import TablePolicy  # noqa: E402
-from cw_marl.solvers.api import default_memory_cap  # noqa: E402
-from cw_marl.solvers.belief_mdp import BeliefStateSpace, digit_of  # noqa: E402
-from cw_marl.solvers.closed_form import solve_two_user  # noqa: E402
-from cw_marl.solvers.value_iteration import solve  # noqa: E402
+from cw_marl.learners import thresholds as th
+from cw_marl.learners.tabular import TabularConfig, TabularQLearner, train_independent
+from cw_marl.learners.tabular_policy import TabularPolicy, exact_return
+from cw_marl.model import make_world
+from cw_marl.policies.optimal import TablePolicy
+from cw_marl.solvers.api import default_memory_cap
+from cw_marl.solvers.belief_mdp import BeliefStateSpace, digit_of
+from cw_marl.solvers.closed_form import solve_two_user
+from cw_marl.solvers.value_iteration import solve
+from cw_marl.viz.plotting import finish, new_figure
 
 GAMMA = 0.9
 
@@ -48,7 +45,7 @@ def fig7(out: Path, updates: int) -> str:
     digits = [int(digit_of(0, k, K_vi)) for k in ks] + [BeliefStateSpace(world, K_vi).stationary]
     v_opt = [opt.V[0, d, 0] for d in digits]
     caps = [4, 8, 12, 16]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = new_figure()
     ax.plot(beliefs, v_opt, "k-", lw=2, label="optimal (value iteration)")
     rows = []
     for sched, style in (("paper", "--"), ("robust", ":")):
@@ -59,13 +56,10 @@ def fig7(out: Path, updates: int) -> str:
             ax.plot(beliefs, v, style, label=f"Q-learning K={K} ({sched})")
             k_th = th.two_user_k_th(th.table_decider(world, learner.greedy(), K), n, K)
             rows.append((sched, K, k_th, ev.value_stationary(), float(np.max(np.array(v_opt) - np.array(v)))))
-    ax.set_xlabel("initial belief b of the uncovered user (covered user idle)")
-    ax.set_ylabel("expected discounted return")
-    ax.set_title("Fig. 7: n=3, p=0.1, q=0.9, $\\gamma$=0.9, $\\epsilon$=0.5")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "fig7_return_vs_belief.png", dpi=120)
-    plt.close(fig)
+    finish(fig, ax, out / "fig7_return_vs_belief.png",
+           "initial belief b of the uncovered user (covered user idle)",
+           "expected discounted return",
+           "Fig. 7: n=3, p=0.1, q=0.9, $\\gamma$=0.9, $\\epsilon$=0.5", legend_size=7)
     v_star = opt.value_stationary()
     lines = [f"Optimum from the standard start: {v_star:.4f}; exact `k_th` = 4 for both users.", "",
              "| schedule | K | learned k_th | return from the standard start (exact) | % of optimum | "
@@ -82,7 +76,7 @@ def fig8(out: Path, updates: int) -> str:
     v_star = solve(world, GAMMA, K_vi, tolerance=1e-10).value_stationary()
     caps = [4, 8, 12]
     checkpoints = np.unique(np.geomspace(1e4, updates, 14).astype(np.int64))
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = new_figure()
     ax.axhline(v_star, color="k", lw=2, label="optimal")
     table = {}
     for sched, style in (("paper", "-"), ("robust", "--")):
@@ -97,13 +91,10 @@ def fig8(out: Path, updates: int) -> str:
         for K in caps:
             ax.semilogx(checkpoints, curves[K], style, marker=".", label=f"K={K} ({sched})")
             table[(sched, K)] = curves[K]
-    ax.set_xlabel("Q-updates (all streams)")
-    ax.set_ylabel("greedy policy's expected discounted return (exact)")
-    ax.set_title("Fig. 8: convergence, n=2, p=0.1, q=0.9, $\\gamma$=0.9")
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(out / "fig8_convergence.png", dpi=120)
-    plt.close(fig)
+    finish(fig, ax, out / "fig8_convergence.png",
+           "Q-updates (all streams)",
+           "greedy policy's expected discounted return (exact)",
+           "Fig. 8: convergence, n=2, p=0.1, q=0.9, $\\gamma$=0.9", legend_size=7, ncol=2)
     picks = [i for i, c in enumerate(checkpoints) if c in (checkpoints[0], checkpoints[len(checkpoints) // 3],
                                                          checkpoints[2 * len(checkpoints) // 3], checkpoints[-1])]
     head = " | ".join(f"{int(checkpoints[i]):,}" for i in picks)
@@ -248,7 +239,7 @@ def fig9(out: Path, updates: int) -> str:
     qs = [0.8, 0.9]
     Ns_exact = [2, 3, 4, 5, 6]
     Ns_learn = [3, 4]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = new_figure()
     lines = ["| q | N | exact: median wait, user idle on arrival (slots) | learned | exact: median wait, all "
              "departures | exact: moves toward older neighbour | learned |", "|---|---|---|---|---|---|---|"]
     for q in qs:
@@ -271,13 +262,10 @@ def fig9(out: Path, updates: int) -> str:
             lines.append(f"| {q} | {N} | " + " | ".join(row) + " |")
         ax.plot(Ns_exact, med_exact, "o-", label=f"exact, q = 1-p = {q}")
         ax.plot(Ns_learn, med_learn, "x--", label=f"Q-learning K=12, q = {q}")
-    ax.set_xlabel("number of users on the ring")
-    ax.set_ylabel("median wait before moving, user idle on arrival (slots)")
-    ax.set_title("Fig. 9: ring, n=2, $\\gamma$=0.9, p=1-q")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "fig9_ring_wait.png", dpi=120)
-    plt.close(fig)
+    finish(fig, ax, out / "fig9_ring_wait.png",
+           "number of users on the ring",
+           "median wait before moving, user idle on arrival (slots)",
+           "Fig. 9: ring, n=2, $\\gamma$=0.9, p=1-q", legend_size=7)
     return "\n".join(lines)
 
 

@@ -5,16 +5,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from cw_marl.model import make_world  # noqa: E402
-from cw_marl.solvers.api import default_memory_cap  # noqa: E402
-from cw_marl.solvers.closed_form import solve_two_user  # noqa: E402
-from cw_marl.solvers.value_iteration import solve, two_user_thresholds  # noqa: E402
+from cw_marl.model import make_world
+from cw_marl.solvers.api import default_memory_cap
+from cw_marl.solvers.closed_form import solve_two_user
+from cw_marl.solvers.value_iteration import solve, two_user_thresholds
+from cw_marl.viz.plotting import finish, new_figure
 
 GAMMA = 0.9
 
@@ -34,7 +31,7 @@ def fig4(out_dir: Path) -> str:
         k_vi, reg_vi = two_user_thresholds(vi)
         rows.append((n, s.regime(0), s.b_th[1], s.b_th_raw[1], s.problem.b_L(1), s.problem.b_H(1), s.k_th[0],
                      reg_vi[0], k_vi[0], s.value_stationary(), vi.value_stationary()))
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure()
     ax.plot(ns, [r[4] for r in rows], "k--", label="$b_L = T^n(0)$")
     ax.plot(ns, [r[5] for r in rows], "k:", label="$b_H$")
     colors = {"always_move": "tab:green", "wait_to_move": "tab:orange", "always_stay": "tab:red"}
@@ -43,13 +40,10 @@ def fig4(out_dir: Path) -> str:
     for reg, col in colors.items():
         ax.scatter([], [], color=col, label=reg.replace("_", " "))
     ax.plot(ns, [r[2] for r in rows], color="tab:blue", alpha=0.5)
-    ax.set_xlabel("travel slots n")
-    ax.set_ylabel("belief threshold $b_{th}$ (clipped to $[b_L, b_H]$)")
-    ax.set_title("Fig. 4: $b_{th}$ vs n ($q = 1-p = 0.9$, $\\gamma = 0.9$)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out_dir / "fig4_b_th_vs_n.png", dpi=120)
-    plt.close(fig)
+    finish(fig, ax, out_dir / "fig4_b_th_vs_n.png",
+           "travel slots n",
+           "belief threshold $b_{th}$ (clipped to $[b_L, b_H]$)",
+           "Fig. 4: $b_{th}$ vs n ($q = 1-p = 0.9$, $\\gamma = 0.9$)", legend_size=8)
     lines = ["| n | regime (closed form) | b_th | b_L | b_H | k_th | regime, k_th (value iteration) "
              "| V stationary (closed form / VI) |",
              "|---|---|---|---|---|---|---|---|"]
@@ -64,18 +58,15 @@ def fig5(out_dir: Path) -> str:
     qs = [0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95]
     ns = list(range(1, 9))
     table = {q: [solve_two_user(1 - q, q, n, GAMMA).k_th[0] for n in ns] for q in qs}
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure()
     for q in qs:
         ks = [k if k != math.inf else np.nan for k in table[q]]
         ax.plot(ns, ks, "o-", label=f"q = 1-p = {q}")
     ax.set_yscale("log")
-    ax.set_xlabel("travel slots n")
-    ax.set_ylabel("$k_{th}$ (slots since the other user was seen idle)")
-    ax.set_title("Fig. 5: $k_{th}$ vs n and q (missing point: never move)")
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(out_dir / "fig5_k_th.png", dpi=120)
-    plt.close(fig)
+    finish(fig, ax, out_dir / "fig5_k_th.png",
+           "travel slots n",
+           "$k_{th}$ (slots since the other user was seen idle)",
+           "Fig. 5: $k_{th}$ vs n and q (missing point: never move)", legend_size=7, ncol=2)
     lines = ["| q = 1-p | " + " | ".join(f"n={n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
     for q in qs:
         lines.append(f"| {q} | " + " | ".join(_k(k) for k in table[q]) + " |")
@@ -89,18 +80,15 @@ def fig6(out_dir: Path) -> str:
     for qb in qbs:
         s = solve_two_user([0.2, 1 - qb], [0.8, qb], 2, GAMMA)
         rows.append((qb, s.k_th[0], s.k_th[1]))
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure()
     ax.plot(qbs, [r[1] if r[1] != math.inf else np.nan for r in rows], "o-",
             label="over idle A, before moving to B (paper: $k^B_{th}$)")
     ax.plot(qbs, [r[2] if r[2] != math.inf else np.nan for r in rows], "s-",
             label="over idle B, before moving to A (paper: $k^A_{th}$)")
-    ax.set_xlabel("$q^B$ ($p^B = 1 - q^B$)")
-    ax.set_ylabel("$k_{th}$")
-    ax.set_title("Fig. 6: two thresholds ($q^A = 0.8$, $n = 2$, $\\gamma = 0.9$)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out_dir / "fig6_two_thresholds.png", dpi=120)
-    plt.close(fig)
+    finish(fig, ax, out_dir / "fig6_two_thresholds.png",
+           "$q^B$ ($p^B = 1 - q^B$)",
+           "$k_{th}$",
+           "Fig. 6: two thresholds ($q^A = 0.8$, $n = 2$, $\\gamma = 0.9$)", legend_size=8)
     lines = ["| q^B | k_th over idle A (paper k^B_th) | k_th over idle B (paper k^A_th) |", "|---|---|---|"]
     for r in rows:
         lines.append(f"| {r[0]} | {_k(r[1])} | {_k(r[2])} |")

@@ -1,0 +1,25 @@
+"""Small matplotlib helpers shared by the figure modules (PNG output, no display)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def new_figure():
+    return plt.subplots(figsize=(6.4, 4.2))
+
+
+def finish(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, legend_size: int = 8, **legend) -> None:
+    """Label, add the legend, save as PNG (120 dpi) and close."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=legend_size, **legend)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
