@@ -222,3 +222,15 @@ def test_memory_observation_variants_train_and_act(tmp_path, network):
     obs, _ = env.reset(seed=0)
     for _ in range(20):
         obs, *_ = env.step(pol.act(obs))
+
+
+def test_evaluate_command_json_and_versus_optimal(tmp_path, capsys):
+    net = QNetwork(4, TINY)
+    path = save_checkpoint(tmp_path / "m.pt", WORLD, TINY, net)
+    rc = main(["evaluate", "--model", str(path), "--episodes", "512", "--vs-optimal", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert set(out) >= {"mean_return", "ci95", "episodes", "ratio_to_optimal", "ratio_ci95", "optimal_value_exact"}
+    assert out["episodes"] == 512 and 0 < out["ratio_to_optimal"] <= 1.2
+    rc = main(["evaluate", "--model", str(tmp_path / "missing.pt"), "--json"])
+    assert rc == 2

@@ -64,10 +64,16 @@ class RoundRobin:
         neighbour = mask.copy()
         b, m = np.indices(core.position.shape)
         neighbour[b, m, core.position] = False
-        # lexicographic score: age first, then index for the tie-break
-        index_bonus = np.arange(N) * 1e-9 * (1 if self.tie_break == "high" else -1)
-        score = np.where(neighbour, np.minimum(age, 1e12) + index_bonus, -np.inf)
-        target = score.argmax(axis=-1)
+        # the oldest neighbour; among equally old ones the lowest or highest index
+        older = np.where(neighbour, age, -1.0)
+        oldest = older.max(axis=-1, keepdims=True)
+        candidates = neighbour & (older == oldest)
+        idx = np.arange(N)
+        if self.tie_break == "low":
+            target = np.where(candidates, idx, N).min(axis=-1)
+        else:
+            target = np.where(candidates, idx, -1).max(axis=-1)
+        target = np.clip(target, 0, N - 1)
         target_age = np.take_along_axis(age, target[..., None], axis=-1)[..., 0]
         move = covered_idle(core) & (target_age >= self.k_th) & neighbour.any(axis=-1)
         return np.where(move, target, core.position)
