@@ -13,8 +13,9 @@ the slots the previous decision took (so the GRU can count time).
 Replay: ``LazyTensorStorage(ndim=2)`` of ``[time, env]`` with ``SliceSampler`` over whole trajectories
 (``traj`` = one episode of one env copy). Each stored step keeps the GRU state it was collected with;
 a sampled slice starts from that stored state and its first ``burn_in`` steps refresh the state without
-entering the loss (R2D2). Double DQN: the online net picks the next action, the target net (soft-updated
-copy) values it, both masked with the *next* state's action mask. The last step of a slice has no next
+entering the loss (R2D2), except in slices that start an episode, whose state is exactly known.
+Double DQN: the online net picks the next action, the target net (soft-updated copy) values it, both
+masked with the *next* state's action mask. The last step of a slice has no next
 step inside the slice and is not trained on; episodes only end by truncation, so every target bootstraps.
 """
 
@@ -164,9 +165,13 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
         disc = cfg.gamma ** batch["slots"][:, :-1].float()
         y = batch["reward"][:, :-1] + disc * v_next
     q_taken = q[:, :-1].gather(-1, batch["action"][:, :-1].unsqueeze(-1)).squeeze(-1)
-    sl = slice(cfg.burn_in, None)
-    loss = nn.functional.smooth_l1_loss(q_taken[:, sl], y[:, sl])
-    return loss, {"q_mean": float(q_taken[:, sl].detach().mean())}
+    # burn-in only where the state is a stored one: a slice that starts an episode starts from the exact
+    # (zero) state, and its first decisions, the route out of the standard start, must be trained on
+    L = q_taken.shape[1]
+    steps = torch.arange(L).expand_as(q_taken)
+    trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
+    loss = nn.functional.smooth_l1_loss(q_taken[trained], y[trained])
+    return loss, {"q_mean": float(q_taken[trained].detach().mean())}
 
 
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
