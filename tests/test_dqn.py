@@ -180,7 +180,7 @@ def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, mo
 
 def test_resume_after_a_kill(tmp_path):
     cfg_text = Path("train/ring4_hetero.toml").read_text()
-    for key, value in (("total_frames = 3000000", "total_frames = 400000"),
+    for key, value in (("total_frames = 10000000", "total_frames = 50000000"),
                        ("eval_every_frames = 200000", "eval_every_frames = 8192"),
                        ("learning_starts = 20000", "learning_starts = 2048"),
                        ("eval_episodes = 2000", "eval_episodes = 64"), ("batch_envs = 256", "batch_envs = 64")):
@@ -199,8 +199,8 @@ def test_resume_after_a_kill(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     frames_before = int(torch.load(last, weights_only=True)["frames"])
-    assert 0 < frames_before < 400000
-    short = cfg.read_text().replace("total_frames = 400000", f"total_frames = {frames_before + 4096}")
+    assert 0 < frames_before < 50_000_000
+    short = cfg.read_text().replace("total_frames = 50000000", f"total_frames = {frames_before + 4096}")
     cfg.write_text(short)
     # the learner config changed (total_frames), so resuming must refuse it...
     out = subprocess.run(cmd + ["--resume"], cwd=tmp_path, capture_output=True, text=True)
