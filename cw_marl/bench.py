@@ -141,7 +141,7 @@ def bench_train(frames: int = 300_000) -> dict:
     collector = Collector(env, net, policy, cfg.hidden, n_max_of(world))
     replay = make_replay(cfg)
     for _ in range(8):
-        replay.extend(collector.collect(cfg.steps_per_collect, cfg.gamma))
+        replay.extend(collector.collect(cfg.steps_per_collect))
     for threads in (1, 2):
         torch.set_num_threads(threads)
         times = []

@@ -41,7 +41,7 @@ def _filled_replay(cfg=TINY, steps=48):
     col = Collector(env, net, policy, cfg.hidden, n_max_of(WORLD))
     rb = make_replay(cfg)
     for _ in range(steps // 8):
-        rb.extend(col.collect(8, cfg.gamma))
+        rb.extend(col.collect(8))
     return net, rb
 
 

@@ -222,7 +222,8 @@ class Collector:
         self.discount = torch.ones(B)
 
     @torch.no_grad()
-    def collect(self, steps: int, gamma: float) -> TensorDict:
+    def collect(self, steps: int) -> TensorDict:
+        """``steps`` decisions of every copy, as a ``[B, steps]`` TensorDict for the replay."""
         B = self.env.batch_size[0]
         rows = []
         for _ in range(steps):

@@ -145,7 +145,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
             if deadline is not None and time.perf_counter() > deadline:
                 stopped_by = "minutes"
                 break
-            batch = collector.collect(cfg.steps_per_collect, cfg.gamma)
+            batch = collector.collect(cfg.steps_per_collect)
             replay.extend(batch)
             frames += frames_per_collect
             slots += int(batch["slots"].sum())

@@ -38,10 +38,10 @@ def compare_model(path: Path, episodes: int, seed: int = 0, search_episodes: int
     N = world.n_users
     rows: dict[str, Evaluation] = {"dqn": evaluate(world, pol.batched, gamma, episodes=episodes, seed=seed)}
     exact = None
-    K = default_memory_cap(world)
+    K = default_memory_cap(world, tolerance=3e-3)
     if N <= 5 and N * 2 * (2 * K - 1) ** (N - 1) <= DEFAULT_STATE_BUDGET:
         sol = solve(world, gamma, K, tolerance=1e-7)
-        exact = sol.value_stationary()
+        exact = (sol.value_stationary(), sol.memory_cap, sol.cap_error)
         rows["optimal"] = evaluate(world, TablePolicy(sol), gamma, episodes=episodes, seed=seed)
     table, _ = best_memoryless(world, gamma, episodes=search_episodes, seed=seed + 1)
     rows["memoryless"] = evaluate(world, MemorylessPolicy(table), gamma, episodes=episodes, seed=seed)
@@ -72,7 +72,8 @@ def dqn_section(models_dir: Path, episodes: int = 20000) -> str:
         r = c["rows"]
         if "optimal" in r:
             ratio, ci = paired_ratio(r["dqn"], r["optimal"])
-            opt = f"{c['exact']:.4f} (MC {_fmt(r['optimal'])})"
+            v, K, err = c["exact"]
+            opt = f"{v:.4f} (K={K}, cap error {err:.0e}; MC {_fmt(r['optimal'])})"
             rat = f"{100 * ratio:.2f}% +- {100 * ci:.2f}"
         else:
             opt, rat = "not computable (16 users)", "-"
