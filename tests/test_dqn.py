@@ -50,7 +50,6 @@ def test_sequence_q_values_equal_a_step_by_step_recompute():
     torch.manual_seed(0)
     for _ in range(3):
         batch = reshape_slices(rb.sample(), TINY)
-        assert batch["episode_start"].any() or True
         assert check_target_recompute(net, batch) < 1e-5
 
 
@@ -63,13 +62,13 @@ def test_slices_stay_inside_one_trajectory_and_follow_time():
     assert not batch["episode_start"][:, 1:].any()
 
 
-def test_collector_state_is_the_one_the_policy_used():
+def test_collector_stores_zero_states_at_episode_starts_and_real_ones_elsewhere():
     net, rb = _filled_replay()
-    batch = reshape_slices(rb.sample(), TINY)
-    # stored states at episode starts are zero: the GRU starts every episode from scratch
-    starts = batch["episode_start"]
-    if starts.any():
-        assert torch.all(batch["recurrent_state"][starts] == 0)
+    data = rb.storage[:]  # [time, env]
+    starts = data["episode_start"]
+    assert starts.sum() > TINY.batch_envs  # the first episodes and at least one truncation restart
+    assert torch.all(data["recurrent_state"][starts] == 0)
+    assert data["recurrent_state"][~starts].abs().sum() > 0
 
 
 def test_train_writes_metrics_checkpoints_and_the_policy_api_drives_pettingzoo(tmp_path):

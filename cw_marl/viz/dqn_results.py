@@ -31,7 +31,7 @@ def paired_diff(a: Evaluation, b: Evaluation) -> tuple[float, float]:
     return float(d.mean()), float(1.96 * d.std(ddof=1) / np.sqrt(len(d)))
 
 
-def compare_model(path: Path, episodes: int, seed: int = 0, search_episodes: int = 2000) -> dict:
+def compare_model(path: Path, episodes: int, seed: int = 0, search_episodes: int = 8000) -> dict:
     pol = load_policy(path)
     world = pol.world
     gamma = pol.config.gamma
@@ -105,7 +105,7 @@ Made by `cw-marl figures --only dqn`: every policy evaluated on the batched core
 with the same {episodes:,} episodes (common random numbers, seed 0; horizon 132 slots so gamma^T < 1e-6).
 "best memoryless" (action from position and covered state only) and "best threshold" (stay over an
 active user, from an idle one move toward the neighbour seen longest ago once its k >= k_th; the tabular
-issue's rule) were each searched on another seed (2,000 episodes) and then evaluated here. CIs are 95%;
+issue's rule) were each searched on another seed (8,000 episodes) and then evaluated here. CIs are 95%;
 ratios and differences are paired.
 
 {chr(10).join(lines)}
