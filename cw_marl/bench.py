@@ -98,20 +98,29 @@ def bench_tabular(updates: int = 100_000_000) -> dict:
     for sched in ("paper", "robust"):
         one = TabularQLearner(world, TabularConfig(memory_cap=12, epsilon=0.5, streams=4096, seed=0, lr_schedule=sched))
         one.train(1000)
-        t0 = time.perf_counter()
-        one.train(updates)
-        single = updates / (time.perf_counter() - t0)
         pair = [TabularQLearner(world, TabularConfig(memory_cap=12, epsilon=0.5, streams=2048, seed=s,
                                                      lr_schedule=sched)) for s in (0, 1)]
         for learner in pair:
             learner.train(1000)
-        t0 = time.perf_counter()
-        train_independent(pair, updates // 2, workers=2)
-        both = updates / (time.perf_counter() - t0)
-        out[sched] = {"one_table_updates_per_s": round(single), "two_tables_updates_per_s": round(both)}
+
+        def run_one(one=one) -> float:
+            t0 = time.perf_counter()
+            one.train(updates)
+            return updates / (time.perf_counter() - t0)
+
+        def run_pair(pair=pair) -> float:
+            t0 = time.perf_counter()
+            train_independent(pair, updates // 2, workers=2)
+            return updates / (time.perf_counter() - t0)
+
+        single, single_median = best_of(3, run_one)
+        both, both_median = best_of(3, run_pair)
+        out[sched] = {"one_table_updates_per_s": round(single), "two_tables_updates_per_s": round(both),
+                      "median": {"one_table": round(single_median), "two_tables": round(both_median)}}
     out["updates_per_s"] = out["paper"]["two_tables_updates_per_s"]
-    out["setup"] = ("two users, n=3, p=0.1, q=0.9, K=12, eps=0.5, 4096 streams; updates_per_s: two independent "
-                    "tables (2 seeds x 2048 streams) on the 2 cores, paper schedule")
+    out["setup"] = ("two users, n=3, p=0.1, q=0.9, K=12, eps=0.5, 4096 streams; best of 3 runs of 1e8 updates "
+                    "(median beside it); updates_per_s: two independent tables (2 seeds x 2048 streams) on the "
+                    "2 cores, paper schedule")
     return out
 
 
