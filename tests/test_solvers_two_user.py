@@ -146,4 +146,6 @@ def test_printed_eq38_is_not_the_indifference_belief_but_classifies_case_ii_alik
         if sol.regime(0) != "always_stay":
             assert (sol.regime(0) == "always_move") == (sol.problem.b_L(1) > printed)
         diffs.append(abs(printed - cf.b_hat_L(sol, 0)))
+    print(f"eq. 38 as printed vs derived b-hat_L over {len(diffs)} draws: median gap {np.median(diffs):.3g}, "
+          f"largest {np.max(diffs):.3g}")
     assert np.median(diffs) > 1e-3
