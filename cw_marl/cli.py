@@ -22,20 +22,21 @@ class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
-def _floats(text: str) -> float | list[float]:
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or a comma-separated list, got {text!r}") from None
-    return values[0] if len(values) == 1 else values
+def _number_or_list(cast, what: str):
+    """argparse type: one value or a comma-separated per-user/per-edge list."""
+
+    def parse(text: str):
+        try:
+            values = [cast(v) for v in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} or a comma-separated list, got {text!r}") from None
+        return values[0] if len(values) == 1 else values
+
+    return parse
 
 
-def _ints(text: str) -> int | list[int]:
-    try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer or a comma-separated list, got {text!r}") from None
-    return values[0] if len(values) == 1 else values
+_floats = _number_or_list(float, "a number")
+_ints = _number_or_list(int, "an integer")
 
 
 def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring") -> None:
@@ -142,10 +143,9 @@ def cmd_solve(args: argparse.Namespace) -> None:
 
     gamma = check_gamma(args.gamma)
     world = world_from_args(args)
-    if args.memory_cap is not None and world.n_users == 2 and args.method in (None, "closed_form"):
+    if args.memory_cap is not None and world.n_users == 2:
         if args.method == "closed_form":
             raise CliError("--memory-cap applies to value iteration only (the closed form needs no cap)")
-    if args.memory_cap is not None and args.method is None and world.n_users == 2:
         args.method = "value_iteration"
     out = to_builtin(solve_world(world, gamma, method=args.method, memory_cap=args.memory_cap,
                                  tolerance=args.tolerance, progress=not args.json))

@@ -361,10 +361,6 @@ class BatchedCore:
                              f"outside its action mask: allowed targets are {legal}")
 
     # ----------------------------------------------------------- observations
-    @property
-    def hovering(self) -> np.ndarray:
-        return self.remaining == 0
-
     def covered_state(self) -> np.ndarray:
         """``[B, M]`` int8: state of the user under each hovering UAV, -1 in flight (a copy)."""
         return self.covered.copy()

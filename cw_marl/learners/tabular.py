@@ -209,19 +209,11 @@ class TabularQLearner:
         self.others = np.array([[i for i in range(N) if i != z] for z in range(N)], dtype=np.int64).reshape(N, N - 1)
         self.axis_stride = (2 * K) ** np.arange(N - 2, -1, -1, dtype=np.int64)
         topo = world.topology
-        self.degree = np.array([len(topo.neighbours(z)) for z in range(N)], dtype=np.int64)
-        self.neighbours = np.full((N, max(1, int(self.degree.max()))), -1, dtype=np.int64)
-        for z in range(N):
-            self.neighbours[z, : self.degree[z]] = topo.neighbours(z)
+        self.degree = (topo.travel > 0).sum(axis=1).astype(np.int64)
         # action index -> target user and slots (0 = stay); illegal entries stay -inf in Q
-        A = shape[-1]
-        self.action_target = np.repeat(np.arange(N)[:, None], A, axis=1)
-        self.action_slots = np.ones((N, A), dtype=np.int64)
+        self.action_target = np.ascontiguousarray(topo.action_targets, dtype=np.int64)
+        self.action_slots = np.maximum(topo.travel[np.arange(N)[:, None], self.action_target], 1).astype(np.int64)
         for z in range(N):
-            for a in range(1, 1 + self.degree[z]):
-                j = self.neighbours[z, a - 1]
-                self.action_target[z, a] = j
-                self.action_slots[z, a] = topo.travel[z, j]
             self.Q[z, :, :, 1 + self.degree[z]:] = -np.inf
             if config.lr_schedule == "robust":
                 self.Qbar[z, :, :, 1 + self.degree[z]:] = -np.inf
@@ -309,11 +301,8 @@ class LoadedTable:
     updates: int
 
     def greedy(self) -> np.ndarray:
-        degree = (self.world.topology.travel > 0).sum(axis=1)
-        Q = self.Q.copy()
-        for z in range(self.world.n_users):
-            Q[z, :, :, 1 + degree[z]:] = -np.inf
-        return Q.argmax(axis=-1).astype(np.int8)
+        """Greedy action indices (illegal entries were saved as ``-inf``)."""
+        return self.Q.argmax(axis=-1).astype(np.int8)
 
 
 def train_independent(learners: list[TabularQLearner], updates: int, workers: int = 2,

@@ -48,13 +48,6 @@ class TabularPolicy:
         self.world = world
         self.greedy = greedy
         self.K = memory_cap
-        topo = world.topology
-        deg = (topo.travel > 0).sum(axis=1)
-        A = greedy.max() + 1 if greedy.size else 1
-        self.target = np.repeat(np.arange(world.n_users)[:, None], max(A, 1 + deg.max()), axis=1)
-        for z in range(world.n_users):
-            nb = topo.neighbours(z)
-            self.target[z, 1:1 + len(nb)] = nb
 
     def reset(self, core: BatchedCore) -> None:
         if core.world.n_users != self.world.n_users or core.world.n_uavs != 1:
@@ -66,7 +59,7 @@ class TabularPolicy:
         s = table_index(self.world, self.K, pos, digits)
         x = np.maximum(core.covered[:, 0], 0)
         a = self.greedy[pos, s, x]
-        target = self.target[pos, a]
+        target = self.world.topology.action_targets[pos, a]
         return np.where(core.remaining[:, 0] > 0, pos, target)[:, None]
 
 

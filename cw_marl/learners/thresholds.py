@@ -27,7 +27,7 @@ def table_decider(world: WorldConfig, greedy: np.ndarray, memory_cap: int) -> De
         d = table_digits(np.asarray(u), np.asarray(k), memory_cap)
         others = [i for i in range(N) if i != z]
         a = int(greedy[z, int((d[others] * stride).sum()), x])
-        return z if a == 0 else int(world.topology.neighbours(z)[a - 1])
+        return int(world.topology.action_targets[z, a])
 
     return decide
 
@@ -38,7 +38,7 @@ def solution_decider(sol: BeliefMDPSolution) -> Decide:
     def decide(z: int, x: int, u: np.ndarray, k: np.ndarray) -> int:
         d = digit_of(np.asarray(u), np.asarray(k), space.K)
         a = int(sol.policy[z, int(space.memory_index(z, d)), x])
-        return z if a == 0 else int(space.neighbours[z, a - 1])
+        return int(space.world.topology.action_targets[z, a])
 
     return decide
 

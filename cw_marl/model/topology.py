@@ -38,11 +38,20 @@ class Topology:
         mask = mask.astype(np.int8)
         mask.setflags(write=False)
         object.__setattr__(self, "stay_or_neighbour", mask)
+        degree = (travel > 0).sum(axis=1)
+        targets = np.repeat(np.arange(self.n_users)[:, None], 1 + int(degree.max()), axis=1)
+        for z in range(self.n_users):
+            targets[z, 1:1 + degree[z]] = np.flatnonzero(travel[z] > 0)
+        targets.setflags(write=False)
+        object.__setattr__(self, "action_targets", targets)
 
     travel: np.ndarray = field(init=False, repr=False, compare=False)
     """``[N, N]`` travel slots of each edge (0 where there is no edge and on the diagonal)."""
     stay_or_neighbour: np.ndarray = field(init=False, repr=False, compare=False)
     """``[N, N]`` int8: the legal actions (targets) of a UAV hovering over each user."""
+    action_targets: np.ndarray = field(init=False, repr=False, compare=False)
+    """``[N, 1 + max_degree]``: the target user of action index ``a`` at user ``z`` in the solver's and the
+    tables' numbering (0 = stay, ``1 + i`` = the ``i``-th neighbour in increasing order; padding = stay)."""
 
     def neighbours(self, user: int) -> np.ndarray:
         return np.flatnonzero(self.travel[user] > 0)

@@ -105,12 +105,10 @@ class BeliefStateSpace:
         for s in range(self.n_max + 1):
             for x in (0, 1):
                 self.arrival_digit[x, s] = self.stationary if (s >= K or s == 0) else 2 * (s - 1) + x
-        # neighbours as a padded table
+        # neighbours as a padded table (action index 1 + a flies to neighbours[z, a]; a < degree[z])
         topo = w.topology
-        self.degree = np.array([len(topo.neighbours(z)) for z in range(N)], dtype=np.int64)
-        self.neighbours = np.full((N, max(1, int(self.degree.max()))), -1, dtype=np.int64)
-        for z in range(N):
-            self.neighbours[z, : self.degree[z]] = topo.neighbours(z)
+        self.degree = (topo.travel > 0).sum(axis=1).astype(np.int64)
+        self.neighbours = np.ascontiguousarray(topo.action_targets[:, 1:], dtype=np.int64)
         self.travel = np.ascontiguousarray(topo.travel)
 
     @property

@@ -224,10 +224,7 @@ class BeliefMDPSolution:
 
     def action_targets(self, z: np.ndarray, action_index: np.ndarray) -> np.ndarray:
         """Map action indices (0 = stay, ``1 + a``) to target users."""
-        z = np.asarray(z)
-        a = np.asarray(action_index)
-        nb = self.space.neighbours[z, np.maximum(a - 1, 0)]
-        return np.where(a == 0, z, nb)
+        return self.space.world.topology.action_targets[np.asarray(z), np.asarray(action_index)]
 
     def state_of(self, position: np.ndarray, covered: np.ndarray, last_seen: np.ndarray,
                  k_since_seen: np.ndarray) -> np.ndarray:
