@@ -50,6 +50,7 @@ class DQNConfig:
     slices_per_batch: int = 64
     burn_in: int = 8
     lr: float = 1e-3
+    lr_end: float = 1e-4                  # linear decay to this over the run (frames or --minutes, first to end)
     grad_clip: float = 10.0
     tau: float = 0.01                     # soft target update per gradient step
     eps_start: float = 1.0
@@ -77,6 +78,7 @@ class DQNConfig:
         check_int("seed", self.seed, 0)
         check_choice("network", self.network, ("gru", "mlp"))
         check_real("lr", self.lr, 0.0, 1.0, low_open=True)
+        check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
         check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
         check_real("tau", self.tau, 0.0, 1.0, low_open=True)
         check_real("eps_start", self.eps_start, 0.0, 1.0)
@@ -291,6 +293,15 @@ def copy_network(net: QNetwork) -> QNetwork:
 def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
+
+
+def learning_rate_at(cfg: DQNConfig, progress: float) -> float:
+    """``lr`` decayed linearly to ``lr_end`` as training ``progress`` goes from 0 to 1.
+
+    A constant rate let the greedy policy drift late in training (docs/dqn.md); the decay settles it.
+    """
+    frac = min(1.0, max(0.0, progress))
+    return cfg.lr + frac * (cfg.lr_end - cfg.lr)
 
 
 def epsilon_at(cfg: DQNConfig, frames: int) -> float:

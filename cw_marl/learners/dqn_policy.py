@@ -55,7 +55,9 @@ def read_checkpoint(path: str | Path) -> dict:
 
 def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tuple[WorldConfig, DQNConfig, QNetwork]:
     world = make_world(**blob["world"])
-    cfg = DQNConfig.from_dict(blob["learner"])
+    learner = dict(blob["learner"])
+    learner.setdefault("lr_end", learner.get("lr"))  # checkpoints from before lr_end trained at a constant rate
+    cfg = DQNConfig.from_dict(learner)
     net = QNetwork(world.n_users, cfg, world.obs_mode)
     try:
         net.load_state_dict(blob["model"], strict=True)

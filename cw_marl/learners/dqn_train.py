@@ -25,6 +25,7 @@ from cw_marl.learners.dqn import (
     QNetwork,
     copy_network,
     epsilon_at,
+    learning_rate_at,
     make_replay,
     n_max_of,
     reshape_slices,
@@ -150,6 +151,10 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
             frames += frames_per_collect
             slots += int(batch["slots"].sum())
             egreedy.step(frames_per_collect)
+            progress = frames / cfg.total_frames
+            if deadline is not None:
+                progress = max(progress, (time.perf_counter() - t0) / (60.0 * minutes))
+            lr_now = learning_rate_at(cfg, progress)
             # updates need enough replay: after a resume the buffer refills first (one slice per copy)
             if frames >= cfg.learning_starts and frames - start_frames >= cfg.slice_len * cfg.batch_envs:
                 for _ in range(cfg.updates_per_collect):
@@ -162,6 +167,8 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
                     optim.zero_grad()
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                    for group in optim.param_groups:
+                        group["lr"] = lr_now
                     optim.step()
                     soft_update(target, net, cfg.tau)
                     updates += 1
