@@ -39,11 +39,20 @@ _floats = _number_or_list(float, "a number")
 _ints = _number_or_list(int, "an integer")
 
 
-def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring") -> None:
+def _int_list(text: str) -> list[int]:
+    v = _ints(text)
+    return v if isinstance(v, list) else [v]
+
+
+def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring", n_users_list: bool = False) -> None:
     """The environment flags shared by ``solve``, ``compare``, ``train`` ... (per-user lists allowed)."""
     g = p.add_argument_group("environment")
     g.add_argument("--topology", default=default_topology, help="two_user | line | ring")
-    g.add_argument("--n-users", type=int, default=None, help="number of users (line, ring)")
+    if n_users_list:
+        g.add_argument("--n-users", type=_int_list, default=None,
+                       help="comma-separated user counts, e.g. 3,4,5,8,16,32 (line, ring)")
+    else:
+        g.add_argument("--n-users", type=int, default=None, help="number of users (line, ring)")
     g.add_argument("--travel-slots", type=_ints, default=2, help="slots per edge (n), or one per edge")
     g.add_argument("--p", type=_floats, default=0.2, help="P(0->1), one value or one per user")
     g.add_argument("--q", type=_floats, default=0.8, help="P(1->1), one value or one per user")
@@ -104,38 +113,53 @@ def cmd_bench(args: argparse.Namespace) -> None:
     emit(out, args.json)
 
 
+DEMO_USERS = (3, 4, 5, 8, 16, 32)
+DEMO_PATTERNS = {"hotcold": ([0.3, 0.05], [0.9, 0.6]), "homogeneous": (0.2, 0.8)}
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
-    """The main job on embedded defaults: a shipped recurrent DQN against the exact optimum and baselines."""
+    """The main job on embedded defaults: compare every policy on rings of 3-32 users with the shipped
+    checkpoints, record one episode for the Rerun viewer, and say where everything is."""
+    import time
     from pathlib import Path
 
-    from cw_marl.evaluate import evaluate
+    from cw_marl import compare as cmp
     from cw_marl.learners.dqn_policy import load_policy
-    from cw_marl.model.config import make_world
-    from cw_marl.policies.baselines import AlwaysStay, RandomPolicy, RoundRobin
-    from cw_marl.policies.optimal import TablePolicy
-    from cw_marl.solvers.api import default_memory_cap
-    from cw_marl.solvers.value_iteration import solve
+    from cw_marl.viz.episode_recording import record
 
-    model = Path(args.model)
-    if model.exists():
-        dqn = load_policy(model)
-        world, gamma = dqn.world, dqn.config.gamma
-        policies = [dqn.batched]
-        label = f"{model} ({world.topology.name}, N={world.n_users})"
-    else:
-        world, gamma = make_world("ring", 4, 2, [0.1, 0.2, 0.15, 0.3], [0.9, 0.8, 0.85, 0.75]), 0.9
-        policies = []
-        label = f"no checkpoint at {model}: baselines only"
-    print(f"cw-marl demo: {label}; gamma={gamma}, one UAV from the standard start")
-    sol = solve(world, gamma, default_memory_cap(world), tolerance=1e-7)
-    print(f"exact optimum (value iteration, memory cap {sol.memory_cap}, cap error {sol.cap_error:.1e}): "
-          f"{sol.value_stationary():.4f} ({sol.space.n_states:,} states, {sol.solve_seconds:.1f} s)")
-    policies += [TablePolicy(sol), RoundRobin(), AlwaysStay(), RandomPolicy(seed=1)]
-    rows = [evaluate(world, pol, gamma, episodes=args.episodes, seed=0) for pol in policies]
-    print(f"{'policy':<14}{'mean return':>12}{'95% CI':>10}{'hit rate':>10}   ({rows[0].episodes} episodes, "
-          f"{rows[0].horizon} slots, common random numbers)")
-    for r in rows:
-        print(f"{r.policy:<14}{r.mean_return:>12.4f}{r.ci95:>10.4f}{r.hit_rate:>10.4f}")
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    gamma = 0.9
+    print(f"cw-marl demo: rings of N = {', '.join(map(str, DEMO_USERS))} users, travel slots 2, gamma {gamma}, "
+          f"{args.episodes} episodes per policy on common random numbers; DQN checkpoints from models/"
+          f"{' (training missing ones)' if args.train else ''}")
+    written = []
+    for label, (p, q) in DEMO_PATTERNS.items():
+        worlds = cmp.worlds_for("ring", DEMO_USERS, 2, p, q, repeat=True)
+        settings = cmp.CompareSettings(episodes=args.episodes, models_dir=Path(args.models), train=args.train,
+                                       train_minutes=args.train_minutes, search_episodes=1000,
+                                       tabular_updates=100_000_000)
+        result = cmp.compare(worlds, gamma, settings)
+        paths = cmp.write_outputs(result, out, f"ring, {label} users (p={p}, q={q}), n = 2, gamma = {gamma}",
+                                  stem=f"compare_{label}")
+        print(f"\n{label} users (p = {p}, q = {q}, repeated around the ring):")
+        print(cmp.wide_table(result))
+        written += list(paths.values())
+    model = Path(args.models) / "ring5_hotcold.pt"
+    policy = load_policy(model)
+    episode = out / "episode.rrd"
+    rec = record(policy.world, policy.batched, policy.config.gamma, episode, episodes=1, seed=0, name="demo")
+    written.append(rec[0]["path"])
+    missing = [p for p in written if not Path(p).exists()]
+    if missing:
+        raise CliError(f"demo: expected files were not written: {missing}")
+    print(f"recorded one episode of {model} ({rec[0]['slots']} slots, return {rec[0]['return']:.3f})")
+    print(f"\nfiles ({time.perf_counter() - t0:.0f} s):")
+    for p in written:
+        print(f"  {p}")
+    print(f"open the tables: cat {out}/compare_hotcold.md; the plots: {out}/compare_*.png")
+    print(f"open the episode: .venv/bin/rerun {episode}   (no display: .venv/bin/rerun --serve-web --bind "
+          f"127.0.0.1 {episode}, then http://127.0.0.1:9090)")
 
 
 def cmd_solve(args: argparse.Namespace) -> None:
@@ -259,26 +283,124 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 def versus_optimal(world, gamma: float, ev, episodes: int, seed: int) -> dict:
     """The exact optimum (value iteration) beside a Monte Carlo evaluation, and the ratio of the two Monte
     Carlo means on common random numbers with a paired (delta-method) 95% CI."""
-    from cw_marl.evaluate import evaluate
+    from cw_marl.evaluate import evaluate, paired_ratio
     from cw_marl.policies.optimal import TablePolicy
     from cw_marl.solvers.api import default_memory_cap
     from cw_marl.solvers.value_iteration import solve
 
     sol = solve(world, gamma, default_memory_cap(world), tolerance=1e-7)
     opt = evaluate(world, TablePolicy(sol), gamma, episodes=episodes, seed=seed)
-    ratio = ev.mean_return / opt.mean_return
-    # Var(X/Y) ~ (1/my^2) Var(X - r Y) for paired samples
-    d = ev.returns - ratio * opt.returns
-    ci = 1.96 * d.std(ddof=1) / np.sqrt(episodes) / opt.mean_return
+    ratio, ci = paired_ratio(ev, opt)
     return {"optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,
             "ratio_to_optimal": ratio, "ratio_ci95": float(ci), "memory_cap": sol.memory_cap,
             "cap_error": sol.cap_error}
+
+
+COMPARE_KEYS = {"topology", "n_users", "travel_slots", "p", "q", "reward", "gamma", "repeat", "episodes", "seed",
+                "policies", "train", "train_minutes", "tabular_updates", "max_exact_users", "search_episodes"}
+
+
+def cmd_compare(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl import compare as cmp
+
+    opts = {k.replace("-", "_"): v for k, v in vars(args).items()}
+    if args.config:
+        import tomllib
+
+        try:
+            raw = tomllib.loads(Path(args.config).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise CliError(f"--config {args.config}: {exc}") from None
+        table = raw.get("compare", raw)
+        unknown = sorted(set(table) - COMPARE_KEYS)
+        if unknown:
+            raise CliError(f"--config {args.config}: unknown key(s) {unknown}; known keys: {sorted(COMPARE_KEYS)}")
+        opts.update(table)
+        if isinstance(opts.get("n_users"), int):
+            opts["n_users"] = [opts["n_users"]]
+    policies = opts["policies"]
+    if isinstance(policies, str):
+        policies = [p.strip() for p in policies.split(",") if p.strip()]
+    if args.model:
+        from cw_marl.learners.dqn_policy import load_policy
+
+        loaded = load_policy(args.model)
+        worlds = [loaded.world]
+        gamma = loaded.config.gamma
+        models_dir = Path(args.model).parent
+    else:
+        gamma = check_gamma(opts["gamma"])
+        n_users = opts["n_users"]
+        if opts["topology"] == "two_user":
+            n_users = [2]
+        elif not n_users:
+            raise CliError("--n-users: give one or more user counts, e.g. --n-users 3,4,5")
+        worlds = cmp.worlds_for(opts["topology"], n_users, opts["travel_slots"], opts["p"], opts["q"],
+                                opts["reward"], repeat=bool(opts["repeat"]))
+        models_dir = Path(args.models)
+    settings = cmp.CompareSettings(episodes=int(opts["episodes"]), seed=int(opts["seed"]),
+                                   search_episodes=int(opts["search_episodes"]), policies=tuple(policies),
+                                   models_dir=models_dir, train=bool(opts["train"]),
+                                   train_minutes=float(opts["train_minutes"]),
+                                   tabular_updates=int(opts["tabular_updates"]),
+                                   max_exact_users=int(opts["max_exact_users"]), progress=not args.json)
+    result = cmp.compare(worlds, gamma, settings)
+    w0 = worlds[0]
+    title = (f"{w0.topology.name}, N = {', '.join(str(w.n_users) for w in worlds)}, "
+             f"n = {int(w0.topology.travel.max())}, gamma = {gamma}")
+    paths = cmp.write_outputs(result, Path(args.out), title)
+    if args.json:
+        emit({**result.to_json(), "files": paths}, True)
+    else:
+        print(cmp.wide_table(result))
+        print("written: " + ", ".join(paths.values()))
+
+
+def cmd_inspect(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl import compare as cmp
+    from cw_marl.viz.episode_recording import record
+
+    if (args.model is None) == (args.policy is None):
+        raise CliError("give exactly one of --model PATH or --policy NAME")
+    if args.model:
+        from cw_marl.learners.dqn_policy import load_policy
+
+        loaded = load_policy(args.model)
+        world, gamma, policy = loaded.world, loaded.config.gamma, loaded.batched
+        name = Path(args.model).stem
+    else:
+        if args.policy not in cmp.POLICIES or args.policy == "dqn":
+            allowed = [p for p in cmp.POLICIES if p != "dqn"]
+            raise CliError(f"--policy must be one of {', '.join(allowed)} (for the DQN use --model), "
+                           f"got {args.policy!r}")
+        gamma = check_gamma(args.gamma)
+        world = world_from_args(args)
+        settings = cmp.CompareSettings(seed=args.seed, progress=False)
+        try:
+            policy, _ = cmp.make_policy(args.policy, world, gamma, settings)
+        except cmp.PolicyUnavailableError as exc:
+            raise CliError(f"--policy {args.policy}: {exc}") from None
+        name = args.policy
+    out = Path(args.out) if args.out else Path("logs") / f"{name}.rrd"
+    files = record(world, policy, gamma, out, episodes=args.episodes, slots=args.slots, seed=args.seed, name=name)
+    if args.json:
+        emit({"files": files}, True)
+    else:
+        for f in files:
+            print(f"{f['path']}: {f['slots']} slots, {f['decisions']} decisions, return {f['return']:.3f}")
+        print(f"open with: rerun {files[0]['path']}")
 
 
 BENCH_TARGETS = ("env", "solve", "tabular", "train")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from cw_marl.compare import POLICIES as COMPARE_POLICIES
+
     parser = argparse.ArgumentParser(prog="cw-marl", description="Chase or wait: UAVs, hidden Markov users, "
                                      "exact solvers and learners.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -342,9 +464,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
+    p = sub.add_parser("compare", help="every policy on the same worlds (common random numbers): table, CSV, "
+                       "plot, --json")
+    p.add_argument("--config", default=None, help="a TOML file with these options (a [compare] table)")
+    add_world_flags(p, n_users_list=True)
+    p.add_argument("--repeat", action="store_true",
+                   help="repeat --p/--q lists cyclically to each user count (the hot/cold pattern)")
+    p.add_argument("--model", default=None, help="compare on this checkpoint's own config (and with it as dqn)")
+    p.add_argument("--models", default="models", help="folder searched for a DQN checkpoint of each world")
+    p.add_argument("--train", action="store_true", help="train a DQN where no checkpoint matches (--train-minutes)")
+    p.add_argument("--train-minutes", type=float, default=10.0)
+    p.add_argument("--policies", default=",".join(COMPARE_POLICIES), help="comma-separated subset, in table order")
     p.add_argument("--episodes", type=int, default=4000)
-    p.add_argument("--model", default="models/ring4_hetero.pt", help="the shipped checkpoint to show")
+    p.add_argument("--search-episodes", type=int, default=2000, help="episodes per candidate k_th (threshold)")
+    p.add_argument("--tabular-updates", type=int, default=200_000_000, help="Q-updates for tabular_q")
+    p.add_argument("--max-exact-users", type=int, default=5, help="solve the optimum up to this many users")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (common random numbers)")
+    p.add_argument("--out", default="logs/compare", help="folder for compare.md/.csv/.json/.png")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("inspect", help="record episodes of a policy for the Rerun viewer (.rrd, timeline slot)")
+    p.add_argument("--model", default=None, help="a DQN checkpoint (its own env config)")
+    p.add_argument("--policy", default=None, help="or a policy by name (optimal, threshold, myopic ...) on the "
+                   "env flags")
+    add_world_flags(p)
+    p.add_argument("--episodes", type=int, default=1, help="one .rrd per episode")
+    p.add_argument("--slots", type=int, default=None, help="slots per episode (default: gamma^T < 1e-6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="logs/NAME.rrd (several episodes: NAME_ep0.rrd, NAME_ep1.rrd ...)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
+    p.add_argument("--episodes", type=int, default=2000)
+    p.add_argument("--models", default="models", help="folder of the shipped checkpoints")
+    p.add_argument("--train", action="store_true", help="train DQNs for worlds without a checkpoint")
+    p.add_argument("--train-minutes", type=float, default=10.0)
+    p.add_argument("--out", default="logs/demo")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -64,3 +64,16 @@ def evaluate(world: WorldConfig, policy: BatchedPolicy, gamma: float, episodes: 
         done += B
     ci = 1.96 * returns.std(ddof=1) / math.sqrt(episodes) if episodes > 1 else float("nan")
     return Evaluation(policy.name, float(returns.mean()), float(ci), float(hits.mean()), episodes, T, returns)
+
+
+def paired_ratio(a: Evaluation, b: Evaluation) -> tuple[float, float]:
+    """``mean(a) / mean(b)`` and its 95% CI half-width on paired samples (same seed: delta method)."""
+    r = a.mean_return / b.mean_return
+    d = a.returns - r * b.returns
+    return float(r), float(1.96 * d.std(ddof=1) / np.sqrt(len(d)) / b.mean_return)
+
+
+def paired_diff(a: Evaluation, b: Evaluation) -> tuple[float, float]:
+    """``mean(a - b)`` and its 95% CI half-width on paired samples."""
+    d = a.returns - b.returns
+    return float(d.mean()), float(1.96 * d.std(ddof=1) / np.sqrt(len(d)))

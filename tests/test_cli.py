@@ -60,6 +60,12 @@ def test_bad_input_is_one_line_exit_2(capsys, argv, field):
     assert field in err and len(err.strip().splitlines()) == 1
 
 
-def test_demo_runs(capsys):
-    rc, out, _ = run(capsys, "demo", "--episodes", "200")
-    assert rc == 0 and "round_robin" in out
+def test_demo_runs_and_writes_what_it_names(capsys, tmp_path):
+    from pathlib import Path
+
+    rc, out, _ = run(capsys, "demo", "--episodes", "200", "--out", str(tmp_path / "demo"))
+    assert rc == 0 and "round_robin" in out and "whittle" in out
+    named = [line.strip() for line in out.splitlines() if line.startswith("  ")]
+    assert len(named) == 9  # 2 x (md, csv, json, png) + episode.rrd
+    assert all(Path(p).exists() and Path(p).stat().st_size > 0 for p in named)
+    assert (tmp_path / "demo" / "episode.rrd").exists()

@@ -94,6 +94,7 @@ class DQNBatchedPolicy:
         self.state = torch.zeros(B, 1, self.hidden_size)
         self.elapsed = torch.zeros(B, dtype=torch.int64)
         self.first = torch.ones(B, 1, dtype=torch.bool)
+        self.last_q_values: np.ndarray | None = None  # [B, N] by target user, from the latest act()
 
     @torch.no_grad()
     def act_arrays(self, obs: np.ndarray, mask: np.ndarray, position: np.ndarray, deciding: np.ndarray
@@ -118,7 +119,7 @@ class DQNBatchedPolicy:
         obs = core.observations(self.obs_mode)[:, 0]
         mask = core.action_mask()[:, 0]
         pos = core.position[:, 0]
-        actions, _ = self.act_arrays(obs, mask, pos, core.remaining[:, 0] == 0)
+        actions, self.last_q_values = self.act_arrays(obs, mask, pos, core.remaining[:, 0] == 0)
         return actions[:, None]
 
 

@@ -80,7 +80,7 @@ def table_entries(world: WorldConfig, memory_cap: int) -> int:
     """Reachable state-action pairs: ``sum_z 2 (2K)^(N-1) (1 + degree(z))`` (``16K`` for two users)."""
     N = world.n_users
     deg = (world.topology.travel > 0).sum(axis=1)
-    return int(2 * (2 * memory_cap) ** (N - 1) * (1 + deg).sum())
+    return 2 * (2 * int(memory_cap)) ** (N - 1) * int((1 + deg).sum())  # Python ints: no overflow at large N
 
 
 def check_table_fits(world: WorldConfig, memory_cap: int, limit_bytes: float = DEFAULT_TABLE_LIMIT_BYTES) -> None:

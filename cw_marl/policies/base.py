@@ -11,6 +11,7 @@ from typing import Protocol
 import numpy as np
 
 from cw_marl.core import BatchedCore
+from cw_marl.model.activity import forward
 
 
 class BatchedPolicy(Protocol):
@@ -33,3 +34,28 @@ def memory_age(core: BatchedCore) -> np.ndarray:
     """``[B, M, N]`` slots since each UAV last saw each user; never-seen users count as infinitely old."""
     k = core.k_since_seen.astype(np.float64)
     return np.where(k < 0, np.inf, k)
+
+
+def belief(core: BatchedCore) -> np.ndarray:
+    """``[B, M, N]`` each UAV's belief that each user is active *now*, from its own memory only.
+
+    ``T^k(u)`` (eq. 3) with ``u`` the state last seen ``k`` slots ago; a user never seen has the
+    stationary belief ``b_H`` (eq. 5), the law the users start from.
+    """
+    act = core.world.activity
+    u = core.last_seen.astype(np.float64)
+    k = core.k_since_seen
+    seen = k >= 0
+    b = forward(np.where(seen, u, 0.0), act.p, act.q, np.where(seen, k, 0))
+    return np.where(seen, b, act.b_H)
+
+
+def arrival_slots(core: BatchedCore) -> np.ndarray:
+    """``[B, M, N]`` slots from now until a hovering UAV would first collect at each user: 1 to stay,
+    the edge's travel slots to fly to a neighbour (0 where the target is not a legal action)."""
+    travel = core.world.topology.travel[core.position]  # [B, M, N]
+    mask = core.action_mask().astype(bool)
+    d = np.where(mask, travel, 0)
+    b, m = np.indices(core.position.shape)
+    d[b, m, core.position] = 1
+    return d

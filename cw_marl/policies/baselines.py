@@ -77,3 +77,27 @@ class RoundRobin:
         target_age = np.take_along_axis(age, target[..., None], axis=-1)[..., 0]
         move = covered_idle(core) & (target_age >= self.k_th) & neighbour.any(axis=-1)
         return np.where(move, target, core.position)
+
+
+class AlwaysMove:
+    """The paper's "always move" regime (Case III) taken everywhere: stay over an active user (Lemma 1);
+    from an idle one leave at once, keeping the direction of travel (clockwise on a ring from the standard
+    start, bouncing at a line's ends). It never waits, unlike a threshold rule with ``k_th > n``."""
+
+    name = "always_move"
+
+    def reset(self, core: BatchedCore) -> None:
+        self._came_from = np.full(core.position.shape, -1, dtype=np.int64)
+
+    def act(self, core: BatchedCore) -> np.ndarray:
+        if getattr(self, "_came_from", None) is None or self._came_from.shape != core.position.shape:
+            self.reset(core)
+        targets = core.world.topology.action_targets[core.position]  # [B, M, 1 + max_degree]
+        degree = (core.world.topology.travel[core.position] > 0).sum(axis=-1)
+        first = targets[..., 1]
+        second = np.where(degree >= 2, targets[..., 2 % targets.shape[-1]], first)
+        ahead = np.where(first == self._came_from, second, first)
+        move = (core.remaining == 0) & covered_idle(core) & (degree > 0)
+        out = np.where(move, ahead, core.position)
+        self._came_from = np.where(move, core.position, self._came_from)
+        return out

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
-from cw_marl.evaluate import Evaluation, evaluate
+from cw_marl.evaluate import Evaluation, evaluate, paired_diff, paired_ratio
 from cw_marl.learners.dqn_policy import load_policy
 from cw_marl.policies.baselines import AlwaysStay, RoundRobin
 from cw_marl.policies.optimal import TablePolicy
@@ -17,18 +15,6 @@ from cw_marl.solvers.value_iteration import solve
 
 SHIPPED = ("ring4_hetero", "ring5_hotcold", "ring4_far", "ring16_hetero")
 ABLATION = ("ring5_hotcold", "ring5_hotcold_memory_gru", "ring5_hotcold_memory_mlp")
-
-
-def paired_ratio(a: Evaluation, b: Evaluation) -> tuple[float, float]:
-    """``mean(a) / mean(b)`` and its 95% CI half-width on paired samples (delta method)."""
-    r = a.mean_return / b.mean_return
-    d = a.returns - r * b.returns
-    return r, 1.96 * d.std(ddof=1) / np.sqrt(len(d)) / b.mean_return
-
-
-def paired_diff(a: Evaluation, b: Evaluation) -> tuple[float, float]:
-    d = a.returns - b.returns
-    return float(d.mean()), float(1.96 * d.std(ddof=1) / np.sqrt(len(d)))
 
 
 def compare_model(path: Path, episodes: int, seed: int = 0, search_episodes: int = 8000) -> dict:

@@ -1,0 +1,206 @@
+"""Rerun recordings of episodes (``cw-marl inspect``): one ``.rrd`` per episode, timeline ``slot``.
+
+Entities (all on the ``slot`` timeline, logged in columns with ``send_columns``; positions, labels and
+series names static):
+
+- ``world/edges``: the graph's edges; ``world/users``: users as 2-D points (ring: a circle, line: a row)
+  coloured by their hidden state (green active, grey idle); ``world/uav``: the UAV, interpolated along the
+  edge while in flight;
+- ``belief``: the UAV's belief that each user is active, ``T^k(u)`` from its own memory (eq. 3; ``b_H``
+  for users never seen), one series per user;
+- ``q_values``: the policy's Q-values per action (stay, neighbour 1, neighbour 2 ...) at decision slots,
+  for policies that have them (the DQN, the optimum);
+- ``reward``: the reward of each slot; ``return``: the discounted return so far;
+- ``decisions``: a text log line per decision, e.g. ``stay: user 3 idle, k_4 = 5 < k_th = 6``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cw_marl.core import BatchedCore
+from cw_marl.model.config import WorldConfig
+from cw_marl.policies.base import belief
+
+ACTIVE = 0x2CA02CFF
+IDLE = 0x9A9A9AFF
+UAV = 0xD62728FF
+
+
+def layout(world: WorldConfig) -> np.ndarray:
+    """``[N, 2]`` drawing positions: a line on the x axis, anything else on the unit circle."""
+    N = world.n_users
+    if world.topology.name in ("line", "two_user"):
+        return np.stack([np.linspace(-1.0, 1.0, N), np.zeros(N)], axis=1)
+    ang = np.pi / 2 - 2 * np.pi * np.arange(N) / N  # user 0 at the top, clockwise
+    return np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
+@dataclass
+class EpisodeTrace:
+    """Everything one episode shows, one row per slot (``T`` slots)."""
+
+    user_state: np.ndarray     # [T, N]
+    belief: np.ndarray         # [T, N]
+    uav_xy: np.ndarray         # [T, 2]
+    reward: np.ndarray         # [T]
+    q_values: np.ndarray       # [T, A] (nan where not deciding / not available)
+    decisions: list[tuple[int, str]]
+    ret: float
+
+
+def q_values_of(policy, core: BatchedCore) -> np.ndarray | None:
+    """``[1 + max_degree]`` Q-values of UAV 0 in copy 0 by action index, if the policy exposes them."""
+    topo = core.world.topology
+    z = int(core.position[0, 0])
+    targets = topo.action_targets[z]
+    legal = np.r_[True, targets[1:] != z]
+    if hasattr(policy, "last_q_values") and policy.last_q_values is not None:  # the DQN: by target user
+        q = np.asarray(policy.last_q_values)[0]
+        return np.where(legal, q[targets], np.nan)
+    if hasattr(policy, "solution"):  # the optimum (or any table on the belief MDP)
+        sol = policy.solution
+        flat = sol.state_of(core.position[:1, 0], core.covered[:1, 0], core.last_seen[:1, 0],
+                            core.k_since_seen[:1, 0])
+        q = sol.q_values(core.position[:1, 0], np.maximum(core.covered[:1, 0], 0), flat)[0]
+        return np.where(np.isfinite(q) & legal, q, np.nan)
+    return None
+
+
+def describe(core: BatchedCore, target: int, k_th: int | None) -> str:
+    """The text-log line of a decision, in the paper's terms."""
+    z = int(core.position[0, 0])
+    x = int(core.covered[0, 0])
+    k = core.k_since_seen[0, 0]
+    state = "active" if x == 1 else "idle"
+    nbrs = [int(j) for j in core.world.topology.neighbours(z)]
+    ks = ", ".join(f"k_{j} = {'never' if k[j] < 0 else int(k[j])}" for j in nbrs)
+    if target == z:
+        verb = f"stay: user {z} {state}"
+    else:
+        verb = f"move to user {target} ({int(core.world.topology.travel[z, target])} slots): user {z} {state}"
+    line = f"{verb}, {ks}" if ks else verb
+    if k_th is not None and x == 0 and nbrs:
+        oldest = max((np.inf if k[j] < 0 else k[j]) for j in nbrs)
+        line += f" {'<' if oldest < k_th else '>='} k_th = {k_th}"
+    return line
+
+
+def run_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int) -> EpisodeTrace:
+    if world.n_uavs != 1:
+        raise ValueError(f"inspect records one UAV (n_uavs = 1), got n_uavs = {world.n_uavs}")
+    core = BatchedCore(world, 1, np.random.default_rng(seed))
+    policy.reset(core)
+    xy = layout(world)
+    N = world.n_users
+    A = world.topology.action_targets.shape[1]
+    k_th = getattr(policy, "k_th", None)
+    T = slots
+    out = EpisodeTrace(np.empty((T, N), np.int8), np.empty((T, N)), np.empty((T, 2)), np.empty(T),
+                       np.full((T, A), np.nan), [], 0.0)
+    discount = 1.0
+    for t in range(T):
+        out.user_state[t] = core.user_state[0]
+        out.belief[t] = belief(core)[0, 0]
+        rem, n = int(core.remaining[0, 0]), int(core.edge_slots[0, 0])
+        frac = 1.0 if rem == 0 else (n - rem) / n
+        a, b = xy[core.origin[0, 0]], xy[core.position[0, 0]]
+        out.uav_xy[t] = a + frac * (b - a)
+        deciding = rem == 0
+        action = policy.act(core)
+        if deciding:
+            q = q_values_of(policy, core)
+            if q is not None:
+                out.q_values[t] = q
+            out.decisions.append((t, describe(core, int(action[0, 0]), k_th)))
+        r = float(core.step(action).uav_reward.sum())
+        out.reward[t] = r
+        out.ret += discount * r
+        discount *= gamma
+    return out
+
+
+def blueprint():
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial2DView(origin="world", name="ring"), rrb.TextLogView(origin="decisions",
+                                                                                          name="decisions")),
+            rrb.Vertical(rrb.TimeSeriesView(origin="belief", name="belief b_j (UAV's memory)"),
+                         rrb.TimeSeriesView(origin="q_values", name="Q-values per action"),
+                         rrb.TimeSeriesView(origin="reward", name="reward"),
+                         rrb.TimeSeriesView(origin="return", name="discounted return so far")),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def write_recording(world: WorldConfig, trace: EpisodeTrace, path: Path, recording_id: str, gamma: float) -> Path:
+    import rerun as rr
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    T, N = trace.belief.shape
+    xy = layout(world)
+    ts = rr.TimeColumn("slot", sequence=np.arange(T))
+    with rr.RecordingStream("cw-marl", recording_id=recording_id) as rec:
+        rec.save(str(path), default_blueprint=blueprint())
+        edges = [[xy[i], xy[j]] for i, j, _ in world.topology.edges]
+        rec.log("world/edges", rr.LineStrips2D(edges, colors=[0x555555FF], radii=0.005), static=True)
+        rec.log("world/users", rr.Points2D(xy, labels=[f"user {i}" for i in range(N)], radii=0.05,
+                                           show_labels=N <= 16), static=True)
+        rec.log("belief", rr.SeriesLines(names=[f"user {i}" for i in range(N)]), static=True)
+        A = trace.q_values.shape[1]
+        rec.log("q_values", rr.SeriesLines(names=["stay"] + [f"neighbour {a}" for a in range(1, A)]), static=True)
+        colors = np.where(trace.user_state == 1, ACTIVE, IDLE).astype(np.uint32)
+        rec.send_columns("world/users", indexes=[ts],
+                         columns=rr.Points2D.columns(colors=colors.reshape(-1)).partition([N] * T))
+        rec.send_columns("world/uav", indexes=[ts],
+                         columns=rr.Points2D.columns(positions=trace.uav_xy, radii=np.full(T, 0.08),
+                                                     colors=np.full(T, UAV, dtype=np.uint32)))
+        rec.send_columns("belief", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.belief))
+        decided = ~np.isnan(trace.q_values).all(axis=1)
+        if decided.any():
+            rec.send_columns("q_values", indexes=[rr.TimeColumn("slot", sequence=np.flatnonzero(decided))],
+                             columns=rr.Scalars.columns(scalars=trace.q_values[decided]))
+        rec.send_columns("reward", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.reward))
+        running = np.cumsum(trace.reward * gamma ** np.arange(T))
+        rec.send_columns("return", indexes=[ts], columns=rr.Scalars.columns(scalars=running))
+        if trace.decisions:
+            t_dec, text = zip(*trace.decisions, strict=True)
+            rec.send_columns("decisions", indexes=[rr.TimeColumn("slot", sequence=np.array(t_dec))],
+                             columns=rr.TextLog.columns(text=list(text), level=["INFO"] * len(text)))
+    return path
+
+
+def episode_paths(out: Path, episodes: int) -> list[Path]:
+    """``out`` itself for one episode; ``NAME_ep0.rrd``, ``NAME_ep1.rrd`` ... for several."""
+    out = Path(out)
+    if out.suffix != ".rrd":
+        raise ValueError(f"--out must end in .rrd, got {str(out)!r}")
+    if episodes == 1:
+        return [out]
+    return [out.with_name(f"{out.stem}_ep{i}.rrd") for i in range(episodes)]
+
+
+def record(world: WorldConfig, policy, gamma: float, out: Path, episodes: int = 1, slots: int | None = None,
+           seed: int = 0, name: str = "episode") -> list[dict]:
+    """Run and record ``episodes`` episodes; returns one summary per file."""
+    from cw_marl.evaluate import horizon_for
+    from cw_marl.model.validation import check_int
+
+    check_int("episodes", episodes, 1, 1000)
+    T = check_int("slots", slots if slots is not None else horizon_for(gamma), 1, 1_000_000)
+    summaries = []
+    seeds = np.random.SeedSequence(seed).spawn(episodes)
+    for i, path in enumerate(episode_paths(out, episodes)):
+        trace = run_episode(world, policy, gamma, T, int(seeds[i].generate_state(1)[0]))
+        write_recording(world, trace, path, f"{name}-episode-{i}", gamma)
+        summaries.append({"path": str(path), "slots": T, "return": trace.ret,
+                          "decisions": len(trace.decisions), "served": int(trace.reward.sum())})
+    return summaries

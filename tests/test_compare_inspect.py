@@ -1,0 +1,179 @@
+"""`cw-marl compare` and `cw-marl inspect`: the table, its files, and Rerun recordings read back."""
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cw_marl import compare as cmp
+from cw_marl.cli import main
+from cw_marl.model.config import make_world
+from cw_marl.policies.search import best_round_robin_threshold
+from cw_marl.viz.episode_recording import record
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def rerun_binary() -> str:
+    exe = Path(sys.executable).parent / "rerun"
+    return str(exe) if exe.exists() else shutil.which("rerun")
+
+
+@pytest.fixture(scope="module")
+def small_compare():
+    worlds = cmp.worlds_for("ring", [3, 4], 2, [0.3, 0.05], [0.9, 0.6], repeat=True)
+    s = cmp.CompareSettings(episodes=1500, search_episodes=500, tabular_updates=20_000_000,
+                            models_dir=ROOT / "models", progress=False)
+    return cmp.compare(worlds, 0.9, s)
+
+
+def test_compare_rows_and_the_optimum_bounds_everyone(small_compare):
+    res = small_compare
+    assert [(r.n_users, r.policy) for r in res.rows] == [(N, p) for N in (3, 4) for p in cmp.POLICIES]
+    for N in (3, 4):
+        rows = {r.policy: r for r in res.rows if r.n_users == N}
+        assert rows["optimal"].fraction_of_optimal == pytest.approx(1.0)
+        for name, r in rows.items():
+            if np.isnan(r.mean_return):
+                assert r.detail  # says why
+                continue
+            # the exact optimum is at least every policy on the same (paired) episodes, within the CI
+            assert r.fraction_of_optimal <= 1.0 + r.fraction_ci95 + 1e-9, name
+            assert 0.0 <= r.hit_rate <= 1.0
+        assert rows["random"].fraction_of_optimal < 0.5
+
+
+def test_compare_files(small_compare, tmp_path):
+    paths = cmp.write_outputs(small_compare, tmp_path, "t")
+    for p in paths.values():
+        assert Path(p).stat().st_size > 0
+    with open(paths["csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * len(cmp.POLICIES) and {"mean_return", "ci95", "hit_rate"} <= set(rows[0])
+    d = json.loads(Path(paths["json"]).read_text())
+    assert len(d["rows"]) == len(rows) and d["gamma"] == 0.9
+    md = Path(paths["markdown"]).read_text()
+    assert "| 3 |" in md and "whittle" in md
+    assert Path(paths["plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_compare_threshold_is_the_searched_best(small_compare):
+    world = small_compare.worlds[0]
+    pol, _ = best_round_robin_threshold(world, 0.9, episodes=500, seed=1)
+    row = next(r for r in small_compare.rows if r.n_users == 3 and r.policy == "threshold")
+    assert row.detail == f"k_th={pol.k_th}, tie={pol.tie_break}"
+
+
+def test_compare_model_json(capsys, tmp_path):
+    rc, out, _ = run(capsys, "compare", "--model", str(ROOT / "models/ring5_hotcold.pt"), "--episodes", "300",
+                     "--policies", "optimal,dqn,always_stay,myopic", "--out", str(tmp_path), "--json")
+    assert rc == 0
+    d = json.loads(out)
+    rows = {r["policy"]: r for r in d["rows"]}
+    assert rows["dqn"]["detail"].endswith("ring5_hotcold.pt")
+    assert rows["dqn"]["fraction_of_optimal"] > 0.95
+    assert set(d["files"]) == {"markdown", "csv", "json", "plot"}
+
+
+def test_compare_finds_checkpoints_by_world():
+    w = make_world("ring", 16, 2, [0.3, 0.05] * 8, [0.9, 0.6] * 8)
+    assert cmp.find_checkpoint(w, ROOT / "models", 0.9).name == "ring16_hetero.pt"
+    assert cmp.find_checkpoint(w, ROOT / "models", 0.8) is None
+    assert cmp.find_checkpoint(make_world("ring", 7), ROOT / "models", 0.9) is None
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["--n-users", "3,4", "--p", "0.1,0.2"], "p"),                     # list shorter than N, no --repeat
+    (["--n-users", "3", "--policies", "optimal,bogus"], "policies"),
+    (["--n-users", "3", "--episodes", "1"], "episodes"),
+    (["--n-users", "3", "--gamma", "1.0"], "gamma"),
+    (["--n-users", "1"], "n_users"),
+    (["--topology", "ring"], "--n-users"),
+])
+def test_compare_bad_input(capsys, tmp_path, argv, field):
+    rc, out, err = run(capsys, "compare", *argv, "--out", str(tmp_path))
+    assert rc == 2 and field in err and len(err.strip().splitlines()) == 1
+
+
+def test_compare_config_file(capsys, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[compare]\ntopology = "line"\nn_users = [3]\npolicies = ["always_stay", "random"]\n'
+                   'episodes = 200\n')
+    rc, out, _ = run(capsys, "compare", "--config", str(cfg), "--out", str(tmp_path), "--json")
+    assert rc == 0 and [r["policy"] for r in json.loads(out)["rows"]] == ["always_stay", "random"]
+    cfg.write_text("[compare]\nn_userz = [3]\n")
+    rc, _, err = run(capsys, "compare", "--config", str(cfg), "--out", str(tmp_path))
+    assert rc == 2 and "n_userz" in err
+
+
+# ----------------------------------------------------------------------------------------- inspect
+def _read(path: Path):
+    from rerun.chunk import RrdReader
+
+    return RrdReader(str(path))
+
+
+def _scalars(reader, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    slots, values = [], []
+    for chunk in reader.stream().filter(content=entity, has_timeline="slot", components="Scalars:scalars"):
+        batch = chunk.to_record_batch()
+        slots.extend(batch.column("slot").to_pylist())
+        values.extend(batch.column("Scalars:scalars").to_pylist())
+    return np.asarray(slots), np.asarray(values, dtype=float)
+
+
+def test_inspect_recording_read_back(tmp_path):
+    """1,000 slots, 32 users: entity paths, one row per slot, beliefs in [0, 1], `rerun rrd verify` passes."""
+    world = make_world("ring", 32, 2, [0.3, 0.05] * 16, [0.9, 0.6] * 16)
+    pol, _ = cmp.make_policy("threshold", world, 0.9, cmp.CompareSettings(search_episodes=200, progress=False))
+    out = tmp_path / "t.rrd"
+    files = record(world, pol, 0.9, out, episodes=1, slots=1000, seed=3)
+    assert files[0]["path"] == str(out) and files[0]["slots"] == 1000
+    r = _read(out)
+    paths = set(r.store().schema().entity_paths())
+    assert {"/world/users", "/world/uav", "/world/edges", "/belief", "/reward", "/return", "/decisions"} <= paths
+    slots, b = _scalars(r, "/belief")
+    assert np.array_equal(np.sort(slots), np.arange(1000))
+    assert b.shape == (1000, 32) and np.all((b >= 0) & (b <= 1))
+    slots_r, rew = _scalars(r, "/reward")
+    assert len(slots_r) == 1000 and set(np.unique(rew)) <= {0.0, 1.0}
+    assert [s.recording_id for s in r.recordings()] == ["episode-episode-0"]
+    verify = subprocess.run([rerun_binary(), "rrd", "verify", str(out)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+
+
+def test_inspect_cli_with_model_has_q_values_and_decisions(capsys, tmp_path):
+    out = tmp_path / "m.rrd"
+    rc, stdout, _ = run(capsys, "inspect", "--model", str(ROOT / "models/ring4_hetero.pt"), "--episodes", "2",
+                        "--out", str(out), "--json")
+    assert rc == 0
+    files = json.loads(stdout)["files"]
+    assert [Path(f["path"]).name for f in files] == ["m_ep0.rrd", "m_ep1.rrd"]
+    r = _read(Path(files[0]["path"]))
+    slots, q = _scalars(r, "/q_values")
+    assert len(slots) == files[0]["decisions"] and q.shape[1] == 3 and np.all(np.isfinite(q))
+    texts = []
+    for chunk in r.stream().filter(content="/decisions", has_timeline="slot"):
+        texts += [t[0] for t in chunk.to_record_batch().column("TextLog:text").to_pylist()]
+    assert len(texts) == files[0]["decisions"]
+    assert all(t.startswith(("stay: user", "move to user")) for t in texts)
+
+
+def test_inspect_bad_input(capsys, tmp_path):
+    rc, _, err = run(capsys, "inspect", "--policy", "dqn", "--out", str(tmp_path / "x.rrd"))
+    assert rc == 2 and "--model" in err
+    rc, _, err = run(capsys, "inspect", "--policy", "always_stay", "--out", str(tmp_path / "x.txt"))
+    assert rc == 2 and ".rrd" in err
+    rc, _, err = run(capsys, "inspect", "--policy", "optimal", "--n-users", "12", "--out", str(tmp_path / "x.rrd"))
+    assert rc == 2 and "max-exact-users" in err
