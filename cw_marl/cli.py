@@ -108,6 +108,10 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = bench.bench_tabular()
     elif args.target == "solve":
         out = bench.bench_solve(include_n6=not args.quick)
+    elif args.target == "serve":
+        from cw_marl.serve.loadgen import bench_serve
+
+        out = bench_serve()
     else:
         raise CliError(f"bench target must be one of {', '.join(BENCH_TARGETS)}, got {args.target!r}")
     emit(out, args.json)
@@ -395,7 +399,64 @@ def cmd_inspect(args: argparse.Namespace) -> None:
         print(f"open with: rerun {files[0]['path']}")
 
 
-BENCH_TARGETS = ("env", "solve", "tabular", "train")
+def is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def read_token(path: str | None) -> str | None:
+    from pathlib import Path
+
+    if path is None:
+        return None
+    try:
+        token = Path(path).read_text().strip()
+    except OSError as exc:
+        raise CliError(f"--token-file {path}: {exc.strerror}") from None
+    if len(token) < 16 or any(c.isspace() for c in token):
+        raise CliError(f"--token-file {path}: the token must be one word of at least 16 characters")
+    return token
+
+
+def cmd_serve(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl.model.validation import check_int, check_real
+
+    token = read_token(args.token_file)
+    if not is_loopback(args.host) and token is None:
+        raise CliError(f"--host {args.host}: binding a non-loopback address needs --token-file (every request "
+                       "must then carry the bearer token)")
+    check_int("port", args.port, 1, 65535)
+    check_int("max_sessions", args.max_sessions, 1)
+    check_real("idle_seconds", args.idle_seconds, 0.0, 1e9, low_open=True)
+    check_int("max_body_bytes", args.max_body_bytes, 256)
+    check_real("batch_wait_ms", args.batch_wait_ms, 0.0, 1000.0)
+    import torch
+    import uvicorn
+
+    from cw_marl.serve.app import ServeSettings, create_app
+
+    torch.set_num_threads(1)  # micro-batches are small: one thread is fastest and leaves a core to uvicorn
+
+    app = create_app(ServeSettings(models_dir=Path(args.models), token=token, max_sessions=args.max_sessions,
+                                   idle_seconds=args.idle_seconds, max_body_bytes=args.max_body_bytes,
+                                   batch_wait_ms=args.batch_wait_ms))
+    n = len(app.state.store.models)
+    if n == 0:
+        raise CliError(f"--models {args.models}: no loadable checkpoint (*.pt) to serve")
+    print(f"cw-marl serve: {n} models from {args.models} on http://{args.host}:{args.port} "
+          f"(OpenAPI: /openapi.json){'; bearer token required' if token else ''}", file=sys.stderr)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
+
+
+BENCH_TARGETS = ("env", "solve", "tabular", "train", "serve")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -495,6 +556,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="logs/NAME.rrd (several episodes: NAME_ep0.rrd, NAME_ep1.rrd ...)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("serve", help="serve the DQN checkpoints of a folder over HTTP (FastAPI, OpenAPI schema)")
+    p.add_argument("--models", default="models", help="checkpoints are loaded from this folder only")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs --token-file)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--token-file", default=None, help="file holding the bearer token every request must carry")
+    p.add_argument("--max-sessions", type=int, default=1024)
+    p.add_argument("--idle-seconds", type=float, default=900.0, help="sessions unused this long expire")
+    p.add_argument("--max-body-bytes", type=int, default=1 << 20, help="request body limit (413 above it)")
+    p.add_argument("--batch-wait-ms", type=float, default=1.0,
+                   help="how long the first request of a batch waits for others to join")
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
     p.add_argument("--episodes", type=int, default=2000)

@@ -233,3 +233,27 @@ def test_evaluate_command_json_and_versus_optimal(tmp_path, capsys):
     assert out["episodes"] == 512 and 0 < out["ratio_to_optimal"] <= 1.2
     rc = main(["evaluate", "--model", str(tmp_path / "missing.pt"), "--json"])
     assert rc == 2
+
+
+@pytest.mark.parametrize("network", ["gru", "mlp"])
+def test_plain_tensor_greedy_step_equals_the_torchrl_modules(network):
+    """QNetwork.greedy_step (what evaluators and the service run) is net.greedy without TensorDicts."""
+    from tensordict import TensorDict
+
+    from cw_marl.learners.dqn import QNetwork
+
+    torch.manual_seed(1)
+    net = QNetwork(4, DQNConfig(network=network), "local").eval()
+    B = 64
+    feats, state = torch.rand(B, 8), torch.randn(B, 1, 64)
+    first = torch.rand(B, 1) < 0.3
+    mask = torch.rand(B, 4) < 0.6
+    mask[:, 0] = True
+    with torch.no_grad():
+        td = net.greedy(TensorDict({"features": feats, "action_mask": mask, "recurrent_state": state,
+                                    "is_init": first}, batch_size=[B]))
+        action, q, nxt = net.greedy_step(feats, mask, state, first)
+    assert torch.equal(td["action"], action)
+    assert torch.equal(td["action_value"], q)
+    if network == "gru":
+        assert torch.equal(td[("next", "recurrent_state")], nxt)

@@ -140,6 +140,23 @@ class QNetwork(nn.Module):
         self.hidden_size = cfg.hidden
         self.greedy = TensorDictSequential(self.values, self.qvalue)
 
+    def greedy_step(self, features: torch.Tensor, action_mask: torch.Tensor, state: torch.Tensor,
+                    is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step of :attr:`greedy` on plain tensors: ``(action [B], masked Q [B, N], next state [B, 1, H])``.
+
+        The same modules in the same order, without the TensorDict plumbing (which costs ~0.7 ms a call,
+        most of a served request); tests/test_dqn.py checks it equals ``self.greedy`` exactly.
+        """
+        embed = self.encoder.module(features)
+        if self.recurrent:
+            h0 = torch.where(is_init[:, :, None], torch.zeros_like(state), state)
+            out, h = self.gru.gru(embed[:, None], h0.transpose(0, 1).contiguous())
+            memory, state = out[:, 0], h.transpose(0, 1)
+        else:
+            memory = embed
+        q = self.head.module(memory).masked_fill(~action_mask, torch.finfo(torch.float32).min)
+        return q.argmax(dim=-1), q, state
+
     def exploring(self, cfg: DQNConfig) -> tuple[TensorDictSequential, EGreedyModule]:
         egreedy = EGreedyModule(Categorical(self.n_users), eps_init=cfg.eps_start, eps_end=cfg.eps_end,
                                 annealing_num_steps=cfg.eps_frames, action_mask_key="action_mask")

@@ -7,11 +7,11 @@ it is. That is the decision-level MDP the network was trained on.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
 from cw_marl.core import BatchedCore
 from cw_marl.learners.dqn import DQNConfig, QNetwork, features, n_max_of
@@ -68,6 +68,41 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tupl
     return world, cfg, net
 
 
+@dataclass
+class RecurrentMemory:
+    """What the policy carries between slots, per copy: the GRU state ``[B, 1, H]``, the slots the last
+    decision took ``[B]`` and whether no decision was made yet ``[B, 1]``."""
+
+    state: torch.Tensor
+    elapsed: torch.Tensor
+    first: torch.Tensor
+
+    @classmethod
+    def fresh(cls, batch: int, hidden_size: int) -> RecurrentMemory:
+        return cls(torch.zeros(batch, 1, hidden_size), torch.zeros(batch, dtype=torch.int64),
+                   torch.ones(batch, 1, dtype=torch.bool))
+
+
+@torch.no_grad()
+def greedy_step(net: QNetwork, n_max: int, obs_mode: str, travel: np.ndarray, obs: np.ndarray, mask: np.ndarray,
+                position: np.ndarray, deciding: np.ndarray, memory: RecurrentMemory
+                ) -> tuple[np.ndarray, np.ndarray, RecurrentMemory]:
+    """One greedy slot for ``B`` copies: actions ``[B]``, Q-values ``[B, N]`` (``-inf`` where masked) and
+    the new memory. Copies not ``deciding`` (in flight) keep their memory and their target. The batched
+    evaluator, ``load_policy`` and the policy service all act through this one function."""
+    feats = features(torch.from_numpy(np.asarray(obs, dtype=np.float32)), memory.elapsed, n_max, obs_mode)
+    action_t, q, next_state = net.greedy_step(feats, torch.from_numpy(np.asarray(mask, dtype=bool)), memory.state,
+                                              memory.first)
+    action = action_t.numpy()
+    dec = torch.from_numpy(np.asarray(deciding, dtype=bool))
+    state = torch.where(dec[:, None, None], next_state, memory.state)
+    stay = action == position
+    took = np.where(stay, 1, travel[position, action])
+    elapsed = torch.where(dec, torch.from_numpy(took), memory.elapsed)
+    first = torch.where(dec[:, None], False, memory.first)
+    return np.where(deciding, action, position), q.numpy(), RecurrentMemory(state, elapsed, first)
+
+
 class DQNBatchedPolicy:
     """The greedy recurrent policy on the batched core (``B`` copies, one UAV), for the evaluators."""
 
@@ -96,24 +131,15 @@ class DQNBatchedPolicy:
         self.first = torch.ones(B, 1, dtype=torch.bool)
         self.last_q_values: np.ndarray | None = None  # [B, N] by target user, from the latest act()
 
-    @torch.no_grad()
     def act_arrays(self, obs: np.ndarray, mask: np.ndarray, position: np.ndarray, deciding: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
         """Actions ``[B]`` and Q-values ``[B, N]`` for local observations ``[B, D]`` and masks ``[B, N]``;
         only the copies in ``deciding`` advance their memory."""
-        B = obs.shape[0]
-        feats = features(torch.from_numpy(obs), self.elapsed, self.n_max, self.obs_mode)
-        td = TensorDict({"features": feats, "action_mask": torch.from_numpy(mask.astype(bool)),
-                         "recurrent_state": self.state, "is_init": self.first}, batch_size=[B])
-        td = self.net.greedy(td)
-        action = td["action"].numpy()
-        dec = torch.from_numpy(deciding)
-        self.state = torch.where(dec[:, None, None], td.get(("next", "recurrent_state"), self.state), self.state)
-        stay = action == position
-        took = np.where(stay, 1, self.travel[position, action])
-        self.elapsed = torch.where(dec, torch.from_numpy(took), self.elapsed)
-        self.first = torch.where(dec[:, None], False, self.first)
-        return np.where(deciding, action, position), td["action_value"].numpy()
+        memory = RecurrentMemory(self.state, self.elapsed, self.first)
+        action, q, memory = greedy_step(self.net, self.n_max, self.obs_mode, self.travel, obs, mask, position,
+                                        deciding, memory)
+        self.state, self.elapsed, self.first = memory.state, memory.elapsed, memory.first
+        return action, q
 
     def act(self, core: BatchedCore) -> np.ndarray:
         obs = core.observations(self.obs_mode)[:, 0]
@@ -152,20 +178,46 @@ class LoadedPolicy:
         if "uav_0" not in observations:
             raise ValueError("observations must hold 'uav_0' (a PettingZoo observation dict)")
         o = observations["uav_0"]
-        obs = np.asarray(o["observation"], dtype=np.float32)
-        mask = np.asarray(o["action_mask"])
-        N = self._n
-        D = N + 3 if self.world.obs_mode == "local" else 4 * N + 3
-        if obs.shape != (D,):
-            raise ValueError(f"observation of uav_0 must have length {D} ({self.world.obs_mode} mode, N={N}), "
-                             f"got shape {obs.shape}")
-        if mask.shape != (N,) or not mask.any():
-            raise ValueError(f"action_mask of uav_0 must have length {N} with at least one legal action")
-        position = int(obs[:N].argmax())
-        deciding = obs[N] == 0.0
+        obs, mask, position, deciding = check_uav_observation(self.world, o["observation"], o["action_mask"])
         actions, q = self.batched.act_arrays(obs[None], mask[None], np.array([position]), np.array([deciding]))
         self.last_q_values = q[0]
         return {"uav_0": int(actions[0])}
+
+
+def check_uav_observation(world: WorldConfig, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """Validate one UAV's PettingZoo observation for this world; returns ``(obs, mask, position, deciding)``.
+
+    Refuses (``ValueError`` naming the field) a wrong length, non-finite values, a position that is not
+    one-hot, a mask that is not 0/1, has no legal action, or allows a target the UAV cannot take.
+    """
+    N = world.n_users
+    D = N + 3 if world.obs_mode == "local" else 4 * N + 3
+    try:
+        obs = np.asarray(observation, dtype=np.float32)
+        mask = np.asarray(action_mask)
+    except (TypeError, ValueError):
+        raise ValueError("observation and action_mask must be arrays of numbers") from None
+    if obs.shape != (D,):
+        raise ValueError(f"observation must have length {D} ({world.obs_mode} mode, N={N}), got shape {obs.shape}")
+    if not np.all(np.isfinite(obs)):
+        raise ValueError("observation must hold finite numbers")
+    onehot = obs[:N]
+    if not (np.all((onehot == 0) | (onehot == 1)) and onehot.sum() == 1):
+        raise ValueError(f"observation[0:{N}] must be a one-hot position (exactly one 1, the rest 0)")
+    position = int(onehot.argmax())
+    if obs[N] not in (0.0, 1.0):
+        raise ValueError(f"observation[{N}] (in flight) must be 0 or 1")
+    deciding = bool(obs[N] == 0.0)
+    if mask.shape != (N,) or not np.all((mask == 0) | (mask == 1)):
+        raise ValueError(f"action_mask must be {N} values of 0 or 1, got shape {mask.shape}")
+    mask = mask.astype(np.int8)
+    if not mask.any():
+        raise ValueError("action_mask must allow at least one action (it has no 1)")
+    legal = world.topology.stay_or_neighbour[position] if deciding else (np.arange(N) == position)
+    if np.any(mask.astype(bool) & ~legal):
+        raise ValueError(f"action_mask allows a target user {position} cannot reach "
+                         f"({'stay or a neighbour' if deciding else 'in flight only the target'})")
+    return obs, mask, position, deciding
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:

@@ -1,0 +1,1 @@
+"""The policy service (`cw-marl serve`): sessions, micro-batching, the FastAPI app."""

@@ -1,0 +1,247 @@
+"""``cw-marl serve``: the trained recurrent DQN policies as an HTTP JSON service (FastAPI + uvicorn).
+
+Endpoints (all under ``/v1``; OpenAPI schema at ``/openapi.json``):
+
+- ``GET /v1/health``; ``GET /v1/models`` (name, env config, format version);
+- ``POST /v1/sessions`` ``{"model": NAME}`` -> ``{"session_id": ...}``: one session per UAV, holding the
+  policy's recurrent memory; ``DELETE /v1/sessions/{id}``;
+- ``POST /v1/sessions/{id}/act`` with the UAV's PettingZoo observation (``"observation"``,
+  ``"action_mask"``) -> ``{"action", "q_values", "slot"}``; ``POST /v1/act`` for many sessions at once.
+
+Client errors are 4xx with ``{"detail": "<field>: <what is wrong>"}``; unknown or expired sessions are 404
+"session expired or unknown". Limits: ``max_sessions`` (429 past it), idle expiry, a request body limit
+(413). With a token every request needs ``Authorization: Bearer <token>`` (401 otherwise).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from cw_marl.serve.sessions import ServiceError, SessionStore, discover_models
+
+API_VERSION = "v1"
+
+Observation = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=1, max_length=4096)]
+Mask = Annotated[list[Annotated[int, Field(ge=0, le=1)]], Field(min_length=1, max_length=1024)]
+SessionId = Annotated[str, Field(min_length=1, max_length=64)]
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class CreateSession(_Body):
+    model: Annotated[str, Field(min_length=1, max_length=64, description="a served model's name")]
+
+
+class ActRequest(_Body):
+    observation: Observation = Field(description="the UAV's PettingZoo observation (\"observation\" entry)")
+    action_mask: Mask = Field(description="the UAV's action mask: 1 = legal target user")
+
+
+class BatchItem(ActRequest):
+    session_id: SessionId
+
+
+class BatchActRequest(_Body):
+    requests: Annotated[list[BatchItem], Field(min_length=1, max_length=1024)]
+
+
+class ActResponse(BaseModel):
+    action: int = Field(description="target user: the covered one to stay, a neighbour to fly there")
+    q_values: list[float | None] = Field(description="Q-value per target user; null where masked")
+    slot: int = Field(description="slots this session has acted before this one")
+
+
+class BatchActResponse(BaseModel):
+    results: list[ActResponse]
+
+
+class SessionCreated(BaseModel):
+    session_id: str
+    model: str
+    env_config: dict
+
+
+class ModelInfo(BaseModel):
+    name: str
+    env_config: dict
+    format_version: int
+    observation_size: int
+    n_actions: int
+    gamma: float
+
+
+class Health(BaseModel):
+    status: str
+    models: int
+    sessions: int
+
+
+class Deleted(BaseModel):
+    deleted: str
+
+
+@dataclass
+class ServeSettings:
+    models_dir: Path = Path("models")
+    token: str | None = None
+    max_sessions: int = 1024
+    idle_seconds: float = 900.0
+    max_body_bytes: int = 1 << 20
+    max_batch: int = 256
+    batch_wait_ms: float = 1.0
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"detail": message}, status_code=status)
+
+
+class GuardMiddleware:
+    """Pure-ASGI guard before routing: bearer token (401) and request body size (413)."""
+
+    def __init__(self, app, token: str | None, max_body_bytes: int):
+        self.app = app
+        self.token = token.encode() if token else None
+        self.max_body = max_body_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        if self.token is not None:
+            auth = headers.get(b"authorization", b"")
+            if not (auth.startswith(b"Bearer ") and hmac.compare_digest(auth[7:].strip(), self.token)):
+                return await _error(401, "authorization: a valid 'Bearer <token>' header is required")(
+                    scope, receive, send)
+        length = headers.get(b"content-length")
+        if length is not None:
+            try:
+                too_big = int(length) > self.max_body
+            except ValueError:
+                return await _error(400, "content-length: not an integer")(scope, receive, send)
+            if too_big:
+                return await _error(413, f"body: larger than the limit of {self.max_body} bytes")(
+                    scope, receive, send)
+        received = 0
+
+        async def limited_receive():
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_body:
+                    raise _BodyTooLarge
+            return message
+
+        try:
+            return await self.app(scope, limited_receive, send)
+        except _BodyTooLarge:
+            return await _error(413, f"body: larger than the limit of {self.max_body} bytes")(scope, receive, send)
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+def _loc(err: dict) -> str:
+    parts = [str(p) for p in err.get("loc", ()) if p not in ("body",)]
+    return ".".join(parts) or "body"
+
+
+def create_app(settings: ServeSettings | None = None) -> FastAPI:
+    s = settings or ServeSettings()
+    models = discover_models(s.models_dir)
+    store = SessionStore(models, s.max_sessions, s.idle_seconds, s.max_batch, s.batch_wait_ms / 1000.0)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        async def expire_loop():
+            while True:
+                await asyncio.sleep(max(1.0, s.idle_seconds / 4))
+                store.expire()
+
+        task = asyncio.create_task(expire_loop())
+        yield
+        task.cancel()
+
+    app = FastAPI(title="cw-marl policy service", version=API_VERSION, lifespan=lifespan,
+                  description="Trained recurrent DQN policies for chase-or-wait UAVs; one session per UAV.")
+    app.state.store = store
+
+    @app.exception_handler(ServiceError)
+    async def service_error(request: Request, exc: ServiceError):
+        return _error(exc.status, exc.message)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError):
+        errs = exc.errors()
+        first = errs[0] if errs else {"loc": ("body",), "msg": "invalid request"}
+        more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+        return JSONResponse({"detail": f"{_loc(first)}: {first.get('msg', 'invalid')}{more}",
+                             "errors": [{"field": _loc(e), "message": e.get("msg", "")} for e in errs[:20]]},
+                            status_code=422)
+
+    @app.get(f"/{API_VERSION}/health", response_model=Health)
+    async def health():
+        return {"status": "ok", "models": len(store.models), "sessions": len(store.sessions)}
+
+    @app.get(f"/{API_VERSION}/models", response_model=list[ModelInfo])
+    async def list_models():
+        return store.describe_models()
+
+    @app.post(f"/{API_VERSION}/sessions", response_model=SessionCreated, status_code=201,
+              responses={404: {"description": "unknown model"}, 429: {"description": "session limit reached"}})
+    async def create_session(body: CreateSession):
+        sess = store.create(body.model)
+        return {"session_id": sess.id, "model": sess.model, "env_config": store.models[sess.model].env_config}
+
+    @app.delete(f"/{API_VERSION}/sessions/{{session_id}}", response_model=Deleted,
+                responses={404: {"description": "session expired or unknown"}})
+    async def delete_session(session_id: str):
+        store.delete(session_id)
+        return {"deleted": session_id}
+
+    act_schema = ActRequest.model_json_schema()
+
+    @app.post(f"/{API_VERSION}/sessions/{{session_id}}/act", response_model=ActResponse,
+              responses={404: {"description": "session expired or unknown"}, 422: {"description": "bad input"}},
+              openapi_extra={"requestBody": {"required": True,
+                                             "content": {"application/json": {"schema": act_schema}}}})
+    async def act(session_id: str, request: Request):
+        # The hot path: the body is validated by pydantic's JSON parser directly and the response built by
+        # hand; FastAPI's body-parameter machinery cost ~0.4 ms a request here. Same model, same errors.
+        raw = await request.body()
+        try:
+            body = ActRequest.model_validate_json(raw)
+        except ValidationError as exc:
+            raise RequestValidationError(exc.errors()) from None
+        out = await store.act(session_id, body.observation, body.action_mask)
+        return Response(json.dumps(out), media_type="application/json")
+
+    @app.post(f"/{API_VERSION}/act", response_model=BatchActResponse,
+              responses={404: {"description": "session expired or unknown"}, 422: {"description": "bad input"}})
+    async def act_many(body: BatchActRequest):
+        ids = [r.session_id for r in body.requests]
+        if len(set(ids)) != len(ids):
+            raise ServiceError(422, "requests: each session_id at most once per request (a session acts one "
+                                    "slot at a time)")
+        # validate every item before any session's memory moves: all or nothing
+        prepared = [store.prepare(r.session_id, r.observation, r.action_mask, where=f"requests.{i}.")
+                    for i, r in enumerate(body.requests)]
+        results = await asyncio.gather(*(store.submit(p) for p in prepared))
+        return Response(json.dumps({"results": results}), media_type="application/json")
+
+    app.add_middleware(GuardMiddleware, token=s.token, max_body_bytes=s.max_body_bytes)
+    return app
