@@ -399,6 +399,30 @@ def cmd_inspect(args: argparse.Namespace) -> None:
         print(f"open with: rerun {files[0]['path']}")
 
 
+def cmd_sweep(args: argparse.Namespace) -> None:
+    from cw_marl.sweep.grid import load_sweep
+    from cw_marl.sweep.runner import run_sweep
+
+    sweep = load_sweep(args.config)
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    report = run_sweep(sweep, executor=args.executor, address=args.address, workers=args.workers,
+                       models_dir=args.models, out_root=args.out, progress=not args.json)
+    out = report.to_dict()
+    if args.json:
+        emit(out, True)
+    else:
+        print(f"sweep {report.name} on {report.executor}: {report.jobs} jobs, {report.skipped} already finished, "
+              f"{report.ran} ran in {report.seconds:.1f} s ({report.jobs_per_minute:.1f} jobs/min); "
+              f"{report.finished} finished, {report.failed} failed")
+        for f in report.failures:
+            print(f"  failed: {f['job']}: {f['error']}")
+        for v in report.files.values():
+            print(f"  {v}")
+    if report.failed:
+        sys.exit(1)
+
+
 def is_loopback(host: str) -> bool:
     import ipaddress
 
@@ -556,6 +580,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="logs/NAME.rrd (several episodes: NAME_ep0.rrd, NAME_ep1.rrd ...)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("sweep", help="a grid of solve/train/evaluate jobs on Ray (or a process pool): one table")
+    p.add_argument("--config", required=True, help="sweeps/NAME.toml")
+    p.add_argument("--address", default=None, help="Ray cluster: auto or HOST:PORT (default: a local Ray instance)")
+    p.add_argument("--workers", type=int, default=None, help="parallel jobs on the local machine (default: cores)")
+    p.add_argument("--executor", choices=["auto", "ray", "process", "serial"], default="auto",
+                   help="auto: Ray when installed, else a local process pool")
+    p.add_argument("--models", default="models", help="DQN checkpoints for the dqn method")
+    p.add_argument("--out", default="logs/sweeps", help="results go to OUT/NAME/")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("serve", help="serve the DQN checkpoints of a folder over HTTP (FastAPI, OpenAPI schema)")
     p.add_argument("--models", default="models", help="checkpoints are loaded from this folder only")

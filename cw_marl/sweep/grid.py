@@ -1,0 +1,159 @@
+"""Sweep files (``sweeps/NAME.toml``) and their expansion into jobs with stable keys.
+
+A sweep file::
+
+    [sweep]
+    name = "compare_rings"            # results go to logs/sweeps/<name>/
+    retries = 2                       # extra attempts of a failed job before it is recorded as failed
+
+    [grid]                            # the cross product of these lists is the job list
+    topology = ["ring"]
+    n_users = [3, 4, 5, 8, 16, 32]
+    pattern = ["homogeneous", "hotcold"]
+    travel_slots = [2]
+    gamma = [0.9]
+    seed = [0]
+    method = ["optimal", "threshold", "tabular_q", "dqn", "always_stay", "always_move", "round_robin",
+              "myopic", "whittle", "random"]
+
+    [patterns.homogeneous]            # p and q per pattern: a number, or a list repeated around the graph
+    p = 0.2
+    q = 0.8
+    [patterns.hotcold]
+    p = [0.3, 0.05]
+    q = [0.9, 0.6]
+
+    [evaluate]                        # the settings of cw-marl compare (same names, same defaults)
+    episodes = 4000
+    search_episodes = 2000
+    tabular_updates = 200_000_000
+    max_exact_users = 5
+    train = false
+    train_minutes = 10.0
+
+A method is one of the compare policies: each job builds that policy on its world (solving, searching or
+training as the policy needs) and evaluates it on common random numbers from ``seed``, exactly as
+``cw-marl compare --seed S`` does, so a sweep reproduces a compare table number for number.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cw_marl.compare import POLICIES, expand_pattern
+
+GRID_KEYS = ("topology", "n_users", "pattern", "travel_slots", "gamma", "seed", "method")
+EVALUATE_KEYS = {"episodes": 4000, "search_episodes": 2000, "tabular_updates": 200_000_000, "max_exact_users": 5,
+                 "train": False, "train_minutes": 10.0}
+#: bump when a job's meaning changes, so old results are not reused for new code
+JOB_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Job:
+    key: str
+    config: dict    # topology, n_users, travel_slots, p, q, gamma, seed, method, pattern, evaluate settings
+
+    @property
+    def label(self) -> str:
+        c = self.config
+        return (f"{c['topology']}{c['n_users']}/{c['pattern']}/n{c['travel_slots']}/g{c['gamma']}/s{c['seed']}/"
+                f"{c['method']}")
+
+
+@dataclass
+class Sweep:
+    name: str
+    retries: int
+    jobs: list[Job] = field(default_factory=list)
+    path: Path | None = None
+
+
+def _fail(path, msg: str):
+    raise ValueError(f"{path}: {msg}")
+
+
+def job_key(config: dict) -> str:
+    blob = json.dumps({"format": JOB_FORMAT, **config}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file (errors name the key); expand the grid into jobs."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        _fail(path, f"cannot read ({exc.strerror})")
+    except tomllib.TOMLDecodeError as exc:
+        _fail(path, f"not valid TOML ({exc})")
+    unknown = sorted(set(raw) - {"sweep", "grid", "patterns", "evaluate"})
+    if unknown:
+        _fail(path, f"unknown table(s) {unknown}; known: sweep, grid, patterns, evaluate")
+    meta = raw.get("sweep", {})
+    bad = sorted(set(meta) - {"name", "retries"})
+    if bad:
+        _fail(path, f"[sweep]: unknown key(s) {bad}; known: name, retries")
+    name = meta.get("name", path.stem)
+    if not isinstance(name, str) or not name.replace("_", "").replace("-", "").isalnum():
+        _fail(path, f"[sweep] name must be letters, digits, '_' or '-', got {name!r}")
+    retries = meta.get("retries", 2)
+    if not isinstance(retries, int) or not 0 <= retries <= 10:
+        _fail(path, f"[sweep] retries must be an integer in 0..10, got {retries!r}")
+    grid = raw.get("grid", {})
+    bad = sorted(set(grid) - set(GRID_KEYS))
+    if bad:
+        _fail(path, f"[grid]: unknown key(s) {bad}; known: {', '.join(GRID_KEYS)}")
+    missing = [k for k in ("n_users", "method") if k not in grid]
+    if missing:
+        _fail(path, f"[grid]: missing {missing}")
+    axes = {k: grid.get(k, d) for k, d in (("topology", ["ring"]), ("n_users", None), ("pattern", ["default"]),
+                                            ("travel_slots", [2]), ("gamma", [0.9]), ("seed", [0]),
+                                            ("method", None))}
+    for k, v in axes.items():
+        if not isinstance(v, list) or not v:
+            _fail(path, f"[grid] {k} must be a non-empty list, got {v!r}")
+    for m in axes["method"]:
+        if m not in POLICIES:
+            _fail(path, f"[grid] method {m!r} unknown; methods: {', '.join(POLICIES)}")
+    patterns = raw.get("patterns", {"default": {"p": 0.2, "q": 0.8}})
+    for pname in axes["pattern"]:
+        if pname not in patterns:
+            _fail(path, f"[grid] pattern {pname!r} has no [patterns.{pname}] table")
+        extra = sorted(set(patterns[pname]) - {"p", "q"})
+        if extra or not {"p", "q"} <= set(patterns[pname]):
+            _fail(path, f"[patterns.{pname}] needs exactly p and q")
+    ev = dict(EVALUATE_KEYS)
+    bad = sorted(set(raw.get("evaluate", {})) - set(EVALUATE_KEYS))
+    if bad:
+        _fail(path, f"[evaluate]: unknown key(s) {bad}; known: {', '.join(EVALUATE_KEYS)}")
+    ev.update(raw.get("evaluate", {}))
+    jobs = []
+    for topo, N, pname, n, gamma, seed, method in itertools.product(*(axes[k] for k in GRID_KEYS)):
+        pat = patterns[pname]
+        try:
+            p = expand_pattern(pat["p"], N, "p", repeat=True)
+            q = expand_pattern(pat["q"], N, "q", repeat=True)
+        except (ValueError, TypeError) as exc:
+            _fail(path, f"[patterns.{pname}]: {exc}")
+        config = {"topology": topo, "n_users": N, "pattern": pname, "travel_slots": n, "p": p, "q": q,
+                  "gamma": gamma, "seed": seed, "method": method, "evaluate": ev}
+        jobs.append(Job(job_key(config), config))
+    keys = [j.key for j in jobs]
+    if len(set(keys)) != len(keys):
+        _fail(path, "the grid repeats a job (duplicate values in a [grid] list)")
+    # validate every world now, not in a worker half an hour later
+    from cw_marl.model.config import make_world
+
+    for j in {(j.config["topology"], j.config["n_users"], j.config["travel_slots"]): j for j in jobs}.values():
+        c = j.config
+        try:
+            make_world(c["topology"], c["n_users"], c["travel_slots"], c["p"], c["q"])
+        except ValueError as exc:
+            _fail(path, f"job {j.label}: {exc}")
+    return Sweep(name, retries, jobs, path)

@@ -1,0 +1,160 @@
+"""`cw-marl sweep`: Ray equals serial, worker faults, resume after an interrupt, no-Ray fallback."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pyarrow.parquet as pq
+import pytest
+
+from cw_marl.cli import main
+from cw_marl.sweep import runner
+from cw_marl.sweep.grid import load_sweep
+from cw_marl.sweep.runner import run_sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+SMOKE = ROOT / "sweeps" / "smoke24.toml"
+NUMBERS = ("key", "policy", "status", "mean_return", "ci95", "hit_rate", "fraction_of_optimal", "detail")
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _slow_sweep(tmp_path: Path, episodes: int = 3000) -> Path:
+    text = SMOKE.read_text().replace("episodes = 1000", f"episodes = {episodes}")
+    p = tmp_path / "slow24.toml"
+    p.write_text(text)
+    return p
+
+
+def _cli(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "cw_marl.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    out = tmp_path_factory.mktemp("serial")
+    report = run_sweep(load_sweep(SMOKE), executor="serial", out_root=out, progress=False)
+    return report, out
+
+
+def test_serial_sweep_table(serial):
+    report, out = serial
+    assert report.jobs == 24 and report.finished == 24 and report.failed == 0
+    rows = _rows(Path(report.files["csv"]))
+    assert len(rows) == 24 and len({r["key"] for r in rows}) == 24
+    table = pq.read_table(report.files["parquet"]).to_pylist()
+    assert [r["key"] for r in table] == [r["key"] for r in rows]
+    opt = [r for r in rows if r["policy"] == "optimal"]
+    assert all(float(r["fraction_of_optimal"]) == pytest.approx(1.0) for r in opt)
+    assert all(Path(v).exists() for v in report.files.values())
+
+
+def test_ray_sweep_equals_serial(serial, tmp_path):
+    report, _ = serial
+    ray_report = run_sweep(load_sweep(SMOKE), executor="ray", workers=2, out_root=tmp_path, progress=False)
+    assert ray_report.executor == "ray" and ray_report.finished == 24
+    a = [{k: r[k] for k in NUMBERS} for r in _rows(Path(report.files["csv"]))]
+    b = [{k: r[k] for k in NUMBERS} for r in _rows(Path(ray_report.files["csv"]))]
+    assert a == b  # exactly the same numbers (same seeds), row for row
+
+
+def test_killing_a_ray_worker_loses_no_job(serial, tmp_path):
+    proc = _cli("sweep", "--config", str(_slow_sweep(tmp_path)), "--executor", "ray", "--workers", "2",
+                "--out", str(tmp_path), "--json")
+    killed = None
+    t0 = time.time()
+    while killed is None and time.time() - t0 < 240 and proc.poll() is None:
+        for p in psutil.process_iter(["cmdline"]):
+            if p.info["cmdline"] and p.info["cmdline"][0].startswith("ray::_sweep_job"):
+                p.send_signal(signal.SIGKILL)
+                killed = p.pid
+                break
+        time.sleep(0.2)
+    out, err = proc.communicate(timeout=600)
+    assert killed is not None, "no Ray worker was seen running a job"
+    report = json.loads(out)
+    assert report["jobs"] == 24 and report["finished"] + report["failed"] == 24
+    rows = _rows(tmp_path / "slow24" / "results.csv")
+    assert len(rows) == 24 and len({r["key"] for r in rows}) == 24  # none lost, none twice
+    assert {r["status"] for r in rows} <= {"finished", "failed"}
+
+
+def test_interrupted_sweep_resumes_without_recomputing(tmp_path):
+    cfg = _slow_sweep(tmp_path)
+    proc = _cli("sweep", "--config", str(cfg), "--executor", "serial", "--out", str(tmp_path))
+    jobs_dir = tmp_path / "slow24" / "jobs"
+    t0 = time.time()
+    while time.time() - t0 < 240 and len(list(jobs_dir.glob("*.json"))) < 5:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=60)
+    done_before = {p.name: p.stat().st_mtime_ns for p in jobs_dir.glob("*.json")}
+    assert 5 <= len(done_before) < 24
+    report = run_sweep(load_sweep(cfg), executor="serial", out_root=tmp_path, progress=False)
+    assert report.skipped == len(done_before) and report.ran == 24 - len(done_before) and report.finished == 24
+    for name, mtime in done_before.items():
+        assert (jobs_dir / name).stat().st_mtime_ns == mtime  # not recomputed
+
+
+def test_a_failing_job_is_retried_then_recorded(tmp_path, monkeypatch):
+    sweep = load_sweep(SMOKE)
+    bad = sweep.jobs[3].key
+    calls = {"n": 0}
+    real = runner.run_job
+
+    def flaky(config, models_dir):
+        from cw_marl.sweep.grid import job_key
+
+        if job_key(config) == bad:
+            calls["n"] += 1
+            raise RuntimeError("boom")
+        return real(config, models_dir)
+
+    monkeypatch.setattr(runner, "run_job", flaky)
+    report = run_sweep(sweep, executor="serial", out_root=tmp_path, progress=False)
+    assert calls["n"] == sweep.retries + 1
+    assert report.failed == 1 and report.finished == 23 and "boom" in report.failures[0]["error"]
+    row = next(r for r in _rows(Path(report.files["csv"])) if r["key"] == bad)
+    assert row["status"] == "failed" and "boom" in row["error"]
+
+
+def test_without_ray_the_process_pool_runs_and_says_so_once(tmp_path):
+    code = ("import sys; sys.modules['ray'] = None; from cw_marl.cli import main; "
+            f"sys.exit(main(['sweep', '--config', {str(SMOKE)!r}, '--workers', '2', '--out', {str(tmp_path)!r}, "
+            "'--json']))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "TQDM_DISABLE": "1"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count("Ray is not installed") == 1
+    report = json.loads(r.stdout)
+    assert report["executor"] == "process" and report["finished"] == 24
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[grid]\nn_users = [3]\nmethod = ['optimal']\ncolour = [1]\n", "colour"),
+    ("[grid]\nn_users = [3]\nmethod = ['bogus']\n", "bogus"),
+    ("[grid]\nn_users = [3]\n", "method"),
+    ("[grid]\nn_users = [1]\nmethod = ['random']\n", "n_users"),
+    ("[grid]\nn_users = [3]\nmethod = ['random']\npattern = ['x']\n", "patterns.x"),
+    ("[sweep]\nretries = -1\n[grid]\nn_users = [3]\nmethod = ['random']\n", "retries"),
+    ("[evaluate]\nepisodez = 3\n[grid]\nn_users = [3]\nmethod = ['random']\n", "episodez"),
+    ("not toml [", "TOML"),
+])
+def test_bad_sweep_files(tmp_path, capsys, text, needle):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=needle):
+        load_sweep(p)
+    assert main(["sweep", "--config", str(p), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1
