@@ -165,3 +165,48 @@ def bench_train(frames: int = 300_000) -> dict:
     out["setup"] = (f"train/ring4_hetero.toml, {frames:,} decisions from scratch (learning starts at "
                     f"{cfg.learning_starts:,}); gradient step: 64 slices x 32 decisions")
     return out
+
+
+def bench_inspect(n_users: int = 32, slots: int = 1000, repeats: int = 5) -> dict:
+    """Seconds to run and to write one Rerun recording of a ``slots``-slot episode with ``n_users`` users."""
+    import tempfile
+
+    from cw_marl.policies.baselines import RoundRobin
+    from cw_marl.viz.episode_recording import run_episode, write_recording
+
+    world = make_world("ring", n_users, 2, [0.3, 0.05] * (n_users // 2), [0.9, 0.6] * (n_users // 2))
+    run_s, write_s, size = [], [], 0
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            trace = run_episode(world, RoundRobin(k_th=4), 0.9, slots, seed=i)
+            t1 = time.perf_counter()
+            path = write_recording(world, trace, Path(d) / f"e{i}.rrd", f"bench-{i}", 0.9)
+            t2 = time.perf_counter()
+            run_s.append(t1 - t0)
+            write_s.append(t2 - t1)
+            size = path.stat().st_size
+    return {"n_users": n_users, "slots": slots, "write_seconds_best": round(min(write_s), 4),
+            "write_seconds_median": round(sorted(write_s)[repeats // 2], 4),
+            "episode_seconds_best": round(min(run_s), 4), "rrd_bytes": size, "repeats": repeats}
+
+
+def bench_sweep(config: str | Path = "sweeps/smoke24.toml", workers: tuple[int, ...] = (1, 2)) -> dict:
+    """Jobs per minute of a sweep (fresh result folders, so every job runs) with 1 and 2 local workers,
+    on Ray when installed and on the process pool; start-up of Ray / the pool included."""
+    import tempfile
+
+    from cw_marl.sweep.grid import load_sweep
+    from cw_marl.sweep.runner import _ray_available, run_sweep
+
+    sweep = load_sweep(config)
+    out: dict = {"sweep": str(config), "jobs": len(sweep.jobs)}
+    for executor in (["ray"] if _ray_available() else []) + ["process"]:
+        for w in workers:
+            with tempfile.TemporaryDirectory() as d:
+                t0 = time.perf_counter()
+                rep = run_sweep(sweep, executor=executor, workers=w, out_root=d, progress=False, gather=False)
+                wall = time.perf_counter() - t0
+            out[f"{executor}_workers_{w}"] = {"jobs_per_minute": round(rep.ran / (wall / 60.0), 1),
+                                              "seconds": round(wall, 1), "finished": rep.finished}
+    return out

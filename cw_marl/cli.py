@@ -108,6 +108,10 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = bench.bench_tabular()
     elif args.target == "solve":
         out = bench.bench_solve(include_n6=not args.quick)
+    elif args.target == "sweep":
+        out = bench.bench_sweep()
+    elif args.target == "inspect":
+        out = bench.bench_inspect()
     elif args.target == "serve":
         from cw_marl.serve.loadgen import bench_serve
 
@@ -188,7 +192,7 @@ def cmd_figures(args: argparse.Namespace) -> None:
     from cw_marl.viz.two_user_figures import two_user_section
 
     docs = Path(args.docs)
-    parts = ["two_user", "tabular", "dqn"] if args.only is None else [args.only]
+    parts = ["two_user", "tabular", "dqn", "compare"] if args.only is None else [args.only]
     if "two_user" in parts:
         write_section(docs / "RESULTS.md", "two_user_figures", two_user_section(docs / "figures"))
         print(f"wrote {docs / 'figures'}/fig4_b_th_vs_n.png, fig5_k_th.png, fig6_two_thresholds.png and the "
@@ -199,6 +203,11 @@ def cmd_figures(args: argparse.Namespace) -> None:
         write_section(docs / "RESULTS.md", "tabular_figures", tabular_section(docs / "figures", quick=args.quick))
         print(f"wrote {docs / 'figures'}/fig7_return_vs_belief.png, fig8_convergence.png, fig9_ring_wait.png and "
               f"the tabular section of {docs / 'RESULTS.md'}")
+    if "compare" in parts:
+        from cw_marl.viz.compare_results import compare_section
+
+        write_section(docs / "RESULTS.md", "compare_rings", compare_section(docs / "figures", Path(args.models)))
+        print(f"wrote {docs / 'figures'}/compare_rings_*.png and the comparison section of {docs / 'RESULTS.md'}")
     if "dqn" in parts:
         from cw_marl.viz.dqn_results import dqn_section
 
@@ -480,7 +489,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
 
 
-BENCH_TARGETS = ("env", "solve", "tabular", "train", "serve")
+BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -509,9 +518,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("figures", help="reproduce the paper's figures as PNGs with their numbers in RESULTS.md")
     p.add_argument("--docs", default="docs", help="docs folder (figures go to DOCS/figures)")
-    p.add_argument("--only", choices=["two_user", "tabular", "dqn"], default=None,
+    p.add_argument("--only", choices=["two_user", "tabular", "dqn", "compare"], default=None,
                    help="one part: two_user (Figs. 4-6, seconds), tabular (Figs. 7-9, Tables 2-3, ~13 min) or "
-                        "dqn (the shipped checkpoints against the optimum and the baselines, ~5 min)")
+                        "dqn (the shipped checkpoints against the optimum and the baselines, ~5 min) or compare (every "
+                        "policy on rings of 3-32 users, ~15 min)")
     p.add_argument("--models", default="models", help="dqn part: folder of the shipped checkpoints")
     p.add_argument("--quick", action="store_true", help="tabular part with 1/20 of the updates (a smoke run)")
     p.set_defaults(func=cmd_figures)

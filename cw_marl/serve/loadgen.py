@@ -65,19 +65,29 @@ def recorded_observations(model_path: Path, episodes: int = 4, seed: int = 0) ->
 
 
 async def _client(port: int, session: str, bodies: list[bytes], stop_at: float, latencies: list[float],
-                  warmup_until: float) -> int:
+                  warmup_until: float, interval: float | None = None, offset: float = 0.0) -> int:
+    """Closed loop (``interval`` None: the next request as soon as the answer is in) or open loop (one
+    request every ``interval`` s on a fixed schedule; latency counted from the scheduled time, so a slow
+    answer delays and is charged to the requests behind it: no coordinated omission)."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     head = (f"POST /v1/sessions/{session}/act HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
             f"Content-Length: ").encode()
     n = errors = 0
     i = 0
+    start = time.perf_counter() + offset
     while True:
         now = time.perf_counter()
         if now >= stop_at:
             break
         body = bodies[i % len(bodies)]
+        if interval is not None:
+            scheduled = start + i * interval
+            if scheduled > now:
+                await asyncio.sleep(scheduled - now)
+            t0 = scheduled
+        else:
+            t0 = time.perf_counter()
         i += 1
-        t0 = time.perf_counter()
         writer.write(head + str(len(body)).encode() + b"\r\n\r\n" + body)
         status_line = await reader.readuntil(b"\r\n")
         headers = await reader.readuntil(b"\r\n\r\n")
@@ -104,8 +114,9 @@ def _create_session(port: int, model: str) -> str:
 
 
 def run_load(port: int, model: str, observations: list[tuple[list, list]], concurrency: int, seconds: float,
-             warmup: float = 1.0) -> dict:
-    """``concurrency`` sessions acting as fast as the service answers for ``seconds`` (after ``warmup``)."""
+             warmup: float = 1.0, rate: float | None = None) -> dict:
+    """``concurrency`` sessions for ``seconds`` (after ``warmup``): as fast as the service answers, or at
+    ``rate`` requests/s in total on a fixed schedule (each session at ``rate / concurrency``)."""
     sessions = [_create_session(port, model) for _ in range(concurrency)]
     bodies = [json.dumps({"observation": o, "action_mask": m}).encode() for o, m in observations]
     latencies: list[float] = []
@@ -114,12 +125,14 @@ def run_load(port: int, model: str, observations: list[tuple[list, list]], concu
         t0 = time.perf_counter()
         stop = t0 + warmup + seconds
         # each client starts at another point of the recorded episodes
+        interval = None if rate is None else concurrency / rate
         return await asyncio.gather(*(_client(port, s, bodies[k * 7 % len(bodies):] + bodies, stop, latencies,
-                                              t0 + warmup) for k, s in enumerate(sessions)))
+                                              t0 + warmup, interval, 0.0 if interval is None else k * interval /
+                                              concurrency) for k, s in enumerate(sessions)))
 
     errors = asyncio.run(main())
     lat = np.array(latencies) * 1e3
-    return {"concurrency": concurrency, "requests": int(lat.size), "errors": int(sum(errors)),
+    return {"concurrency": concurrency, "offered_per_s": rate, "requests": int(lat.size), "errors": int(sum(errors)),
             "requests_per_s": round(lat.size / seconds, 1), "p50_ms": round(float(np.percentile(lat, 50)), 3),
             "p99_ms": round(float(np.percentile(lat, 99)), 3), "seconds": seconds}
 
@@ -130,11 +143,16 @@ def bench_serve(models_dir: str | Path = "models", model: str = "ring4_hetero", 
     port = free_port()
     proc = start_server(models_dir, port)
     try:
-        loaded = run_load(port, model, observations, concurrency=64, seconds=seconds)
+        capacity = run_load(port, model, observations, concurrency=64, seconds=seconds)
+        loaded = run_load(port, model, observations, concurrency=64, seconds=seconds, rate=2000.0)
         single = run_load(port, model, observations, concurrency=1, seconds=min(seconds, 4.0))
     finally:
         proc.terminate()
         proc.wait(timeout=10)
-    return {"model": model, "concurrent_64": loaded, "single_session": single,
+    return {"model": model, "sessions_64_at_2000_per_s": loaded, "sessions_64_closed_loop": capacity,
+            "single_session": single,
             "setup": "cw-marl serve in its own process, asyncio keep-alive clients on loopback, one session per "
-                     "client, recorded PettingZoo observations; 2-core machine shared by server and clients"}
+                     "client, recorded PettingZoo observations; 2-core machine shared by server and clients. "
+                     "at_2000_per_s: open loop, 64 sessions each on a fixed schedule (latency from the scheduled "
+                     "send); closed_loop: each session sends its next request when the answer is in (capacity; "
+                     "its latency is 64 / throughput by Little's law)"}
