@@ -28,8 +28,9 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def _slow_sweep(tmp_path: Path, episodes: int = 3000) -> Path:
-    text = SMOKE.read_text().replace("episodes = 1000", f"episodes = {episodes}")
+def _slow_sweep(tmp_path: Path, episodes: int = 2000) -> Path:
+    text = SMOKE.read_text().replace("episodes = 1000", f"episodes = {episodes}").replace(
+        'name = "smoke24"', 'name = "slow24"')
     p = tmp_path / "slow24.toml"
     p.write_text(text)
     return p

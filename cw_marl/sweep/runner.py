@@ -147,6 +147,16 @@ def _sweep_job(config: dict, models_dir: str) -> dict:
 
 
 def _ray(jobs, models_dir, retries, workers, address, on_done):
+    import contextlib
+
+    import ray
+
+    # Ray's driver prints worker-death notices on stdout; keep stdout for the sweep's own output (--json)
+    with contextlib.redirect_stdout(sys.stderr):
+        _ray_session(jobs, models_dir, retries, workers, address, on_done)
+
+
+def _ray_session(jobs, models_dir, retries, workers, address, on_done):
     import ray
 
     started = not ray.is_initialized()
