@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import hmac
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -111,10 +112,11 @@ def _error(status: int, message: str) -> JSONResponse:
 class GuardMiddleware:
     """Pure-ASGI guard before routing: bearer token (401) and request body size (413)."""
 
-    def __init__(self, app, token: str | None, max_body_bytes: int):
+    def __init__(self, app, token: str | None, max_body_bytes: int, fast_act=None):
         self.app = app
         self.token = token.encode() if token else None
         self.max_body = max_body_bytes
+        self.fast_act = fast_act  # async (session_id, body) -> (status, json bytes): the act hot path
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -134,6 +136,10 @@ class GuardMiddleware:
             if too_big:
                 return await _error(413, f"body: larger than the limit of {self.max_body} bytes")(
                     scope, receive, send)
+        if self.fast_act is not None and scope["method"] == "POST":
+            m = ACT_PATH.match(scope["path"])
+            if m is not None:
+                return await self._fast(m.group(1), receive, send)
         received = 0
 
         async def limited_receive():
@@ -151,8 +157,42 @@ class GuardMiddleware:
             return await _error(413, f"body: larger than the limit of {self.max_body} bytes")(scope, receive, send)
 
 
+    async def _fast(self, session_id: str, receive, send) -> None:
+        """``POST /v1/sessions/{id}/act`` straight to its handler, skipping the router and FastAPI's
+        dependency machinery (~0.5 ms a request here); the FastAPI route runs the same handler."""
+        chunks, size = [], 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_body:
+                status, payload = 413, json.dumps({"detail": f"body: larger than the limit of {self.max_body} "
+                                                             "bytes"}).encode()
+                break
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                status, payload = await self.fast_act(session_id, b"".join(chunks))
+                break
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(payload)).encode())]})
+        await send({"type": "http.response.body", "body": payload})
+
+
 class _BodyTooLargeError(Exception):
     pass
+
+
+ACT_PATH = re.compile(r"^/v1/sessions/([^/]+)/act$")
+
+
+def validation_payload(errs: list) -> dict:
+    first = errs[0] if errs else {"loc": ("body",), "msg": "invalid request"}
+    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+    return {"detail": f"{_loc(first)}: {first.get('msg', 'invalid')}{more}",
+            "errors": [{"field": _loc(e), "message": e.get("msg", "")} for e in errs[:20]]}
 
 
 def _loc(err: dict) -> str:
@@ -186,12 +226,7 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
-        errs = exc.errors()
-        first = errs[0] if errs else {"loc": ("body",), "msg": "invalid request"}
-        more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-        return JSONResponse({"detail": f"{_loc(first)}: {first.get('msg', 'invalid')}{more}",
-                             "errors": [{"field": _loc(e), "message": e.get("msg", "")} for e in errs[:20]]},
-                            status_code=422)
+        return JSONResponse(validation_payload(exc.errors()), status_code=422)
 
     @app.get(f"/{API_VERSION}/health", response_model=Health)
     async def health():
@@ -220,15 +255,20 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
               openapi_extra={"requestBody": {"required": True,
                                              "content": {"application/json": {"schema": act_schema}}}})
     async def act(session_id: str, request: Request):
-        # The hot path: the body is validated by pydantic's JSON parser directly and the response built by
-        # hand; FastAPI's body-parameter machinery cost ~0.4 ms a request here. Same model, same errors.
-        raw = await request.body()
+        # normally answered by GuardMiddleware's fast path; the same handler either way
+        status, payload = await act_handler(session_id, await request.body())
+        return Response(payload, status_code=status, media_type="application/json")
+
+    async def act_handler(session_id: str, raw: bytes) -> tuple[int, bytes]:
+        """The act hot path: pydantic's JSON parser validates the body, the answer is built by hand."""
         try:
             body = ActRequest.model_validate_json(raw)
+            out = await store.act(session_id, body.observation, body.action_mask)
         except ValidationError as exc:
-            raise RequestValidationError(exc.errors()) from None
-        out = await store.act(session_id, body.observation, body.action_mask)
-        return Response(json.dumps(out), media_type="application/json")
+            return 422, json.dumps(validation_payload(exc.errors())).encode()
+        except ServiceError as exc:
+            return exc.status, json.dumps({"detail": exc.message}).encode()
+        return 200, json.dumps(out).encode()
 
     @app.post(f"/{API_VERSION}/act", response_model=BatchActResponse,
               responses={404: {"description": "session expired or unknown"}, 422: {"description": "bad input"}})
@@ -243,5 +283,5 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
         results = await asyncio.gather(*(store.submit(p) for p in prepared))
         return Response(json.dumps({"results": results}), media_type="application/json")
 
-    app.add_middleware(GuardMiddleware, token=s.token, max_body_bytes=s.max_body_bytes)
+    app.add_middleware(GuardMiddleware, token=s.token, max_body_bytes=s.max_body_bytes, fast_act=act_handler)
     return app
