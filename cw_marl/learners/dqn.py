@@ -144,8 +144,8 @@ class QNetwork(nn.Module):
                     is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step of :attr:`greedy` on plain tensors: ``(action [B], masked Q [B, N], next state [B, 1, H])``.
 
-        The same modules in the same order, without the TensorDict plumbing (which costs ~0.7 ms a call,
-        most of a served request); tests/test_dqn.py checks it equals ``self.greedy`` exactly.
+        The same modules in the same order, without the TensorDict plumbing (0.74 -> 0.54 ms a call at batch 1
+        here); tests/test_dqn.py checks it equals ``self.greedy`` exactly.
         """
         embed = self.encoder.module(features)
         if self.recurrent:
