@@ -92,7 +92,9 @@ def test_killing_a_ray_worker_loses_no_job(serial, tmp_path):
 
 def test_interrupted_sweep_resumes_without_recomputing(tmp_path):
     cfg = _slow_sweep(tmp_path)
-    proc = _cli("sweep", "--config", str(cfg), "--executor", "serial", "--out", str(tmp_path))
+    # a shell's background job inherits SIGINT ignored (and Python then installs no handler): restore it
+    proc = _cli("sweep", "--config", str(cfg), "--executor", "serial", "--out", str(tmp_path),
+                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     jobs_dir = tmp_path / "slow24" / "jobs"
     t0 = time.time()
     while time.time() - t0 < 240 and len(list(jobs_dir.glob("*.json"))) < 5:
