@@ -49,7 +49,7 @@ def compare_section(figures: Path, models_dir: Path, episodes: int = 20000, seed
               "numbers across policies (one seed), gamma = 0.9, travel slots 2; in brackets the paired fraction of "
               "the exact optimum where it is solved (N <= 5). DQN checkpoints: `models/` (`ring5_hotcold.pt`, "
               "`ring16_hetero.pt` and `compare_*.pt`, the latter trained by `cw-marl compare --train "
-              "--train-minutes 8` with the default learner settings). Definitions: `docs/baselines.md`.", ""]
+              "--train-minutes 7` with the default learner settings). Definitions: `docs/baselines.md`.", ""]
     figures.mkdir(parents=True, exist_ok=True)
     for label, (p, q) in PATTERNS.items():
         worlds = cmp.worlds_for("ring", USERS, 2, p, q, repeat=True)
