@@ -184,9 +184,11 @@ class SessionStore:
         return s
 
     def get(self, sid: str) -> Session:
-        s = self.sessions.get(sid) if isinstance(sid, str) else None
-        if s is None or time.monotonic() - s.last_used > self.idle_seconds:
-            self.sessions.pop(sid, None) if isinstance(sid, str) else None
+        s = self.sessions.get(sid)
+        if s is not None and time.monotonic() - s.last_used > self.idle_seconds:
+            del self.sessions[sid]  # expired: gone now, not at the next sweep
+            s = None
+        if s is None:
             raise ServiceError(404, "session_id: session expired or unknown")
         s.last_used = time.monotonic()
         return s
