@@ -121,10 +121,6 @@ def cmd_bench(args: argparse.Namespace) -> None:
     emit(out, args.json)
 
 
-DEMO_USERS = (3, 4, 5, 8, 16, 32)
-DEMO_PATTERNS = {"hotcold": ([0.3, 0.05], [0.9, 0.6]), "homogeneous": (0.2, 0.8)}
-
-
 def cmd_demo(args: argparse.Namespace) -> None:
     """The main job on embedded defaults: compare every policy on rings of 3-32 users with the shipped
     checkpoints, record one episode for the Rerun viewer, and say where everything is."""
@@ -133,6 +129,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     from cw_marl import compare as cmp
     from cw_marl.learners.dqn_policy import load_policy
+    from cw_marl.viz.compare_results import PATTERNS as DEMO_PATTERNS
+    from cw_marl.viz.compare_results import USERS as DEMO_USERS
     from cw_marl.viz.episode_recording import record
 
     t0 = time.perf_counter()

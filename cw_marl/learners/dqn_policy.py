@@ -125,10 +125,12 @@ class DQNBatchedPolicy:
 
     def reset(self, core: BatchedCore) -> None:
         self.check_world(core.world)
-        B = core.batch_size
-        self.state = torch.zeros(B, 1, self.hidden_size)
-        self.elapsed = torch.zeros(B, dtype=torch.int64)
-        self.first = torch.ones(B, 1, dtype=torch.bool)
+        self.reset_memory(core.batch_size)
+
+    def reset_memory(self, batch: int) -> None:
+        """Fresh recurrent memory for ``batch`` copies (a new episode each)."""
+        m = RecurrentMemory.fresh(batch, self.hidden_size)
+        self.state, self.elapsed, self.first = m.state, m.elapsed, m.first
         self.last_q_values: np.ndarray | None = None  # [B, N] by target user, from the latest act()
 
     def act_arrays(self, obs: np.ndarray, mask: np.ndarray, position: np.ndarray, deciding: np.ndarray
@@ -169,9 +171,7 @@ class LoadedPolicy:
 
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode (``seed`` is accepted for symmetry with env.reset; the policy is greedy)."""
-        self.batched.state = torch.zeros(1, 1, self.batched.hidden_size)
-        self.batched.elapsed = torch.zeros(1, dtype=torch.int64)
-        self.batched.first = torch.ones(1, 1, dtype=torch.bool)
+        self.batched.reset_memory(1)
         self.last_q_values: np.ndarray | None = None
 
     def act(self, observations: dict) -> dict:
