@@ -24,7 +24,7 @@ from cw_marl.learners.dqn import (
     n_max_of,
     reshape_slices,
 )
-from cw_marl.learners.dqn_policy import read_checkpoint, save_checkpoint
+from cw_marl.learners.dqn_policy import network_from_checkpoint, read_checkpoint, save_checkpoint
 from cw_marl.learners.dqn_train import TrainingError, load_config, train
 from cw_marl.model import make_world
 
@@ -156,6 +156,15 @@ def test_shipped_configs_load(name):
     run, world, cfg = load_config(f"train/{name}.toml")
     assert run == name and cfg.gamma == 0.9
     assert world.obs_mode == ("memory" if "memory" in name else "local")
+    # the shipped checkpoint was trained with exactly this config (defaults filled for older files)
+    blob = read_checkpoint(f"models/{name}.pt")
+    ck_world, ck_cfg, _ = network_from_checkpoint(blob)
+    assert ck_cfg == cfg and ck_world.env_kwargs() == world.env_kwargs()
+
+
+def test_unknown_loss_is_refused():
+    with pytest.raises(ValueError, match="loss"):
+        DQNConfig(loss="l1").validated()
 
 
 def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):

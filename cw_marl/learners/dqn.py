@@ -52,6 +52,7 @@ class DQNConfig:
     lr: float = 1e-3
     lr_end: float = 1e-4                  # linear decay to this over the run (frames or --minutes, first to end)
     grad_clip: float = 10.0
+    loss: str = "mse"                     # "mse" (targets' mean) or "huber" (smooth L1, delta 1: biased here)
     tau: float = 0.01                     # soft target update per gradient step
     eps_start: float = 1.0
     eps_end: float = 0.05
@@ -77,6 +78,7 @@ class DQNConfig:
         check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
         check_int("seed", self.seed, 0)
         check_choice("network", self.network, ("gru", "mlp"))
+        check_choice("loss", self.loss, ("mse", "huber"))
         check_real("lr", self.lr, 0.0, 1.0, low_open=True)
         check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
         check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
@@ -189,7 +191,11 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
     L = q_taken.shape[1]
     steps = torch.arange(L).expand_as(q_taken)
     trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
-    loss = nn.functional.smooth_l1_loss(q_taken[trained], y[trained])
+    # squared error: its minimiser is the mean target, i.e. Q. The targets here are very noisy (the next
+    # observation decides between two values several R apart), and smooth L1 then learns something between
+    # the median and the mean, biased differently for stays and moves (docs/dqn.md, "TD loss").
+    loss_fn = nn.functional.mse_loss if cfg.loss == "mse" else nn.functional.smooth_l1_loss
+    loss = loss_fn(q_taken[trained], y[trained])
     return loss, {"q_mean": float(q_taken[trained].detach().mean())}
 
 
