@@ -20,9 +20,11 @@ from cw_marl.learners.dqn import (
     DQNConfig,
     QNetwork,
     check_target_recompute,
+    make_opening_replay,
     make_replay,
     n_max_of,
     reshape_slices,
+    training_batch,
 )
 from cw_marl.learners.dqn_policy import network_from_checkpoint, read_checkpoint, save_checkpoint
 from cw_marl.learners.dqn_train import TrainingError, load_config, train
@@ -43,6 +45,34 @@ def _filled_replay(cfg=TINY, steps=48):
     for _ in range(steps // 8):
         rb.extend(col.collect(8))
     return net, rb
+
+
+def test_episode_openings_are_the_first_decisions_of_each_episode_and_join_the_batch():
+    net = QNetwork(4, TINY)
+    policy, _ = net.exploring(TINY)
+    env = ChaseOrWaitTorchEnv(batch_size=TINY.batch_envs, seed=0, world=WORLD, decision_level=True)
+    col = Collector(env, net, policy, TINY.hidden, n_max_of(WORLD), opening_len=TINY.slice_len)
+    rows = torch.cat([col.collect(8) for _ in range(8)], dim=1)  # [B, 64] decisions, several episodes each
+    openings = col.take_openings()
+    assert openings is not None and col.take_openings() is None
+    assert openings.batch_size == torch.Size([len(openings), TINY.slice_len])
+    assert len(openings) >= TINY.batch_envs  # every copy's first episode, and some later ones
+    for o in openings:
+        b = int((rows["traj"] == o["traj"][0]).any(dim=1).nonzero()[0])
+        mine = rows[b][rows["traj"][b] == o["traj"][0]][: TINY.slice_len]  # that episode, in time order
+        for key in ("features", "action", "reward", "slots", "recurrent_state", "episode_start"):
+            assert torch.equal(o[key], mine[key]), key
+        assert bool(o["episode_start"][0]) and not o["episode_start"][1:].any()
+        assert torch.all(o["recurrent_state"][0] == 0)
+    rb = make_replay(TINY)
+    rb.extend(rows)
+    cfg = DQNConfig(**{**TINY.to_dict(), "opening_slices": 3})
+    op = make_opening_replay(cfg)
+    op.extend(openings)
+    batch = training_batch(rb, op, cfg)
+    assert batch.batch_size == torch.Size([TINY.slices_per_batch + 3, TINY.slice_len])
+    assert batch["episode_start"][-3:, 0].all()  # the openings, trained in full from the zero state
+    assert check_target_recompute(net, batch) < 1e-5
 
 
 def test_sequence_q_values_equal_a_step_by_step_recompute():

@@ -14,6 +14,11 @@ Replay: ``LazyTensorStorage(ndim=2)`` of ``[time, env]`` with ``SliceSampler`` o
 (``traj`` = one episode of one env copy). Each stored step keeps the GRU state it was collected with;
 a sampled slice starts from that stored state and its first ``burn_in`` steps refresh the state without
 entering the loss (R2D2), except in slices that start an episode, whose state is exactly known.
+A uniform slice start under-trains the first decisions of every episode (decision ``e < slice_len`` lies
+in ``e - burn_in + 1`` windows or fewer, one for ``e <= burn_in``, against ``slice_len - burn_in - 1``
+later on), and those decisions carry most of the discounted return from the standard start. So the
+collector also keeps each episode's first ``slice_len`` decisions as one slice (``opening_replay``), and
+every batch adds ``opening_slices`` of them, trained in full from the exact zero state.
 Double DQN: the online net picks the next action, the target net (soft-updated copy) values it, both
 masked with the *next* state's action mask. The last step of a slice has no next
 step inside the slice and is not trained on; episodes only end by truncation, so every target bootstraps.
@@ -49,6 +54,8 @@ class DQNConfig:
     slice_len: int = 32
     slices_per_batch: int = 64
     burn_in: int = 8
+    opening_slices: int = 16              # extra slices per batch: whole episode openings (0 = none)
+    opening_replay: int = 8_192           # episode openings kept for them
     lr: float = 1e-3
     lr_end: float = 1e-4                  # linear decay to this over the run (frames or --minutes, first to end)
     grad_clip: float = 10.0
@@ -75,6 +82,8 @@ class DQNConfig:
                      "eval_every_frames", "eval_episodes", "max_slots", "torch_threads"):
             check_int(name, getattr(self, name), 1)
         check_int("learning_starts", self.learning_starts, 0)
+        check_int("opening_slices", self.opening_slices, 0)
+        check_int("opening_replay", self.opening_replay, 1)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
         check_int("seed", self.seed, 0)
         check_choice("network", self.network, ("gru", "mlp"))
@@ -211,6 +220,23 @@ def make_replay(cfg: DQNConfig) -> ReplayBuffer:
                         batch_size=cfg.slice_len * cfg.slices_per_batch)
 
 
+SLICE_KEYS = ("features", "action_mask", "action", "reward", "slots", "recurrent_state", "episode_start", "traj")
+
+
+def make_opening_replay(cfg: DQNConfig) -> ReplayBuffer:
+    """Whole episode openings ``[slice_len]`` each, sampled uniformly (see the module docstring)."""
+    return ReplayBuffer(storage=LazyTensorStorage(cfg.opening_replay), batch_size=max(1, cfg.opening_slices))
+
+
+def training_batch(replay: ReplayBuffer, openings: ReplayBuffer | None, cfg: DQNConfig) -> TensorDict:
+    """``[S, L]`` slices from the replay plus, once there are enough, ``opening_slices`` episode openings."""
+    batch = reshape_slices(replay.sample(), cfg).select(*SLICE_KEYS)
+    if openings is not None and cfg.opening_slices and len(openings) >= cfg.opening_slices:
+        batch = torch.cat([batch, openings.sample().select(*SLICE_KEYS)], dim=0)
+    batch["is_init"] = batch["episode_start"].unsqueeze(-1)
+    return batch
+
+
 def reshape_slices(sample: TensorDict, cfg: DQNConfig) -> TensorDict:
     """SliceSampler returns ``[S * L]``; the recurrent loss wants ``[S, L]``.
 
@@ -232,6 +258,7 @@ class Collector:
     hidden: int
     n_max: int
     obs_mode: str = "local"
+    opening_len: int = 0  # keep each episode's first this-many decisions as one slice (0 = none)
 
     def __post_init__(self) -> None:
         B = self.env.batch_size[0]
@@ -243,8 +270,9 @@ class Collector:
         self.start = torch.ones(B, 1, dtype=torch.bool)
         self.episode = torch.arange(B, dtype=torch.int64)
         self.next_episode = B
-        self.episode_return = torch.zeros(B)
-        self.discount = torch.ones(B)
+        self.episode_step = torch.zeros(B, dtype=torch.int64)  # decisions since the episode started
+        self.opening: TensorDict | None = None  # [B, slice_len] the current episodes' first decisions
+        self.openings: list[TensorDict] = []    # completed openings not yet handed out
 
     @torch.no_grad()
     def collect(self, steps: int) -> TensorDict:
@@ -267,6 +295,8 @@ class Collector:
                                     "episode_start": self.start[:, 0], "traj": self.episode.clone(),
                                     ("next", "done"): done.unsqueeze(-1),
                                     ("next", "truncated"): done.unsqueeze(-1)}, batch_size=[B]))
+            if self.opening_len:
+                self._keep_opening(rows[-1])
             self.state = td.get(("next", "recurrent_state"), self.state)
             self.obs = out["uav", "observation"][:, 0]
             self.mask = out["uav", "action_mask"][:, 0]
@@ -282,7 +312,29 @@ class Collector:
                 n_new = int(done.sum())
                 self.episode[done] = torch.arange(self.next_episode, self.next_episode + n_new)
                 self.next_episode += n_new
+                self.episode_step[done] = -1
+            self.episode_step += 1
         return torch.stack(rows, dim=1)  # [B, T]
+
+    def _keep_opening(self, row: TensorDict) -> None:
+        if self.opening is None:
+            B = row.batch_size[0]
+            self.opening = row.select(*SLICE_KEYS).unsqueeze(1).expand(B, self.opening_len).clone()
+        early = self.episode_step < self.opening_len
+        if early.any():
+            idx = early.nonzero().squeeze(-1)
+            self.opening[idx, self.episode_step[idx]] = row.select(*SLICE_KEYS)[idx]
+        complete = self.episode_step == self.opening_len - 1
+        if complete.any():
+            self.openings.append(self.opening[complete].clone())
+
+    def take_openings(self) -> TensorDict | None:
+        """The episode openings completed since the last call, ``[K, opening_len]`` (None if none)."""
+        if not self.openings:
+            return None
+        out = torch.cat(self.openings, dim=0)
+        self.openings = []
+        return out
 
 
 def n_max_of(world: WorldConfig) -> int:

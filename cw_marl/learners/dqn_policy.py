@@ -58,6 +58,7 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tupl
     learner = dict(blob["learner"])
     learner.setdefault("lr_end", learner.get("lr"))  # checkpoints from before lr_end trained at a constant rate
     learner.setdefault("loss", "huber")  # and with smooth L1
+    learner.setdefault("opening_slices", 0)  # and without episode-opening slices
     cfg = DQNConfig.from_dict(learner)
     net = QNetwork(world.n_users, cfg, world.obs_mode)
     try:

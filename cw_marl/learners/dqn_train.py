@@ -26,12 +26,13 @@ from cw_marl.learners.dqn import (
     copy_network,
     epsilon_at,
     learning_rate_at,
+    make_opening_replay,
     make_replay,
     n_max_of,
-    reshape_slices,
     seed_everything,
     soft_update,
     td_loss,
+    training_batch,
 )
 from cw_marl.learners.dqn_policy import DQNBatchedPolicy, read_checkpoint, save_checkpoint
 from cw_marl.model.config import WorldConfig, make_world
@@ -114,8 +115,10 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
     env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed + frames, world=world, decision_level=True)
     policy, egreedy = net.exploring(cfg)
     egreedy.eps.fill_(epsilon_at(cfg, frames))
-    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode)
+    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode,
+                          opening_len=cfg.slice_len if cfg.opening_slices else 0)
     replay = make_replay(cfg)
+    openings = make_opening_replay(cfg) if cfg.opening_slices else None
     metrics_path = log_dir / "metrics.csv"
     new_file = not metrics_path.exists() or not resume
     metrics = metrics_path.open("w" if new_file else "a", newline="")
@@ -148,6 +151,9 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
                 break
             batch = collector.collect(cfg.steps_per_collect)
             replay.extend(batch)
+            opening = collector.take_openings()
+            if openings is not None and opening is not None:
+                openings.extend(opening)
             frames += frames_per_collect
             slots += int(batch["slots"].sum())
             egreedy.step(frames_per_collect)
@@ -158,7 +164,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, models_dir: str | Path =
             # updates need enough replay: after a resume the buffer refills first (one slice per copy)
             if frames >= cfg.learning_starts and frames - start_frames >= cfg.slice_len * cfg.batch_envs:
                 for _ in range(cfg.updates_per_collect):
-                    sample = reshape_slices(replay.sample(), cfg)
+                    sample = training_batch(replay, openings, cfg)
                     loss, _ = td_loss(net, target, sample, cfg)
                     loss_value = float(loss.detach())
                     if not math.isfinite(loss_value):

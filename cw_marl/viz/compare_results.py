@@ -48,8 +48,10 @@ def compare_section(figures: Path, models_dir: Path, episodes: int = 20000, seed
               f"Mean discounted return +- 95% CI over {episodes:,} episodes from the standard start, common random "
               "numbers across policies (one seed), gamma = 0.9, travel slots 2; in brackets the paired fraction of "
               "the exact optimum where it is solved (N <= 5). DQN checkpoints: `models/` (`ring5_hotcold.pt`, "
-              "`ring16_hetero.pt` and `compare_*.pt`, the latter trained by `cw-marl compare --train "
-              "--train-minutes 7` with the default learner settings). Definitions: `docs/baselines.md`.", ""]
+              "`ring16_hetero.pt` and `compare_*.pt`, the latter trained by `cw-marl compare --train` with the "
+              "default learner settings of their day, which each file records: the hot/cold ones 7 minutes with "
+              "the smooth-L1 TD loss, the homogeneous ones 5 minutes with the squared error, today's default "
+              "(docs/dqn.md, \"TD loss\")). Definitions: `docs/baselines.md`.", ""]
     figures.mkdir(parents=True, exist_ok=True)
     for label, (p, q) in PATTERNS.items():
         worlds = cmp.worlds_for("ring", USERS, 2, p, q, repeat=True)
