@@ -317,13 +317,13 @@ class Collector:
         return torch.stack(rows, dim=1)  # [B, T]
 
     def _keep_opening(self, row: TensorDict) -> None:
+        row = row.select(*SLICE_KEYS)
         if self.opening is None:
-            B = row.batch_size[0]
-            self.opening = row.select(*SLICE_KEYS).unsqueeze(1).expand(B, self.opening_len).clone()
+            self.opening = row.unsqueeze(1).expand(row.batch_size[0], self.opening_len).clone()
         early = self.episode_step < self.opening_len
         if early.any():
             idx = early.nonzero().squeeze(-1)
-            self.opening[idx, self.episode_step[idx]] = row.select(*SLICE_KEYS)[idx]
+            self.opening[idx, self.episode_step[idx]] = row[idx]
         complete = self.episode_step == self.opening_len - 1
         if complete.any():
             self.openings.append(self.opening[complete].clone())

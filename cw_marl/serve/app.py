@@ -156,7 +156,6 @@ class GuardMiddleware:
         except _BodyTooLargeError:
             return await _error(413, f"body: larger than the limit of {self.max_body} bytes")(scope, receive, send)
 
-
     async def _fast(self, session_id: str, receive, send) -> None:
         """``POST /v1/sessions/{id}/act`` straight to its handler, skipping the router and FastAPI's
         dependency machinery (~0.5 ms a request here); the FastAPI route runs the same handler."""

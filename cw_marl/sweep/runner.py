@@ -149,7 +149,6 @@ def _sweep_job(config: dict, models_dir: str) -> dict:
 def _ray(jobs, models_dir, retries, workers, address, on_done):
     import contextlib
 
-
     # Ray's driver prints worker-death notices on stdout; keep stdout for the sweep's own output (--json)
     with contextlib.redirect_stdout(sys.stderr):
         _ray_session(jobs, models_dir, retries, workers, address, on_done)
