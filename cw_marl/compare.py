@@ -37,6 +37,7 @@ class CompareSettings:
     search_episodes: int = 2000        # for the best k_th of the threshold rule (on seed + 1)
     policies: tuple[str, ...] = POLICIES
     models_dir: Path = Path("models")
+    dqn_model: Path | None = None      # this checkpoint is the dqn row (instead of a search of models_dir)
     train: bool = False                # train a DQN where no checkpoint matches the world
     train_minutes: float = 10.0
     tabular_updates: int = 200_000_000
@@ -216,7 +217,7 @@ def make_policy(name: str, world: WorldConfig, gamma: float, s: CompareSettings)
     if name == "dqn":
         from cw_marl.learners.dqn_policy import load_policy
 
-        path = find_checkpoint(world, s.models_dir, gamma)
+        path = s.dqn_model if s.dqn_model is not None else find_checkpoint(world, s.models_dir, gamma)
         if path is None and s.train:
             path = train_dqn(world, gamma, s)
         if path is None:

@@ -86,6 +86,17 @@ def test_compare_model_json(capsys, tmp_path):
     assert set(d["files"]) == {"markdown", "csv", "json", "plot"}
 
 
+def test_compare_model_uses_that_checkpoint_even_beside_others_of_the_same_world(capsys, tmp_path):
+    import shutil
+
+    for name in ("a_other.pt", "z_mine.pt"):  # the search of the folder would pick a_other.pt
+        shutil.copy(ROOT / "models/ring5_hotcold.pt", tmp_path / name)
+    rc, out, _ = run(capsys, "compare", "--model", str(tmp_path / "z_mine.pt"), "--episodes", "50",
+                     "--policies", "dqn", "--out", str(tmp_path / "out"), "--json")
+    assert rc == 0
+    assert json.loads(out)["rows"][0]["detail"] == str(tmp_path / "z_mine.pt")
+
+
 def test_compare_finds_checkpoints_by_world():
     w = make_world("ring", 16, 2, [0.3, 0.05] * 8, [0.9, 0.6] * 8)
     assert cmp.find_checkpoint(w, ROOT / "models", 0.9).name == "ring16_hetero.pt"
