@@ -75,6 +75,50 @@ def test_episode_openings_are_the_first_decisions_of_each_episode_and_join_the_b
     assert check_target_recompute(net, batch) < 1e-5
 
 
+def test_previous_position_input_is_the_last_decisions_user_in_training_and_in_deployment():
+    """The same input in both views: the collector (decision level) and greedy_step (slot by slot)."""
+    from cw_marl.core import BatchedCore
+    from cw_marl.learners.dqn_policy import DQNBatchedPolicy
+
+    N = WORLD.n_users
+    net = QNetwork(N, TINY)
+    assert net.previous_position  # the default
+    policy, _ = net.exploring(TINY)
+    env = ChaseOrWaitTorchEnv(batch_size=TINY.batch_envs, seed=0, world=WORLD, decision_level=True)
+    col = Collector(env, net, policy, TINY.hidden, n_max_of(WORLD))
+    rows = torch.cat([col.collect(8) for _ in range(6)], dim=1)  # [B, 48]: episodes end within
+    here, previous = rows["features"][..., :N], rows["features"][..., -N:]
+    start = rows["episode_start"]
+    assert start[:, 1:].any()  # some episodes restarted inside the window
+    assert torch.all(previous[start] == 0)  # nothing before the first decision
+    later = ~start[:, 1:]
+    assert torch.equal(previous[:, 1:][later], here[:, :-1][later])
+
+    dqn = DQNBatchedPolicy(WORLD, net.eval())
+    core = BatchedCore(WORLD, batch_size=8, rng=np.random.default_rng(3))
+    core.reset()
+    dqn.reset(core)
+    last = torch.zeros(8, N)
+    for _ in range(60):
+        deciding = core.remaining[:, 0] == 0
+        assert torch.equal(dqn.memory.previous[torch.from_numpy(deciding)], last[torch.from_numpy(deciding)])
+        pos = core.position[:, 0].copy()
+        core.step(dqn.act(core))
+        last[torch.from_numpy(deciding)] = torch.nn.functional.one_hot(torch.from_numpy(pos), N).float()[
+            torch.from_numpy(deciding)]
+
+
+def test_checkpoints_from_before_the_previous_position_load_without_it(tmp_path):
+    cfg = DQNConfig(**{**TINY.to_dict(), "previous_position": False})
+    path = save_checkpoint(tmp_path / "old.pt", WORLD, cfg, QNetwork(4, cfg))
+    blob = read_checkpoint(path)
+    del blob["learner"]["previous_position"]
+    _, loaded, net = network_from_checkpoint(blob)
+    assert loaded.previous_position is False and not net.previous_position
+    with pytest.raises(ValueError, match="previous_position"):
+        DQNConfig(previous_position="yes").validated()
+
+
 def test_sequence_q_values_equal_a_step_by_step_recompute():
     net, rb = _filled_replay()
     torch.manual_seed(0)
@@ -279,12 +323,12 @@ def test_plain_tensor_greedy_step_equals_the_torchrl_modules(network):
     """QNetwork.greedy_step (what evaluators and the service run) is net.greedy without TensorDicts."""
     from tensordict import TensorDict
 
-    from cw_marl.learners.dqn import QNetwork
+    from cw_marl.learners.dqn import QNetwork, feature_size
 
     torch.manual_seed(1)
     net = QNetwork(4, DQNConfig(network=network), "local").eval()
     B = 64
-    feats, state = torch.rand(B, 8), torch.randn(B, 1, 64)
+    feats, state = torch.rand(B, feature_size(4, "local", previous_position=True)), torch.randn(B, 1, 64)
     first = torch.rand(B, 1) < 0.3
     mask = torch.rand(B, 4) < 0.6
     mask[:, 0] = True

@@ -7,8 +7,11 @@ slots), and the TD target discounts by ``gamma ** slots`` (eq. 12). The deployed
 are the same MDP (``tests/test_envs.py`` checks the returns agree).
 
 Network: features -> MLP encoder -> ``GRUModule`` -> MLP head -> Q-values -> ``QValueModule`` (action mask)
--> ``EGreedyModule`` (annealed, legal actions only). Features at a decision: the local observation plus
-the slots the previous decision took (so the GRU can count time).
+-> ``EGreedyModule`` (annealed, legal actions only). Features at a decision: the local observation, the
+slots the previous decision took (so the GRU can count time) and, with ``previous_position`` (default),
+the user the UAV hovered over at the previous decision, one-hot (zeros at the first decision). After a
+flight that is where it came from: "keep going the same way round the ring" becomes a lookup instead of
+something the GRU must carry for the whole episode (docs/dqn.md, "Previous position").
 
 Replay: ``LazyTensorStorage(ndim=2)`` of ``[time, env]`` with ``SliceSampler`` over whole trajectories
 (``traj`` = one episode of one env copy). Each stored step keeps the GRU state it was collected with;
@@ -73,6 +76,7 @@ class DQNConfig:
     max_slots: int = 200                  # training episode length in slots
     torch_threads: int = 1                # 1 measured fastest here: the 2 cores also run the env
     network: str = "gru"                  # "gru" (recurrent) or "mlp" (no memory: the ablation)
+    previous_position: bool = True        # the previous decision's user (one-hot) as an input
     seed: int = 0
 
     def validated(self) -> DQNConfig:
@@ -88,6 +92,8 @@ class DQNConfig:
         check_int("seed", self.seed, 0)
         check_choice("network", self.network, ("gru", "mlp"))
         check_choice("loss", self.loss, ("mse", "huber"))
+        if not isinstance(self.previous_position, bool):
+            raise ValueError(f"previous_position must be true or false, got {self.previous_position!r}")
         check_real("lr", self.lr, 0.0, 1.0, low_open=True)
         check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
         check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
@@ -112,19 +118,25 @@ class DQNConfig:
 K_SCALE = 50.0
 
 
-def feature_size(n_users: int, obs_mode: str = "local") -> int:
+def feature_size(n_users: int, obs_mode: str = "local", previous_position: bool = False) -> int:
     """The observation at a decision (local: one-hot position, in-flight flag, slots to arrival, covered
-    active; memory adds seen, u and k per user) plus the slots the previous decision took."""
-    return n_users + 3 + (3 * n_users if obs_mode == "memory" else 0) + 1
+    active; memory adds seen, u and k per user), the slots the previous decision took and, with
+    ``previous_position``, the previous decision's user one-hot."""
+    return n_users + 3 + (3 * n_users if obs_mode == "memory" else 0) + 1 + (n_users if previous_position else 0)
 
 
-def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str = "local") -> torch.Tensor:
-    """``[..., D]`` observation and ``[...]`` slots of the previous decision -> network input."""
+def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str = "local",
+             previous: torch.Tensor | None = None) -> torch.Tensor:
+    """``[..., D]`` observation, ``[...]`` slots of the previous decision and (optionally) ``[..., N]`` the
+    previous decision's user one-hot -> network input."""
     if obs_mode == "memory":  # the k block (last N entries) in "long ago" units
         N = (obs.shape[-1] - 3) // 4
         obs = obs.clone()
         obs[..., 3 * N + 3:] = (obs[..., 3 * N + 3:] / K_SCALE).clamp(max=1.0)
-    return torch.cat([obs, (elapsed.float() / n_max).unsqueeze(-1)], dim=-1)
+    parts = [obs, (elapsed.float() / n_max).unsqueeze(-1)]
+    if previous is not None:
+        parts.append(previous.float())
+    return torch.cat(parts, dim=-1)
 
 
 class QNetwork(nn.Module):
@@ -134,7 +146,9 @@ class QNetwork(nn.Module):
         super().__init__()
         self.n_users = n_users
         self.recurrent = cfg.network == "gru"
-        self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode), out_features=cfg.encoder,
+        self.previous_position = cfg.previous_position
+        self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode, cfg.previous_position),
+                                            out_features=cfg.encoder,
                                             num_cells=[], activate_last_layer=True, activation_class=nn.ReLU),
                                         in_keys=["features"], out_keys=["embed"])
         if self.recurrent:
@@ -266,6 +280,7 @@ class Collector:
         self.obs = td["uav", "observation"][:, 0]
         self.mask = td["uav", "action_mask"][:, 0]
         self.elapsed = torch.zeros(B, dtype=torch.int64)
+        self.previous = torch.zeros(B, self.net.n_users)  # previous decision's user, one-hot (none yet)
         self.state = torch.zeros(B, 1, self.hidden)
         self.start = torch.ones(B, 1, dtype=torch.bool)
         self.episode = torch.arange(B, dtype=torch.int64)
@@ -280,7 +295,8 @@ class Collector:
         B = self.env.batch_size[0]
         rows = []
         for _ in range(steps):
-            feats = features(self.obs, self.elapsed, self.n_max, self.obs_mode)
+            feats = features(self.obs, self.elapsed, self.n_max, self.obs_mode,
+                             self.previous if self.net.previous_position else None)
             td = TensorDict({"features": feats, "action_mask": self.mask, "recurrent_state": self.state,
                              "is_init": self.start}, batch_size=[B])
             td = self.policy(td)
@@ -298,6 +314,7 @@ class Collector:
             if self.opening_len:
                 self._keep_opening(rows[-1])
             self.state = td.get(("next", "recurrent_state"), self.state)
+            self.previous = self.obs[:, :self.net.n_users].float()
             self.obs = out["uav", "observation"][:, 0]
             self.mask = out["uav", "action_mask"][:, 0]
             self.elapsed = slots
@@ -307,6 +324,7 @@ class Collector:
                 self.obs = torch.where(done[:, None], reset["uav", "observation"][:, 0], self.obs)
                 self.mask = torch.where(done[:, None], reset["uav", "action_mask"][:, 0], self.mask)
                 self.elapsed = torch.where(done, 0, self.elapsed)
+                self.previous = torch.where(done[:, None], 0.0, self.previous)
                 self.state = torch.where(done[:, None, None], 0.0, self.state)
                 self.start = done.unsqueeze(-1).clone()
                 n_new = int(done.sum())

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from cw_marl.core import BatchedCore
 from cw_marl.learners.dqn import DQNConfig, QNetwork, features, n_max_of
@@ -59,6 +60,7 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tupl
     learner.setdefault("lr_end", learner.get("lr"))  # checkpoints from before lr_end trained at a constant rate
     learner.setdefault("loss", "huber")  # and with smooth L1
     learner.setdefault("opening_slices", 0)  # and without episode-opening slices
+    learner.setdefault("previous_position", False)  # and without the previous position as an input
     cfg = DQNConfig.from_dict(learner)
     net = QNetwork(world.n_users, cfg, world.obs_mode)
     try:
@@ -73,16 +75,27 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tupl
 @dataclass
 class RecurrentMemory:
     """What the policy carries between slots, per copy: the GRU state ``[B, 1, H]``, the slots the last
-    decision took ``[B]`` and whether no decision was made yet ``[B, 1]``."""
+    decision took ``[B]``, the user of the last decision one-hot ``[B, N]`` (zeros before the first) and
+    whether no decision was made yet ``[B, 1]``."""
 
     state: torch.Tensor
     elapsed: torch.Tensor
+    previous: torch.Tensor
     first: torch.Tensor
 
     @classmethod
-    def fresh(cls, batch: int, hidden_size: int) -> RecurrentMemory:
+    def fresh(cls, batch: int, hidden_size: int, n_users: int) -> RecurrentMemory:
         return cls(torch.zeros(batch, 1, hidden_size), torch.zeros(batch, dtype=torch.int64),
-                   torch.ones(batch, 1, dtype=torch.bool))
+                   torch.zeros(batch, n_users), torch.ones(batch, 1, dtype=torch.bool))
+
+    @classmethod
+    def cat(cls, memories: list[RecurrentMemory]) -> RecurrentMemory:
+        """One memory for the copies of ``memories``, in order (the policy service's batches)."""
+        return cls(*(torch.cat([getattr(m, f) for m in memories]) for f in ("state", "elapsed", "previous", "first")))
+
+    def row(self, i: int) -> RecurrentMemory:
+        """Copy ``i`` alone, as a batch of one."""
+        return RecurrentMemory(self.state[i:i + 1], self.elapsed[i:i + 1], self.previous[i:i + 1], self.first[i:i + 1])
 
 
 @torch.no_grad()
@@ -92,7 +105,8 @@ def greedy_step(net: QNetwork, n_max: int, obs_mode: str, travel: np.ndarray, ob
     """One greedy slot for ``B`` copies: actions ``[B]``, Q-values ``[B, N]`` (``-inf`` where masked) and
     the new memory. Copies not ``deciding`` (in flight) keep their memory and their target. The batched
     evaluator, ``load_policy`` and the policy service all act through this one function."""
-    feats = features(torch.from_numpy(np.asarray(obs, dtype=np.float32)), memory.elapsed, n_max, obs_mode)
+    feats = features(torch.from_numpy(np.asarray(obs, dtype=np.float32)), memory.elapsed, n_max, obs_mode,
+                     memory.previous if net.previous_position else None)
     action_t, q, next_state = net.greedy_step(feats, torch.from_numpy(np.asarray(mask, dtype=bool)), memory.state,
                                               memory.first)
     action = action_t.numpy()
@@ -101,8 +115,10 @@ def greedy_step(net: QNetwork, n_max: int, obs_mode: str, travel: np.ndarray, ob
     stay = action == position
     took = np.where(stay, 1, travel[position, action])
     elapsed = torch.where(dec, torch.from_numpy(took), memory.elapsed)
+    here = nn.functional.one_hot(torch.from_numpy(np.asarray(position, dtype=np.int64)), net.n_users).float()
+    previous = torch.where(dec[:, None], here, memory.previous)
     first = torch.where(dec[:, None], False, memory.first)
-    return np.where(deciding, action, position), q.numpy(), RecurrentMemory(state, elapsed, first)
+    return np.where(deciding, action, position), q.numpy(), RecurrentMemory(state, elapsed, previous, first)
 
 
 class DQNBatchedPolicy:
@@ -131,18 +147,15 @@ class DQNBatchedPolicy:
 
     def reset_memory(self, batch: int) -> None:
         """Fresh recurrent memory for ``batch`` copies (a new episode each)."""
-        m = RecurrentMemory.fresh(batch, self.hidden_size)
-        self.state, self.elapsed, self.first = m.state, m.elapsed, m.first
+        self.memory = RecurrentMemory.fresh(batch, self.hidden_size, self.world.n_users)
         self.last_q_values: np.ndarray | None = None  # [B, N] by target user, from the latest act()
 
     def act_arrays(self, obs: np.ndarray, mask: np.ndarray, position: np.ndarray, deciding: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
         """Actions ``[B]`` and Q-values ``[B, N]`` for local observations ``[B, D]`` and masks ``[B, N]``;
         only the copies in ``deciding`` advance their memory."""
-        memory = RecurrentMemory(self.state, self.elapsed, self.first)
-        action, q, memory = greedy_step(self.net, self.n_max, self.obs_mode, self.travel, obs, mask, position,
-                                        deciding, memory)
-        self.state, self.elapsed, self.first = memory.state, memory.elapsed, memory.first
+        action, q, self.memory = greedy_step(self.net, self.n_max, self.obs_mode, self.travel, obs, mask, position,
+                                             deciding, self.memory)
         return action, q
 
     def act(self, core: BatchedCore) -> np.ndarray:

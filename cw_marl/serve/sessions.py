@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from cw_marl.learners.dqn_policy import (
     FORMAT_VERSION,
@@ -122,9 +121,7 @@ class ModelBatcher:
     def _run(self, batch: list[_Pending]) -> None:
         pol = self.policy.batched
         try:
-            memory = RecurrentMemory(torch.cat([p.session.memory.state for p in batch]),
-                                     torch.cat([p.session.memory.elapsed for p in batch]),
-                                     torch.cat([p.session.memory.first for p in batch]))
+            memory = RecurrentMemory.cat([p.session.memory for p in batch])
             action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel,
                                             np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
                                             np.array([p.position for p in batch]),
@@ -138,7 +135,7 @@ class ModelBatcher:
         self.requests += len(batch)
         for i, p in enumerate(batch):
             s = p.session
-            s.memory = RecurrentMemory(memory.state[i:i + 1], memory.elapsed[i:i + 1], memory.first[i:i + 1])
+            s.memory = memory.row(i)
             slot = s.slot
             s.slot += 1
             qv = [float(v) if legal else None for v, legal in zip(q[i], p.mask, strict=True)]
@@ -178,8 +175,8 @@ class SessionStore:
             raise ServiceError(429, f"session limit of {self.max_sessions} reached; DELETE finished sessions "
                                     f"(idle ones expire after {self.idle_seconds:g} s)")
         sid = secrets.token_urlsafe(16)
-        hidden = self.models[model].batched.hidden_size
-        s = Session(sid, model, RecurrentMemory.fresh(1, hidden))
+        pol = self.models[model].batched
+        s = Session(sid, model, RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users))
         self.sessions[sid] = s
         return s
 
