@@ -50,8 +50,10 @@ def compare_section(figures: Path, models_dir: Path, episodes: int = 20000, seed
               "the exact optimum where it is solved (N <= 5). DQN checkpoints: `models/` (`ring5_hotcold.pt`, "
               "`ring16_hetero.pt` and `compare_*.pt`, the latter trained by `cw-marl compare --train` with the "
               "default learner settings of their day, which each file records: the hot/cold ones 7 minutes with "
-              "the smooth-L1 TD loss and no opening slices, the homogeneous ones 5 minutes with today's defaults "
-              "(squared error, episode openings in every batch: docs/dqn.md)). Definitions: `docs/baselines.md`.", ""]
+              "the smooth-L1 TD loss and no opening slices, the homogeneous ones with today's defaults (squared "
+              "error, episode openings in every batch, the previous position as an input: docs/dqn.md) for 10M "
+              "decisions (`--train --train-minutes 15`: they stop at `total_frames` after about 11 minutes, two "
+              "trainings side by side)). Definitions: `docs/baselines.md`.", ""]
     figures.mkdir(parents=True, exist_ok=True)
     for label, (p, q) in PATTERNS.items():
         worlds = cmp.worlds_for("ring", USERS, 2, p, q, repeat=True)
