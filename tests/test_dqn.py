@@ -162,6 +162,19 @@ def test_train_writes_metrics_checkpoints_and_the_policy_api_drives_pettingzoo(t
         obs, *_ = env.step(actions)
 
 
+def test_training_without_a_time_budget_is_repeatable(tmp_path):
+    """Same config and seed, no --minutes: the same weights (with a budget the learning-rate decay follows
+    the wall clock where it is ahead of the frames, so runs under different load differ; docs/dqn.md)."""
+    cfg = DQNConfig(**{**TINY.to_dict(), "opening_slices": 2, "opening_replay": 64})
+    nets = []
+    for i in range(2):
+        res = train(WORLD, cfg, f"rep{i}", models_dir=tmp_path, logs_dir=tmp_path, progress=False)
+        nets.append(torch.load(tmp_path / f"rep{i}" / "last.pt", weights_only=True)["model"])
+        assert res.updates > 0
+    assert nets[0].keys() == nets[1].keys()
+    assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
+
+
 def test_pettingzoo_policy_matches_the_batched_form():
     """The slot-level PettingZoo loop and the batched evaluator take the same actions."""
     from cw_marl.core import BatchedCore
