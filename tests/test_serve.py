@@ -178,6 +178,38 @@ def test_limits_sessions_idle_expiry_and_body_size():
     assert r.status_code == 413 and "body" in r.json()["detail"]
 
 
+@pytest.mark.parametrize("path", ["/v1/sessions/abc/act", "/v1/sessions"])
+def test_a_streamed_body_without_content_length_is_cut_at_the_limit(path):
+    """The act fast path and every other route count the bytes they receive, header or not."""
+    from cw_marl.serve.app import GuardMiddleware
+
+    reached = []
+
+    async def downstream(scope, receive, send):  # reads the whole body, like a route would
+        while (await receive()).get("more_body"):
+            pass
+        reached.append(scope["path"])
+
+    async def fast_act(session_id, body):
+        reached.append(session_id)
+        return 200, b"{}"
+
+    guard = GuardMiddleware(downstream, token=None, max_body_bytes=100, fast_act=fast_act)
+    chunks = [{"type": "http.request", "body": b"x" * 60, "more_body": True} for _ in range(3)]
+    sent = []
+
+    async def receive():
+        return chunks.pop(0)
+
+    async def send(message):
+        sent.append(message)
+
+    scope = {"type": "http", "method": "POST", "path": path, "headers": [], "query_string": b""}
+    asyncio.run(guard(scope, receive, send))
+    assert sent[0]["status"] == 413 and b"limit of 100 bytes" in sent[1]["body"]
+    assert reached == []
+
+
 def test_token_is_required_when_configured():
     app = create_app(ServeSettings(models_dir=MODELS, token=TOKEN))
     assert call(app, "GET", "/v1/health").status_code == 401

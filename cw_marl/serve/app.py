@@ -134,12 +134,23 @@ class GuardMiddleware:
             except ValueError:
                 return await _error(400, "content-length: not an integer")(scope, receive, send)
             if too_big:
-                return await _error(413, f"body: larger than the limit of {self.max_body} bytes")(
-                    scope, receive, send)
+                return await self._too_large(scope, receive, send)
+        limited = self._limited(receive)
         if self.fast_act is not None and scope["method"] == "POST":
             m = ACT_PATH.match(scope["path"])
             if m is not None:
-                return await self._fast(m.group(1), receive, send)
+                try:
+                    return await self._fast(m.group(1), limited, send)
+                except _BodyTooLargeError:
+                    return await self._too_large(scope, receive, send)
+        try:
+            return await self.app(scope, limited, send)
+        except _BodyTooLargeError:
+            return await self._too_large(scope, receive, send)
+
+    def _limited(self, receive):
+        """``receive`` that raises :class:`_BodyTooLargeError` once the body passes the limit (a client
+        may send no content-length, or a false one)."""
         received = 0
 
         async def limited_receive():
@@ -151,29 +162,23 @@ class GuardMiddleware:
                     raise _BodyTooLargeError
             return message
 
-        try:
-            return await self.app(scope, limited_receive, send)
-        except _BodyTooLargeError:
-            return await _error(413, f"body: larger than the limit of {self.max_body} bytes")(scope, receive, send)
+        return limited_receive
+
+    async def _too_large(self, scope, receive, send) -> None:
+        await _error(413, f"body: larger than the limit of {self.max_body} bytes")(scope, receive, send)
 
     async def _fast(self, session_id: str, receive, send) -> None:
         """``POST /v1/sessions/{id}/act`` straight to its handler, skipping the router and FastAPI's
         dependency machinery (~0.5 ms a request here); the FastAPI route runs the same handler."""
-        chunks, size = [], 0
+        chunks = []
         while True:
             message = await receive()
             if message["type"] == "http.disconnect":
                 return
-            chunk = message.get("body", b"")
-            size += len(chunk)
-            if size > self.max_body:
-                status, payload = 413, json.dumps({"detail": f"body: larger than the limit of {self.max_body} "
-                                                             "bytes"}).encode()
-                break
-            chunks.append(chunk)
+            chunks.append(message.get("body", b""))
             if not message.get("more_body", False):
-                status, payload = await self.fast_act(session_id, b"".join(chunks))
                 break
+        status, payload = await self.fast_act(session_id, b"".join(chunks))
         await send({"type": "http.response.start", "status": status,
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(payload)).encode())]})
