@@ -136,14 +136,10 @@ class GuardMiddleware:
             if too_big:
                 return await self._too_large(scope, receive, send)
         limited = self._limited(receive)
-        if self.fast_act is not None and scope["method"] == "POST":
-            m = ACT_PATH.match(scope["path"])
-            if m is not None:
-                try:
-                    return await self._fast(m.group(1), limited, send)
-                except _BodyTooLargeError:
-                    return await self._too_large(scope, receive, send)
+        fast = ACT_PATH.match(scope["path"]) if self.fast_act is not None and scope["method"] == "POST" else None
         try:
+            if fast is not None:
+                return await self._fast(fast.group(1), limited, send)
             return await self.app(scope, limited, send)
         except _BodyTooLargeError:
             return await self._too_large(scope, receive, send)
