@@ -340,7 +340,7 @@ def cmd_compare(args: argparse.Namespace) -> None:
         loaded = load_policy(args.model)
         worlds = [loaded.world]
         gamma = loaded.config.gamma
-        models_dir, dqn_model = Path(args.model).parent, Path(args.model)
+        dqn_model = Path(args.model)
     else:
         gamma = check_gamma(opts["gamma"])
         n_users = opts["n_users"]
@@ -350,10 +350,10 @@ def cmd_compare(args: argparse.Namespace) -> None:
             raise CliError("--n-users: give one or more user counts, e.g. --n-users 3,4,5")
         worlds = cmp.worlds_for(opts["topology"], n_users, opts["travel_slots"], opts["p"], opts["q"],
                                 opts["reward"], repeat=bool(opts["repeat"]))
-        models_dir, dqn_model = Path(args.models), None
+        dqn_model = None
     settings = cmp.CompareSettings(episodes=int(opts["episodes"]), seed=int(opts["seed"]),
                                    search_episodes=int(opts["search_episodes"]), policies=tuple(policies),
-                                   models_dir=models_dir, dqn_model=dqn_model, train=bool(opts["train"]),
+                                   models_dir=Path(args.models), dqn_model=dqn_model, train=bool(opts["train"]),
                                    train_minutes=float(opts["train_minutes"]),
                                    tabular_updates=int(opts["tabular_updates"]),
                                    max_exact_users=int(opts["max_exact_users"]), progress=not args.json)
