@@ -1,16 +1,43 @@
-"""cw-marl: learning when to chase and when to wait (Wang & Duan, "Chase or Wait")."""
+"""cw-marl: learning when to chase and when to wait (Wang & Duan, "Chase or Wait").
 
-from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
-from cw_marl.model import make_world
+The package's top-level names are imported lazily (PEP 562): ``import cw_marl.client`` pulls in neither
+numba, pettingzoo nor torch, so a UAV controller can use the service client alone.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
+    from cw_marl.learners.dqn_policy import LoadedPolicy
+    from cw_marl.model import make_world
+
+__version__ = "0.1.0"
+
+# top-level name -> the module that defines it (imported on first access)
+_LAZY = {"ChaseOrWaitEnv": "cw_marl.envs.pettingzoo_env", "make_world": "cw_marl.model"}
 
 
-def load_policy(path):
+def load_policy(path) -> LoadedPolicy:
     """Load a trained recurrent DQN checkpoint (see :mod:`cw_marl.learners.dqn_policy`)."""
     from cw_marl.learners.dqn_policy import load_policy as _load
 
     return _load(path)
 
 
-__version__ = "0.1.0"
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value  # later look-ups skip this function
+        return value
+    raise AttributeError(f"module 'cw_marl' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = ["ChaseOrWaitEnv", "__version__", "load_policy", "make_world"]
