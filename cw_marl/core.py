@@ -13,6 +13,8 @@ Timing of one slot ``t`` (Section 2.2):
 4. Users' chains advance to ``t + 1`` (``P(0->1) = p_j``, ``P(1->1) = q_j``).
 5. Memory: every UAV's ``k_since_seen`` grows by one for users it has seen; a hovering UAV then observes
    its covered user (``last_seen = x_{t+1}``, ``k_since_seen = 0``). ``-1`` in both means "never observed".
+   With ``share_observations`` the memories are then merged: every UAV's ``(last_seen, k_since_seen)`` of
+   each user becomes the most recent observation of that user by any UAV (one team memory).
 
 Randomness: each copy has its own SplitMix64 stream, seeded at reset by one raw 64-bit draw from a
 ``numpy.random.Generator`` (so the PettingZoo adapter can use its ``np_random``). A copy's users' states
@@ -65,17 +67,19 @@ def _splitmix64(state):  # pragma: no cover - compiled
 
 
 @functools.cache
-def transition_kernels(n_users: int, n_uavs: int) -> SimpleNamespace:
+def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = False) -> SimpleNamespace:
     """The transition rules compiled for ``n_users`` users and ``n_uavs`` UAVs.
 
-    ``N`` and ``M`` are compile-time constants of the returned kernels: numba then unrolls the tiny per-user
-    and per-UAV loops, which measured 2.5x faster than loops with run-time bounds. Each ``(N, M)`` compiles
-    once and is cached on disk. Returns ``advance_copy`` (one copy, one slot: *the* rules, also called by
-    the tabular learner's fused kernel), ``step`` (validate, then advance every active copy one slot),
-    ``decision`` (one UAV: advance each copy through one whole decision) and ``initial`` (first states).
+    ``N``, ``M`` and ``share_observations`` (one team memory, step 5) are compile-time constants of the
+    returned kernels: numba then unrolls the tiny per-user and per-UAV loops, which measured 2.5x faster
+    than loops with run-time bounds. Each ``(N, M, share)`` compiles once and is cached on disk. Returns
+    ``advance_copy`` (one copy, one slot: *the* rules, also called by the tabular learner's fused kernel),
+    ``step`` (validate, then advance every active copy one slot), ``decision`` (one UAV: advance each copy
+    through one whole decision) and ``initial`` (first states).
     """
     N = int(n_users)
     M = int(n_uavs)
+    SHARE = bool(share_observations) and M > 1
 
     @numba.njit(inline="always")
     def advance_copy(b, actions, rng_state, user_state, position, origin, remaining, edge_slots, last_seen,
@@ -127,6 +131,19 @@ def transition_kernels(n_users: int, n_uavs: int) -> SimpleNamespace:
                 covered[b, m] = x
             else:
                 covered[b, m] = -1
+        if SHARE:  # one team memory: each user's most recent observation by any UAV, for every UAV
+            for j in range(N):
+                best = 0
+                best_k = k_since_seen[b, 0, j]
+                for m in range(1, M):
+                    k = k_since_seen[b, m, j]
+                    if k >= 0 and (best_k < 0 or k < best_k):
+                        best = m
+                        best_k = k
+                u = last_seen[b, best, j]
+                for m in range(M):
+                    last_seen[b, m, j] = u
+                    k_since_seen[b, m, j] = best_k
         slot[b] += 1
         return state
 
@@ -252,7 +269,7 @@ class BatchedCore:
         N, M = world.n_users, world.n_uavs
         self.rng = rng if rng is not None else np.random.default_rng()
         self._action_shape = (B, M)
-        self._kernels = transition_kernels(N, M)
+        self._kernels = transition_kernels(N, M, world.share_observations)
         self._reward32 = np.float32(world.reward)
         self._p = np.ascontiguousarray(world.activity.p)
         self._q = np.ascontiguousarray(world.activity.q)
@@ -288,9 +305,10 @@ class BatchedCore:
         """Standard start for the copies in ``mask`` (all if None).
 
         Slot 0, UAV ``m`` over user ``floor(m N / M)``, users drawn from ``b_H`` (eq. 5), no memory but the
-        covered users. Each reset copy gets a fresh 64-bit seed from :attr:`rng` for its own SplitMix64
-        stream, from which its users' first states and all later transitions are drawn. ``user_state``
-        (``[B, N]`` of 0/1) overrides the first states, e.g. for evaluators that start from a given belief.
+        covered users (each UAV's own; with ``share_observations`` every UAV knows every covered user).
+        Each reset copy gets a fresh 64-bit seed from :attr:`rng` for its own SplitMix64 stream, from which
+        its users' first states and all later transitions are drawn. ``user_state`` (``[B, N]`` of 0/1)
+        overrides the first states, e.g. for evaluators that start from a given belief.
         """
         B, N = self.batch_size, self.world.n_users
         sel = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(B)
@@ -309,9 +327,13 @@ class BatchedCore:
         self.slot[sel] = 0
         last = np.full((int(sel.sum()), self.world.n_uavs, N), NEVER, dtype=np.int8)
         k = np.full(last.shape, NEVER, dtype=np.int32)
-        m_idx = np.arange(self.world.n_uavs)
-        last[:, m_idx, start] = drawn[sel][:, start]
-        k[:, m_idx, start] = 0
+        if self.world.share_observations:  # one team memory: every UAV knows every covered user
+            last[:, :, start] = drawn[sel][:, None, start]
+            k[:, :, start] = 0
+        else:
+            m_idx = np.arange(self.world.n_uavs)
+            last[:, m_idx, start] = drawn[sel][:, start]
+            k[:, m_idx, start] = 0
         self.last_seen[sel] = last
         self.k_since_seen[sel] = k
         self.covered[sel] = drawn[sel][:, start]

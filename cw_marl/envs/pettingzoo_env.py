@@ -43,7 +43,7 @@ class ChaseOrWaitEnv(ParallelEnv):
     Keywords (all with defaults) are those of :func:`cw_marl.model.make_world`: ``topology`` (``"two_user"``,
     ``"line"``, ``"ring"`` or a :class:`~cw_marl.model.Topology`), ``n_users``, ``travel_slots``, ``p``,
     ``q`` (float or per-user sequence), ``reward``, ``n_uavs``, ``obs_mode`` (``"local"`` or ``"memory"``),
-    ``max_slots``, plus ``render_mode`` (``"ansi"`` or ``"human"``).
+    ``max_slots``, ``share_observations`` (one team memory), plus ``render_mode`` (``"ansi"`` or ``"human"``).
 
     A UAV's action is the user to head for (``Discrete(N)``); its observation is
     ``{"observation": float32 Box, "action_mask": int8[N]}``. Episodes end by truncation at ``max_slots``.
@@ -54,9 +54,10 @@ class ChaseOrWaitEnv(ParallelEnv):
     def __init__(self, topology: str | Topology | dict = "ring", n_users: int | None = None,
                  travel_slots: int | Sequence[int] = 2, p: float | Sequence[float] = 0.2,
                  q: float | Sequence[float] = 0.8, reward: float = 1.0, n_uavs: int = 1,
-                 obs_mode: str = "local", max_slots: int = 200, render_mode: str | None = None):
+                 obs_mode: str = "local", max_slots: int = 200, render_mode: str | None = None,
+                 share_observations: bool = False):
         self.world: WorldConfig = make_world(topology, n_users, travel_slots, p, q, reward, n_uavs,
-                                             obs_mode, max_slots)
+                                             obs_mode, max_slots, share_observations)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None, 'ansi' or 'human', got {render_mode!r}")
         self.render_mode = render_mode

@@ -16,7 +16,12 @@ OBS_MODES = ("local", "memory")
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """Topology, per-user activity, reward ``R`` (eq. 6), number of UAVs, observation mode, episode length."""
+    """Topology, per-user activity, reward ``R`` (eq. 6), number of UAVs, observation mode, episode length.
+
+    ``share_observations``: what the UAVs know of each other (``docs/model.md``, "Several UAVs"). False
+    (decentralised): each UAV remembers only what it saw itself. True (shared): one team memory, every
+    UAV knows the most recent observation of every user by any UAV.
+    """
 
     topology: Topology
     activity: Activity
@@ -24,6 +29,7 @@ class WorldConfig:
     n_uavs: int = 1
     obs_mode: str = "local"
     max_slots: int = 200
+    share_observations: bool = False
 
     @property
     def n_users(self) -> int:
@@ -43,14 +49,19 @@ class WorldConfig:
                    reward=self.reward, n_uavs=self.n_uavs, obs_mode=self.obs_mode, max_slots=self.max_slots)
         if out["travel_slots"] is None:
             del out["travel_slots"]
+        if self.share_observations:  # only when on: decentralised worlds keep the keywords they always had
+            out["share_observations"] = True
         return out
 
 
 def make_world(topology: str | Topology | dict = "ring", n_users: int | None = None,
                travel_slots: int | Sequence[int] = 2, p: float | Sequence[float] = 0.2,
                q: float | Sequence[float] = 0.8, reward: float = 1.0, n_uavs: int = 1,
-               obs_mode: str = "local", max_slots: int = 200) -> WorldConfig:
-    """Validate every field and build a :class:`WorldConfig`. Errors name the field and its range."""
+               obs_mode: str = "local", max_slots: int = 200, share_observations: bool = False) -> WorldConfig:
+    """Validate every field and build a :class:`WorldConfig`. Errors name the field and its range.
+
+    ``n_uavs`` lies in ``[1, n_users]``: more UAVs than users would leave a UAV with no user of its own.
+    """
     if isinstance(topology, dict):
         topology = from_dict(topology)
     if topology in ("line", "ring") and n_users is None:
@@ -61,4 +72,6 @@ def make_world(topology: str | Topology | dict = "ring", n_users: int | None = N
     n_uavs = check_int("n_uavs", n_uavs, 1, topo.n_users)
     obs_mode = check_choice("obs_mode", obs_mode, OBS_MODES)
     max_slots = check_int("max_slots", max_slots, 1)
-    return WorldConfig(topo, activity, reward, n_uavs, obs_mode, max_slots)
+    if not isinstance(share_observations, (bool, np.bool_)):
+        raise ValueError(f"share_observations must be True or False, got {share_observations!r}")
+    return WorldConfig(topo, activity, reward, n_uavs, obs_mode, max_slots, bool(share_observations))
