@@ -172,8 +172,9 @@ def cmd_solve(args: argparse.Namespace) -> None:
     from cw_marl.solvers.api import solve_world, to_builtin
 
     gamma = check_gamma(args.gamma)
-    world = world_from_args(args)
-    if args.memory_cap is not None and world.n_users == 2:
+    # a fleet's exact optimum is the team optimum with one shared memory (docs/model.md, "Several UAVs")
+    world = world_from_args(args, share_observations=True) if args.n_uavs > 1 else world_from_args(args)
+    if args.memory_cap is not None and world.n_users == 2 and world.n_uavs == 1:
         if args.method == "closed_form":
             raise CliError("--memory-cap applies to value iteration only (the closed form needs no cap)")
         args.method = "value_iteration"
@@ -510,7 +511,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("solve", help="exact optimum: closed form (two users) or value iteration (small graphs)")
+    p = sub.add_parser("solve", help="exact optimum: closed form (two users) or value iteration (small graphs); "
+                       "--n-uavs 2: the team optimum with shared observations (team value iteration, N <= 5)")
     add_world_flags(p, default_topology="two_user")
     p.add_argument("--method", choices=["closed_form", "value_iteration"], default=None,
                    help="default: closed_form for two users, value_iteration otherwise")

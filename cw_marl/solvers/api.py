@@ -41,6 +41,11 @@ def solve_world(world: WorldConfig, gamma: float, method: str | None = None, mem
     """Solve and return the stable JSON-able summary (see ``docs/RESULTS.md`` for the fields)."""
     if method is not None and method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if world.n_uavs > 1:
+        if method == "closed_form":
+            raise ValueError("method 'closed_form' applies to one UAV only; a fleet is solved by team value "
+                             "iteration (--method value_iteration)")
+        return solve_team_world(world, gamma, memory_cap=memory_cap, tolerance=tolerance, progress=progress)
     method = method or ("closed_form" if is_two_user(world) else "value_iteration")
     if method == "closed_form":
         if not is_two_user(world):
@@ -59,6 +64,26 @@ def solve_world(world: WorldConfig, gamma: float, method: str | None = None, mem
     vi = solve(world, gamma, K, tolerance=tolerance, progress=progress)
     out = summary_value_iteration(vi)
     return out
+
+
+def solve_team_world(world: WorldConfig, gamma: float, memory_cap: int | None = None, tolerance: float = 1e-9,
+                     progress: bool = False) -> dict:
+    """The exact team optimum of ``n_uavs`` UAVs with one shared memory (team value iteration, modified
+    policy iteration with 5 evaluation sweeps). Default cap: the smallest ``K`` with ``cap_error <= 3e-3``
+    (the rule of the optimum rows of ``cw-marl compare``), never lowered to fit: a world over the memory
+    limit is refused with the estimate."""
+    from cw_marl.solvers.team_value_iteration import TEAM_CAP_ERROR, solve_team, team_memory_cap
+
+    if world.n_uavs > 1 and not world.share_observations:
+        raise ValueError("share_observations must be True for the exact team optimum: the belief MDP of a fleet "
+                         "holds one team memory")
+    K = memory_cap if memory_cap is not None else team_memory_cap(world, TEAM_CAP_ERROR)
+    sol = solve_team(world, gamma, K, tolerance=tolerance, progress=progress, evaluation_sweeps=5)
+    return {"method": "team_value_iteration", "value_stationary": sol.value_stationary(), "gamma": gamma,
+            "n_uavs": world.n_uavs, "share_observations": world.share_observations, "memory_cap": K,
+            "cap_error": cap_error(world, K), "error_bound": sol.error_bound, "n_states": sol.space.n_states,
+            "sweeps": sol.sweeps, "evaluation_sweeps": sol.extras.get("evaluation_sweeps", 0),
+            "solve_seconds": sol.solve_seconds}
 
 
 def summary_value_iteration(vi: BeliefMDPSolution) -> dict:
