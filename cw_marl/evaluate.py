@@ -13,7 +13,8 @@ import numpy as np
 
 from cw_marl.core import BatchedCore
 from cw_marl.model.config import WorldConfig
-from cw_marl.policies.base import BatchedPolicy
+from cw_marl.model.validation import check_int
+from cw_marl.policies.base import BatchedPolicy, CandidateBank
 
 
 def horizon_for(gamma: float, tail: float = 1e-6) -> int:
@@ -42,28 +43,89 @@ def evaluate(world: WorldConfig, policy: BatchedPolicy, gamma: float, episodes: 
 
     ``hit_rate`` is the mean number of served active users per UAV and slot over the horizon.
     """
+    return _evaluate(world, policy, None, gamma, episodes, seed, batch_size, horizon)[0]
+
+
+def evaluate_candidates(world: WorldConfig, bank: CandidateBank, gamma: float, episodes: int = 4096,
+                        seed: int = 0, batch_size: int = 4096, horizon: int | None = None,
+                        max_user_copies: int = 1 << 25) -> list[Evaluation]:
+    """:func:`evaluate` of every candidate of ``bank`` on the same episodes: result ``c`` equals
+    ``evaluate(world, candidate_c, gamma, episodes, seed, batch_size, horizon)`` to the bit.
+
+    Each chunk of ``B`` episodes runs as one core of ``C x B`` copies, copy ``c B + b`` in the start state
+    and on the random stream of episode ``b`` (common random numbers), so every slot of all ``C``
+    candidates is one compiled pass instead of ``C``. ``max_user_copies`` caps copies x users of one core
+    (memory: about 6 bytes each); past it the candidates run in groups.
+    """
+    return _evaluate(world, bank, max_user_copies, gamma, episodes, seed, batch_size, horizon)
+
+
+def _evaluate(world: WorldConfig, policy, max_user_copies: int | None, gamma: float, episodes: int, seed: int,
+              batch_size: int, horizon: int | None) -> list[Evaluation]:
+    """One policy (``max_user_copies`` None) or a :class:`CandidateBank`, chunk by chunk."""
+    check_int("episodes", episodes, 1)
+    check_int("batch_size", batch_size, 1)
     T = horizon or horizon_for(gamma)
-    returns = np.empty(episodes)
-    hits = np.empty(episodes)
+    names = [policy.name] if max_user_copies is None else list(policy.names)
+    C = len(names)
+    returns = np.empty((C, episodes))
+    hits = np.empty((C, episodes))
     done = 0
     chunk_seed = np.random.SeedSequence(seed)
     while done < episodes:
         B = min(batch_size, episodes - done)
         core = BatchedCore(world, B, np.random.default_rng(chunk_seed.spawn(1)[0]))
-        policy.reset(core)
-        ret = np.zeros(B)
-        served = np.zeros(B)
-        discount = 1.0
-        for _ in range(T):
-            r = core.step(policy.act(core)).uav_reward.sum(axis=1)
-            ret += discount * r
-            served += r
-            discount *= gamma
-        returns[done:done + B] = ret
-        hits[done:done + B] = served / (world.reward * T * world.n_uavs)
+        if max_user_copies is None:
+            returns[0, done:done + B], hits[0, done:done + B] = _run_chunk(world, core, policy, gamma, T)
+        else:
+            group = max(1, min(C, max_user_copies // (B * world.n_users)))
+            for c0 in range(0, C, group):
+                cs = np.arange(c0, min(C, c0 + group))
+                ret, hit = _run_chunk(world, replicated_core(core, cs.size), policy.subset(cs), gamma, T)
+                returns[cs, done:done + B] = ret.reshape(cs.size, B)
+                hits[cs, done:done + B] = hit.reshape(cs.size, B)
         done += B
-    ci = 1.96 * returns.std(ddof=1) / math.sqrt(episodes) if episodes > 1 else float("nan")
-    return Evaluation(policy.name, float(returns.mean()), float(ci), float(hits.mean()), episodes, T, returns)
+    out = []
+    for c, name in enumerate(names):
+        r = returns[c]
+        ci = 1.96 * r.std(ddof=1) / math.sqrt(episodes) if episodes > 1 else float("nan")
+        out.append(Evaluation(name, float(r.mean()), float(ci), float(hits[c].mean()), episodes, T, r))
+    return out
+
+
+def _run_chunk(world: WorldConfig, core: BatchedCore, policy: BatchedPolicy, gamma: float, T: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``T`` slots of every copy from the core's start state: discounted returns and hit rates ``[B]``."""
+    policy.reset(core)
+    ret = np.zeros(core.batch_size)
+    served = np.zeros(core.batch_size)
+    discount = 1.0
+    for _ in range(T):
+        r = core.step(policy.act(core)).uav_reward.sum(axis=1)
+        ret += discount * r
+        served += r
+        discount *= gamma
+    return ret, served / (world.reward * T * world.n_uavs)
+
+
+def replicated_core(core: BatchedCore, copies: int) -> BatchedCore:
+    """A core of ``copies x B`` copies; copy ``c B + b`` is in the state of ``core``'s copy ``b``, random
+    stream included (so it sees the same user trajectory whatever the UAVs do). ``core`` is not changed.
+
+    Every per-copy array of the core (an ndarray attribute whose first axis is the batch) is tiled, so the
+    copy holds whatever state the core keeps.
+    """
+    check_int("copies", copies, 1)
+    B = core.batch_size
+    big = BatchedCore(core.world, B * copies, np.random.default_rng(0))
+    for name, value in vars(core).items():
+        target = getattr(big, name, None)
+        if (isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == B
+                and isinstance(target, np.ndarray) and target.shape == (B * copies,) + value.shape[1:]):
+            target[...] = np.tile(value, (copies,) + (1,) * (value.ndim - 1))
+    if not np.array_equal(big.stream[:B], core.stream):
+        raise RuntimeError("replicated_core: the core keeps its random streams elsewhere than `stream`")
+    return big
 
 
 def paired_ratio(a: Evaluation, b: Evaluation) -> tuple[float, float]:

@@ -25,6 +25,17 @@ class BatchedPolicy(Protocol):
         ...
 
 
+class CandidateBank(Protocol):
+    """``C`` candidate policies run side by side (:func:`cw_marl.evaluate.evaluate_candidates`)."""
+
+    names: list[str]
+
+    def subset(self, candidates: np.ndarray) -> BatchedPolicy:
+        """One batched policy for a core of ``len(candidates) x B0`` copies in which copies
+        ``i B0 .. (i + 1) B0 - 1`` follow candidate ``candidates[i]``."""
+        ...
+
+
 def covered_idle(core: BatchedCore) -> np.ndarray:
     """``[B, M]`` bool: the UAV hovers over a user that is idle now."""
     return core.covered_state() == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from cw_marl.core import BatchedCore
@@ -32,9 +33,74 @@ class RandomPolicy:
         pass
 
     def act(self, core: BatchedCore) -> np.ndarray:
-        mask = core.action_mask().astype(np.float64)
-        u = self._rng.random(mask.shape) * mask
-        return u.argmax(axis=-1)
+        # one uniform draw per copy, UAV and user (the stream is the same whatever the mask), the largest
+        # legal one wins: argmax of ``u * mask``, compiled
+        u = self._rng.random((core.batch_size, core.world.n_uavs, core.world.n_users))
+        out = np.empty(core.position.shape, dtype=np.int64)
+        legal = np.ascontiguousarray(core.world.topology.stay_or_neighbour)
+        _masked_argmax_kernel(u, core.position, core.remaining, legal, out)
+        return out
+
+
+@numba.njit(cache=True)
+def _masked_argmax_kernel(u, position, remaining, legal, out):  # pragma: no cover - compiled
+    """``out[b, m] = argmax_j u[b, m, j] mask[b, m, j]`` (the first maximum) with the core's action mask:
+    hovering, the stay and the neighbours; in flight, only the target."""
+    B, M, N = u.shape
+    for b in range(B):
+        for m in range(M):
+            z = position[b, m]
+            flying = remaining[b, m] > 0
+            best = -1.0
+            arg = 0
+            for j in range(N):
+                ok = (j == z) if flying else legal[z, j] != 0
+                v = u[b, m, j] if ok else 0.0
+                if v > best:
+                    best = v
+                    arg = j
+            out[b, m] = arg
+
+
+@numba.njit(cache=True)
+def _round_robin_kernel(position, remaining, covered, k_since_seen, targets, degree, k_th, tie_high,
+                        out):  # pragma: no cover - compiled
+    """:meth:`RoundRobin.act` for per-copy thresholds ``k_th [B]`` and tie-breaks ``tie_high [B]``: from an
+    idle covered user, the neighbour seen longest ago (never seen = infinitely long ago; among equals the
+    lowest index, or the highest where ``tie_high``) if it was last seen ``k >= k_th`` slots ago."""
+    B, M = position.shape
+    for b in range(B):
+        for m in range(M):
+            z = position[b, m]
+            out[b, m] = z
+            if remaining[b, m] > 0 or covered[b, m] != 0 or degree[z] == 0:
+                continue
+            oldest = -1.0
+            target = z
+            for a in range(1, 1 + degree[z]):  # neighbours in increasing index order
+                j = targets[z, a]
+                k = k_since_seen[b, m, j]
+                age = np.inf if k < 0 else float(k)
+                if age > oldest or (tie_high[b] and age == oldest):
+                    oldest = age
+                    target = j
+            if oldest >= k_th[b]:
+                out[b, m] = target
+
+
+def round_robin_act(core: BatchedCore, k_th: np.ndarray, tie_high: np.ndarray) -> np.ndarray:
+    """``[B, M]`` targets of the (threshold) round-robin rule with per-copy ``k_th`` and tie-breaks."""
+    topo = core.world.topology
+    out = np.empty(core.position.shape, dtype=np.int64)
+    _round_robin_kernel(core.position, core.remaining, core.covered, core.k_since_seen,
+                        np.ascontiguousarray(topo.action_targets, dtype=np.int64), _degree(topo),
+                        np.ascontiguousarray(k_th, dtype=np.float64), np.ascontiguousarray(tie_high, dtype=np.bool_),
+                        out)
+    return out
+
+
+def _degree(topology) -> np.ndarray:
+    return np.ascontiguousarray((topology.travel > 0).sum(axis=1), dtype=np.int64)
 
 
 class RoundRobin:
@@ -58,6 +124,11 @@ class RoundRobin:
         pass
 
     def act(self, core: BatchedCore) -> np.ndarray:
+        B = core.batch_size
+        return round_robin_act(core, np.full(B, float(self.k_th)), np.full(B, self.tie_break == "high"))
+
+    def act_reference(self, core: BatchedCore) -> np.ndarray:
+        """:meth:`act` on ``[B, M, N]`` arrays (the readable form of the compiled rule, for tests)."""
         mask = core.action_mask().astype(bool)
         age = memory_age(core)
         N = core.world.n_users
@@ -79,6 +150,35 @@ class RoundRobin:
         return np.where(move, target, core.position)
 
 
+class RoundRobinBank:
+    """Several round-robin rules as one :class:`~cw_marl.policies.base.CandidateBank`: in a core of
+    ``C x B0`` copies, copies ``c B0 .. (c + 1) B0 - 1`` follow rule ``c`` (one compiled pass for all)."""
+
+    name = "round_robin_bank"
+
+    def __init__(self, rules: list[RoundRobin]):
+        if not rules:
+            raise ValueError("rules must hold at least one RoundRobin")
+        self.rules = list(rules)
+        self.names = [r.name for r in self.rules]
+
+    def subset(self, candidates: np.ndarray) -> RoundRobinBank:
+        return RoundRobinBank([self.rules[int(c)] for c in candidates])
+
+    def reset(self, core: BatchedCore) -> None:
+        C = len(self.rules)
+        if core.batch_size % C:
+            raise ValueError(f"batch_size {core.batch_size} is not a multiple of the {C} candidates")
+        B0 = core.batch_size // C
+        self._k_th = np.repeat([float(r.k_th) for r in self.rules], B0)
+        self._tie_high = np.repeat([r.tie_break == "high" for r in self.rules], B0)
+
+    def act(self, core: BatchedCore) -> np.ndarray:
+        if getattr(self, "_k_th", None) is None or self._k_th.shape[0] != core.batch_size:
+            self.reset(core)
+        return round_robin_act(core, self._k_th, self._tie_high)
+
+
 class AlwaysMove:
     """The paper's "always move" regime (Case III) taken everywhere: stay over an active user (Lemma 1);
     from an idle one leave at once, keeping the direction of travel (clockwise on a ring from the standard
@@ -92,8 +192,9 @@ class AlwaysMove:
     def act(self, core: BatchedCore) -> np.ndarray:
         if getattr(self, "_came_from", None) is None or self._came_from.shape != core.position.shape:
             self.reset(core)
-        targets = core.world.topology.action_targets[core.position]  # [B, M, 1 + max_degree]
-        degree = (core.world.topology.travel[core.position] > 0).sum(axis=-1)
+        topo = core.world.topology
+        targets = topo.action_targets[core.position]  # [B, M, 1 + max_degree]
+        degree = _degree(topo)[core.position]
         first = targets[..., 1]
         second = np.where(degree >= 2, targets[..., 2 % targets.shape[-1]], first)
         ahead = np.where(first == self._came_from, second, first)

@@ -11,9 +11,10 @@ import itertools
 import numpy as np
 
 from cw_marl.core import BatchedCore
-from cw_marl.evaluate import evaluate
+from cw_marl.evaluate import evaluate, evaluate_candidates
 from cw_marl.model.config import WorldConfig
-from cw_marl.policies.baselines import RoundRobin
+from cw_marl.model.validation import check_int
+from cw_marl.policies.baselines import RoundRobin, RoundRobinBank
 
 
 class MemorylessPolicy:
@@ -77,13 +78,16 @@ def best_round_robin_threshold(world: WorldConfig, gamma: float, k_max: int = 12
                                seed: int = 0) -> tuple[RoundRobin, float]:
     """The threshold rule of the tabular issue on a graph: stay over an active user; from an idle one
     move toward the neighbour seen longest ago once it was last seen ``k >= k_th`` slots ago. Searched
-    over ``k_th`` in ``0..k_max`` and both tie-breaks."""
-    best, best_v = None, -np.inf
-    for tie in ("low", "high"):
-        for k in range(k_max + 1):
-            pol = RoundRobin(k_th=k, tie_break=tie)
-            v = evaluate(world, pol, gamma, episodes=episodes, seed=seed).mean_return
-            if v > best_v:
-                best, best_v = pol, v
+    over ``k_th`` in ``0..k_max`` and both tie-breaks (in that order; the first best wins).
+
+    All ``2 (k_max + 1)`` candidates run side by side on the same episodes (common random numbers: one
+    core, copies per candidate); each candidate's return is the one ``evaluate`` gives it alone.
+    """
+    check_int("k_max", k_max, 0)
+    rules = [RoundRobin(k_th=k, tie_break=tie) for tie in ("low", "high") for k in range(k_max + 1)]
+    evals = evaluate_candidates(world, RoundRobinBank(rules), gamma, episodes=episodes, seed=seed)
+    values = [ev.mean_return for ev in evals]
+    i = int(np.argmax(values))  # the first of equal maxima, as a strict-improvement scan would keep
+    best = rules[i]
     best.name = "threshold"
-    return best, best_v
+    return best, values[i]
