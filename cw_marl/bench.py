@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -81,10 +82,24 @@ def bench_solve(include_n6: bool = True) -> dict:
         out[f"ring{N}_K{K}"] = {"solve_seconds": round(sol.solve_seconds, 3), "states": sol.space.n_states,
                                 "sweeps": sol.sweeps, "error_bound": sol.error_bound,
                                 "value_stationary": sol.value_stationary()}
+    # the exact team optimum of two UAVs with one shared memory (issue 15: ring N = 5, M = 2 in <= 60 s)
+    from cw_marl.solvers.team_value_iteration import solve_team
+
+    solve_team(make_world("ring", 3, 2, 0.2, 0.8, n_uavs=2, share_observations=True), 0.9, 4, tolerance=1e-3)
+    for N, K in [(4, 12), (5, 12)]:
+        t0 = time.process_time()
+        sol = solve_team(make_world("ring", N, 2, 0.2, 0.8, n_uavs=2, share_observations=True), 0.9, K,
+                         tolerance=1e-6, evaluation_sweeps=5)
+        out[f"team_ring{N}_M2_K{K}"] = {"solve_seconds": round(sol.solve_seconds, 3),
+                                        "cpu_seconds": round(time.process_time() - t0, 3),
+                                        "states": sol.space.n_states, "sweeps": sol.sweeps,
+                                        "evaluation_sweeps": sol.extras.get("evaluation_sweeps", 0),
+                                        "error_bound": sol.error_bound, "value_stationary": sol.value_stationary()}
     import resource
 
     out["peak_rss_gib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)
-    out["setup"] = "ring p=0.2 q=0.8 travel_slots=2 gamma=0.9, tolerance 1e-6; closed form: 400 random points"
+    out["setup"] = ("ring p=0.2 q=0.8 travel_slots=2 gamma=0.9, tolerance 1e-6; closed form: 400 random points; "
+                    "team: two UAVs, shared observations, 5 evaluation sweeps per maximising sweep")
     return out
 
 
@@ -209,4 +224,80 @@ def bench_sweep(config: str | Path = "sweeps/smoke24.toml", workers: tuple[int, 
                 wall = time.perf_counter() - t0
             out[f"{executor}_workers_{w}"] = {"jobs_per_minute": round(rep.ran / (wall / 60.0), 1),
                                               "seconds": round(wall, 1), "finished": rep.finished}
+    return out
+
+
+#: the worlds of ``cw-marl bench compare`` (issue: every baseline fast at 128 users), all rings, travel slots 2
+COMPARE_PATTERNS = {
+    # sticky (the two slowest Whittle tables of the issue), hot and fast-mixing users, repeated
+    "ring16_mixed": (16, [0.042, 0.3, 0.2, 0.029], [0.978, 0.9, 0.8, 0.985]),
+    "ring128_pattern": (128, [0.3, 0.05, 0.1], [0.9, 0.6, 0.97]),
+}
+#: the baselines timed: every policy of the compare table but the optimum, tabular Q and the DQN
+COMPARE_BASELINES = ("threshold", "always_stay", "always_move", "round_robin", "myopic", "whittle", "random")
+
+
+def heterogeneous_ring(n_users: int = 128, seed: int = 0, travel_slots: int = 2):
+    """A ring of ``n_users`` drawn with ``seed``: a third sticky (p in [0.01, 0.05], q in [0.95, 0.99]), a
+    third hot (p in [0.2, 0.4], q in [0.8, 0.95]), a third fast-mixing (p in [0.3, 0.6], q = p + [0.05, 0.3]),
+    in a random order around the ring."""
+    rng = np.random.default_rng(seed)
+    kind = rng.permutation(np.arange(n_users) % 3)
+    p = np.select([kind == 0, kind == 1], [rng.uniform(0.01, 0.05, n_users), rng.uniform(0.2, 0.4, n_users)],
+                  rng.uniform(0.3, 0.6, n_users))
+    q = np.select([kind == 0, kind == 1], [rng.uniform(0.95, 0.99, n_users), rng.uniform(0.8, 0.95, n_users)],
+                  p + rng.uniform(0.05, 0.3, n_users))
+    return make_world("ring", n_users, travel_slots, p.round(4).tolist(), q.round(4).tolist())
+
+
+def bench_whittle_setup(world, gamma: float) -> dict:
+    """Seconds to build the Whittle policy's index tables on ``world`` from nothing (caches cleared)."""
+    from cw_marl.policies import index
+
+    index._whittle_closed_cached.cache_clear()
+    core = BatchedCore(world, 1, np.random.default_rng(0))
+    t0 = time.perf_counter()
+    index.Whittle(gamma).reset(core)
+    seconds = time.perf_counter() - t0
+    K = [index.index_memory(p, q) for p, q in zip(world.activity.p, world.activity.q, strict=True)]
+    return {"seconds": round(seconds, 4), "gamma": gamma, "n_users": world.n_users, "max_memory": max(K),
+            "users_at_memory_cap": int(sum(k == index.MAX_INDEX_MEMORY for k in K))}
+
+
+def bench_compare(episodes: int = 20_000, seed: int = 0, gamma: float = 0.95, world_seed: int = 0) -> dict:
+    """Seconds of each baseline (build + evaluation, as ``cw-marl compare`` runs it) on the two worlds of the
+    issue and on :func:`heterogeneous_ring`; the mean returns beside them (they must not move when only the
+    arithmetic gets faster), and the Whittle set-up alone on the heterogeneous ring at gamma 0.99."""
+    from cw_marl.policies.registry import PolicySettings, run_policy
+
+    worlds = {name: make_world("ring", n, 2, [p[i % len(p)] for i in range(n)], [q[i % len(q)] for i in range(n)])
+              for name, (n, p, q) in COMPARE_PATTERNS.items()}
+    worlds[f"ring128_hetero_seed{world_seed}"] = heterogeneous_ring(128, world_seed)
+    settings = PolicySettings(episodes=episodes, seed=seed, progress=False)
+    for world in worlds.values():  # compile (or load from numba's cache) the kernels of every size first
+        for name in ("always_stay", "round_robin", "myopic", "whittle", "random"):
+            run_policy(name, world, gamma, PolicySettings(episodes=2, seed=seed, search_episodes=2, progress=False))
+    out: dict = {"episodes": episodes, "seed": seed, "gamma": gamma, "search_episodes": settings.search_episodes,
+                 "worlds": {}}
+    for label, world in worlds.items():
+        row: dict = {"n_users": world.n_users, "p": world.activity.p.tolist(), "q": world.activity.q.tolist(),
+                     "seconds": {}, "cpu_seconds": {}, "mean_return": {}, "detail": {}}
+        for name in COMPARE_BASELINES:
+            t0, c0 = time.perf_counter(), time.process_time()
+            ev, detail = run_policy(name, world, gamma, settings)
+            row["seconds"][name] = round(time.perf_counter() - t0, 2)
+            row["cpu_seconds"][name] = round(time.process_time() - c0, 2)
+            row["mean_return"][name] = None if ev is None else ev.mean_return
+            if detail:
+                row["detail"][name] = detail
+        row["total_seconds"] = round(sum(row["seconds"].values()), 2)
+        row["total_cpu_seconds"] = round(sum(row["cpu_seconds"].values()), 2)
+        out["worlds"][label] = row
+    out["whittle_setup_gamma_0.99"] = bench_whittle_setup(worlds[f"ring128_hetero_seed{world_seed}"], 0.99)
+    out["load_average_1_5_15_min"] = [round(x, 2) for x in os.getloadavg()]
+    out["cpus"] = os.cpu_count()
+    out["setup"] = (f"rings, travel slots 2, one UAV; {episodes:,} episodes from the standard start per policy, "
+                    f"seed {seed}, gamma {gamma}; threshold: the k_th search on {settings.search_episodes:,} "
+                    "episodes (seed + 1) included; kernels compiled before timing; seconds: wall clock, "
+                    "cpu_seconds: this process's CPU time (the machine may be shared: see the load average)")
     return out
