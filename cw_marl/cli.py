@@ -129,29 +129,23 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     from cw_marl import compare as cmp
     from cw_marl.learners.dqn_policy import load_policy
-    from cw_marl.viz.compare_results import PATTERNS as DEMO_PATTERNS
-    from cw_marl.viz.compare_results import USERS as DEMO_USERS
+    from cw_marl.model.worlds import RING_PATTERNS, RING_USERS
     from cw_marl.viz.episode_recording import record
 
     t0 = time.perf_counter()
     out = Path(args.out)
-    gamma = 0.9
-    print(f"cw-marl demo: rings of N = {', '.join(map(str, DEMO_USERS))} users, travel slots 2, gamma {gamma}, "
-          f"{args.episodes} episodes per policy on common random numbers; DQN checkpoints from models/"
-          f"{' (training missing ones)' if args.train else ''}")
+    print(f"cw-marl demo: rings of N = {', '.join(map(str, RING_USERS))} users, travel slots 2, gamma "
+          f"{cmp.RING_GAMMA}, {args.episodes} episodes per policy on common random numbers; DQN checkpoints from "
+          f"{args.models}/{' (training missing ones)' if args.train else ''}")
+    settings = cmp.demo_settings(args.episodes, Path(args.models), args.train, args.train_minutes)
     written = []
-    for label, (p, q) in DEMO_PATTERNS.items():
-        worlds = cmp.worlds_for("ring", DEMO_USERS, 2, p, q, repeat=True)
-        settings = cmp.CompareSettings(episodes=args.episodes, models_dir=Path(args.models), train=args.train,
-                                       train_minutes=args.train_minutes, search_episodes=1000,
-                                       tabular_updates=100_000_000)
-        result = cmp.compare(worlds, gamma, settings)
-        paths = cmp.write_outputs(result, out, f"ring, {label} users (p={p}, q={q}), n = 2, gamma = {gamma}",
-                                  stem=f"compare_{label}")
-        print(f"\n{label} users (p = {p}, q = {q}, repeated around the ring):")
-        print(cmp.wide_table(result))
+    for label in RING_PATTERNS:
+        ring = cmp.compare_ring(label, settings)
+        paths = cmp.write_outputs(ring.result, out, ring.title, stem=f"compare_{label}")
+        print(f"\n{label} users (p = {ring.p}, q = {ring.q}, repeated around the ring):")
+        print(cmp.wide_table(ring.result))
         written += list(paths.values())
-    model = Path(args.models) / "ring5_hotcold.pt"
+    model = Path(args.models) / cmp.DEMO_RECORDING
     policy = load_policy(model)
     episode = out / "episode.rrd"
     rec = record(policy.world, policy.batched, policy.config.gamma, episode, episodes=1, seed=0, name="demo")
@@ -218,10 +212,9 @@ def cmd_tabular(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from cw_marl.evaluate import evaluate
-    from cw_marl.learners import thresholds as th
     from cw_marl.learners.tabular import TabularConfig, TabularQLearner
-    from cw_marl.learners.tabular_policy import TabularPolicy, exact_return
-    from cw_marl.solvers.api import default_memory_cap
+    from cw_marl.learners.tabular_policy import TabularPolicy, exact_return_if_small
+    from cw_marl.learners.thresholds import threshold_readout
 
     gamma = check_gamma(args.gamma)
     world = world_from_args(args)
@@ -234,21 +227,12 @@ def cmd_tabular(args: argparse.Namespace) -> None:
         f"tabular_{world.topology.name}{world.n_users}_K{cfg.memory_cap}_{cfg.lr_schedule}_seed{cfg.seed}.npz")
     learner.save(out_path)
     ev = evaluate(world, TabularPolicy(world, greedy, cfg.memory_cap), gamma, episodes=args.episodes, seed=args.seed)
-    decide = th.table_decider(world, greedy, cfg.memory_cap)
-    out: dict = {"k_th": None}
-    if world.n_users == 2:
-        out["k_th"] = th.two_user_k_th(decide, int(world.topology.travel[0, 1]), cfg.memory_cap)
-    elif world.topology.name == "line" and world.n_users == 3:
-        out["threshold_rule"] = {"above_A": th.line3_above_a(decide, int(world.topology.travel[0, 1]), cfg.memory_cap),
-                                 "above_B": th.line3_above_b(decide, int(world.topology.travel[0, 1]), cfg.memory_cap)}
-    elif world.topology.name == "ring":
-        out["threshold_rule"] = th.ring_rule(decide, world, cfg.memory_cap)
+    out = threshold_readout(world, greedy, cfg.memory_cap)
     out.update(eval_return=ev.mean_return, eval_ci95=ev.ci95, eval_episodes=ev.episodes, updates=learner.updates,
                updates_per_s=learner.updates_per_s, table_size=learner.table_size, model=str(out_path))
-    K_vi = max(cfg.memory_cap, default_memory_cap(world))
-    if world.n_users * 2 * (2 * K_vi - 1) ** (world.n_users - 1) <= 5e6:
-        exact = exact_return(world, gamma, greedy, cfg.memory_cap, solver_cap=K_vi)
-        out["exact_return"] = exact.value_stationary()
+    exact = exact_return_if_small(world, gamma, greedy, cfg.memory_cap)
+    if exact is not None:
+        out["exact_return"] = exact
     emit(out, args.json)
 
 
@@ -288,28 +272,14 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     out = {"model": args.model, "mean_return": ev.mean_return, "ci95": ev.ci95, "episodes": ev.episodes,
            "horizon_slots": ev.horizon, "gamma": gamma, "hit_rate": ev.hit_rate}
     if args.vs_optimal:
-        out.update(versus_optimal(world, gamma, ev, args.episodes, args.seed))
+        from cw_marl.compare import versus_optimal
+        from cw_marl.policies.registry import PolicyUnavailableError
+
+        try:
+            out.update(versus_optimal(world, gamma, ev, args.episodes, args.seed))
+        except PolicyUnavailableError as exc:
+            raise CliError(f"--vs-optimal: {exc}") from None
     emit(out, args.json)
-
-
-def versus_optimal(world, gamma: float, ev, episodes: int, seed: int) -> dict:
-    """The exact optimum (value iteration) beside a Monte Carlo evaluation, and the ratio of the two Monte
-    Carlo means on common random numbers with a paired (delta-method) 95% CI."""
-    from cw_marl.evaluate import evaluate, paired_ratio
-    from cw_marl.policies.optimal import TablePolicy
-    from cw_marl.solvers.api import default_memory_cap
-    from cw_marl.solvers.value_iteration import solve
-
-    sol = solve(world, gamma, default_memory_cap(world), tolerance=1e-7)
-    opt = evaluate(world, TablePolicy(sol), gamma, episodes=episodes, seed=seed)
-    ratio, ci = paired_ratio(ev, opt)
-    return {"optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,
-            "ratio_to_optimal": ratio, "ratio_ci95": float(ci), "memory_cap": sol.memory_cap,
-            "cap_error": sol.cap_error}
-
-
-COMPARE_KEYS = {"topology", "n_users", "travel_slots", "p", "q", "reward", "gamma", "repeat", "episodes", "seed",
-                "policies", "train", "train_minutes", "tabular_updates", "max_exact_users", "search_episodes"}
 
 
 def cmd_compare(args: argparse.Namespace) -> None:
@@ -317,52 +287,23 @@ def cmd_compare(args: argparse.Namespace) -> None:
 
     from cw_marl import compare as cmp
 
-    opts = {k.replace("-", "_"): v for k, v in vars(args).items()}
-    if args.config:
-        import tomllib
-
-        try:
-            raw = tomllib.loads(Path(args.config).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise CliError(f"--config {args.config}: {exc}") from None
-        table = raw.get("compare", raw)
-        unknown = sorted(set(table) - COMPARE_KEYS)
-        if unknown:
-            raise CliError(f"--config {args.config}: unknown key(s) {unknown}; known keys: {sorted(COMPARE_KEYS)}")
-        opts.update(table)
-        if isinstance(opts.get("n_users"), int):
-            opts["n_users"] = [opts["n_users"]]
-    policies = opts["policies"]
-    if isinstance(policies, str):
-        policies = [p.strip() for p in policies.split(",") if p.strip()]
+    config = cmp.read_config(args.config) if args.config else None
+    explicit = {k: getattr(args, k) for k in cmp.CONFIG_KEYS}
+    explicit.update(models_dir=args.models, out=args.out, progress=not args.json)
+    loaded = None
     if args.model:
         from cw_marl.learners.dqn_policy import load_policy
 
         loaded = load_policy(args.model)
-        worlds = [loaded.world]
-        gamma = loaded.config.gamma
-        dqn_model = Path(args.model)
-    else:
-        gamma = check_gamma(opts["gamma"])
-        n_users = opts["n_users"]
-        if opts["topology"] == "two_user":
-            n_users = [2]
-        elif not n_users:
-            raise CliError("--n-users: give one or more user counts, e.g. --n-users 3,4,5")
-        worlds = cmp.worlds_for(opts["topology"], n_users, opts["travel_slots"], opts["p"], opts["q"],
-                                opts["reward"], repeat=bool(opts["repeat"]))
-        dqn_model = None
-    settings = cmp.CompareSettings(episodes=int(opts["episodes"]), seed=int(opts["seed"]),
-                                   search_episodes=int(opts["search_episodes"]), policies=tuple(policies),
-                                   models_dir=Path(args.models), dqn_model=dqn_model, train=bool(opts["train"]),
-                                   train_minutes=float(opts["train_minutes"]),
-                                   tabular_updates=int(opts["tabular_updates"]),
-                                   max_exact_users=int(opts["max_exact_users"]), progress=not args.json)
+        explicit["dqn_model"] = Path(args.model)
+    settings = cmp.resolve_settings(explicit, config)
+    worlds = [loaded.world] if loaded else settings.worlds()
+    gamma = loaded.config.gamma if loaded else settings.gamma
     result = cmp.compare(worlds, gamma, settings)
     w0 = worlds[0]
     title = (f"{w0.topology.name}, N = {', '.join(str(w.n_users) for w in worlds)}, "
              f"n = {int(w0.topology.travel.max())}, gamma = {gamma}")
-    paths = cmp.write_outputs(result, Path(args.out), title)
+    paths = cmp.write_outputs(result, settings.out, title)
     if args.json:
         emit({**result.to_json(), "files": paths}, True)
     else:
@@ -373,7 +314,6 @@ def cmd_compare(args: argparse.Namespace) -> None:
 def cmd_inspect(args: argparse.Namespace) -> None:
     from pathlib import Path
 
-    from cw_marl import compare as cmp
     from cw_marl.viz.episode_recording import record
 
     if (args.model is None) == (args.policy is None):
@@ -385,16 +325,18 @@ def cmd_inspect(args: argparse.Namespace) -> None:
         world, gamma, policy = loaded.world, loaded.config.gamma, loaded.batched
         name = Path(args.model).stem
     else:
-        if args.policy not in cmp.POLICIES or args.policy == "dqn":
-            allowed = [p for p in cmp.POLICIES if p != "dqn"]
+        from cw_marl.policies import registry
+
+        allowed = registry.by_name()
+        if args.policy not in allowed:
             raise CliError(f"--policy must be one of {', '.join(allowed)} (for the DQN use --model), "
                            f"got {args.policy!r}")
         gamma = check_gamma(args.gamma)
         world = world_from_args(args)
-        settings = cmp.CompareSettings(seed=args.seed, progress=False)
         try:
-            policy, _ = cmp.make_policy(args.policy, world, gamma, settings)
-        except cmp.PolicyUnavailableError as exc:
+            policy, _ = registry.make_policy(args.policy, world, gamma,
+                                             registry.PolicySettings(seed=args.seed, progress=False))
+        except registry.PolicyUnavailableError as exc:
             raise CliError(f"--policy {args.policy}: {exc}") from None
         name = args.policy
     out = Path(args.out) if args.out else Path("logs") / f"{name}.rrd"
@@ -497,8 +439,11 @@ BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cw_marl.compare import POLICIES as COMPARE_POLICIES
+    from cw_marl.compare import CONFIG_KEYS as COMPARE_CONFIG_KEYS
+    from cw_marl.compare import CompareSettings
+    from cw_marl.sweep.grid import DEFAULTS as SWEEP
 
+    COMPARE = CompareSettings()
     parser = argparse.ArgumentParser(prog="cw-marl", description="Chase or wait: UAVs, hidden Markov users, "
                                      "exact solvers and learners.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -566,22 +511,32 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="every policy on the same worlds (common random numbers): table, CSV, "
                        "plot, --json")
-    p.add_argument("--config", default=None, help="a TOML file with these options (a [compare] table)")
+    p.add_argument("--config", default=None, help="a TOML file with these options (a [compare] table); a flag given "
+                   "on the command line beats the file")
     add_world_flags(p, n_users_list=True)
-    p.add_argument("--repeat", action="store_true",
+    p.add_argument("--repeat", action="store_true", default=None,
                    help="repeat --p/--q lists cyclically to each user count (the hot/cold pattern)")
     p.add_argument("--model", default=None, help="compare on this checkpoint's own config (and with it as dqn)")
-    p.add_argument("--models", default="models", help="folder searched for a DQN checkpoint of each world")
-    p.add_argument("--train", action="store_true", help="train a DQN where no checkpoint matches (--train-minutes)")
-    p.add_argument("--train-minutes", type=float, default=10.0)
-    p.add_argument("--policies", default=",".join(COMPARE_POLICIES), help="comma-separated subset, in table order")
-    p.add_argument("--episodes", type=int, default=4000)
-    p.add_argument("--search-episodes", type=int, default=2000, help="episodes per candidate k_th (threshold)")
-    p.add_argument("--tabular-updates", type=int, default=200_000_000, help="Q-updates for tabular_q")
-    p.add_argument("--max-exact-users", type=int, default=5, help="solve the optimum up to this many users")
-    p.add_argument("--seed", type=int, default=0, help="evaluation seed (common random numbers)")
-    p.add_argument("--out", default="logs/compare", help="folder for compare.md/.csv/.json/.png")
+    p.add_argument("--models", default=None, help=f"folder searched for a DQN checkpoint of each world (default "
+                   f"{COMPARE.models_dir})")
+    p.add_argument("--train", action="store_true", default=None,
+                   help="train a DQN where no checkpoint matches (--train-minutes)")
+    p.add_argument("--train-minutes", type=float, default=None, help=f"default {COMPARE.train_minutes}")
+    p.add_argument("--policies", default=None, help=f"comma-separated subset, in table order (default "
+                   f"{','.join(COMPARE.policies)})")
+    p.add_argument("--episodes", type=int, default=None, help=f"default {COMPARE.episodes}")
+    p.add_argument("--search-episodes", type=int, default=None,
+                   help=f"episodes per candidate k_th (threshold; default {COMPARE.search_episodes})")
+    p.add_argument("--tabular-updates", type=int, default=None,
+                   help=f"Q-updates for tabular_q (default {COMPARE.tabular_updates:,})")
+    p.add_argument("--max-exact-users", type=int, default=None,
+                   help=f"solve the optimum up to this many users (default {COMPARE.max_exact_users})")
+    p.add_argument("--seed", type=int, default=None, help="evaluation seed (common random numbers; default "
+                   f"{COMPARE.seed})")
+    p.add_argument("--out", default=None, help=f"folder for compare.md/.csv/.json/.png (default {COMPARE.out})")
     p.add_argument("--json", action="store_true")
+    # every option falls back to CompareSettings (through a --config file first): None = not given
+    p.set_defaults(**dict.fromkeys(COMPARE_CONFIG_KEYS))
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("inspect", help="record episodes of a policy for the Rerun viewer (.rrd, timeline slot)")
@@ -600,10 +555,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="sweeps/NAME.toml")
     p.add_argument("--address", default=None, help="Ray cluster: auto or HOST:PORT (default: a local Ray instance)")
     p.add_argument("--workers", type=int, default=None, help="parallel jobs on the local machine (default: cores)")
-    p.add_argument("--executor", choices=["auto", "ray", "process", "serial"], default="auto",
+    p.add_argument("--executor", choices=["auto", "ray", "process", "serial"], default=SWEEP.executor,
                    help="auto: Ray when installed, else a local process pool")
-    p.add_argument("--models", default="models", help="DQN checkpoints for the dqn method")
-    p.add_argument("--out", default="logs/sweeps", help="results go to OUT/NAME/")
+    p.add_argument("--models", default=SWEEP.models_dir, help="DQN checkpoints for the dqn method")
+    p.add_argument("--out", default=SWEEP.out_root, help="results go to OUT/NAME/")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_sweep)
 

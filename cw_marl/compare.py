@@ -9,52 +9,63 @@ fit, a DQN with no checkpoint for that world) get a row saying why instead of a 
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+from cw_marl.evaluate import Evaluation, paired_ratio
+from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import ConfigError
+from cw_marl.model.worlds import RING_PATTERNS, RING_USERS, ring_worlds, worlds_for
+from cw_marl.policies import registry
+from cw_marl.policies.registry import PolicySettings, PolicyUnavailableError
 
-from cw_marl.evaluate import Evaluation, evaluate, paired_ratio
-from cw_marl.model.config import WorldConfig, make_world
-from cw_marl.model.validation import check_int
+__all__ = ["CompareResult", "CompareSettings", "PolicyUnavailableError", "Row", "compare", "markdown_table",
+           "versus_optimal", "wide_table", "worlds_for", "write_csv", "write_outputs"]
 
-POLICIES = ("optimal", "threshold", "tabular_q", "dqn", "always_stay", "always_move", "round_robin", "myopic",
-            "whittle", "random")
-#: the exact solver is run up to this many users by default (ring N = 6 takes ~1 min and ~1 GiB here)
-DEFAULT_MAX_EXACT_USERS = 5
-#: Q-tables up to this many entries are trained on the spot (the memory cap is lowered to fit)
-TABULAR_ENTRY_LIMIT = 3_000_000
+
+def _default_policies() -> tuple[str, ...]:
+    return registry.compare_defaults()
 
 
 @dataclass
-class CompareSettings:
-    episodes: int = 4000
-    seed: int = 0
-    search_episodes: int = 2000        # for the best k_th of the threshold rule (on seed + 1)
-    policies: tuple[str, ...] = POLICIES
-    models_dir: Path = Path("models")
-    dqn_model: Path | None = None      # this checkpoint is the dqn row (instead of a search of models_dir)
-    train: bool = False                # train a DQN where no checkpoint matches the world
-    train_minutes: float = 10.0
-    tabular_updates: int = 200_000_000
-    max_exact_users: int = DEFAULT_MAX_EXACT_USERS
-    progress: bool = True
+class CompareSettings(PolicySettings):
+    """The defaults of ``cw-marl compare``, in one place: the CLI's flags and a ``--config`` file fall back
+    to these (an explicit flag beats the file, the file beats these). What
+    :class:`~cw_marl.policies.registry.PolicySettings` holds, the policies in table order, and the worlds
+    (:meth:`worlds`) with their discount factor."""
+
+    policies: tuple[str, ...] = field(default_factory=_default_policies)
+    topology: str = "ring"
+    n_users: tuple[int, ...] = ()                 # user counts; two_user: always 2
+    travel_slots: int | list[int] = 2
+    p: float | list[float] = 0.2
+    q: float | list[float] = 0.8
+    reward: float = 1.0
+    n_uavs: int = 1
+    repeat: bool = False                          # repeat p / q lists cyclically to each user count
+    gamma: float = 0.9
+    out: Path = Path("logs/compare")
 
     def validated(self) -> CompareSettings:
-        check_int("episodes", self.episodes, 2)
-        check_int("search_episodes", self.search_episodes, 2)
-        check_int("tabular_updates", self.tabular_updates, 1)
-        check_int("max_exact_users", self.max_exact_users, 2, 8)
-        unknown = [p for p in self.policies if p not in POLICIES]
-        if unknown or not self.policies:
-            raise ValueError(f"policies must be a non-empty subset of {', '.join(POLICIES)}; got {unknown}")
-        if not (self.train_minutes > 0):
-            raise ValueError(f"train_minutes must be > 0, got {self.train_minutes}")
+        from cw_marl.model.validation import check_real
+
+        super().validated()
+        self.policies = registry.check_names(self.policies)
+        check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
+        if not isinstance(self.repeat, bool):
+            raise ConfigError(f"repeat must be true or false, got {self.repeat!r}")
         return self
+
+    def worlds(self) -> list[WorldConfig]:
+        """One world per user count (``ValueError`` naming ``n_users`` where none is given)."""
+        n_users = [2] if self.topology == "two_user" else list(self.n_users)
+        if not n_users:
+            raise ConfigError("n_users: give one or more user counts, e.g. --n-users 3,4,5")
+        return worlds_for(self.topology, n_users, self.travel_slots, self.p, self.q, self.reward,
+                          repeat=bool(self.repeat), n_uavs=self.n_uavs)
 
 
 @dataclass
@@ -87,174 +98,49 @@ class CompareResult:
                 "worlds": [w.env_kwargs() for w in self.worlds], "rows": [r.to_dict() for r in self.rows]}
 
 
-# ---------------------------------------------------------------------------------------------- worlds
-def expand_pattern(values: float | Sequence[float], n_users: int, name: str, repeat: bool) -> float | list[float]:
-    """A scalar stays a scalar; a list must have ``n_users`` entries, or with ``repeat`` is repeated cyclically."""
-    if np.isscalar(values):
-        return float(values)
-    values = [float(v) for v in values]
-    if len(values) == n_users:
-        return values
-    if not repeat:
-        raise ValueError(f"{name} has {len(values)} values for {n_users} users: give one per user, one value, "
-                         f"or --repeat to repeat the list as a pattern")
-    return [values[i % len(values)] for i in range(n_users)]
+#: the keys a ``--config`` file may set (a ``[compare]`` table, or the file's top level)
+CONFIG_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "repeat", "episodes",
+               "seed", "policies", "train", "train_minutes", "tabular_updates", "max_exact_users", "search_episodes")
 
 
-def worlds_for(topology: str, n_users: Sequence[int], travel_slots=2, p=0.2, q=0.8, reward: float = 1.0,
-               repeat: bool = False) -> list[WorldConfig]:
-    out = []
-    for N in n_users:
-        out.append(make_world(topology, N, travel_slots, expand_pattern(p, N, "p", repeat),
-                              expand_pattern(q, N, "q", repeat), reward=reward))
-    return out
+def read_config(path: str | Path) -> dict:
+    """The ``[compare]`` table of a TOML file (or its top level), with its keys checked."""
+    import tomllib
+
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"--config {path}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--config {path}: not valid TOML ({exc})") from None
+    table = raw.get("compare", raw)
+    unknown = sorted(set(table) - set(CONFIG_KEYS))
+    if unknown:
+        raise ConfigError(f"--config {path}: unknown key(s) {unknown}; known keys: {sorted(CONFIG_KEYS)}")
+    return dict(table)
 
 
-def world_key(world: WorldConfig) -> dict:
-    """The part of the env config that defines the decision problem (not obs_mode / max_slots)."""
-    kw = world.env_kwargs()
-    kw.pop("obs_mode")
-    kw.pop("max_slots")
-    return kw
-
-
-def world_label(world: WorldConfig) -> str:
-    digest = hashlib.sha1(json.dumps(world_key(world), sort_keys=True).encode()).hexdigest()[:6]
-    return f"{world.topology.name}{world.n_users}_{digest}"
-
-
-def find_checkpoint(world: WorldConfig, models_dir: Path, gamma: float) -> Path | None:
-    """A checkpoint in ``models_dir`` trained on this decision problem (same users, graph and gamma);
-    ``local``-observation ones first, then by name."""
-    from cw_marl.learners.dqn_policy import read_checkpoint
-
-    want = world_key(world)
-    found = []
-    for path in sorted(Path(models_dir).glob("*.pt")):
-        try:
-            blob = read_checkpoint(path)
-        except ValueError:
-            continue
-        kw = dict(blob["world"])
-        obs_mode = kw.pop("obs_mode", "local")
-        kw.pop("max_slots", None)
-        if not math.isclose(float(blob["learner"].get("gamma", -1)), gamma):
-            continue
-        if _same(kw, want):
-            found.append((obs_mode != "local", path.name, path))
-    return min(found)[2] if found else None
-
-
-def _same(a: dict, b: dict) -> bool:
-    if set(a) != set(b):
-        return False
-    for k in a:
-        x, y = a[k], b[k]
-        if isinstance(x, list) and isinstance(y, list):
-            if len(x) != len(y) or not np.allclose(x, y, rtol=0, atol=1e-12):
-                return False
-        elif x != y:
-            return False
-    return True
-
-
-# --------------------------------------------------------------------------------------------- policies
-def exact_cap(world: WorldConfig, max_users: int) -> int | None:
-    """Memory cap for the exact solver, or None where the world is past what we solve on the spot."""
-    from cw_marl.solvers.api import DEFAULT_STATE_BUDGET, default_memory_cap
-
-    if world.n_users > max_users or world.n_uavs != 1:
-        return None
-    K = default_memory_cap(world, tolerance=3e-3)
-    N = world.n_users
-    return K if N * 2 * (2 * K - 1) ** (N - 1) <= DEFAULT_STATE_BUDGET else None
-
-
-def tabular_cap(world: WorldConfig) -> int | None:
-    """Largest memory cap ``K <= 12`` whose Q-table has at most TABULAR_ENTRY_LIMIT entries."""
-    from cw_marl.learners.tabular import table_entries
-
-    n_min = int(world.topology.travel.max()) + 1
-    for K in range(12, n_min - 1, -1):
-        if world.n_uavs == 1 and table_entries(world, K) <= TABULAR_ENTRY_LIMIT:
-            return K
-    return None
-
-
-class PolicyUnavailableError(Exception):
-    """A policy that cannot run on this world; the message goes into the table."""
-
-
-def make_policy(name: str, world: WorldConfig, gamma: float, s: CompareSettings):
-    """The batched policy called ``name`` on ``world`` and a detail string for the table."""
-    from cw_marl.policies import baselines as bl
-    from cw_marl.policies.index import Myopic, Whittle
-
-    if name == "optimal":
-        from cw_marl.policies.optimal import TablePolicy
-        from cw_marl.solvers.value_iteration import solve
-
-        K = exact_cap(world, s.max_exact_users)
-        if K is None:
-            raise PolicyUnavailableError(f"not solved: N > {s.max_exact_users} (raise --max-exact-users, up to 8)")
-        sol = solve(world, gamma, K, tolerance=1e-7)
-        return TablePolicy(sol), f"value iteration, K={K}, V={sol.value_stationary():.4f}"
-    if name == "threshold":
-        from cw_marl.policies.search import best_round_robin_threshold
-
-        pol, _ = best_round_robin_threshold(world, gamma, episodes=s.search_episodes, seed=s.seed + 1)
-        return pol, f"k_th={pol.k_th}, tie={pol.tie_break}"
-    if name == "tabular_q":
-        from cw_marl.learners.tabular import TabularConfig, TabularQLearner
-        from cw_marl.learners.tabular_policy import TabularPolicy
-
-        K = tabular_cap(world)
-        if K is None:
-            raise PolicyUnavailableError(f"no Q-table: over {TABULAR_ENTRY_LIMIT:,} entries at the smallest memory cap")
-        learner = TabularQLearner(world, TabularConfig(gamma=gamma, memory_cap=K, seed=s.seed))
-        learner.train(s.tabular_updates)
-        return TabularPolicy(world, learner.greedy(), K), f"K={K}, {s.tabular_updates:.2g} updates"
-    if name == "dqn":
-        from cw_marl.learners.dqn_policy import load_policy
-
-        path = s.dqn_model if s.dqn_model is not None else find_checkpoint(world, s.models_dir, gamma)
-        if path is None and s.train:
-            path = train_dqn(world, gamma, s)
-        if path is None:
-            raise PolicyUnavailableError(f"no checkpoint in {s.models_dir}/ for this world (pass --train to train one)")
-        pol = load_policy(path)
-        return pol.batched, str(path)
-    if name == "always_stay":
-        return bl.AlwaysStay(), ""
-    if name == "always_move":
-        return bl.AlwaysMove(), ""
-    if name == "round_robin":
-        return bl.RoundRobin(k_th=0, tie_break="low"), "tie=low"
-    if name == "myopic":
-        return Myopic(gamma), ""
-    if name == "whittle":
-        return Whittle(gamma), ""
-    if name == "random":
-        return bl.RandomPolicy(seed=s.seed), ""
-    raise ValueError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
-
-
-def train_dqn(world: WorldConfig, gamma: float, s: CompareSettings) -> Path:
-    """Train the recurrent DQN with the default learner settings for ``train_minutes``."""
-    from cw_marl.learners.dqn import DQNConfig
-    from cw_marl.learners.dqn_train import train
-
-    cfg = DQNConfig(gamma=gamma)
-    train_world = make_world(**{**world.env_kwargs(), "obs_mode": "local", "max_slots": cfg.max_slots})
-    run = f"compare_{world_label(world)}"
-    out = Path(s.models_dir) / f"{run}.pt"
-    train(train_world, cfg, run, minutes=s.train_minutes, out=out, progress=s.progress)
-    return out
+def resolve_settings(explicit: dict, config: dict | None = None) -> CompareSettings:
+    """:class:`CompareSettings` from explicit flags (``None`` = not given), a config table and the defaults,
+    in that order of precedence: a flag on the command line beats the file, the file beats the defaults."""
+    values = {**(config or {}), **{k: v for k, v in explicit.items() if v is not None}}
+    if isinstance(values.get("n_users"), int):
+        values["n_users"] = (values["n_users"],)
+    elif "n_users" in values:
+        values["n_users"] = tuple(values["n_users"])
+    if isinstance(values.get("policies"), str):
+        values["policies"] = tuple(p.strip() for p in values["policies"].split(",") if p.strip())
+    for k in ("models_dir", "dqn_model", "out"):
+        if values.get(k) is not None:
+            values[k] = Path(values[k])
+    return CompareSettings(**values).validated()
 
 
 # ------------------------------------------------------------------------------------------------- run
 def compare(worlds: Sequence[WorldConfig], gamma: float, settings: CompareSettings | None = None,
             on_step: Callable[[str], None] | None = None) -> CompareResult:
+    """Every policy of ``settings.policies`` on every world (built by :mod:`cw_marl.policies.registry`),
+    one evaluation seed for all (common random numbers), the paired fraction of the optimum where solved."""
     s = (settings or CompareSettings()).validated()
     result = CompareResult(gamma, s, list(worlds))
     bar = None
@@ -270,14 +156,11 @@ def compare(worlds: Sequence[WorldConfig], gamma: float, settings: CompareSettin
                 if bar is not None:
                     bar.set_postfix(N=world.n_users, policy=name)
                 row = Row(world.topology.name, world.n_users, name)
-                try:
-                    pol, row.detail = make_policy(name, world, gamma, s)
-                    ev = evaluate(world, pol, gamma, episodes=s.episodes, seed=s.seed)
+                ev, row.detail = registry.run_policy(name, world, gamma, s)
+                if ev is not None:
                     evals[name] = ev
                     row.mean_return, row.ci95, row.hit_rate, row.episodes = (ev.mean_return, ev.ci95, ev.hit_rate,
                                                                              ev.episodes)
-                except PolicyUnavailableError as e:
-                    row.detail = str(e)
                 rows.append(row)
                 if on_step is not None:
                     on_step(name)
@@ -339,41 +222,6 @@ def write_csv(result: CompareResult, path: Path) -> None:
             w.writerow({k: ("" if v is None else v) for k, v in r.to_dict().items()})
 
 
-def plot(result: CompareResult, path: Path, title: str) -> None:
-    """Left: mean return vs N per policy. Right: the same as a fraction of the best policy at each N
-    (the optimum where solved), zoomed on the top 25% so close policies stay apart."""
-    import matplotlib.pyplot as plt
-
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.4))
-    Ns = sorted({w.n_users for w in result.worlds})
-    best = {N: max((r.mean_return for r in result.rows if r.n_users == N and not math.isnan(r.mean_return)),
-                   default=math.nan) for N in Ns}
-    for name in result.settings.policies:
-        pts = [(r.n_users, r.mean_return, r.ci95) for r in result.rows if r.policy == name
-               and not math.isnan(r.mean_return)]
-        if not pts:
-            continue
-        x, y, e = (np.array(v) for v in zip(*sorted(pts), strict=True))
-        style = {"marker": "o", "ms": 4, "capsize": 2, "label": name, "linestyle": "--" if name == "optimal" else "-"}
-        ax.errorbar(x, y, yerr=e, **style)
-        ref = np.array([best[n] for n in x])
-        ax2.errorbar(x, y / ref, yerr=e / ref, **style)
-    for a in (ax, ax2):
-        a.set_xscale("log", base=2)
-        a.set_xticks(Ns)
-        a.set_xticklabels([str(n) for n in Ns])
-        a.set_xlabel("number of users N")
-        a.grid(alpha=0.3)
-    ax.set_ylabel(f"mean discounted return (gamma = {result.gamma})")
-    ax2.set_ylabel("fraction of the best policy at this N")
-    ax2.set_ylim(0.75, 1.01)
-    ax2.legend(fontsize=7, ncol=2, loc="lower left")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def write_outputs(result: CompareResult, out_dir: Path, title: str = "policies vs number of users",
                   stem: str = "compare") -> dict:
     """``STEM.md`` (wide and long tables), ``STEM.csv``, ``STEM.json`` and ``STEM.png`` in ``out_dir``."""
@@ -384,5 +232,110 @@ def write_outputs(result: CompareResult, out_dir: Path, title: str = "policies v
     paths["markdown"].write_text(f"# {title}\n\n{wide_table(result)}\n{markdown_table(result)}")
     write_csv(result, paths["csv"])
     paths["json"].write_text(json.dumps(result.to_json(), indent=2))
-    plot(result, paths["plot"], title)
+    from cw_marl.viz.compare_plot import plot_result
+
+    plot_result(result, paths["plot"], title)
     return {k: str(v) for k, v in paths.items()}
+
+
+# ------------------------------------------------------------------------------------ one checkpoint
+def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: int, seed: int) -> dict:
+    """The exact optimum (:func:`~cw_marl.policies.registry.optimal_policy`, its one cap rule) beside a
+    Monte Carlo evaluation ``ev``, and the ratio of the two Monte Carlo means on common random numbers with
+    a paired (delta-method) 95% CI. Raises :class:`PolicyUnavailableError` where the optimum is not solved."""
+    from cw_marl.evaluate import evaluate
+    from cw_marl.solvers.belief_mdp import MAX_EXACT_USERS
+
+    policy, sol = registry.optimal_policy(world, gamma, max_users=MAX_EXACT_USERS)
+    opt = evaluate(world, policy, gamma, episodes=episodes, seed=seed)
+    ratio, ci = paired_ratio(ev, opt)
+    return {"optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,
+            "ratio_to_optimal": ratio, "ratio_ci95": float(ci), "memory_cap": sol.memory_cap,
+            "cap_error": sol.cap_error}
+
+
+def evaluate_checkpoint(path: Path, episodes: int, seed: int = 0):
+    """``(LoadedPolicy, Evaluation)``: a DQN checkpoint on its own world and gamma, from the standard start."""
+    from cw_marl.evaluate import evaluate
+    from cw_marl.learners.dqn_policy import load_policy
+
+    pol = load_policy(path)
+    return pol, evaluate(pol.world, pol.batched, pol.config.gamma, episodes=episodes, seed=seed)
+
+
+def checkpoint_comparison(path: Path, episodes: int, seed: int = 0, search_episodes: int = 8000) -> dict:
+    """A DQN checkpoint beside the optimum (where solved), the best memoryless rule, the best threshold rule,
+    round robin (both tie breaks) and always-stay on its own world, all on common random numbers from
+    ``seed`` (the searches on ``seed + 1``). Rows are :class:`~cw_marl.evaluate.Evaluation`."""
+    from cw_marl.evaluate import evaluate
+    from cw_marl.learners.dqn_policy import load_policy
+    from cw_marl.policies.baselines import RoundRobin
+    from cw_marl.policies.search import MemorylessPolicy, best_memoryless
+
+    pol = load_policy(path)
+    world, gamma = pol.world, pol.config.gamma
+    settings = PolicySettings(episodes=episodes, seed=seed, search_episodes=search_episodes, progress=False)
+
+    def run(policy):
+        return evaluate(world, policy, gamma, episodes=episodes, seed=seed)
+
+    rows: dict[str, Evaluation] = {"dqn": run(pol.batched)}
+    exact = None
+    try:
+        opt, sol = registry.optimal_policy(world, gamma)
+        exact = (sol.value_stationary(), sol.memory_cap, sol.cap_error)
+        rows["optimal"] = run(opt)
+    except PolicyUnavailableError:
+        pass
+    table, _ = best_memoryless(world, gamma, episodes=search_episodes, seed=seed + 1)
+    rows["memoryless"] = run(MemorylessPolicy(table))
+    thr, _ = registry.make_policy("threshold", world, gamma, settings)
+    rows["threshold"] = run(thr)
+    for tie in ("low", "high"):
+        rows[f"round_robin_{tie}"] = run(RoundRobin(0, tie))
+    rows["always_stay"] = run(registry.make_policy("always_stay", world, gamma, settings)[0])
+    return {"path": path, "world": world, "rows": rows, "exact": exact, "threshold": thr,
+            "memoryless": table, "meta": pol.metadata}
+
+
+# ------------------------------------------------------------------------------------------- the rings
+@dataclass
+class RingComparison:
+    """The comparison rings (:data:`~cw_marl.model.worlds.RING_PATTERNS` on
+    :data:`~cw_marl.model.worlds.RING_USERS` users, travel slots 2, gamma 0.9): docs/RESULTS.md's
+    compare section and ``cw-marl demo``."""
+
+    label: str
+    p: float | list[float]
+    q: float | list[float]
+    result: CompareResult
+
+    @property
+    def title(self) -> str:
+        return f"ring, {self.label} users (p = {self.p}, q = {self.q}), n = 2, gamma = {RING_GAMMA}"
+
+
+RING_GAMMA = 0.9
+
+
+def compare_ring(label: str, settings: CompareSettings, users: Sequence[int] = RING_USERS) -> RingComparison:
+    """:func:`compare` on the comparison rings of one pattern of :data:`~cw_marl.model.worlds.RING_PATTERNS`."""
+    p, q = RING_PATTERNS[label]
+    return RingComparison(label, p, q, compare(ring_worlds(label, users), RING_GAMMA, settings))
+
+
+def compare_rings(settings: CompareSettings, users: Sequence[int] = RING_USERS) -> list[RingComparison]:
+    """:func:`compare_ring` for every pattern."""
+    return [compare_ring(label, settings, users) for label in RING_PATTERNS]
+
+
+#: the checkpoint ``cw-marl demo`` records one episode of (in its models folder)
+DEMO_RECORDING = "ring5_hotcold.pt"
+
+
+def demo_settings(episodes: int = 2000, models_dir: Path = Path("models"), train: bool = False,
+                  train_minutes: float = 10.0) -> CompareSettings:
+    """``cw-marl demo``'s comparison: shorter searches and half the Q-updates of ``compare``'s defaults,
+    so the whole demo stays within minutes."""
+    return CompareSettings(episodes=episodes, models_dir=Path(models_dir), train=train, train_minutes=train_minutes,
+                           search_episodes=1000, tabular_updates=100_000_000)

@@ -13,6 +13,7 @@ import pytest
 from cw_marl import compare as cmp
 from cw_marl.cli import main
 from cw_marl.model.config import make_world
+from cw_marl.policies import registry
 from cw_marl.policies.search import best_round_robin_threshold
 from cw_marl.viz.episode_recording import record
 
@@ -40,7 +41,7 @@ def small_compare():
 
 def test_compare_rows_and_the_optimum_bounds_everyone(small_compare):
     res = small_compare
-    assert [(r.n_users, r.policy) for r in res.rows] == [(N, p) for N in (3, 4) for p in cmp.POLICIES]
+    assert [(r.n_users, r.policy) for r in res.rows] == [(N, p) for N in (3, 4) for p in registry.compare_defaults()]
     for N in (3, 4):
         rows = {r.policy: r for r in res.rows if r.n_users == N}
         assert rows["optimal"].fraction_of_optimal == pytest.approx(1.0)
@@ -60,7 +61,7 @@ def test_compare_files(small_compare, tmp_path):
         assert Path(p).stat().st_size > 0
     with open(paths["csv"]) as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 * len(cmp.POLICIES) and {"mean_return", "ci95", "hit_rate"} <= set(rows[0])
+    assert len(rows) == 2 * len(registry.compare_defaults()) and {"mean_return", "ci95", "hit_rate"} <= set(rows[0])
     d = json.loads(Path(paths["json"]).read_text())
     assert len(d["rows"]) == len(rows) and d["gamma"] == 0.9
     md = Path(paths["markdown"]).read_text()
@@ -99,9 +100,9 @@ def test_compare_model_uses_that_checkpoint_even_beside_others_of_the_same_world
 
 def test_compare_finds_checkpoints_by_world():
     w = make_world("ring", 16, 2, [0.3, 0.05] * 8, [0.9, 0.6] * 8)
-    assert cmp.find_checkpoint(w, ROOT / "models", 0.9).name == "ring16_hetero.pt"
-    assert cmp.find_checkpoint(w, ROOT / "models", 0.8) is None
-    assert cmp.find_checkpoint(make_world("ring", 7), ROOT / "models", 0.9) is None
+    assert registry.find_checkpoint(w, ROOT / "models", 0.9).name == "ring16_hetero.pt"
+    assert registry.find_checkpoint(w, ROOT / "models", 0.8) is None
+    assert registry.find_checkpoint(make_world("ring", 7), ROOT / "models", 0.9) is None
 
 
 @pytest.mark.parametrize("argv, field", [
@@ -147,7 +148,7 @@ def _scalars(reader, entity: str) -> tuple[np.ndarray, np.ndarray]:
 def test_inspect_recording_read_back(tmp_path):
     """1,000 slots, 32 users: entity paths, one row per slot, beliefs in [0, 1], `rerun rrd verify` passes."""
     world = make_world("ring", 32, 2, [0.3, 0.05] * 16, [0.9, 0.6] * 16)
-    pol, _ = cmp.make_policy("threshold", world, 0.9, cmp.CompareSettings(search_episodes=200, progress=False))
+    pol, _ = registry.make_policy("threshold", world, 0.9, registry.PolicySettings(search_episodes=200, progress=False))
     out = tmp_path / "t.rrd"
     files = record(world, pol, 0.9, out, episodes=1, slots=1000, seed=3)
     assert files[0]["path"] == str(out) and files[0]["slots"] == 1000

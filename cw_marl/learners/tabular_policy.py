@@ -15,6 +15,7 @@ import numpy as np
 from cw_marl.core import BatchedCore
 from cw_marl.model.config import WorldConfig
 from cw_marl.solvers.belief_mdp import BeliefStateSpace
+from cw_marl.solvers.memory import memory_index, memory_strides, table_digits_per_user
 from cw_marl.solvers.value_iteration import BeliefMDPSolution, solve
 
 
@@ -28,15 +29,7 @@ def table_digits(last_seen: np.ndarray, k_since_seen: np.ndarray, K: int) -> np.
 
 def table_index(world: WorldConfig, K: int, position: np.ndarray, digits: np.ndarray) -> np.ndarray:
     """Flat table memory index in each UAV's frame (``digits [..., N]``, the covered user's ignored)."""
-    N = world.n_users
-    stride = (2 * K) ** np.arange(N - 2, -1, -1, dtype=np.int64)
-    out = np.zeros(position.shape, dtype=np.int64)
-    for z in range(N):
-        sel = position == z
-        if sel.any():
-            others = [i for i in range(N) if i != z]
-            out[sel] = (digits[sel][:, others] * stride).sum(axis=-1)
-    return out
+    return memory_index(position, digits, table_digits_per_user(K))
 
 
 class TabularPolicy:
@@ -73,9 +66,7 @@ def table_on_belief_mdp(greedy: np.ndarray, memory_cap: int, space: BeliefStateS
     k = np.where(stationary, K, np.minimum(d // 2 + 1, K))
     u = np.where(stationary, 0, d % 2)
     t = 2 * (k - 1) + u
-    N = space.world.n_users
-    stride = (2 * K) ** np.arange(N - 2, -1, -1, dtype=np.int64)
-    flat_tab = (t * stride).sum(axis=1)
+    flat_tab = (t * memory_strides(space.world.n_users, table_digits_per_user(K))).sum(axis=1)
     return np.ascontiguousarray(greedy[:, flat_tab, :])
 
 
@@ -89,3 +80,20 @@ def exact_return(world: WorldConfig, gamma: float, greedy: np.ndarray, memory_ca
     space = BeliefStateSpace(world, K_vi)
     policy = table_on_belief_mdp(greedy, memory_cap, space)
     return solve(world, gamma, K_vi, tolerance=tolerance, policy=policy)
+
+
+#: :func:`exact_return_if_small` evaluates a table exactly up to this many belief-MDP states
+EXACT_RETURN_MAX_STATES = 5_000_000
+
+
+def exact_return_if_small(world: WorldConfig, gamma: float, greedy: np.ndarray, memory_cap: int,
+                          max_states: int = EXACT_RETURN_MAX_STATES) -> float | None:
+    """The table's exact expected return from the standard start (:func:`exact_return` at the solver cap
+    ``max(K, default_memory_cap)``), or ``None`` where that belief MDP has more than ``max_states`` states."""
+    from cw_marl.solvers.api import default_memory_cap
+    from cw_marl.solvers.memory import belief_state_count
+
+    K_vi = max(memory_cap, default_memory_cap(world))
+    if belief_state_count(world.n_users, K_vi) > max_states:
+        return None
+    return exact_return(world, gamma, greedy, memory_cap, solver_cap=K_vi).value_stationary()

@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cw_marl.learners.tabular_policy import table_digits
+from cw_marl.learners.tabular_policy import table_digits, table_index
 from cw_marl.model.config import WorldConfig
 from cw_marl.solvers.belief_mdp import digit_of
 from cw_marl.solvers.value_iteration import BeliefMDPSolution
@@ -20,13 +20,9 @@ Decide = Callable[[int, int, np.ndarray, np.ndarray], int]
 
 
 def table_decider(world: WorldConfig, greedy: np.ndarray, memory_cap: int) -> Decide:
-    N = world.n_users
-    stride = (2 * memory_cap) ** np.arange(N - 2, -1, -1, dtype=np.int64)
-
     def decide(z: int, x: int, u: np.ndarray, k: np.ndarray) -> int:
         d = table_digits(np.asarray(u), np.asarray(k), memory_cap)
-        others = [i for i in range(N) if i != z]
-        a = int(greedy[z, int((d[others] * stride).sum()), x])
+        a = int(greedy[z, int(table_index(world, memory_cap, np.array(z), d)), x])
         return int(world.topology.action_targets[z, a])
 
     return decide
@@ -130,3 +126,20 @@ def ring_rule(decide: Decide, world: WorldConfig, k_max: int) -> dict:
             threshold = ko
             break
     return {"moves_toward_older": (toward_older / moves) if moves else None, "k_th_older": threshold}
+
+
+def threshold_readout(world: WorldConfig, greedy: np.ndarray, memory_cap: int) -> dict:
+    """The threshold structure of a learned table in the form this world has one: ``k_th`` per user for two
+    users (eqs. 46-47), the rule above A and above B for a line of three, the ring rule on a ring
+    (``cw-marl tabular`` prints it); ``{"k_th": None}`` elsewhere."""
+    decide = table_decider(world, greedy, memory_cap)
+    out: dict = {"k_th": None}
+    if world.n_users == 2:
+        out["k_th"] = two_user_k_th(decide, int(world.topology.travel[0, 1]), memory_cap)
+    elif world.topology.name == "line" and world.n_users == 3:
+        n = int(world.topology.travel[0, 1])
+        out["threshold_rule"] = {"above_A": line3_above_a(decide, n, memory_cap),
+                                 "above_B": line3_above_b(decide, n, memory_cap)}
+    elif world.topology.name == "ring":
+        out["threshold_rule"] = ring_rule(decide, world, memory_cap)
+    return out

@@ -45,11 +45,40 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cw_marl.compare import POLICIES, expand_pattern
+from cw_marl.model.validation import ConfigError
+from cw_marl.model.worlds import expand_pattern
+from cw_marl.policies import registry
 
 GRID_KEYS = ("topology", "n_users", "pattern", "travel_slots", "gamma", "seed", "method")
-EVALUATE_KEYS = {"episodes": 4000, "search_episodes": 2000, "tabular_updates": 200_000_000, "max_exact_users": 5,
-                 "train": False, "train_minutes": 10.0}
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """The defaults of ``cw-marl sweep`` (one home: the sweep file's keys and the CLI's flags fall back to
+    these). ``[evaluate]`` defaults are ``cw-marl compare``'s, from
+    :class:`~cw_marl.policies.registry.PolicySettings`."""
+
+    retries: int = 2
+    topology: tuple = ("ring",)
+    pattern: tuple = ("default",)
+    travel_slots: tuple = (2,)
+    gamma: tuple = (0.9,)
+    seed: tuple = (0,)
+    patterns: tuple = (("default", 0.2, 0.8),)   # (name, p, q) when the file has no [patterns]
+    executor: str = "auto"
+    workers: int | None = None                    # None: one per core
+    models_dir: str = "models"
+    out_root: str = "logs/sweeps"
+
+    @staticmethod
+    def evaluate() -> dict:
+        """The ``[evaluate]`` table's keys and defaults."""
+        defaults = registry.PolicySettings()
+        return {k: getattr(defaults, k) for k in registry.SWEEP_SETTINGS}
+
+
+DEFAULTS = SweepSettings()
+EVALUATE_KEYS = SweepSettings.evaluate()
 #: bump when a job's meaning changes, so old results are not reused for new code
 JOB_FORMAT = 1
 
@@ -75,7 +104,7 @@ class Sweep:
 
 
 def _fail(path, msg: str):
-    raise ValueError(f"{path}: {msg}")
+    raise ConfigError(f"{path}: {msg}")
 
 
 def job_key(config: dict) -> str:
@@ -102,7 +131,7 @@ def load_sweep(path: str | Path) -> Sweep:
     name = meta.get("name", path.stem)
     if not isinstance(name, str) or not name.replace("_", "").replace("-", "").isalnum():
         _fail(path, f"[sweep] name must be letters, digits, '_' or '-', got {name!r}")
-    retries = meta.get("retries", 2)
+    retries = meta.get("retries", DEFAULTS.retries)
     if not isinstance(retries, int) or not 0 <= retries <= 10:
         _fail(path, f"[sweep] retries must be an integer in 0..10, got {retries!r}")
     grid = raw.get("grid", {})
@@ -112,16 +141,14 @@ def load_sweep(path: str | Path) -> Sweep:
     missing = [k for k in ("n_users", "method") if k not in grid]
     if missing:
         _fail(path, f"[grid]: missing {missing}")
-    axes = {k: grid.get(k, d) for k, d in (("topology", ["ring"]), ("n_users", None), ("pattern", ["default"]),
-                                            ("travel_slots", [2]), ("gamma", [0.9]), ("seed", [0]),
-                                            ("method", None))}
+    axes = {k: grid.get(k, list(getattr(DEFAULTS, k)) if hasattr(DEFAULTS, k) else None) for k in GRID_KEYS}
     for k, v in axes.items():
         if not isinstance(v, list) or not v:
             _fail(path, f"[grid] {k} must be a non-empty list, got {v!r}")
     for m in axes["method"]:
-        if m not in POLICIES:
-            _fail(path, f"[grid] method {m!r} unknown; methods: {', '.join(POLICIES)}")
-    patterns = raw.get("patterns", {"default": {"p": 0.2, "q": 0.8}})
+        if m not in registry.REGISTRY:
+            _fail(path, f"[grid] method {m!r} unknown; methods: {', '.join(registry.names())}")
+    patterns = raw.get("patterns", {name: {"p": p, "q": q} for name, p, q in DEFAULTS.patterns})
     for pname in axes["pattern"]:
         if pname not in patterns:
             _fail(path, f"[grid] pattern {pname!r} has no [patterns.{pname}] table")

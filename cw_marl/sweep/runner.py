@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cw_marl.sweep.grid import Job, Sweep
+from cw_marl.model.validation import ConfigError
+from cw_marl.sweep.grid import DEFAULTS, Job, Sweep
 from cw_marl.sweep.jobs import run_job
 
 EXECUTORS = ("auto", "ray", "process", "serial")
@@ -190,14 +191,16 @@ def _ray_loop(jobs, models_dir, retries, on_done):
 
 
 # ------------------------------------------------------------------------------------------------ run
-def run_sweep(sweep: Sweep, executor: str = "auto", address: str | None = None, workers: int | None = None,
-              models_dir: str | Path = "models", out_root: str | Path = "logs/sweeps", progress: bool = True,
-              gather: bool = True) -> SweepReport:
+def run_sweep(sweep: Sweep, executor: str = DEFAULTS.executor, address: str | None = None,
+              workers: int | None = DEFAULTS.workers, models_dir: str | Path = DEFAULTS.models_dir,
+              out_root: str | Path = DEFAULTS.out_root, progress: bool = True, gather: bool = True) -> SweepReport:
+    """Run the jobs not yet finished under ``out_root/<name>/`` and gather the table (defaults:
+    :class:`~cw_marl.sweep.grid.SweepSettings`)."""
     if executor not in EXECUTORS:
-        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+        raise ConfigError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     workers = workers or os.cpu_count() or 1
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     if executor == "auto":
         if _ray_available():
             executor = "ray"
@@ -206,9 +209,9 @@ def run_sweep(sweep: Sweep, executor: str = "auto", address: str | None = None, 
                   "(pip install -e '.[ray]' for Ray)", file=sys.stderr)
             executor = "process"
     if executor == "ray" and not _ray_available():
-        raise ValueError("executor 'ray' needs Ray: pip install -e '.[ray]'")
+        raise ConfigError("executor 'ray' needs Ray: pip install -e '.[ray]'")
     if address is not None and executor != "ray":
-        raise ValueError("--address needs the Ray executor")
+        raise ConfigError("--address needs the Ray executor")
     store = ResultStore(Path(out_root) / sweep.name)
     models_dir = str(Path(models_dir).resolve())
     pending = [j for j in sweep.jobs if store.status(j.key) != "finished"]
@@ -304,25 +307,19 @@ def write_table(sweep: Sweep, store: ResultStore) -> dict:
 
 def write_plots(rows: list[dict], root: Path) -> dict:
     """The compare plot per (topology, pattern, travel slots, gamma, seed) over the user counts."""
-    from cw_marl.compare import POLICIES, CompareResult, CompareSettings, Row, plot
-    from cw_marl.model.config import make_world
+    from cw_marl.policies.registry import names
+    from cw_marl.viz.compare_plot import Point, plot_points
 
     groups = defaultdict(list)
     for r in rows:
         groups[(r["topology"], r["pattern"], r["travel_slots"], r["gamma"], r["seed"])].append(r)
     out = {}
     for (topo, pattern, n, gamma, seed), rs in groups.items():
-        Ns = sorted({r["n_users"] for r in rs})
         if topo == "two_user":
             continue
-        policies = tuple(p for p in POLICIES if any(r["policy"] == p for r in rs))
-        worlds = [make_world(topo, N, n) for N in Ns]  # only the user counts are read by the plot
-        res = CompareResult(gamma, CompareSettings(policies=policies), worlds)
-        for r in rs:
-            res.rows.append(Row(topo, r["n_users"], r["policy"],
-                                mean_return=math.nan if r["mean_return"] is None else r["mean_return"],
-                                ci95=math.nan if r["ci95"] is None else r["ci95"]))
+        policies = tuple(p for p in names() if any(r["policy"] == p for r in rs))
+        points = [Point(r["n_users"], r["policy"], r["mean_return"], r["ci95"]) for r in rs]
         path = root / f"plot_{topo}_{pattern}_n{n}_g{gamma}_s{seed}.png"
-        plot(res, path, f"{topo}, {pattern} users, n = {n}, gamma = {gamma}, seed {seed}")
+        plot_points(points, policies, gamma, path, f"{topo}, {pattern} users, n = {n}, gamma = {gamma}, seed {seed}")
         out[f"plot_{topo}_{pattern}_n{n}_g{gamma}_s{seed}"] = path
     return out

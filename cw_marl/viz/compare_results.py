@@ -7,9 +7,9 @@ import math
 from pathlib import Path
 
 from cw_marl import compare as cmp
-
-USERS = (3, 4, 5, 8, 16, 32)
-PATTERNS = {"homogeneous": (0.2, 0.8), "hotcold": ([0.3, 0.05], [0.9, 0.6])}
+from cw_marl.model.worlds import RING_PATTERNS as PATTERNS
+from cw_marl.model.worlds import RING_USERS as USERS
+from cw_marl.viz.compare_plot import plot_result
 
 
 def _checks(result: cmp.CompareResult) -> list[str]:
@@ -55,11 +55,11 @@ def compare_section(figures: Path, models_dir: Path, episodes: int = 20000, seed
               "decisions (`--train --train-minutes 15`: they stop at `total_frames` after about 11 minutes, two "
               "trainings side by side)). Definitions: `docs/baselines.md`.", ""]
     figures.mkdir(parents=True, exist_ok=True)
-    for label, (p, q) in PATTERNS.items():
-        worlds = cmp.worlds_for("ring", USERS, 2, p, q, repeat=True)
-        result = cmp.compare(worlds, 0.9, cmp.CompareSettings(episodes=episodes, seed=seed, models_dir=models_dir))
+    settings = cmp.CompareSettings(episodes=episodes, seed=seed, models_dir=models_dir)
+    for ring in cmp.compare_rings(settings):
+        label, p, q, result = ring.label, ring.p, ring.q, ring.result
         png = figures / f"compare_rings_{label}.png"
-        cmp.plot(result, png, f"ring, {label} users (p = {p}, q = {q}), n = 2, gamma = 0.9")
+        plot_result(result, png, ring.title)
         parts += [f"### {label} users (p = {p}, q = {q}{', repeated around the ring' if isinstance(p, list) else ''})",
                   "", cmp.wide_table(result), f"![{label}](figures/{png.name})", "", "Checks on these numbers:", ""]
         parts += [f"- {c}" for c in _checks(result)]

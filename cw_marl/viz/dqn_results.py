@@ -1,43 +1,16 @@
 """The recurrent DQN's shipped checkpoints beside the optimum, the best memoryless rule and the best
-threshold rule, on common random numbers (``cw-marl figures --only dqn``)."""
+threshold rule, on common random numbers (``cw-marl figures --only dqn``): the numbers come from
+:func:`cw_marl.compare.checkpoint_comparison`; this module only lays them out."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from cw_marl.evaluate import Evaluation, evaluate, paired_diff, paired_ratio
-from cw_marl.learners.dqn_policy import load_policy
-from cw_marl.policies.baselines import AlwaysStay, RoundRobin
-from cw_marl.policies.optimal import TablePolicy
-from cw_marl.policies.search import MemorylessPolicy, best_memoryless, best_round_robin_threshold
-from cw_marl.solvers.api import DEFAULT_STATE_BUDGET, default_memory_cap
-from cw_marl.solvers.value_iteration import solve
+from cw_marl.compare import checkpoint_comparison, evaluate_checkpoint
+from cw_marl.evaluate import Evaluation, paired_diff, paired_ratio
 
 SHIPPED = ("ring4_hetero", "ring5_hotcold", "ring4_far", "ring16_hetero")
 ABLATION = ("ring5_hotcold", "ring5_hotcold_memory_gru", "ring5_hotcold_memory_mlp")
-
-
-def compare_model(path: Path, episodes: int, seed: int = 0, search_episodes: int = 8000) -> dict:
-    pol = load_policy(path)
-    world = pol.world
-    gamma = pol.config.gamma
-    N = world.n_users
-    rows: dict[str, Evaluation] = {"dqn": evaluate(world, pol.batched, gamma, episodes=episodes, seed=seed)}
-    exact = None
-    K = default_memory_cap(world, tolerance=3e-3)
-    if N <= 5 and N * 2 * (2 * K - 1) ** (N - 1) <= DEFAULT_STATE_BUDGET:
-        sol = solve(world, gamma, K, tolerance=1e-7)
-        exact = (sol.value_stationary(), sol.memory_cap, sol.cap_error)
-        rows["optimal"] = evaluate(world, TablePolicy(sol), gamma, episodes=episodes, seed=seed)
-    table, _ = best_memoryless(world, gamma, episodes=search_episodes, seed=seed + 1)
-    rows["memoryless"] = evaluate(world, MemorylessPolicy(table), gamma, episodes=episodes, seed=seed)
-    thr, _ = best_round_robin_threshold(world, gamma, episodes=search_episodes, seed=seed + 1)
-    rows["threshold"] = evaluate(world, thr, gamma, episodes=episodes, seed=seed)
-    for tie in ("low", "high"):
-        rows[f"round_robin_{tie}"] = evaluate(world, RoundRobin(0, tie), gamma, episodes=episodes, seed=seed)
-    rows["always_stay"] = evaluate(world, AlwaysStay(), gamma, episodes=episodes, seed=seed)
-    return {"path": path, "world": world, "rows": rows, "exact": exact, "threshold": thr,
-            "memoryless": table, "meta": pol.metadata}
 
 
 def _fmt(e: Evaluation) -> str:
@@ -54,7 +27,7 @@ def dqn_section(models_dir: Path, episodes: int = 20000) -> str:
             lines.append(f"| {name} | checkpoint missing: train it with `cw-marl train --config "
                          f"train/{name}.toml` | | | | | | |")
             continue
-        c = compare_model(path, episodes)
+        c = checkpoint_comparison(path, episodes)
         r = c["rows"]
         if "optimal" in r:
             ratio, ci = paired_ratio(r["dqn"], r["optimal"])
@@ -79,8 +52,7 @@ def dqn_section(models_dir: Path, episodes: int = 20000) -> str:
         if not path.exists():
             abl.append(f"| {name} | missing: `cw-marl train --config train/{name}.toml` | | | |")
             continue
-        pol = load_policy(path)
-        ev = evaluate(pol.world, pol.batched, pol.config.gamma, episodes=episodes, seed=0)
+        pol, ev = evaluate_checkpoint(path, episodes, seed=0)
         if base is None:
             base = ev
         d, dci = paired_diff(ev, base)

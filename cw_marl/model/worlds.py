@@ -1,0 +1,77 @@
+"""Families of worlds by pattern, and the key that says two worlds are the same decision problem.
+
+Shared by ``cw-marl compare``, sweeps (``sweeps/*.toml``), the demo and the figures, so none of them has
+to import another for it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+
+import numpy as np
+
+from cw_marl.model.config import WorldConfig, make_world
+from cw_marl.model.validation import ConfigError
+
+#: the user counts of the comparison rings (docs/RESULTS.md, ``cw-marl demo``, sweeps/compare_rings.toml)
+RING_USERS = (3, 4, 5, 8, 16, 32)
+#: p and q per user pattern; a list is repeated around the ring (the hot/cold pattern of ring5_hotcold)
+RING_PATTERNS: dict[str, tuple] = {"homogeneous": (0.2, 0.8), "hotcold": ([0.3, 0.05], [0.9, 0.6])}
+
+
+def expand_pattern(values: float | Sequence[float], n_users: int, name: str, repeat: bool) -> float | list[float]:
+    """A scalar stays a scalar; a list must have ``n_users`` entries, or with ``repeat`` is repeated cyclically."""
+    if np.isscalar(values):
+        return float(values)
+    values = [float(v) for v in values]
+    if len(values) == n_users:
+        return values
+    if not repeat:
+        raise ConfigError(f"{name} has {len(values)} values for {n_users} users: give one per user, one value, "
+                         f"or --repeat to repeat the list as a pattern")
+    return [values[i % len(values)] for i in range(n_users)]
+
+
+def worlds_for(topology: str, n_users: Sequence[int], travel_slots=2, p=0.2, q=0.8, reward: float = 1.0,
+               repeat: bool = False, n_uavs: int = 1) -> list[WorldConfig]:
+    """One world per user count, ``p`` / ``q`` expanded by :func:`expand_pattern`."""
+    return [make_world(topology, N, travel_slots, expand_pattern(p, N, "p", repeat), expand_pattern(q, N, "q", repeat),
+                       reward=reward, n_uavs=n_uavs) for N in n_users]
+
+
+def ring_worlds(pattern: str, users: Sequence[int] = RING_USERS, travel_slots: int = 2) -> list[WorldConfig]:
+    """The comparison rings of one of :data:`RING_PATTERNS` (the pattern repeated around each ring)."""
+    if pattern not in RING_PATTERNS:
+        raise ConfigError(f"pattern must be one of {', '.join(RING_PATTERNS)}, got {pattern!r}")
+    p, q = RING_PATTERNS[pattern]
+    return worlds_for("ring", users, travel_slots, p, q, repeat=True)
+
+
+def world_key(world: WorldConfig) -> dict:
+    """The part of the env config that defines the decision problem (not obs_mode / max_slots)."""
+    kw = world.env_kwargs()
+    kw.pop("obs_mode")
+    kw.pop("max_slots")
+    return kw
+
+
+def world_label(world: WorldConfig) -> str:
+    """``<topology><N>_<6 hex digits of world_key>``: short, and equal only for the same decision problem."""
+    digest = hashlib.sha1(json.dumps(world_key(world), sort_keys=True).encode()).hexdigest()[:6]
+    return f"{world.topology.name}{world.n_users}_{digest}"
+
+
+def same_key(a: dict, b: dict) -> bool:
+    """Two :func:`world_key` dicts equal up to 1e-12 in their float lists."""
+    if set(a) != set(b):
+        return False
+    for k in a:
+        x, y = a[k], b[k]
+        if isinstance(x, list) and isinstance(y, list):
+            if len(x) != len(y) or not np.allclose(x, y, rtol=0, atol=1e-12):
+                return False
+        elif x != y:
+            return False
+    return True

@@ -1,0 +1,336 @@
+"""Every policy by name: how to build it on a world, and what building it needs.
+
+``cw-marl compare``, sweeps (``method = [...]``), ``cw-marl inspect --policy``, ``evaluate --vs-optimal``
+and the figures all build policies here, so a name means the same policy everywhere.
+
+**Registering a policy is one entry** in :data:`REGISTRY` below (in table order)::
+
+    PolicySpec("planner", "cw_marl.policies.planner:build_planner", needs=("solve",),
+               summary="one line for --help and docs/baselines.md"),
+
+``build`` is a function, or ``"module:function"`` imported on first use (so this module stays light and
+a new policy needs no import here). It is called as ``build(world, gamma, settings)`` with a
+:class:`PolicySettings` and returns ``(policy, detail)``: a :class:`~cw_marl.policies.base.BatchedPolicy`
+and a short string for the table's detail column. Where the policy cannot run on this world (too many
+users for the solver, several UAVs for a one-UAV rule, no checkpoint ...) it raises
+:class:`PolicyUnavailableError` with the reason, which goes into the table instead of a number.
+``needs`` says what building costs (``solve``: the exact solver, ``search``: a Monte Carlo search,
+``train``: a learner, ``load``: a checkpoint; empty: nothing), and ``compare_default`` whether the name
+is in ``cw-marl compare``'s default table (the docs/RESULTS.md tables list exactly those).
+A policy that ``needs`` ``load`` is taken from a file (``inspect --model``), not by name.
+
+The optimum as a policy has one home, :func:`optimal_policy`, with one memory-cap rule
+(:data:`OPTIMAL_CAP_ERROR`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import ConfigError, check_int, check_real
+
+NEEDS = ("solve", "search", "train", "load")
+#: The exact optimum is solved on the spot up to this many users by default (ring N = 6 takes ~1 min and
+#: ~1 GiB here); ``max_exact_users`` raises it up to the solver's limit of 8.
+DEFAULT_MAX_EXACT_USERS = 5
+#: Q-tables up to this many entries are trained on the spot (the memory cap is lowered to fit).
+TABULAR_ENTRY_LIMIT = 3_000_000
+#: The one memory-cap rule of :func:`optimal_policy`: the smallest cap ``K`` whose belief error
+#: ``max_i |q_i - p_i|^K`` (``cap_error``, eq. 3 truncated at ``K``) is at most this.
+#:
+#: Why 3e-3 and not the 1e-3 ``evaluate --vs-optimal`` used: every optimum in docs/RESULTS.md (the compare
+#: tables, the DQN section) was solved at 3e-3, and at that cap the optimum's value agrees with the 1e-3
+#: one to far below any Monte Carlo CI we report (ring N = 4 and 5, p = 0.2, q = 0.8: measured in
+#: tests/test_policies.py::test_optimal_cap_rule_changes_the_value_below_the_monte_carlo_noise), while the
+#: state count grows as ``(2K - 1)^(N - 1)``: at N = 5 the 1e-3 cap (K = 14) has 1.9x the states of the
+#: 3e-3 one (K = 12). The cap is never lowered to fit: a world whose capped MDP is over the solver's state
+#: budget has no optimum row (a silently looser cap would be a different problem).
+OPTIMAL_CAP_ERROR = 3e-3
+
+
+class PolicyUnavailableError(Exception):
+    """A policy that cannot run on this world; the message goes into the table."""
+
+
+@dataclass
+class PolicySettings:
+    """What building and evaluating a policy takes; the defaults of ``cw-marl compare`` and of a sweep's
+    ``[evaluate]`` table (one home: both read them from here)."""
+
+    episodes: int = 4000                # Monte Carlo episodes, common random numbers from ``seed``
+    seed: int = 0
+    search_episodes: int = 2000         # for the best k_th of the threshold rule (on seed + 1)
+    models_dir: Path = Path("models")
+    dqn_model: Path | None = None       # this checkpoint is the dqn row (instead of a search of models_dir)
+    train: bool = False                 # train a DQN where no checkpoint matches the world
+    train_minutes: float = 10.0
+    tabular_updates: int = 200_000_000
+    max_exact_users: int = DEFAULT_MAX_EXACT_USERS
+    progress: bool = True
+
+    def validated(self) -> PolicySettings:
+        check_int("episodes", self.episodes, 2)
+        check_int("search_episodes", self.search_episodes, 2)
+        check_int("tabular_updates", self.tabular_updates, 1)
+        check_int("max_exact_users", self.max_exact_users, 2, 8)
+        check_int("seed", self.seed, 0)
+        if not isinstance(self.train, bool):
+            raise ConfigError(f"train must be true or false, got {self.train!r}")
+        check_real("train_minutes", self.train_minutes, 0.0, 1e6, low_open=True)
+        return self
+
+
+#: the fields of :class:`PolicySettings` a sweep file's ``[evaluate]`` table may set
+SWEEP_SETTINGS = ("episodes", "search_episodes", "tabular_updates", "max_exact_users", "train", "train_minutes")
+
+Build = Callable[[WorldConfig, float, PolicySettings], tuple]
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    name: str
+    build: Build | str
+    needs: tuple[str, ...] = ()
+    summary: str = ""
+    compare_default: bool = False
+
+    def builder(self) -> Build:
+        if callable(self.build):
+            return self.build
+        module, _, func = self.build.partition(":")
+        return getattr(importlib.import_module(module), func)
+
+
+# ------------------------------------------------------------------------------------ the optimum
+def optimal_cap(world: WorldConfig, max_users: int = DEFAULT_MAX_EXACT_USERS) -> int:
+    """The memory cap of :func:`optimal_policy` on ``world`` (:data:`OPTIMAL_CAP_ERROR`), or
+    :class:`PolicyUnavailableError` where the exact solver is not run on it."""
+    from cw_marl.solvers.api import DEFAULT_STATE_BUDGET
+    from cw_marl.solvers.belief_mdp import memory_cap_for
+    from cw_marl.solvers.memory import belief_state_count
+
+    if world.n_uavs != 1:
+        raise PolicyUnavailableError(f"not solved: the exact solver drives one UAV (n_uavs = {world.n_uavs})")
+    if world.n_users > max_users:
+        raise PolicyUnavailableError(f"not solved: N > {max_users} (raise --max-exact-users, up to 8)")
+    K = memory_cap_for(world, OPTIMAL_CAP_ERROR)
+    states = belief_state_count(world.n_users, K)
+    if states > DEFAULT_STATE_BUDGET:
+        raise PolicyUnavailableError(f"not solved: {states:,} states at K={K} (cap error {OPTIMAL_CAP_ERROR}), over "
+                                     f"the budget of {DEFAULT_STATE_BUDGET:,.0f}")
+    return K
+
+
+def optimal_policy(world: WorldConfig, gamma: float, max_users: int = DEFAULT_MAX_EXACT_USERS):
+    """The exact optimum as a batched policy: ``(TablePolicy, BeliefMDPSolution)``, value iteration to
+    1e-7 at :func:`optimal_cap`. The one place the optimum is built (compare, sweeps, inspect,
+    ``evaluate --vs-optimal`` and the figures)."""
+    from cw_marl.policies.optimal import TablePolicy
+    from cw_marl.solvers.value_iteration import solve
+
+    sol = solve(world, gamma, optimal_cap(world, max_users), tolerance=1e-7)
+    return TablePolicy(sol), sol
+
+
+def _optimal(world, gamma, s):
+    pol, sol = optimal_policy(world, gamma, s.max_exact_users)
+    return pol, f"value iteration, K={sol.memory_cap}, V={sol.value_stationary():.4f}"
+
+
+# ---------------------------------------------------------------------------------- other builders
+def _threshold(world, gamma, s):
+    from cw_marl.policies.search import best_round_robin_threshold
+
+    pol, _ = best_round_robin_threshold(world, gamma, episodes=s.search_episodes, seed=s.seed + 1)
+    return pol, f"k_th={pol.k_th}, tie={pol.tie_break}"
+
+
+def tabular_cap(world: WorldConfig) -> int | None:
+    """Largest memory cap ``K <= 12`` whose Q-table has at most :data:`TABULAR_ENTRY_LIMIT` entries."""
+    from cw_marl.learners.tabular import table_entries
+
+    n_min = int(world.topology.travel.max()) + 1
+    for K in range(12, n_min - 1, -1):
+        if world.n_uavs == 1 and table_entries(world, K) <= TABULAR_ENTRY_LIMIT:
+            return K
+    return None
+
+
+def _tabular_q(world, gamma, s):
+    from cw_marl.learners.tabular import TabularConfig, TabularQLearner
+    from cw_marl.learners.tabular_policy import TabularPolicy
+
+    K = tabular_cap(world)
+    if K is None:
+        raise PolicyUnavailableError(f"no Q-table: over {TABULAR_ENTRY_LIMIT:,} entries at the smallest memory cap")
+    learner = TabularQLearner(world, TabularConfig(gamma=gamma, memory_cap=K, seed=s.seed))
+    learner.train(s.tabular_updates)
+    return TabularPolicy(world, learner.greedy(), K), f"K={K}, {s.tabular_updates:.2g} updates"
+
+
+def find_checkpoint(world: WorldConfig, models_dir: Path, gamma: float) -> Path | None:
+    """A checkpoint in ``models_dir`` trained on this decision problem (same users, graph and gamma);
+    ``local``-observation ones first, then by name."""
+    from cw_marl.learners.dqn_policy import read_checkpoint
+    from cw_marl.model.worlds import same_key, world_key
+
+    want = world_key(world)
+    found = []
+    for path in sorted(Path(models_dir).glob("*.pt")):
+        try:
+            blob = read_checkpoint(path)
+        except ValueError:
+            continue
+        kw = dict(blob["world"])
+        obs_mode = kw.pop("obs_mode", "local")
+        kw.pop("max_slots", None)
+        if not math.isclose(float(blob["learner"].get("gamma", -1)), gamma):
+            continue
+        if same_key(kw, want):
+            found.append((obs_mode != "local", path.name, path))
+    return min(found)[2] if found else None
+
+
+def train_dqn(world: WorldConfig, gamma: float, s: PolicySettings, run: str | None = None) -> Path:
+    """Train the recurrent DQN with the default learner settings for ``train_minutes`` in a run folder of its
+    own, ``logs/runs/<run>-<time>/`` (``run`` defaults to ``compare_<world label>``), and return that run's
+    ``best.pt``. Nothing is written to ``models_dir``: ``cw-marl promote RUN`` publishes it."""
+    from cw_marl.learners.dqn import DQNConfig
+    from cw_marl.learners.dqn_train import train
+    from cw_marl.model.config import make_world
+    from cw_marl.model.worlds import world_label
+
+    cfg = DQNConfig(gamma=gamma)
+    train_world = make_world(**{**world.env_kwargs(), "obs_mode": "local", "max_slots": cfg.max_slots})
+    res = train(train_world, cfg, run or f"compare_{world_label(world)}", minutes=s.train_minutes,
+                progress=s.progress, reference=False)
+    return res.model_path
+
+
+def _dqn(world, gamma, s):
+    from cw_marl.learners.dqn_policy import load_policy
+
+    path = s.dqn_model if s.dqn_model is not None else find_checkpoint(world, s.models_dir, gamma)
+    if path is None and s.train:
+        path = train_dqn(world, gamma, s)
+    if path is None:
+        raise PolicyUnavailableError(f"no checkpoint in {s.models_dir}/ for this world (pass --train to train one)")
+    return load_policy(path).batched, str(path)
+
+
+def _simple(make: Callable[[WorldConfig, float, PolicySettings], object], detail: str = "") -> Build:
+    def build(world, gamma, s):
+        return make(world, gamma, s), detail
+
+    return build
+
+
+def _always_stay(world, gamma, s):
+    from cw_marl.policies.baselines import AlwaysStay
+
+    return AlwaysStay()
+
+
+def _always_move(world, gamma, s):
+    from cw_marl.policies.baselines import AlwaysMove
+
+    return AlwaysMove()
+
+
+def _round_robin(world, gamma, s):
+    from cw_marl.policies.baselines import RoundRobin
+
+    return RoundRobin(k_th=0, tie_break="low")
+
+
+def _myopic(world, gamma, s):
+    from cw_marl.policies.index import Myopic
+
+    return Myopic(gamma)
+
+
+def _whittle(world, gamma, s):
+    from cw_marl.policies.index import Whittle
+
+    return Whittle(gamma)
+
+
+def _random(world, gamma, s):
+    from cw_marl.policies.baselines import RandomPolicy
+
+    return RandomPolicy(seed=s.seed)
+
+
+# ---------------------------------------------------------------------------------------- registry
+#: Every policy, in table order. Add one entry to register a new one (see the module docstring).
+REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
+    PolicySpec("optimal", _optimal, ("solve",), "the exact optimum: value iteration on the capped belief MDP",
+               compare_default=True),
+    PolicySpec("threshold", _threshold, ("search",), "round robin that waits until k >= k_th (best k_th searched)",
+               compare_default=True),
+    PolicySpec("tabular_q", _tabular_q, ("train",), "the greedy table of Algorithm 1 (refined Q-learning)",
+               compare_default=True),
+    PolicySpec("dqn", _dqn, ("load", "train"), "the recurrent DQN checkpoint of this world", compare_default=True),
+    PolicySpec("always_stay", _simple(_always_stay), (), "never leave the start user", compare_default=True),
+    PolicySpec("always_move", _simple(_always_move), (), "fly on after every slot", compare_default=True),
+    PolicySpec("round_robin", _simple(_round_robin, "tie=low"), (), "leave an idle user for the one seen longest ago",
+               compare_default=True),
+    PolicySpec("myopic", _simple(_myopic), (), "the largest expected reward per slot of travel",
+               compare_default=True),
+    PolicySpec("whittle", _simple(_whittle), (), "the largest Whittle index", compare_default=True),
+    PolicySpec("random", _simple(_random), (), "a uniformly random legal action", compare_default=True),
+)}
+
+
+def names() -> tuple[str, ...]:
+    """Every registered name, in table order."""
+    return tuple(REGISTRY)
+
+
+def compare_defaults() -> tuple[str, ...]:
+    """The names in ``cw-marl compare``'s default table, in table order."""
+    return tuple(n for n, spec in REGISTRY.items() if spec.compare_default)
+
+
+def by_name() -> tuple[str, ...]:
+    """Names that can be built from a world alone (not from a checkpoint file): ``inspect --policy``."""
+    return tuple(n for n, spec in REGISTRY.items() if "load" not in spec.needs)
+
+
+def spec(name: str) -> PolicySpec:
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ConfigError(f"unknown policy {name!r}; known: {', '.join(REGISTRY)}") from None
+
+
+def check_names(policies, what: str = "policies") -> tuple[str, ...]:
+    """A non-empty tuple of registered names, or a ValueError naming the unknown ones."""
+    policies = tuple(policies)
+    unknown = [p for p in policies if p not in REGISTRY]
+    if unknown or not policies:
+        raise ConfigError(f"{what} must be a non-empty subset of {', '.join(REGISTRY)}; got {unknown or 'none'}")
+    return policies
+
+
+def make_policy(name: str, world: WorldConfig, gamma: float, settings: PolicySettings | None = None):
+    """The batched policy called ``name`` on ``world`` and a detail string for the table
+    (:class:`PolicyUnavailableError` where it cannot run there)."""
+    return spec(name).builder()(world, gamma, settings or PolicySettings())
+
+
+def run_policy(name: str, world: WorldConfig, gamma: float, settings: PolicySettings):
+    """Build ``name`` and evaluate it on common random numbers from ``settings.seed``:
+    ``(Evaluation or None, detail)``; ``None`` with the reason as detail where it is unavailable."""
+    from cw_marl.evaluate import evaluate
+
+    try:
+        policy, detail = make_policy(name, world, gamma, settings)
+    except PolicyUnavailableError as exc:
+        return None, str(exc)
+    return evaluate(world, policy, gamma, episodes=settings.episodes, seed=settings.seed), detail
