@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench clean browser
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,12 +16,21 @@ $(STAMP): pyproject.toml constraints.txt
 demo: $(STAMP)
 	$(VENV)/bin/cw-marl demo
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m ruff check cw_marl tests
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(VENV)/bin/cw-marl bench env --json
+
+# Headless Chromium for tests/test_browser.py (Rerun's web viewer in a real browser): Debian's `chromium`,
+# installed only where absent (as root, or with password-less sudo). Playwright's own browser download is not
+# used. A failed install does not stop `make test`: that one test then skips and says why.
+browser:
+	@if [ -x /usr/bin/chromium ] || command -v chromium >/dev/null 2>&1; then :; \
+	else SUDO=$$([ "$$(id -u)" = 0 ] || echo "sudo -n"); \
+	  { $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium; } \
+	  || echo "make browser: could not install chromium; tests/test_browser.py will skip"; fi
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -123,20 +123,34 @@ def run_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int)
     return out
 
 
-def blueprint():
+def blueprint(world: WorldConfig, has_q_values: bool):
+    """The default layout: the graph (users, UAV) above the decision log on the left; the belief plot, large,
+    above the Q-values (only where the policy has them), the reward and the return on the right. Paused on the
+    ``slot`` timeline, side panels folded, so the episode is what a viewer first sees."""
     import rerun.blueprint as rrb
 
+    N = world.n_users
+    plots = [rrb.TimeSeriesView(origin="belief", name="belief b_j that each user is active (UAV's memory, eq. 3)",
+                                axis_y=rrb.ScalarAxis(range=(0.0, 1.0)), plot_legend=rrb.PlotLegend(visible=N <= 12))]
+    shares = [3.0]
+    if has_q_values:
+        plots.append(rrb.TimeSeriesView(origin="q_values", name="Q-values per action (at decisions)"))
+        shares.append(1.5)
+    plots += [rrb.TimeSeriesView(origin="reward", name="reward", plot_legend=rrb.PlotLegend(visible=False)),
+              rrb.TimeSeriesView(origin="return", name="discounted return so far",
+                                 plot_legend=rrb.PlotLegend(visible=False))]
+    shares += [1.0, 1.0]
+    graph = rrb.Spatial2DView(origin="world",
+                              name=f"{world.topology.name}: users (green active, grey idle), the UAV (red)")
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial2DView(origin="world", name="ring"), rrb.TextLogView(origin="decisions",
-                                                                                          name="decisions")),
-            rrb.Vertical(rrb.TimeSeriesView(origin="belief", name="belief b_j (UAV's memory)"),
-                         rrb.TimeSeriesView(origin="q_values", name="Q-values per action"),
-                         rrb.TimeSeriesView(origin="reward", name="reward"),
-                         rrb.TimeSeriesView(origin="return", name="discounted return so far")),
-            column_shares=[3, 2],
+            rrb.Vertical(graph, rrb.TextLogView(origin="decisions", name="decisions"), row_shares=[3, 2]),
+            rrb.Vertical(*plots, row_shares=shares),
+            column_shares=[2, 3],
         ),
-        collapse_panels=True,
+        rrb.TimePanel(state="collapsed", timeline="slot", play_state="paused"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
     )
 
 
@@ -149,11 +163,13 @@ def write_recording(world: WorldConfig, trace: EpisodeTrace, path: Path, recordi
     xy = layout(world)
     ts = rr.TimeColumn("slot", sequence=np.arange(T))
     with rr.RecordingStream("cw-marl", recording_id=recording_id) as rec:
-        rec.save(str(path), default_blueprint=blueprint())
+        has_q = bool(np.isfinite(trace.q_values).any())
+        rec.save(str(path), default_blueprint=blueprint(world, has_q))
         edges = [[xy[i], xy[j]] for i, j, _ in world.topology.edges]
         rec.log("world/edges", rr.LineStrips2D(edges, colors=[0x555555FF], radii=0.005), static=True)
         rec.log("world/users", rr.Points2D(xy, labels=[f"user {i}" for i in range(N)], radii=0.05,
                                            show_labels=N <= 16), static=True)
+        rec.log("world/uav", rr.Points2D.from_fields(draw_order=40.0), static=True)  # above the users
         rec.log("belief", rr.SeriesLines(names=[f"user {i}" for i in range(N)]), static=True)
         A = trace.q_values.shape[1]
         rec.log("q_values", rr.SeriesLines(names=["stay"] + [f"neighbour {a}" for a in range(1, A)]), static=True)
