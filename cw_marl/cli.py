@@ -516,6 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_world_flags(p, n_users_list=True)
     p.add_argument("--repeat", action="store_true", default=None,
                    help="repeat --p/--q lists cyclically to each user count (the hot/cold pattern)")
+    p.add_argument("--share-observations", action="store_true", default=None,
+                   help="a fleet (--n-uavs > 1) with one team memory: every UAV knows what any UAV has seen")
     p.add_argument("--model", default=None, help="compare on this checkpoint's own config (and with it as dqn)")
     p.add_argument("--models", default=None, help=f"folder searched for a DQN checkpoint of each world (default "
                    f"{COMPARE.models_dir})")

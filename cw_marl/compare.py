@@ -45,6 +45,7 @@ class CompareSettings(PolicySettings):
     q: float | list[float] = 0.8
     reward: float = 1.0
     n_uavs: int = 1
+    share_observations: bool = False              # a fleet's one team memory (docs/model.md, "Several UAVs")
     repeat: bool = False                          # repeat p / q lists cyclically to each user count
     gamma: float = 0.9
     out: Path = Path("logs/compare")
@@ -57,6 +58,8 @@ class CompareSettings(PolicySettings):
         check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
         if not isinstance(self.repeat, bool):
             raise ConfigError(f"repeat must be true or false, got {self.repeat!r}")
+        if not isinstance(self.share_observations, bool):
+            raise ConfigError(f"share_observations must be true or false, got {self.share_observations!r}")
         return self
 
     def worlds(self) -> list[WorldConfig]:
@@ -65,7 +68,7 @@ class CompareSettings(PolicySettings):
         if not n_users:
             raise ConfigError("n_users: give one or more user counts, e.g. --n-users 3,4,5")
         return worlds_for(self.topology, n_users, self.travel_slots, self.p, self.q, self.reward,
-                          repeat=bool(self.repeat), n_uavs=self.n_uavs)
+                          repeat=bool(self.repeat), n_uavs=self.n_uavs, share_observations=self.share_observations)
 
 
 @dataclass
@@ -99,7 +102,8 @@ class CompareResult:
 
 
 #: the keys a ``--config`` file may set (a ``[compare]`` table, or the file's top level)
-CONFIG_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "repeat", "episodes",
+CONFIG_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "share_observations", "gamma",
+               "repeat", "episodes",
                "seed", "policies", "train", "train_minutes", "tabular_updates", "max_exact_users", "search_episodes")
 
 

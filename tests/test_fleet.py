@@ -316,3 +316,32 @@ def test_team_memory_merges_decentralised_memories():
     kk = np.where(core.k_since_seen < 0, 10**9, core.k_since_seen)
     np.testing.assert_array_equal(np.where(kk.min(axis=1) == 10**9, -1, kk.min(axis=1)), k)
     assert last.shape == (8, 5)
+
+
+def test_registry_builds_every_fleet_policy_and_the_team_optimum():
+    from cw_marl.policies import registry
+
+    world = make_world("ring", 4, 2, 0.2, 0.8, n_uavs=2, share_observations=True)
+    s = registry.PolicySettings(episodes=200, search_episodes=100)
+    values = {}
+    for name in registry.FLEET_POLICIES:
+        ev, detail = registry.run_policy(name, world, 0.9, s)
+        assert ev is not None, (name, detail)
+        values[name] = ev.mean_return
+    assert "team value iteration" in registry.make_policy("optimal", world, 0.9, s)[1]
+    with pytest.raises(registry.PolicyUnavailableError, match="ring"):
+        registry.make_policy("spaced_round_robin", make_world("line", 4, n_uavs=2), 0.9, s)
+
+
+def test_cli_compare_runs_a_shared_fleet(tmp_path):
+    import json
+
+    out = subprocess.run([sys.executable, "-m", "cw_marl.cli", "compare", "--topology", "ring", "--n-users", "3",
+                          "--n-uavs", "2", "--share-observations", "--policies",
+                          "optimal,myopic,myopic_coordinated,partition", "--episodes", "100", "--out", str(tmp_path),
+                          "--json"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res["worlds"][0]["n_uavs"] == 2 and res["worlds"][0]["share_observations"] is True
+    assert [r["policy"] for r in res["rows"]] == ["optimal", "myopic", "myopic_coordinated", "partition"]
+    assert all(r["mean_return"] is not None for r in res["rows"])

@@ -35,10 +35,10 @@ def expand_pattern(values: float | Sequence[float], n_users: int, name: str, rep
 
 
 def worlds_for(topology: str, n_users: Sequence[int], travel_slots=2, p=0.2, q=0.8, reward: float = 1.0,
-               repeat: bool = False, n_uavs: int = 1) -> list[WorldConfig]:
+               repeat: bool = False, n_uavs: int = 1, share_observations: bool = False) -> list[WorldConfig]:
     """One world per user count, ``p`` / ``q`` expanded by :func:`expand_pattern`."""
     return [make_world(topology, N, travel_slots, expand_pattern(p, N, "p", repeat), expand_pattern(q, N, "q", repeat),
-                       reward=reward, n_uavs=n_uavs) for N in n_users]
+                       reward=reward, n_uavs=n_uavs, share_observations=share_observations) for N in n_users]
 
 
 def ring_worlds(pattern: str, users: Sequence[int] = RING_USERS, travel_slots: int = 2) -> list[WorldConfig]:

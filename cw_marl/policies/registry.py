@@ -138,6 +138,10 @@ def optimal_policy(world: WorldConfig, gamma: float, max_users: int = DEFAULT_MA
 
 
 def _optimal(world, gamma, s):
+    if world.n_uavs > 1:  # a fleet: the exact team optimum with one shared memory (issue 15)
+        from cw_marl.policies.fleet import build_team_optimal
+
+        return build_team_optimal(world, gamma, s)
     pol, sol = optimal_policy(world, gamma, s.max_exact_users)
     return pol, f"value iteration, K={sol.memory_cap}, V={sol.value_stationary():.4f}"
 
@@ -284,7 +288,26 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
                compare_default=True),
     PolicySpec("whittle", _simple(_whittle), (), "the largest Whittle index", compare_default=True),
     PolicySpec("random", _simple(_random), (), "a uniformly random legal action", compare_default=True),
+    # fleets (issue 15; cw_marl/policies/fleet.py): on a world with n_uavs > 1 the rules above are the
+    # independent ones (each UAV on its own memory); these add coordination, parts or spacing
+    PolicySpec("threshold_coordinated", "cw_marl.policies.fleet:build_threshold_coordinated", ("search",),
+               "threshold with no two UAVs heading for one user (best k_th searched)"),
+    PolicySpec("round_robin_coordinated", "cw_marl.policies.fleet:build_round_robin_coordinated", (),
+               "round robin with no two UAVs heading for one user"),
+    PolicySpec("myopic_coordinated", "cw_marl.policies.fleet:build_myopic_coordinated", (),
+               "myopic with no two UAVs heading for one user"),
+    PolicySpec("whittle_coordinated", "cw_marl.policies.fleet:build_whittle_coordinated", (),
+               "Whittle with no two UAVs heading for one user"),
+    PolicySpec("partition", "cw_marl.policies.fleet:build_partition", (),
+               "each UAV patrols its own arc or segment, round robin inside it"),
+    PolicySpec("spaced_round_robin", "cw_marl.policies.fleet:build_spaced_round_robin", (),
+               "ring: UAVs evenly spaced, all flying the same way round, never onto a claimed user"),
 )}
+
+#: the fleet table of docs/RESULTS.md ("Fleet"): the optimum, the independent rules and the fleet ones
+FLEET_POLICIES = ("optimal", "threshold", "threshold_coordinated", "round_robin", "round_robin_coordinated",
+                  "myopic", "myopic_coordinated", "whittle", "whittle_coordinated", "partition", "spaced_round_robin",
+                  "always_stay", "random")
 
 
 def names() -> tuple[str, ...]:
