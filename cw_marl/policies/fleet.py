@@ -377,3 +377,51 @@ def _shared(world):
     from dataclasses import replace
 
     return replace(world, share_observations=True)
+
+
+def collision_table(worlds, gamma: float, episodes: int = 2000, seed: int = 0) -> list[dict]:
+    """:func:`collisions` of every independent single-UAV rule and its coordinated twin on each world."""
+    rows = []
+    for w in worlds:
+        for rule in RULES:
+            for coordinated in (False, True):
+                pol = CoordinatedRule(rule, gamma, coordinated=coordinated)
+                row = collisions(w, pol, gamma, episodes=episodes, seed=seed)
+                rows.append({"n_users": w.n_users, "n_uavs": w.n_uavs, "share_observations": w.share_observations,
+                             **row})
+    return rows
+
+
+def main(argv=None) -> int:
+    """``python -m cw_marl.policies.fleet --n-users 4,5 --n-uavs 2 [--share-observations]``: how often the
+    independent single-UAV rules put two UAVs on one user, beside their coordinated twins (JSON lines)."""
+    import argparse
+    import json
+
+    from cw_marl.model.config import make_world
+
+    ap = argparse.ArgumentParser(prog="python -m cw_marl.policies.fleet", description=main.__doc__)
+    ap.add_argument("--n-users", default="4,5")
+    ap.add_argument("--n-uavs", default="2")
+    ap.add_argument("--p", type=float, default=0.2)
+    ap.add_argument("--q", type=float, default=0.8)
+    ap.add_argument("--travel-slots", type=int, default=2)
+    ap.add_argument("--gamma", type=float, default=0.9)
+    ap.add_argument("--share-observations", action="store_true")
+    ap.add_argument("--episodes", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    try:
+        worlds = [make_world("ring", int(n), args.travel_slots, args.p, args.q, n_uavs=int(m),
+                             share_observations=args.share_observations)
+                  for n in args.n_users.split(",") for m in args.n_uavs.split(",")]
+    except ValueError as exc:
+        print(f"python -m cw_marl.policies.fleet: error: {exc}", file=__import__("sys").stderr)
+        return 2
+    for row in collision_table(worlds, args.gamma, args.episodes, args.seed):
+        print(json.dumps(row))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
