@@ -1,10 +1,16 @@
 """Adapters: PettingZoo, torchrl and gymnasium views of the one core."""
 
+import gc
+import pickle
+import weakref
+
 import numpy as np
 import pytest
 import torch
+from gymnasium.utils import seeding
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test, parallel_seed_test
+from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
 from cw_marl import ChaseOrWaitEnv
@@ -16,7 +22,9 @@ CONFIGS = {
     "line5": dict(topology="line", n_users=5),
     "ring8": dict(topology="ring", n_users=8),
     "ring6_2uav": dict(topology="ring", n_users=6, n_uavs=2),
+    "ring7_3uav": dict(topology="ring", n_users=7, n_uavs=3),
 }
+VIEWS = [("neighbour", True), ("neighbour", False), ("target", True), ("target", False)]
 
 
 @pytest.mark.parametrize("obs_mode", ["local", "memory"])
@@ -27,10 +35,20 @@ def test_pettingzoo_api_and_seed_tests(name, obs_mode):
     parallel_seed_test(lambda: ChaseOrWaitEnv(**kw), num_cycles=200)
 
 
+@pytest.mark.parametrize("view,passive", VIEWS)
+@pytest.mark.parametrize("name", ["line5", "ring6_2uav", "ring7_3uav"])
+def test_pettingzoo_api_and_seed_tests_every_view_and_agent_mode(name, view, passive):
+    kw = dict(CONFIGS[name], max_slots=60, action_space=view, passive_users=passive)
+    parallel_api_test(ChaseOrWaitEnv(**kw), num_cycles=150)
+    parallel_seed_test(lambda: ChaseOrWaitEnv(**kw), num_cycles=150)
+
+
+@pytest.mark.parametrize("view,passive", VIEWS)
 @pytest.mark.parametrize("obs_mode", ["local", "memory"])
 @pytest.mark.parametrize("name", list(CONFIGS))
-def test_every_observation_lies_in_its_space(name, obs_mode):
-    env = ChaseOrWaitEnv(**CONFIGS[name], obs_mode=obs_mode, max_slots=80, travel_slots=3)
+def test_every_observation_lies_in_its_space(name, obs_mode, view, passive):
+    env = ChaseOrWaitEnv(**CONFIGS[name], obs_mode=obs_mode, max_slots=80, travel_slots=3, action_space=view,
+                         passive_users=passive)
     rng = np.random.default_rng(0)
     for episode in range(3):
         obs, _ = env.reset(seed=episode)
@@ -62,7 +80,7 @@ def test_passive_users_observe_themselves_and_are_rewarded_for_service():
 def test_pettingzoo_and_batched_env_give_identical_trajectories():
     kw = dict(topology="ring", n_users=6, travel_slots=2, p=[0.1, 0.2, 0.3, 0.1, 0.2, 0.3], q=0.8,
               obs_mode="memory", max_slots=150)
-    pz = ChaseOrWaitEnv(**kw)
+    pz = ChaseOrWaitEnv(**kw, action_space="target")
     tr = ChaseOrWaitTorchEnv(batch_size=1, seed=11, **kw)
     obs, _ = pz.reset(seed=11)
     td = tr.reset()
@@ -80,7 +98,7 @@ def test_pettingzoo_and_batched_env_give_identical_trajectories():
 
 
 def test_pettingzoo_bad_input():
-    env = ChaseOrWaitEnv(topology="ring", n_users=5)
+    env = ChaseOrWaitEnv(topology="ring", n_users=5, action_space="target")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="outside its action mask"):
         env.step({"uav_0": 2})
@@ -94,6 +112,22 @@ def test_pettingzoo_bad_input():
         env.observation_space("uav_7")
     with pytest.raises(ValueError, match="render_mode"):
         ChaseOrWaitEnv(render_mode="rgb_array")
+    with pytest.raises(ValueError, match="action_space must be 'neighbour' or 'target'"):
+        ChaseOrWaitEnv(action_space="users")
+    with pytest.raises(ValueError, match="passive_users must be True or False"):
+        ChaseOrWaitEnv(passive_users="no")
+    nb = ChaseOrWaitEnv(topology="ring", n_users=5)
+    nb.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action of uav_0 must be an integer in \[0, 2\]"):
+        nb.step({"uav_0": 3})
+    with pytest.raises(ValueError, match=r"action of uav_0 must be an integer in \[0, 2\]"):
+        nb.step({"uav_0": "left"})
+    uavs_only = ChaseOrWaitEnv(topology="ring", n_users=5, passive_users=False)
+    uavs_only.reset(seed=0)
+    with pytest.raises(ValueError, match="unknown agent 'user_1'"):
+        uavs_only.step({"uav_0": 0, "user_1": 0})
+    with pytest.raises(ValueError, match="agent must be one of"):
+        uavs_only.observation_space("user_0")
     short = ChaseOrWaitEnv(topology="two_user", max_slots=2)
     short.reset(seed=0)
     short.step({"uav_0": 0})
@@ -121,13 +155,26 @@ def test_torchrl_env_check_two_user():
     check_env_specs(ChaseOrWaitTorchEnv(batch_size=4, seed=1, topology="two_user", max_slots=10))
 
 
-def test_gymnasium_view():
-    check_env(ChaseOrWaitGymEnv(topology="ring", n_users=5), skip_render_check=True)
-    env = ChaseOrWaitGymEnv(topology="line", n_users=3, max_slots=5)
+@pytest.mark.parametrize("view", ["neighbour", "target"])
+def test_gymnasium_view(view):
+    check_env(ChaseOrWaitGymEnv(topology="ring", n_users=5, action_space=view), skip_render_check=True)
+    env = ChaseOrWaitGymEnv(topology="line", n_users=3, max_slots=5, action_space=view)
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"observation", "action_mask"}
+    assert env.action_space.n == (3 if view == "neighbour" else 3)
+    while True:
+        np.testing.assert_array_equal(env.action_masks(), obs["action_mask"].astype(bool))
+        legal = np.flatnonzero(env.action_masks())
+        obs, r, term, trunc, info = env.step(np.array(legal[-1]))
+        assert len(info["user_service"]) == 3 and sum(info["user_service"]) == r
+        if term or trunc:
+            break
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy.world.env_kwargs() == env.world.env_kwargs() and copy.action_space == env.action_space
     with pytest.raises(ValueError, match="n_uavs must be 1"):
         ChaseOrWaitGymEnv(n_uavs=2)
+    with pytest.raises(ValueError, match="passive_users is not an option"):
+        ChaseOrWaitGymEnv(passive_users=False)
 
 
 def test_render_ansi():
@@ -171,3 +218,135 @@ def test_slot_level_and_decision_level_views_give_the_same_returns():
         dec_ret += np.where(elapsed < T, gamma**elapsed * r, 0.0)
         elapsed += slots
     np.testing.assert_allclose(slot_ret, dec_ret, rtol=1e-6, atol=1e-6)
+
+
+# ------------------------------------------------------------------ the neighbour view and the agent modes
+def test_default_view_is_neighbour_and_metadata_follows_pettingzoo():
+    env = ChaseOrWaitEnv(topology="line", n_users=4)
+    assert env.metadata["name"] == "chase_or_wait_v1" and env.metadata["render_fps"] > 0
+    assert env.action_space("uav_0").n == 3  # 1 + max_degree of a line
+    assert env.observation_space("uav_0")["action_mask"].shape == (3,)
+    assert env.possible_agents == ["uav_0", "user_0", "user_1", "user_2", "user_3"]
+    assert ChaseOrWaitEnv(topology="line", n_users=4, action_space="target").action_space("uav_0").n == 4
+    assert ChaseOrWaitEnv(topology="line", n_users=4, n_uavs=2, passive_users=False).possible_agents == \
+        ["uav_0", "uav_1"]
+
+
+def test_neighbour_view_stay_neighbours_padding_and_flight():
+    """Line 0 - 1 - 2 - 3 with 3 slots per edge: at an end user index 2 is padding (stay); in flight every
+    index continues; indices name the neighbours in increasing order."""
+    env = ChaseOrWaitEnv(topology="line", n_users=4, travel_slots=3, passive_users=False)
+    obs, _ = env.reset(seed=0)
+    c = env.core
+    assert c.position[0, 0] == 0 and obs["uav_0"]["action_mask"].tolist() == [1, 1, 0]
+    env.step({"uav_0": 2})  # padding: stays over user 0
+    assert c.position[0, 0] == 0 and c.remaining[0, 0] == 0
+    obs, *_ = env.step({"uav_0": 1})  # the only neighbour of user 0: user 1, 3 slots
+    assert c.position[0, 0] == 1 and c.remaining[0, 0] == 2
+    assert obs["uav_0"]["action_mask"].tolist() == [1, 0, 0]  # in flight: one distinct action
+    for a in (2, 1):  # any index continues
+        env.step({"uav_0": a})
+    assert c.position[0, 0] == 1 and c.remaining[0, 0] == 0
+    assert env.to_target("uav_0", 1) == 0 and env.to_target("uav_0", 2) == 2 and env.to_target("uav_0", 0) == 1
+    env.step({"uav_0": 2})  # user 1's neighbours are 0 and 2: index 2 is user 2
+    assert c.position[0, 0] == 2 and c.origin[0, 0] == 1
+
+
+def test_neighbour_view_runs_the_solvers_action_indices_and_reaches_the_exact_optimum():
+    """The exact solver's policy table is in action indices (0 = stay, i = i-th neighbour): fed as is to the
+    neighbour view (in flight too: any index continues), every episode repeats the optimal policy's episode
+    on the core, and the mean return matches the solver's value within its CI (the oracle)."""
+    from cw_marl.core import BatchedCore
+    from cw_marl.policies.optimal import TablePolicy
+    from cw_marl.solvers.value_iteration import solve
+
+    kw = dict(topology="ring", n_users=3, travel_slots=2, p=[0.1, 0.3, 0.2], q=[0.9, 0.7, 0.8], max_slots=90)
+    env = ChaseOrWaitEnv(**kw, passive_users=False)
+    sol = solve(env.world, 0.9, 10, tolerance=1e-8)
+    table_policy = TablePolicy(sol)
+    c = env.core
+    returns = []
+    for seed in range(300):
+        env.reset(seed=seed)
+        core = BatchedCore(env.world, 1)
+        core.rng = seeding.np_random(seed)[0]
+        core.reset()
+        ret = ref = 0.0
+        for t in range(90):
+            pos = c.position[:, 0]
+            flat = sol.state_of(pos, c.covered[:, 0], c.last_seen[:, 0], c.k_since_seen[:, 0])
+            index = int(sol.policy[pos, flat, np.maximum(c.covered[:, 0], 0)][0])
+            _, rew, *_ = env.step({"uav_0": index})
+            ret += 0.9**t * rew["uav_0"]
+            ref += 0.9**t * float(core.step(table_policy.act(core)).uav_reward[0, 0])
+        assert ret == pytest.approx(ref, abs=1e-9)
+        returns.append(ret)
+    se = np.std(returns, ddof=1) / np.sqrt(len(returns))
+    assert abs(np.mean(returns) - sol.value_stationary()) < 4 * se + 1e-3
+
+
+def test_neighbour_view_gives_the_target_views_trajectory():
+    """Random distinct actions in the neighbour view, translated with ``to_target`` and played in the target
+    view from the same seed: identical observations (but the mask) and rewards."""
+    kw = dict(topology="line", n_users=5, travel_slots=[1, 2, 3, 1], obs_mode="memory", max_slots=120)
+    nb, tg = ChaseOrWaitEnv(**kw), ChaseOrWaitEnv(**kw, action_space="target")
+    o_nb, _ = nb.reset(seed=5)
+    o_tg, _ = tg.reset(seed=5)
+    rng = np.random.default_rng(1)
+    while nb.agents:
+        np.testing.assert_array_equal(o_nb["uav_0"]["observation"], o_tg["uav_0"]["observation"])
+        a = int(rng.integers(nb.action_space("uav_0").n))
+        target = nb.to_target("uav_0", a)
+        assert o_tg["uav_0"]["action_mask"][target] == 1
+        o_nb, r_nb, *_ = nb.step({"uav_0": a})
+        o_tg, r_tg, *_ = tg.step({"uav_0": target})
+        assert r_nb == r_tg
+    assert not tg.agents
+
+
+def test_uav_only_agents():
+    env = ChaseOrWaitEnv(topology="ring", n_users=6, n_uavs=2, passive_users=False, max_slots=30)
+    obs, infos = env.reset(seed=0)
+    assert set(obs) == set(infos) == {"uav_0", "uav_1"} == set(env.agents)
+    total_service = 0.0
+    while env.agents:
+        obs, rew, term, trunc, infos = env.step({"uav_0": 0, "uav_1": 1})
+        assert set(obs) == set(rew) == set(term) == set(trunc) == {"uav_0", "uav_1"}
+        assert float(env.last_user_service.sum()) == rew["uav_0"] + rew["uav_1"]
+        total_service += float(env.last_user_service.sum())
+    assert total_service > 0
+
+
+def test_pickle_round_trip_keeps_the_config_and_the_spaces_follow_the_new_env():
+    env = ChaseOrWaitEnv(topology="ring", n_users=5, travel_slots=3, obs_mode="memory", action_space="target",
+                         max_slots=40)
+    env.reset(seed=0)
+    env.step({"uav_0": 1})
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy.world.env_kwargs() == env.world.env_kwargs() and copy.action_view == "target" and copy.metadata == env.metadata
+    copy.reset(seed=2)
+    copy.step({"uav_0": 4})  # into a flight toward user 4: the only legal target is 4
+    space = copy.action_space("uav_0")
+    assert {int(space.sample()) for _ in range(20)} == {4}
+    assert copy.action_space("uav_0") is space and copy.observation_space("user_0") is copy.observation_space("user_0")
+
+
+def test_spaces_are_cached_per_instance_not_on_the_class():
+    """``functools.cache`` on a method keeps every env alive; per-instance caches let it be collected."""
+    env = ChaseOrWaitEnv(topology="ring", n_users=4, action_space="target")
+    env.reset(seed=0)
+    assert env.action_space("uav_0") is env.action_space("uav_0")
+    env.action_space("uav_0").sample()
+    ref = weakref.ref(env)
+    del env
+    gc.collect()
+    assert ref() is None
+
+
+@pytest.mark.parametrize("passive", [True, False])
+def test_torchrl_pettingzoo_wrapper(passive):
+    env = PettingZooWrapper(ChaseOrWaitEnv(topology="ring", n_users=5, n_uavs=2, max_slots=20,
+                                           passive_users=passive), seed=0)
+    check_env_specs(env)
+    td = env.rollout(25, break_when_any_done=False)
+    assert td["uav", "observation", "observation"].shape[:2] == (25, 2)

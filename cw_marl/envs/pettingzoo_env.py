@@ -1,22 +1,46 @@
 """PettingZoo ``ParallelEnv`` adapter over the batched core (one copy).
 
-Agents ``uav_0 .. uav_{M-1}`` learn; ``user_0 .. user_{N-1}`` are passive (action space ``Discrete(1)``;
-they observe their own state; their reward is the service they received in the slot).
+Agents ``uav_0 .. uav_{M-1}`` learn; with ``passive_users=True`` (the default) ``user_0 .. user_{N-1}`` are
+listed too, as passive agents (action space ``Discrete(1)``; they observe their own state; their reward is
+the service they received in the slot). ``passive_users=False`` lists only the UAVs, so every agent has the
+same spaces (what SuperSuit's ``pettingzoo_env_to_vec_env_v1`` needs).
+
+Two action views of one UAV (the core always receives target users):
+
+- ``"neighbour"`` (the default since ``chase_or_wait_v1``): ``Discrete(1 + max_degree)``; ``0`` = stay,
+  ``i`` = fly to the ``i``-th neighbour in increasing order (the solver's action numbering,
+  :attr:`Topology.action_targets`); an index past the UAV's degree (padding) means stay, and in flight any
+  index means continue. Every action is legal, so libraries that ignore masks work. The observation's
+  ``action_mask`` (``int8[1 + max_degree]``) marks the *distinct* actions: stay and the real neighbours
+  while hovering, only ``0`` in flight.
+- ``"target"`` (``chase_or_wait_v0``'s only view): ``Discrete(N)``, the user to head for;
+  ``action_mask`` (``int8[N]``) marks the legal targets (stay or a neighbour; in flight only the target) and
+  stepping any other action is an error. The repository's own policies (``load_policy(...).act``, the
+  policy service) emit targets; ``load_policy(...).env_config`` names ``action_space="target"``.
+
+Version history (``metadata["name"]``):
+
+- ``chase_or_wait_v0``: target actions only, users always listed as passive agents.
+- ``chase_or_wait_v1``: ``action_space="neighbour"`` is the default (``"target"`` gives v0's view);
+  ``passive_users`` option (``True`` keeps v0's agent list); picklable (``EzPickle``, for subprocess vector
+  envs); ``metadata["render_fps"]``; spaces cached per instance.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 
 import numpy as np
 from gymnasium import spaces
-from gymnasium.utils import seeding
+from gymnasium.utils import EzPickle, seeding
 from pettingzoo import ParallelEnv
 
 from cw_marl.core import BatchedCore, observation_bounds
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.topology import Topology
+
+ACTION_SPACES = ("neighbour", "target")
+DEFAULT_ACTION_SPACE = "neighbour"
 
 
 class MaskedDiscrete(spaces.Discrete):
@@ -37,65 +61,149 @@ class MaskedDiscrete(spaces.Discrete):
         return super().sample(mask=mask, probability=probability)
 
 
-class ChaseOrWaitEnv(ParallelEnv):
+class _LiveMask:
+    """``callable() -> int8 mask`` of UAV ``m``, read from a holder the env updates in place (no reference
+    to the env itself, so an unpickled env's spaces still follow that env)."""
+
+    def __init__(self, holder: list, m: int):
+        self.holder = holder
+        self.m = m
+
+    def __call__(self) -> np.ndarray:
+        return self.holder[0][self.m]
+
+
+class NeighbourView:
+    """The ``"neighbour"`` action view of a topology: index -> target user and the distinct-action mask.
+
+    Built on :attr:`Topology.action_targets` (``[N, 1 + max_degree]``, 0 = stay, padding = stay), the same
+    numbering the exact solver's policy tables use. All methods are vectorised over leading dimensions.
+    """
+
+    def __init__(self, topology: Topology):
+        targets = topology.action_targets
+        N, A = targets.shape
+        self.n_actions = A
+        self.targets = targets
+        hover = (targets != np.arange(N)[:, None]).astype(np.int8)
+        hover[:, 0] = 1
+        flight = np.zeros(A, dtype=np.int8)
+        flight[0] = 1
+        # row 2 z + f: the mask of a UAV at (or flying to) z, f = in flight
+        self._mask_rows = np.ascontiguousarray(np.stack([hover, np.broadcast_to(flight, hover.shape)], axis=1)
+                                               .reshape(2 * N, A))
+
+    def mask_rows(self) -> np.ndarray:
+        """``[2 N, 1 + max_degree]`` int8: row ``2 z + f`` is the mask of a UAV at (or flying to) ``z``,
+        ``f`` = in flight."""
+        return self._mask_rows.copy()
+
+    def mask(self, position: np.ndarray, remaining: np.ndarray) -> np.ndarray:
+        """``[..., 1 + max_degree]`` int8: the distinct actions (stay, real neighbours; in flight only 0)."""
+        return self._mask_rows.take(2 * np.asarray(position) + (np.asarray(remaining) > 0), axis=0)
+
+    def to_target(self, position: np.ndarray, remaining: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """Target users of action indices (in flight: the flight's target whatever the index)."""
+        position = np.asarray(position)
+        return np.where(np.asarray(remaining) > 0, position, self.targets[position, np.asarray(action)])
+
+
+class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     """The chase-or-wait world as a PettingZoo parallel environment.
 
     Keywords (all with defaults) are those of :func:`cw_marl.model.make_world`: ``topology`` (``"two_user"``,
     ``"line"``, ``"ring"`` or a :class:`~cw_marl.model.Topology`), ``n_users``, ``travel_slots``, ``p``,
     ``q`` (float or per-user sequence), ``reward``, ``n_uavs``, ``obs_mode`` (``"local"`` or ``"memory"``),
-    ``max_slots``, ``share_observations`` (one team memory), plus ``render_mode`` (``"ansi"`` or ``"human"``).
+    ``max_slots``, ``share_observations`` (one team memory for a fleet), plus ``action_space``
+    (``"neighbour"``, the default, or ``"target"``; see the module docstring), ``passive_users`` (list the
+    users as passive agents, default True) and ``render_mode`` (``"ansi"`` or ``"human"``).
 
-    A UAV's action is the user to head for (``Discrete(N)``); its observation is
-    ``{"observation": float32 Box, "action_mask": int8[N]}``. Episodes end by truncation at ``max_slots``.
+    A UAV's observation is ``{"observation": float32 Box, "action_mask": int8 Box}``. Episodes end by
+    truncation at ``max_slots``.
     """
 
-    metadata = {"name": "chase_or_wait_v0", "render_modes": ["ansi", "human"], "is_parallelizable": True}
+    metadata = {"name": "chase_or_wait_v1", "render_modes": ["ansi", "human"], "render_fps": 10,
+                "is_parallelizable": True}
 
     def __init__(self, topology: str | Topology | dict = "ring", n_users: int | None = None,
                  travel_slots: int | Sequence[int] = 2, p: float | Sequence[float] = 0.2,
                  q: float | Sequence[float] = 0.8, reward: float = 1.0, n_uavs: int = 1,
-                 obs_mode: str = "local", max_slots: int = 200, render_mode: str | None = None,
-                 share_observations: bool = False):
+                 obs_mode: str = "local", max_slots: int = 200, action_space: str = DEFAULT_ACTION_SPACE,
+                 passive_users: bool = True, render_mode: str | None = None, share_observations: bool = False):
+        EzPickle.__init__(self, topology=topology, n_users=n_users, travel_slots=travel_slots, p=p, q=q,
+                          reward=reward, n_uavs=n_uavs, obs_mode=obs_mode, max_slots=max_slots,
+                          action_space=action_space, passive_users=passive_users, render_mode=render_mode,
+                          share_observations=share_observations)
         self.world: WorldConfig = make_world(topology, n_users, travel_slots, p, q, reward, n_uavs,
                                              obs_mode, max_slots, share_observations)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None, 'ansi' or 'human', got {render_mode!r}")
+        if action_space not in ACTION_SPACES:
+            raise ValueError(f"action_space must be 'neighbour' or 'target', got {action_space!r}")
+        if not isinstance(passive_users, (bool, np.bool_)):
+            raise ValueError(f"passive_users must be True or False, got {passive_users!r}")
         self.render_mode = render_mode
+        self.action_view = action_space
+        self.passive_users = bool(passive_users)
         N, M = self.world.n_users, self.world.n_uavs
         self.uav_agents = [f"uav_{m}" for m in range(M)]
         self.user_agents = [f"user_{j}" for j in range(N)]
-        self.possible_agents = self.uav_agents + self.user_agents
-        self._user_set = frozenset(self.user_agents)
+        self.possible_agents = self.uav_agents + (self.user_agents if self.passive_users else [])
+        self._uav_set = frozenset(self.uav_agents)
+        self._user_set = frozenset(self.user_agents) if self.passive_users else frozenset()
         self.agents: list[str] = []
         self.np_random, _ = seeding.np_random(None)
         self._core = BatchedCore(self.world, 1, self.np_random)
-        self._mask = self._core.action_mask()[0]
+        self._neighbour = NeighbourView(self.world.topology)
+        self._targets = self.world.topology.action_targets.tolist()
+        self._actions = np.zeros((1, M), dtype=np.int64)
         self._slot = 0
+        self._where: tuple[list, list] = ([], [])
+        self._service = np.zeros(N, dtype=np.float32)
+        # A passive user observes its own state, 0 or 1: two read-only arrays, shared by every user and slot
+        # (nobody can change what was handed out, so sharing is safe), and the users' entries of the
+        # observation dict cached by the users' joint state (bounded).
+        zero, one = np.zeros(1, dtype=np.float32), np.ones(1, dtype=np.float32)
+        zero.setflags(write=False)
+        one.setflags(write=False)
+        self._state_obs = (zero, one)
+        self._users_obs: dict[bytes, dict] = {}
+        # The mask of a UAV depends only on (user z, in flight f): one row per (z, f), copied out every slot
+        # (no mask computation per slot). Target view: rows from the core's own mask rule; neighbour view:
+        # from the action-index table.
+        table = self._neighbour.mask_rows() if action_space == "neighbour" else _target_mask_rows(self.world)
+        table.setflags(write=False)
+        self._mask_rows = list(table)
+        self._live = [()]  # the UAVs' current mask rows, replaced every slot (observations keep theirs)
+        A = self._neighbour.n_actions if action_space == "neighbour" else N
+        self.n_actions = A
         low, high = observation_bounds(self.world, self.world.obs_mode)
-        self._uav_obs_space = spaces.Dict({"observation": spaces.Box(low, high, dtype=np.float32),
-                                           "action_mask": spaces.Box(0, 1, (N,), dtype=np.int8)})
-        self._uav_act_spaces = {a: MaskedDiscrete(N, functools.partial(self._uav_mask, m))
-                                for m, a in enumerate(self.uav_agents)}
-        self._user_obs_space = spaces.Box(0.0, 1.0, (1,), dtype=np.float32)
-        self._user_act_space = spaces.Discrete(1)
+        uav_obs = spaces.Dict({"observation": spaces.Box(low, high, dtype=np.float32),
+                               "action_mask": spaces.Box(0, 1, (A,), dtype=np.int8)})
+        # spaces cached per instance: the same object every call (PettingZoo's seed test samples them)
+        self._obs_spaces: dict[str, spaces.Space] = dict.fromkeys(self.uav_agents, uav_obs)
+        if action_space == "neighbour":
+            self._act_spaces: dict[str, spaces.Space] = dict.fromkeys(self.uav_agents, spaces.Discrete(A))
+        else:
+            self._act_spaces = {a: MaskedDiscrete(N, _LiveMask(self._live, m)) for m, a in enumerate(self.uav_agents)}
+        if self.passive_users:
+            self._obs_spaces.update(dict.fromkeys(self.user_agents, spaces.Box(0.0, 1.0, (1,), dtype=np.float32)))
+            self._act_spaces.update(dict.fromkeys(self.user_agents, spaces.Discrete(1)))
+        self._false = dict.fromkeys(self.possible_agents, False)
+        self._true = dict.fromkeys(self.possible_agents, True)
 
     # ------------------------------------------------------------- spaces
-    @functools.cache  # noqa: B019 - the same object every call, as PettingZoo requires
     def observation_space(self, agent: str) -> spaces.Space:
-        self._check_agent(agent)
-        return self._uav_obs_space if agent.startswith("uav_") else self._user_obs_space
+        try:
+            return self._obs_spaces[agent]
+        except (KeyError, TypeError):
+            raise ValueError(f"agent must be one of {self.possible_agents}, got {agent!r}") from None
 
-    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
-        self._check_agent(agent)
-        return self._uav_act_spaces[agent] if agent.startswith("uav_") else self._user_act_space
-
-    def _check_agent(self, agent: str) -> None:
-        if agent not in self.possible_agents:
-            raise ValueError(f"agent must be one of {self.possible_agents}, got {agent!r}")
-
-    def _uav_mask(self, m: int) -> np.ndarray:
-        return self._mask[m]
+        try:
+            return self._act_spaces[agent]
+        except (KeyError, TypeError):
+            raise ValueError(f"agent must be one of {self.possible_agents}, got {agent!r}") from None
 
     # ---------------------------------------------------------- episodes
     @property
@@ -110,38 +218,63 @@ class ChaseOrWaitEnv(ParallelEnv):
         self._core.reset()
         self.agents = list(self.possible_agents)
         self._slot = 0
+        self._service = np.zeros(self.world.n_users, dtype=np.float32)
         obs = self._observe()
         return obs, {a: {} for a in self.agents}
+
+    def to_target(self, agent: str, action: int) -> int:
+        """The target user an action of ``agent`` means in this env's action view, now."""
+        if agent not in self._uav_set:
+            raise ValueError(f"agent must be a UAV ({', '.join(self.uav_agents)}), got {agent!r}")
+        m = self.uav_agents.index(agent)
+        c = self._core
+        if self.action_view == "target":
+            return int(action)
+        return int(self._neighbour.to_target(c.position[0, m], c.remaining[0, m], action))
 
     def step(self, actions: dict):
         if not self.agents:
             raise ValueError("step() called on a finished episode (all agents truncated): call reset() first")
-        M = self.world.n_uavs
-        uav_actions = np.empty((1, M), dtype=np.int64)
+        core = self._core
+        buf = self._actions
+        neighbour = self.action_view == "neighbour"
+        position, remaining = self._where  # as of the last observation: the state the actions answer
+        A = self.n_actions
         for m, agent in enumerate(self.uav_agents):
-            if agent not in actions:
-                raise ValueError(f"actions has no entry for {agent}; every UAV acts every slot "
-                                 "(in flight: its target)")
-            a = actions[agent]
             try:
-                uav_actions[0, m] = int(a)
+                a = actions[agent]
+            except KeyError:
+                raise ValueError(f"actions has no entry for {agent}; every UAV acts every slot "
+                                 "(in flight: any action continues)" if neighbour else
+                                 f"actions has no entry for {agent}; every UAV acts every slot "
+                                 "(in flight: its target)") from None
+            try:
+                a = int(a)
             except (TypeError, ValueError):
-                raise ValueError(f"action of {agent} must be an integer in [0, {self.world.n_users - 1}], "
-                                 f"got {a!r}") from None
-        for agent, a in actions.items():
-            if agent in self._user_set:
-                if a != 0:
-                    raise ValueError(f"action of passive agent {agent} must be 0 (Discrete(1)), got {a!r}")
-            elif agent not in self.uav_agents:
-                raise ValueError(f"actions has an unknown agent {agent!r}; agents are {self.agents}")
-        result = self._core.step(uav_actions)
+                a = None
+            if neighbour:
+                if a is None or not 0 <= a < A:
+                    raise ValueError(f"action of {agent} must be an integer in [0, {A - 1}] (0 = stay, i = the "
+                                     f"i-th neighbour), got {actions[agent]!r}")
+                buf[0, m] = position[m] if remaining[m] else self._targets[position[m]][a]
+            else:
+                if a is None:
+                    raise ValueError(f"action of {agent} must be an integer in [0, {self.world.n_users - 1}], "
+                                     f"got {actions[agent]!r}")
+                buf[0, m] = a
+        if len(actions) != len(self.uav_agents):
+            self._check_extra_actions(actions)
+        result = core.step(buf)  # illegal targets (target view) raise here, naming the UAV and its mask
         self._slot += 1
-        flat = np.concatenate([result.uav_reward[0], result.user_service[0]]).tolist()
+        self._service = result.user_service[0]
+        flat = result.uav_reward[0].tolist()
+        if self.passive_users:
+            flat += self._service.tolist()
         rewards = dict(zip(self.possible_agents, flat, strict=True))
         obs = self._observe()
         done = self._slot >= self.world.max_slots
-        terminations = dict.fromkeys(self.agents, False)
-        truncations = dict.fromkeys(self.agents, done)
+        terminations = self._false.copy()  # every agent is live until the episode ends
+        truncations = (self._true if done else self._false).copy()
         infos = {a: {} for a in self.agents}
         if done:
             self.agents = []
@@ -149,12 +282,42 @@ class ChaseOrWaitEnv(ParallelEnv):
             print(self.render())
         return obs, rewards, terminations, truncations, infos
 
+    def _check_extra_actions(self, actions: dict) -> None:
+        for agent, a in actions.items():
+            if agent in self._user_set:
+                if a != 0:
+                    raise ValueError(f"action of passive agent {agent} must be 0 (Discrete(1)), got {a!r}")
+            elif agent not in self._uav_set:
+                raise ValueError(f"actions has an unknown agent {agent!r}; agents are {self.agents}")
+
+    @property
+    def last_user_service(self) -> np.ndarray:
+        """``[N]`` float32: the service each user received in the last slot (its reward as a passive agent)."""
+        return self._service.copy()
+
     def _observe(self) -> dict:
         core = self._core
-        self._mask = core.action_mask()[0]  # fresh arrays every slot: handing out row views is safe
-        vec = core.observations()[0]
-        obs = {a: {"observation": vec[m], "action_mask": self._mask[m]} for m, a in enumerate(self.uav_agents)}
-        obs.update(zip(self.user_agents, core.user_state[0].astype(np.float32).reshape(-1, 1), strict=True))
+        rows = self._mask_rows
+        position = core.position[0].tolist()
+        flying = core.remaining[0].tolist()
+        self._where = (position, flying)
+        vec = core.observations()[0]  # a fresh array every slot: handing out row views is safe
+        if len(position) == 1:
+            mask = (rows[2 * position[0] + (flying[0] > 0)].copy(),)
+            obs = {"uav_0": {"observation": vec[0], "action_mask": mask[0]}}
+        else:
+            mask = tuple(rows[2 * z + (f > 0)].copy() for z, f in zip(position, flying, strict=True))
+            obs = {a: {"observation": vec[m], "action_mask": mask[m]} for m, a in enumerate(self.uav_agents)}
+        self._live[0] = mask
+        if self.passive_users:  # no work per user: the users' entries by their joint state, cached
+            key = core.user_state[0].tobytes()
+            users = self._users_obs.get(key)
+            if users is None:
+                users = dict(zip(self.user_agents, map(self._state_obs.__getitem__, core.user_state[0].tolist()),
+                                 strict=True))
+                if len(self._users_obs) < 4096:
+                    self._users_obs[key] = users
+            obs.update(users)
         return obs
 
     def state(self) -> np.ndarray:
@@ -175,6 +338,16 @@ class ChaseOrWaitEnv(ParallelEnv):
 
     def close(self) -> None:
         pass
+
+
+def _target_mask_rows(world: WorldConfig) -> np.ndarray:
+    """``[2 N, N]`` int8 legal-target rows by (user z, in flight f), computed by the core's own mask rule
+    (:meth:`BatchedCore.action_mask`) on one copy per row."""
+    N = world.n_users
+    core = BatchedCore(make_world(world.topology, N, 1, world.activity.p, world.activity.q, world.reward, 1), 2 * N)
+    core.position[:, 0] = np.repeat(np.arange(N), 2)
+    core.remaining[:, 0] = np.tile([0, 1], N)
+    return core.action_mask()[:, 0].copy()
 
 
 def parallel_env(**kwargs) -> ChaseOrWaitEnv:

@@ -178,7 +178,8 @@ class LoadedPolicy:
         blob = read_checkpoint(path)
         self.path = Path(path)
         self.world, self.config, self.net = network_from_checkpoint(blob, path)
-        self.env_config = self.world.env_kwargs()
+        # act() emits target users: the env view that takes them (the env's default is "neighbour")
+        self.env_config = {**self.world.env_kwargs(), "action_space": "target"}
         self.metadata = {k: blob[k] for k in blob if k not in ("model", "target", "optimizer", "rng")}
         self.batched = DQNBatchedPolicy(self.world, self.net)
         self._n = self.world.n_users
