@@ -169,6 +169,8 @@ def _tabular_q(world, gamma, s):
     from cw_marl.learners.tabular import TabularConfig, TabularQLearner
     from cw_marl.learners.tabular_policy import TabularPolicy
 
+    if world.n_uavs != 1:
+        raise PolicyUnavailableError(f"Algorithm 1 learns one UAV's table (n_uavs = {world.n_uavs})")
     K = tabular_cap(world)
     if K is None:
         raise PolicyUnavailableError(f"no Q-table: over {TABULAR_ENTRY_LIMIT:,} entries at the smallest memory cap")

@@ -524,6 +524,9 @@ def solve_team(world: WorldConfig, gamma: float, memory_cap: int, tolerance: flo
         pol = np.ascontiguousarray(policy, dtype=np.int16)
         if pol.shape != V.shape:
             raise ValueError(f"policy must have shape {V.shape} (one joint action per state), got {pol.shape}")
+        n_act = np.repeat(space.n_actions, space.block)
+        if ((pol < 0) | (pol >= n_act)).any():
+            raise ValueError("policy holds joint action indices outside [0, joint actions of the state)")
     else:
         pol = np.zeros(space.n_states, dtype=np.int16)
     sol = TeamSolution(space, gamma, V, pol, 0, math.inf, 0.0,
