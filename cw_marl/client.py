@@ -11,6 +11,11 @@ but this file::
         while env.agents:
             obs, *_ = env.step(uav.act(obs))         # {agent: action}, like cw_marl.load_policy(...).act
         uav.close()
+
+Retries are safe: every act carries the slot it is for (the client counts them per session), so when a
+kept-alive connection drops the client resends the same request once, and the service answers a repeat of
+a slot it already acted on from the session's last answer, without moving the recurrent memory. A slot out
+of turn (e.g. a session shared by two controllers) is a :class:`PolicyServiceError` with status 409.
 """
 
 from __future__ import annotations
@@ -34,6 +39,10 @@ def _listify(x):
 
 
 class PolicyClient:
+    """One kept-alive connection to the service. Requests that are safe to repeat (GET, DELETE, creating a
+    session, an act with its slot) are resent once if the connection drops; others raise
+    :class:`ConnectionError` saying the service may have acted."""
+
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 10.0):
         u = urlsplit(base_url)
         if u.scheme not in ("http", "https") or not u.hostname:
@@ -45,6 +54,7 @@ class PolicyClient:
         if token:
             self._headers["Authorization"] = f"Bearer {token}"
         self._conn: http.client.HTTPConnection | None = None
+        self._next_slot: dict[str, int] = {}  # per session: the slot of its next act
 
     # -------------------------------------------------------------------------------- transport
     def _connection(self) -> http.client.HTTPConnection:
@@ -53,19 +63,30 @@ class PolicyClient:
             self._conn = cls(self._host, self._port, timeout=self._timeout)
         return self._conn
 
-    def request(self, method: str, path: str, body: dict | None = None):
+    def request(self, method: str, path: str, body: dict | None = None, retry: bool | None = None):
+        """Send one request and return its JSON answer (``PolicyServiceError`` for a 4xx/5xx).
+
+        If the connection drops (the server closed a kept-alive connection, or it went away mid-request)
+        the request is resent once on a new connection when ``retry`` is true; by default only GET and
+        DELETE are. A POST that is not safe to repeat raises ``ConnectionError`` instead of acting twice.
+        """
         data = None if body is None else json.dumps(body).encode()
-        for attempt in (0, 1):  # one reconnect if the kept-alive connection was closed by the server
+        if retry is None:
+            retry = method in ("GET", "HEAD", "DELETE")
+        for attempt in (0, 1):
             conn = self._connection()
             try:
                 conn.request(method, path, body=data, headers=self._headers)
                 resp = conn.getresponse()
                 raw = resp.read()
                 break
-            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError):
+            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError) as exc:
                 self.close()
                 if attempt:
                     raise
+                if not retry:
+                    raise ConnectionError(f"{method} {path}: the connection dropped ({type(exc).__name__}) and the "
+                                          "service may have acted; this request is not safe to resend") from exc
         payload = json.loads(raw) if raw else None
         if resp.status >= 400:
             detail = payload.get("detail") if isinstance(payload, dict) else raw.decode(errors="replace")
@@ -91,20 +112,50 @@ class PolicyClient:
         return self.request("GET", "/v1/models")
 
     def create_session(self, model: str) -> str:
-        return self.request("POST", "/v1/sessions", {"model": model})["session_id"]
+        # safe to resend: a lost answer leaves at most an unused session, which expires when idle
+        sid = self.request("POST", "/v1/sessions", {"model": model}, retry=True)["session_id"]
+        self._next_slot[sid] = 0
+        return sid
 
-    def act(self, session_id: str, observation, action_mask) -> dict:
-        """``{"action", "q_values", "slot"}`` for one UAV observation (PettingZoo's two entries)."""
-        return self.request("POST", f"/v1/sessions/{session_id}/act",
-                            {"observation": _listify(observation), "action_mask": _listify(action_mask)})
+    def next_slot(self, session_id: str) -> int | None:
+        """The slot this client will send with the session's next act (None: a session it has not seen)."""
+        return self._next_slot.get(session_id)
+
+    def act(self, session_id: str, observation, action_mask, slot: int | None = None) -> dict:
+        """``{"action", "q_values", "slot"}`` for one UAV observation (PettingZoo's two entries).
+
+        ``slot`` defaults to the client's own count for the session (0 for a session it created, then one
+        past the last answer's slot); with a slot the request is resent once if the connection drops, and
+        the service answers a repeat without acting twice. For a session this client has neither created
+        nor acted for, pass ``slot`` (else the act is sent unprotected and not resent).
+        """
+        if slot is None:
+            slot = self._next_slot.get(session_id)
+        body = {"observation": _listify(observation), "action_mask": _listify(action_mask)}
+        if slot is not None:
+            body["slot"] = slot
+        out = self.request("POST", f"/v1/sessions/{session_id}/act", body, retry=slot is not None)
+        self._next_slot[session_id] = out["slot"] + 1
+        return out
 
     def act_many(self, items: list[tuple[str, object, object]]) -> list[dict]:
-        """One request for many sessions: ``[(session_id, observation, action_mask), ...]``."""
-        body = {"requests": [{"session_id": sid, "observation": _listify(o), "action_mask": _listify(m)}
-                             for sid, o, m in items]}
-        return self.request("POST", "/v1/act", body)["results"]
+        """One request for many sessions: ``[(session_id, observation, action_mask), ...]``, each item with
+        the session's next slot as in :meth:`act` (resent once on a dropped connection when every item has
+        one)."""
+        reqs = []
+        for sid, o, m in items:
+            item = {"session_id": sid, "observation": _listify(o), "action_mask": _listify(m)}
+            if sid in self._next_slot:
+                item["slot"] = self._next_slot[sid]
+            reqs.append(item)
+        results = self.request("POST", "/v1/act", {"requests": reqs},
+                               retry=all("slot" in r for r in reqs))["results"]
+        for (sid, _, _), out in zip(items, results, strict=True):
+            self._next_slot[sid] = out["slot"] + 1
+        return results
 
     def delete_session(self, session_id: str) -> None:
+        self._next_slot.pop(session_id, None)
         self.request("DELETE", f"/v1/sessions/{session_id}")
 
     def session(self, model: str, agent: str = "uav_0") -> RemotePolicy:

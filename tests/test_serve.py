@@ -1,4 +1,5 @@
-"""`cw-marl serve`: equivalence with load_policy, fuzzing, limits, security, micro-batching."""
+"""`cw-marl serve`: equivalence with load_policy, acts done once (slots, retries), fuzzing, limits, security,
+micro-batching (no spinning, the forward pass off the loop)."""
 
 import asyncio
 import json
@@ -10,6 +11,7 @@ import httpx
 import numpy as np
 import pytest
 import schemathesis
+import torch
 import uvicorn
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -237,6 +239,304 @@ def test_a_broken_checkpoint_in_the_folder_is_skipped(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"garbage")
     app = create_app(ServeSettings(models_dir=tmp_path))
     assert [m["name"] for m in call(app, "GET", "/v1/models").json()] == ["good"]
+
+
+# ------------------------------------------------------------------------------------- an act is done once
+class DroppingProxy:
+    """A loopback HTTP/1.1 proxy in front of the service that forwards each request, reads the service's
+    whole answer, and for the act requests numbered in ``drop`` (0-based, counted over all connections)
+    closes the client's connection instead of passing the answer on: the service acted, the client never
+    heard."""
+
+    def __init__(self, upstream_port: int, drop: set[int]):
+        import socket
+
+        self.upstream_port, self.drop = upstream_port, drop
+        self.acts = 0
+        self.dropped: list[bytes] = []  # the answers the client never saw
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.threads: list[threading.Thread] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    @staticmethod
+    def _read_message(f) -> bytes | None:
+        head = b""
+        while True:
+            line = f.readline()
+            if not line:
+                return None
+            head += line
+            if line in (b"\r\n", b"\n"):
+                break
+        length = 0
+        for line in head.split(b"\r\n"):
+            if line.lower().startswith(b"content-length:"):
+                length = int(line.split(b":")[1])
+        return head + f.read(length)
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.sock.accept()
+            except OSError:
+                return
+            th = threading.Thread(target=self._relay, args=(client,), daemon=True)
+            th.start()
+            self.threads.append(th)
+
+    def _relay(self, client) -> None:
+        import socket
+
+        up = socket.create_connection(("127.0.0.1", self.upstream_port))
+        cf, uf = client.makefile("rb"), up.makefile("rb")
+        try:
+            while (req := self._read_message(cf)) is not None:
+                up.sendall(req)
+                resp = self._read_message(uf)
+                if b"/act HTTP/1.1" in req.split(b"\r\n", 1)[0]:
+                    n, self.acts = self.acts, self.acts + 1
+                    if n in self.drop:
+                        self.dropped.append(resp)
+                        return  # the service answered; the client's connection dies without it
+                client.sendall(resp)
+        finally:
+            client.close()
+            up.close()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_a_retried_act_after_a_dropped_connection_is_answered_once(server):
+    """The proxy drops the answers of acts 0, 3 and 7 after the service acted: the client resends them
+    with their slot, gets the same actions, and the session's memory moved once per slot (actions,
+    Q-values and the final GRU state equal load_policy's over a whole episode)."""
+    url, app = server
+    model = "ring4_hetero"
+    local = cw_marl.load_policy(MODELS / f"{model}.pt")
+    env = cw_marl.ChaseOrWaitEnv(**local.env_config)
+    batcher = app.state.store.batchers[model]
+    proxy = DroppingProxy(int(url.rsplit(":", 1)[1]), drop={0, 3, 7})
+    try:
+        with PolicyClient(f"http://127.0.0.1:{proxy.port}") as client:
+            remote = client.session(model)
+            acted_before = batcher.requests
+            obs, _ = env.reset(seed=5)
+            local.reset()
+            steps = 0
+            while env.agents:
+                a_local = local.act(obs)
+                assert remote.act(obs) == a_local, f"slot {steps}"
+                legal = np.asarray(obs["uav_0"]["action_mask"], dtype=bool)
+                q = np.array([np.nan if v is None else v for v in remote.last_q_values])
+                assert np.allclose(q[legal], local.last_q_values[legal], rtol=0, atol=1e-6), f"slot {steps}"
+                obs, *_ = env.step(a_local)
+                steps += 1
+            session = app.state.store.sessions[remote.session_id]
+            assert len(proxy.dropped) == 3 and all(r.startswith(b"HTTP/1.1 200") for r in proxy.dropped)
+            assert proxy.acts == steps + 3  # each dropped act was sent twice
+            assert batcher.requests - acted_before == steps  # ... and run once
+            assert session.slot == steps
+            assert torch.equal(session.memory.state, local.batched.memory.state)
+            assert torch.equal(session.memory.elapsed, local.batched.memory.elapsed)
+            # the dropped answers are the ones the retries got
+            first = json.loads(proxy.dropped[0].split(b"\r\n\r\n", 1)[1])
+            assert first["slot"] == 0
+            remote.close()
+    finally:
+        proxy.close()
+
+
+def test_an_act_without_a_slot_is_not_resent(server):
+    """A session the client has not seen (no slot to send): a dropped answer is a ConnectionError, not a
+    silent second act."""
+    url, app = server
+    o, m = _first_obs("ring4_hetero")
+    with PolicyClient(url) as direct:
+        sid = direct.create_session("ring4_hetero")
+    proxy = DroppingProxy(int(url.rsplit(":", 1)[1]), drop={0})
+    try:
+        with PolicyClient(f"http://127.0.0.1:{proxy.port}") as other:
+            with pytest.raises(ConnectionError, match="may have acted"):
+                other.act(sid, o, m)
+            assert app.state.store.sessions[sid].slot == 1 and proxy.acts == 1
+            assert other.act(sid, o, m, slot=0)["slot"] == 0  # with the slot: the kept answer, no new act
+            assert app.state.store.sessions[sid].slot == 1
+    finally:
+        proxy.close()
+
+
+def _act(c, sid, o, m, **extra):
+    return c.post(f"/v1/sessions/{sid}/act", json={"observation": o, "action_mask": m, **extra})
+
+
+def test_repeat_stale_and_skipped_slots():
+    """A repeat of the last slot is answered again and moves no memory (the next answer equals
+    load_policy's second act, not its third); a stale slot, a skipped one and a repeat with another
+    observation are 409 naming the slot and the session's next one."""
+    app = create_app(ServeSettings(models_dir=MODELS))
+    store = app.state.store
+    o, m = _first_obs("ring4_hetero")
+    local = cw_marl.load_policy(MODELS / "ring4_hetero.pt")
+    qs = []
+    for _ in range(3):
+        local.act({"uav_0": {"observation": np.array(o, dtype=np.float32), "action_mask": np.array(m)}})
+        qs.append(local.last_q_values.copy())
+    assert not np.allclose(qs[1], qs[2])  # so a memory that moved twice would show
+
+    async def go():
+        async with _client(app) as c:
+            sid = (await c.post("/v1/sessions", json={"model": "ring4_hetero"})).json()["session_id"]
+            first = (await _act(c, sid, o, m, slot=0)).json()
+            memory = store.sessions[sid].memory
+            again = await _act(c, sid, o, m, slot=0)
+            assert again.status_code == 200 and again.json() == first
+            assert store.sessions[sid].memory is memory and store.sessions[sid].slot == 1
+            other_mask = list(m)
+            other_mask[other_mask.index(1)] = 0  # fewer legal targets: valid, but not what slot 0 answered
+            assert sum(other_mask) >= 1
+            rs = {"skipped": await _act(c, sid, o, m, slot=2),
+                  "changed": await _act(c, sid, o, other_mask, slot=0)}
+            second = (await _act(c, sid, o, m, slot=1)).json()
+            rs["stale"] = await _act(c, sid, o, m, slot=0)
+            rs["negative"] = await _act(c, sid, o, m, slot=-1)
+            unchecked = (await _act(c, sid, o, m)).json()
+            return first, second, unchecked, rs
+
+    first, second, unchecked, rs = asyncio.run(go())
+    legal = np.array(m, dtype=bool)
+    assert np.allclose(np.array(second["q_values"], dtype=float)[legal], qs[1][legal], rtol=0, atol=1e-6)
+    assert first["slot"] == 0 and second["slot"] == 1 and unchecked["slot"] == 2
+    details = {k: (r.status_code, r.json()["detail"]) for k, r in rs.items()}
+    assert details["skipped"] == (409, "slot: 2 skips ahead; this session has answered 1 acts, so its next slot is 1")
+    assert details["changed"][0] == 409 and "another observation" in details["changed"][1]
+    assert details["stale"][0] == 409 and details["stale"][1].startswith("slot: 0 is stale")
+    assert details["stale"][1].endswith("next slot is 2")
+    assert details["negative"][0] == 422 and details["negative"][1].startswith("slot:")
+
+
+def test_a_repeat_while_the_act_waits_joins_it():
+    """Two copies of one request (same slot) in flight at once: one forward pass, one answer for both."""
+    app = create_app(ServeSettings(models_dir=MODELS, batch_wait_ms=50))
+    o, m = _first_obs("ring4_hetero")
+
+    async def go():
+        async with _client(app) as c:
+            sid = (await c.post("/v1/sessions", json={"model": "ring4_hetero"})).json()["session_id"]
+            a, b = await asyncio.gather(_act(c, sid, o, m, slot=0), _act(c, sid, o, m, slot=0))
+            return sid, a.json(), b.json()
+
+    sid, a, b = asyncio.run(go())
+    assert a == b and a["slot"] == 0
+    assert app.state.store.batchers["ring4_hetero"].requests == 1 and app.state.store.sessions[sid].slot == 1
+
+
+def test_batch_endpoint_checks_every_slot_before_acting():
+    app = create_app(ServeSettings(models_dir=MODELS))
+    o, m = _first_obs("ring4_hetero")
+    ids = [call(app, "POST", "/v1/sessions", json={"model": "ring4_hetero"}).json()["session_id"] for _ in range(2)]
+    item = lambda sid, slot: {"session_id": sid, "observation": o, "action_mask": m, "slot": slot}  # noqa: E731
+    r = call(app, "POST", "/v1/act", json={"requests": [item(ids[0], 0), item(ids[1], 1)]})
+    assert r.status_code == 409 and r.json()["detail"].startswith("requests.1.slot: 1 skips ahead")
+    assert [app.state.store.sessions[i].slot for i in ids] == [0, 0]  # all or nothing
+    ok = call(app, "POST", "/v1/act", json={"requests": [item(ids[0], 0), item(ids[1], 0)]}).json()["results"]
+    again = call(app, "POST", "/v1/act", json={"requests": [item(ids[0], 0), item(ids[1], 0)]}).json()["results"]
+    assert ok == again and [app.state.store.sessions[i].slot for i in ids] == [1, 1]
+
+
+# ------------------------------------------------------------------------------------- the batcher
+def test_the_batcher_waits_on_a_timer_without_spinning():
+    """One request alone waits batch_wait_ms for companions: the wall clock shows the wait, and the event
+    loop went round only a few times meanwhile (a ``sleep(0)`` poll goes round thousands of times)."""
+    app = create_app(ServeSettings(models_dir=MODELS, batch_wait_ms=1000))
+    o, m = _first_obs("ring4_hetero")
+    sid = call(app, "POST", "/v1/sessions", json={"model": "ring4_hetero"}).json()["session_id"]
+    call(app, "POST", f"/v1/sessions/{sid}/act", json={"observation": o, "action_mask": m})  # warm up
+    loop = asyncio.new_event_loop()
+    rounds = [0]
+    run_once = loop._run_once
+
+    def counted():
+        rounds[0] += 1
+        run_once()
+
+    loop._run_once = counted  # one call per turn of the event loop
+
+    async def go():
+        async with _client(app) as c:
+            return await c.post(f"/v1/sessions/{sid}/act", json={"observation": o, "action_mask": m})
+
+    try:
+        wall = time.perf_counter()
+        r = loop.run_until_complete(go())
+        wall = time.perf_counter() - wall
+    finally:
+        loop.close()
+    assert r.status_code == 200 and wall >= 1.0
+    assert rounds[0] < 100, f"{rounds[0]} turns of the event loop during a {wall:.3f} s wait"
+
+
+def test_a_full_batch_runs_at_once_and_the_forward_pass_is_off_the_loop(monkeypatch):
+    """max_batch requests run without waiting out batch_wait_ms (the event), in one pass on the worker
+    thread with the thread count torch was set to; the loop answers /v1/health while the pass runs."""
+    import cw_marl.serve.sessions as sessions
+
+    threads = 2 if torch.get_num_threads() == 1 else 1  # not the default, so an ignored setting shows
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        app = create_app(ServeSettings(models_dir=MODELS, max_batch=8, batch_wait_ms=60_000))
+    finally:
+        torch.set_num_threads(before)
+    seen, order = [], []
+    real = sessions.greedy_step
+
+    def slow_step(*a, **kw):
+        seen.append((threading.current_thread().name, torch.get_num_threads()))
+        time.sleep(0.5)  # a long forward pass: the loop must go on meanwhile
+        order.append("forward")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(sessions, "greedy_step", slow_step)
+    o, m = _first_obs("ring4_hetero")
+
+    async def go():
+        async with _client(app) as c:
+            ids = [(await c.post("/v1/sessions", json={"model": "ring4_hetero"})).json()["session_id"]
+                   for _ in range(8)]
+
+            async def health():
+                await asyncio.sleep(0.1)
+                r = await c.get("/v1/health")
+                order.append("health")
+                return r
+
+            t0 = time.perf_counter()
+            *acts, h = await asyncio.gather(*(_act(c, i, o, m, slot=0) for i in ids), health())
+            return time.perf_counter() - t0, acts, h
+
+    wall, acts, h = asyncio.run(go())
+    assert all(r.status_code == 200 for r in acts) and h.status_code == 200
+    assert wall < 30  # far less than the 60 s batch_wait_ms: the full batch woke the batcher
+    assert app.state.store.batchers["ring4_hetero"].batches == 1
+    assert seen == [(seen[0][0], threads)] and seen[0][0].startswith("cw-marl-forward")
+    assert order == ["health", "forward"]
+
+
+def test_a_checkpoint_that_fails_in_any_way_is_skipped_with_its_name_and_reason(tmp_path, capsys):
+    good = (MODELS / "ring4_hetero.pt").read_bytes()
+    (tmp_path / "good.pt").write_bytes(good)
+    (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 2])
+    blob = torch.load(MODELS / "ring4_hetero.pt", weights_only=True)
+    blob["world"] = list(blob["world"].items())  # not a keyword dict: make_world(**world) is a TypeError
+    torch.save(blob, tmp_path / "listworld.pt")
+    app = create_app(ServeSettings(models_dir=tmp_path))
+    assert [m["name"] for m in call(app, "GET", "/v1/models").json()] == ["good"]
+    err = capsys.readouterr().err.splitlines()
+    assert any(line.startswith("cw-marl serve: skipping listworld.pt: TypeError") for line in err), err
+    assert any(line.startswith("cw-marl serve: skipping truncated.pt:") and "not a readable" in line
+               for line in err), err
 
 
 # ------------------------------------------------------------------------------------- fuzzing

@@ -6,7 +6,9 @@ Endpoints (all under ``/v1``; OpenAPI schema at ``/openapi.json``):
 - ``POST /v1/sessions`` ``{"model": NAME}`` -> ``{"session_id": ...}``: one session per UAV, holding the
   policy's recurrent memory; ``DELETE /v1/sessions/{id}``;
 - ``POST /v1/sessions/{id}/act`` with the UAV's PettingZoo observation (``"observation"``,
-  ``"action_mask"``) -> ``{"action", "q_values", "slot"}``; ``POST /v1/act`` for many sessions at once.
+  ``"action_mask"``, and the ``"slot"`` it acts for) -> ``{"action", "q_values", "slot"}``; ``POST /v1/act``
+  for many sessions at once. A repeat of the last slot is answered again without moving the memory; another
+  slot out of turn is a 409 (see :mod:`cw_marl.serve.sessions`).
 
 Client errors are 4xx with ``{"detail": "<field>: <what is wrong>"}``; unknown or expired sessions are 404
 "session expired or unknown". Limits: ``max_sessions`` (429 past it), idle expiry, a request body limit
@@ -36,6 +38,10 @@ API_VERSION = "v1"
 Observation = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=1, max_length=4096)]
 Mask = Annotated[list[Annotated[int, Field(ge=0, le=1)]], Field(min_length=1, max_length=1024)]
 SessionId = Annotated[str, Field(min_length=1, max_length=64)]
+Slot = Annotated[int | None, Field(ge=0, le=2**53, description=(
+    "the slot this act is for: the number of acts the session answered before it (the 'slot' of the previous "
+    "answer + 1; 0 first). A repeat of the last slot gets the same answer and moves no memory; any other slot "
+    "out of turn is a 409. Without it the act is not protected against a retry"))]
 
 
 class _Body(BaseModel):
@@ -49,6 +55,7 @@ class CreateSession(_Body):
 class ActRequest(_Body):
     observation: Observation = Field(description="the UAV's PettingZoo observation (\"observation\" entry)")
     action_mask: Mask = Field(description="the UAV's action mask: 1 = legal target user")
+    slot: Slot = None
 
 
 class BatchItem(ActRequest):
@@ -62,7 +69,7 @@ class BatchActRequest(_Body):
 class ActResponse(BaseModel):
     action: int = Field(description="target user: the covered one to stay, a neighbour to fly there")
     q_values: list[float | None] = Field(description="Q-value per target user; null where masked")
-    slot: int = Field(description="slots this session has acted before this one")
+    slot: int = Field(description="the slot this answer is for: acts this session answered before it")
 
 
 class BatchActResponse(BaseModel):
@@ -103,6 +110,7 @@ class ServeSettings:
     max_body_bytes: int = 1 << 20
     max_batch: int = 256
     batch_wait_ms: float = 1.0
+    forward_thread: bool = True  # the forward pass in a worker thread, off the event loop
 
 
 def _error(status: int, message: str) -> JSONResponse:
@@ -203,7 +211,8 @@ def _loc(err: dict) -> str:
 def create_app(settings: ServeSettings | None = None) -> FastAPI:
     s = settings or ServeSettings()
     models = discover_models(s.models_dir)
-    store = SessionStore(models, s.max_sessions, s.idle_seconds, s.max_batch, s.batch_wait_ms / 1000.0)
+    store = SessionStore(models, s.max_sessions, s.idle_seconds, s.max_batch, s.batch_wait_ms / 1000.0,
+                         s.forward_thread)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -215,6 +224,7 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
         task = asyncio.create_task(expire_loop())
         yield
         task.cancel()
+        store.close()
 
     app = FastAPI(title="cw-marl policy service", version=API_VERSION, lifespan=lifespan,
                   description="Trained recurrent DQN policies for chase-or-wait UAVs; one session per UAV.")
@@ -251,7 +261,8 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
     act_schema = ActRequest.model_json_schema()
 
     @app.post(f"/{API_VERSION}/sessions/{{session_id}}/act", response_model=ActResponse,
-              responses={404: {"description": "session expired or unknown"}, 422: {"description": "bad input"}},
+              responses={404: {"description": "session expired or unknown"}, 422: {"description": "bad input"},
+                         409: {"description": "slot out of turn (stale, skipped, or a repeat with another body)"}},
               openapi_extra={"requestBody": {"required": True,
                                              "content": {"application/json": {"schema": act_schema}}}})
     async def act(session_id: str, request: Request):
@@ -263,7 +274,7 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
         """The act hot path: pydantic's JSON parser validates the body, the answer is built by hand."""
         try:
             body = ActRequest.model_validate_json(raw)
-            out = await store.act(session_id, body.observation, body.action_mask)
+            out = await store.act(session_id, body.observation, body.action_mask, body.slot)
         except ValidationError as exc:
             return 422, json.dumps(validation_payload(exc.errors())).encode()
         except ServiceError as exc:
@@ -271,16 +282,18 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
         return 200, json.dumps(out).encode()
 
     @app.post(f"/{API_VERSION}/act", response_model=BatchActResponse,
-              responses={404: {"description": "session expired or unknown"}, 422: {"description": "bad input"}})
+              responses={404: {"description": "session expired or unknown"}, 422: {"description": "bad input"},
+                         409: {"description": "an item's slot out of turn"}})
     async def act_many(body: BatchActRequest):
         ids = [r.session_id for r in body.requests]
         if len(set(ids)) != len(ids):
             raise ServiceError(422, "requests: each session_id at most once per request (a session acts one "
                                     "slot at a time)")
-        # validate every item before any session's memory moves: all or nothing
-        prepared = [store.prepare(r.session_id, r.observation, r.action_mask, where=f"requests.{i}.")
+        # validate every item (input and slot) before any session's memory moves: all or nothing; then
+        # start them all in the same step, so nothing can come in between
+        prepared = [store.prepare(r.session_id, r.observation, r.action_mask, r.slot, where=f"requests.{i}.")
                     for i, r in enumerate(body.requests)]
-        results = await asyncio.gather(*(store.submit(p) for p in prepared))
+        results = await asyncio.gather(*[store.submit(p) for p in prepared])
         return Response(json.dumps({"results": results}), media_type="application/json")
 
     app.add_middleware(GuardMiddleware, token=s.token, max_body_bytes=s.max_body_bytes, fast_act=act_handler)

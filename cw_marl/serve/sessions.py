@@ -1,17 +1,28 @@
 """Served models, sessions (one per UAV, holding the recurrent memory) and the micro-batcher.
 
-Concurrent ``act`` requests for one model are answered by one batched forward pass: a request joins the
-model's queue; the first request of a batch waits at most ``max_wait_s`` (yielding to the event loop so
-other requests can join) or until ``max_batch`` have joined, then one :func:`greedy_step` serves them all.
-Everything runs on the server's event loop, so sessions need no locks.
+**An act is done once.** A request may carry the ``slot`` it acts for (the number of acts its session has
+answered before it; the client always sends it). The session keeps its last answer: a repeat of the last
+slot (a retry after a dropped connection) gets that answer again and the memory does not move; a repeat
+while the act is still waiting for its forward pass joins it; any other slot is a 409 (stale: an older
+slot; skipped: a later one; or the last slot with another observation). Without ``slot`` a request acts
+unconditionally (no protection against a retry).
+
+**Micro-batching.** Concurrent ``act`` requests for one model are answered by one batched forward pass: a
+request joins the model's queue; the batch runs once its oldest request has waited ``max_wait_s`` (a loop
+timer) or ``max_batch`` have joined (an event), and one :func:`greedy_step` serves them all. The forward
+pass runs in one worker thread (with the creating thread's ``torch.get_num_threads()``), so the event loop
+keeps reading requests meanwhile; sessions are read by that thread and written only on the event loop,
+one batch of a model at a time, so they need no locks.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import re
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,8 +56,9 @@ def check_model_name(name: str) -> str:
 
 
 def discover_models(models_dir: Path) -> dict[str, LoadedPolicy]:
-    """Every loadable ``*.pt`` directly in ``models_dir`` (``weights_only=True``); broken files are skipped
-    with a warning on stderr, so one bad file does not take the service down."""
+    """Every loadable ``*.pt`` directly in ``models_dir`` (``weights_only=True``). A file that fails to load
+    for any reason (unreadable, foreign, a ``world`` that is not a keyword dict, weights of another shape)
+    is skipped with its name and the reason on stderr, so one bad file does not take the service down."""
     import sys
 
     models: dict[str, LoadedPolicy] = {}
@@ -58,9 +70,20 @@ def discover_models(models_dir: Path) -> dict[str, LoadedPolicy]:
             continue
         try:
             models[path.stem] = LoadedPolicy(path)
-        except ValueError as exc:
+        except ValueError as exc:  # our own one-line refusal already names the file
             print(f"cw-marl serve: skipping {path.name}: {exc}", file=sys.stderr)
+        except Exception as exc:  # noqa: BLE001 - any failure of one file skips that file, never the service
+            print(f"cw-marl serve: skipping {path.name}: {type(exc).__name__}: {exc}", file=sys.stderr)
     return models
+
+
+@dataclass
+class _Answer:
+    """A session's last act: its slot, the observation it answered (bytes) and the answer."""
+
+    slot: int
+    key: bytes
+    result: dict
 
 
 @dataclass
@@ -68,8 +91,11 @@ class Session:
     id: str
     model: str
     memory: RecurrentMemory
-    slot: int = 0
+    slot: int = 0  # acts answered: the memory moved (or, in flight, stood) this many times
     last_used: float = field(default_factory=time.monotonic)
+    last: _Answer | None = None  # the latest answer, for a repeated request of its slot
+    queued: int = 0  # acts of this session waiting for or in a forward pass
+    latest: _Pending | None = None  # the newest of those
 
 
 @dataclass
@@ -79,33 +105,92 @@ class _Pending:
     mask: np.ndarray
     position: int
     deciding: bool
-    future: asyncio.Future
+    slot: int | None = None  # the slot the client said it acts for (None: unchecked)
+    key: bytes = b""
+    index: int = 0  # the slot this act will answer if every act queued before it succeeds
+    arrived: float = 0.0
+    future: asyncio.Future | None = None
+    answer: dict | None = None  # set when a repeat is answered from the session's last answer
+    join: _Pending | None = None  # set when a repeat joins the same slot's act still in the queue
+
+
+def _slot_conflict(s: Session, slot: int, detail: str) -> ServiceError:
+    return ServiceError(409, f"slot: {slot} {detail}; this session has answered {s.slot + s.queued} acts, so its "
+                             f"next slot is {s.slot + s.queued}")
+
+
+def admit(p: _Pending) -> _Pending:
+    """Decide, without changing anything, what a request for ``p.slot`` gets: a new act, the last answer
+    again, or the same slot's act still in the queue; ``ServiceError`` 409 for any other slot."""
+    s = p.session
+    if p.slot is None:
+        return p
+    nxt = s.slot + s.queued
+    if p.slot == nxt:
+        return p
+    if s.queued and s.latest is not None and p.slot == s.latest.index:
+        if s.latest.key != p.key:
+            raise _slot_conflict(s, p.slot, "is being acted on with another observation (a retry must resend "
+                                            "the same body)")
+        p.join = s.latest
+        return p
+    if not s.queued and s.last is not None and p.slot == s.last.slot:
+        if s.last.key != p.key:
+            raise _slot_conflict(s, p.slot, "was already answered for another observation (a retry must resend "
+                                            "the same body)")
+        p.answer = s.last.result
+        return p
+    if p.slot < nxt:
+        raise _slot_conflict(s, p.slot, "is stale: it was answered before the last act, whose answer is the "
+                                        "only one kept")
+    raise _slot_conflict(s, p.slot, "skips ahead")
 
 
 class ModelBatcher:
-    """Micro-batches the act requests of one model."""
+    """Micro-batches the act requests of one model; the forward pass runs on the executor that ``executor()``
+    returns (a worker thread) or, with ``executor=None``, on the event loop."""
 
-    def __init__(self, policy: LoadedPolicy, max_batch: int, max_wait_s: float):
+    def __init__(self, policy: LoadedPolicy, max_batch: int, max_wait_s: float,
+                 executor: Callable[[], concurrent.futures.Executor] | None = None):
         self.policy = policy
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
+        self.executor = executor
         self.queue: list[_Pending] = []
         self._flusher: asyncio.Task | None = None
+        self._full: asyncio.Event | None = None
         self.batches = 0
         self.requests = 0
 
-    async def act(self, session: Session, obs: np.ndarray, mask: np.ndarray, position: int, deciding: bool):
-        fut = asyncio.get_running_loop().create_future()
-        self.queue.append(_Pending(session, obs, mask, position, deciding, fut))
+    def enqueue(self, p: _Pending) -> asyncio.Future:
+        """Queue a new act (synchronously: the session counts it at once) and return its future."""
+        s = p.session
+        p.future = asyncio.get_running_loop().create_future()
+        p.index = s.slot + s.queued
+        p.arrived = time.perf_counter()
+        s.queued += 1
+        s.latest = p
+        self.queue.append(p)
         if self._flusher is None or self._flusher.done():
             self._flusher = asyncio.create_task(self._collect_and_run())
-        return await fut
+        elif len(self.queue) >= self.max_batch and self._full is not None:
+            self._full.set()
+        return p.future
 
     async def _collect_and_run(self) -> None:
-        deadline = time.perf_counter() + self.max_wait_s
-        while len(self.queue) < self.max_batch and time.perf_counter() < deadline:
-            await asyncio.sleep(0)  # let other requests be parsed and join this batch
+        loop = asyncio.get_running_loop()
+        full = self._full = asyncio.Event()
         while self.queue:
+            # the oldest request waits at most max_wait_s for others to join (a timer, or the event once
+            # max_batch are queued); requests that came in during the previous pass may be due already
+            delay = self.queue[0].arrived + self.max_wait_s - time.perf_counter()
+            if delay > 0 and len(self.queue) < self.max_batch:
+                full.clear()
+                timer = loop.call_later(delay, full.set)
+                try:
+                    await full.wait()
+                finally:
+                    timer.cancel()
             # one forward pass holds each session at most once: a session's second request must see the
             # memory its first one left
             batch, rest, seen = [], [], set()
@@ -116,43 +201,64 @@ class ModelBatcher:
                 else:
                     rest.append(p)
             self.queue = rest
-            self._run(batch)
+            await self._run(batch)
 
-    def _run(self, batch: list[_Pending]) -> None:
+    def _forward(self, batch: list[_Pending]) -> tuple[list[RecurrentMemory], list[dict]]:
+        """The batched greedy step and the answers; reads the sessions, writes nothing (worker thread)."""
         pol = self.policy.batched
+        memory = RecurrentMemory.cat([p.session.memory for p in batch])
+        action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel,
+                                        np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
+                                        np.array([p.position for p in batch]),
+                                        np.array([p.deciding for p in batch]), memory)
+        answers = [{"action": int(action[i]),
+                    "q_values": [float(v) if legal else None for v, legal in zip(q[i], p.mask, strict=True)]}
+                   for i, p in enumerate(batch)]
+        return [memory.row(i) for i in range(len(batch))], answers
+
+    async def _run(self, batch: list[_Pending]) -> None:
         try:
-            memory = RecurrentMemory.cat([p.session.memory for p in batch])
-            action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel,
-                                            np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
-                                            np.array([p.position for p in batch]),
-                                            np.array([p.deciding for p in batch]), memory)
+            if self.executor is None:
+                memories, answers = self._forward(batch)
+            else:
+                memories, answers = await asyncio.get_running_loop().run_in_executor(self.executor(), self._forward,
+                                                                                       batch)
         except Exception as exc:  # noqa: BLE001 - every waiting request must get an answer
-            for p in batch:
+            for p in batch:  # no memory moved: a retry of the same slot acts anew
+                p.session.queued -= 1
+                if p.session.latest is p:
+                    p.session.latest = None
                 if not p.future.done():
                     p.future.set_exception(exc)
             return
         self.batches += 1
         self.requests += len(batch)
-        for i, p in enumerate(batch):
+        for p, mem, out in zip(batch, memories, answers, strict=True):
             s = p.session
-            s.memory = memory.row(i)
-            slot = s.slot
+            s.memory = mem
+            out["slot"] = s.slot
             s.slot += 1
-            qv = [float(v) if legal else None for v, legal in zip(q[i], p.mask, strict=True)]
+            s.queued -= 1
+            if s.latest is p:
+                s.latest = None
+            s.last = _Answer(out["slot"], p.key, out)
             if not p.future.done():
-                p.future.set_result({"action": int(action[i]), "q_values": qv, "slot": slot})
+                p.future.set_result(out)
 
 
 class SessionStore:
     """Sessions with a maximum count and idle expiry."""
 
     def __init__(self, models: dict[str, LoadedPolicy], max_sessions: int, idle_seconds: float,
-                 max_batch: int = 256, max_wait_s: float = 0.002):
+                 max_batch: int = 256, max_wait_s: float = 0.002, forward_thread: bool = True):
         self.models = models
         self.max_sessions = max_sessions
         self.idle_seconds = idle_seconds
         self.sessions: dict[str, Session] = {}
-        self.batchers = {name: ModelBatcher(p, max_batch, max_wait_s) for name, p in models.items()}
+        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._threads = _torch_threads()  # what torch.set_num_threads asked for before the service was made
+        run_on = self.executor if forward_thread else None
+        self.batchers = {name: ModelBatcher(p, max_batch, max_wait_s, run_on) for name, p in models.items()}
 
     def describe_models(self) -> list[dict]:
         return [{"name": name, "env_config": p.env_config, "format_version": FORMAT_VERSION,
@@ -194,19 +300,53 @@ class SessionStore:
         self.get(sid)
         del self.sessions[sid]
 
-    def prepare(self, sid: str, observation, action_mask, where: str = "") -> tuple:
-        """Look up the session and validate its observation (``ServiceError`` naming the field)."""
+    def prepare(self, sid: str, observation, action_mask, slot: int | None = None, where: str = "") -> _Pending:
+        """Look up the session, validate its observation and decide what ``slot`` gets (``ServiceError``
+        naming the field: 422 bad input, 404 no session, 409 a slot out of turn). Changes nothing."""
         s = self.get(sid)
         policy = self.models[s.model]
         try:
             obs, mask, position, deciding = check_uav_observation(policy.world, observation, action_mask)
         except ValueError as exc:
             raise ServiceError(422, f"{where}{exc}") from None
-        return s, obs, mask, position, deciding
+        p = _Pending(s, obs, mask, position, deciding, slot, obs.tobytes() + mask.tobytes())
+        try:
+            return admit(p)
+        except ServiceError as exc:
+            raise ServiceError(exc.status, f"{where}{exc.message}") from None
 
-    async def submit(self, prepared: tuple) -> dict:
-        s = prepared[0]
-        return await self.batchers[s.model].act(*prepared)
+    def submit(self, p: _Pending) -> asyncio.Future:
+        """Start what :meth:`prepare` decided, synchronously (call it in the same step as ``prepare``);
+        await the result with :func:`asyncio.shield` semantics: a caller that goes away cancels nothing."""
+        if p.answer is not None:
+            done = asyncio.get_running_loop().create_future()
+            done.set_result(p.answer)
+            return done
+        fut = p.join.future if p.join is not None else self.batchers[p.session.model].enqueue(p)
+        return asyncio.shield(fut)
 
-    async def act(self, sid: str, observation, action_mask, where: str = "") -> dict:
-        return await self.submit(self.prepare(sid, observation, action_mask, where))
+    async def act(self, sid: str, observation, action_mask, slot: int | None = None, where: str = "") -> dict:
+        return await self.submit(self.prepare(sid, observation, action_mask, slot, where))
+
+    def executor(self) -> concurrent.futures.ThreadPoolExecutor:
+        """The one worker thread for the forward passes of every model (started on first use), with the
+        torch thread count of the thread that made the store (``torch.set_num_threads(1)`` under
+        ``cw-marl serve``)."""
+        if self._executor is None:
+            import torch
+
+            self._executor = concurrent.futures.ThreadPoolExecutor(
+                1, thread_name_prefix="cw-marl-forward", initializer=torch.set_num_threads, initargs=(self._threads,))
+        return self._executor
+
+    def close(self) -> None:
+        """Stop the worker thread (at the app's shutdown; a later act starts a new one)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=False)
+            self._executor = None
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
