@@ -1,8 +1,9 @@
 """Load generator for ``cw-marl bench serve``: the service in its own process, clients on loopback.
 
 Each client is one kept-alive HTTP/1.1 connection driving one session through pre-recorded PettingZoo
-observations of the model's env (so every request is a real, valid UAV observation). Clients are asyncio
-streams writing raw requests: the generator must cost less CPU than the server it measures on 2 cores.
+observations of the model's env (so every request is a real, valid UAV observation) and the ``slot`` it
+acts for, as :class:`cw_marl.client.PolicyClient` sends it. Clients are asyncio streams writing raw
+requests: the generator must cost less CPU than the server it measures on 2 cores.
 """
 
 from __future__ import annotations
@@ -73,13 +74,13 @@ async def _client(port: int, session: str, bodies: list[bytes], stop_at: float, 
     head = (f"POST /v1/sessions/{session}/act HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
             f"Content-Length: ").encode()
     n = errors = 0
-    i = 0
+    i = 0  # requests sent = the slot of the next one (every answer is a 200 unless counted as an error)
     start = time.perf_counter() + offset
     while True:
         now = time.perf_counter()
         if now >= stop_at:
             break
-        body = bodies[i % len(bodies)]
+        body = b'{"slot":%d,' % i + bodies[i % len(bodies)][1:]
         if interval is not None:
             scheduled = start + i * interval
             if scheduled > now:
