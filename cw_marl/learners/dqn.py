@@ -41,7 +41,7 @@ from torchrl.data import Categorical, LazyTensorStorage, ReplayBuffer, SliceSamp
 from torchrl.modules import MLP, EGreedyModule, GRUModule, QValueModule, set_recurrent_mode
 
 from cw_marl.model.config import WorldConfig
-from cw_marl.model.validation import check_choice, check_int, check_real
+from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
 
 @dataclass(frozen=True)
@@ -93,7 +93,7 @@ class DQNConfig:
         check_choice("network", self.network, ("gru", "mlp"))
         check_choice("loss", self.loss, ("mse", "huber"))
         if not isinstance(self.previous_position, bool):
-            raise ValueError(f"previous_position must be true or false, got {self.previous_position!r}")
+            raise ConfigError(f"previous_position must be true or false, got {self.previous_position!r}")
         check_real("lr", self.lr, 0.0, 1.0, low_open=True)
         check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
         check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
@@ -107,7 +107,7 @@ class DQNConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"unknown learner key(s) {unknown}; known keys: {sorted(known)}")
+            raise ConfigError(f"unknown learner key(s) {unknown}; known keys: {sorted(known)}")
         return cls(**d).validated()
 
     def to_dict(self) -> dict:

@@ -39,7 +39,7 @@ import numpy as np
 
 from cw_marl.core import BatchedCore, _splitmix64, transition_kernels
 from cw_marl.model.config import WorldConfig, make_world
-from cw_marl.model.validation import check_choice, check_int, check_real
+from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
 FORMAT_VERSION = 1
 LR_SCHEDULES = ("paper", "robust")
@@ -66,7 +66,7 @@ class TabularConfig:
         check_int("streams", self.streams, 1)
         check_int("seed", self.seed, 0)
         if world.n_uavs != 1:
-            raise ValueError(f"n_uavs must be 1 for tabular Q-learning (got {world.n_uavs})")
+            raise ConfigError(f"n_uavs must be 1 for tabular Q-learning (got {world.n_uavs})")
         return self
 
 
@@ -87,7 +87,7 @@ def check_table_fits(world: WorldConfig, memory_cap: int, limit_bytes: float = D
     shape = table_shape(world, memory_cap)
     need = math.prod(shape) * (8 + 8 + 4)  # Q, its average, visit counts
     if need > limit_bytes:
-        raise ValueError(
+        raise ConfigError(
             f"the Q-table for {world.n_users} users with memory_cap K={memory_cap} has "
             f"{math.prod(shape):,} entries (~{need / 2**30:.1f} GiB), over the limit of {limit_bytes / 2**30:.1f} GiB: "
             "it grows as (2K)^(N-1); lower --memory-cap or use the recurrent DQN (`cw-marl train`)")
@@ -345,13 +345,13 @@ def load_table(path: str | Path) -> LoadedTable:
             meta = json.loads(str(data["meta"]))
             arrays = {k: data[k] for k in ("Q", "Qbar", "counts")}
     except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"{path}: not a cw-marl tabular checkpoint ({exc.__class__.__name__}: {exc})") from None
+        raise ConfigError(f"{path}: not a cw-marl tabular checkpoint ({exc.__class__.__name__}: {exc})") from None
     if meta.get("format") != "cw-marl-tabular" or meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: format {meta.get('format')!r} version {meta.get('format_version')!r} is not "
+        raise ConfigError(f"{path}: format {meta.get('format')!r} version {meta.get('format_version')!r} is not "
                          f"cw-marl-tabular version {FORMAT_VERSION}")
     world = make_world(**meta["world"])
     config = TabularConfig(**meta["config"])
     Q = arrays["Qbar"] if config.lr_schedule == "robust" else arrays["Q"]
     if Q.shape != table_shape(world, config.memory_cap):
-        raise ValueError(f"{path}: table shape {Q.shape} does not match its own config")
+        raise ConfigError(f"{path}: table shape {Q.shape} does not match its own config")
     return LoadedTable(world, config, Q, int(meta.get("updates", 0)))

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cw_marl.model.validation import check_probability_vector
+from cw_marl.model.validation import ConfigError, check_probability_vector
 
 ArrayLike = float | Sequence[float] | np.ndarray
 
@@ -70,12 +70,12 @@ class Activity:
         q_arr = check_probability_vector("q", q, n_users)
         for j in range(n_users):
             if not q_arr[j] > p_arr[j]:
-                raise ValueError(
+                raise ConfigError(
                     f"q must be greater than p for every user (the model assumes positive correlation, "
                     f"q > p); user {j} has p={p_arr[j]:g}, q={q_arr[j]:g}"
                 )
             if p_arr[j] == 0.0 and q_arr[j] == 1.0:
-                raise ValueError(
+                raise ConfigError(
                     f"p=0 with q=1 freezes user {j} in its first state (q - p must be < 1); "
                     "choose p in (0, 1] or q in [0, 1)"
                 )

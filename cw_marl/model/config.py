@@ -9,7 +9,7 @@ import numpy as np
 
 from cw_marl.model.activity import Activity
 from cw_marl.model.topology import Topology, from_dict, make_topology
-from cw_marl.model.validation import check_choice, check_int, check_real
+from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
 OBS_MODES = ("local", "memory")
 
@@ -73,5 +73,5 @@ def make_world(topology: str | Topology | dict = "ring", n_users: int | None = N
     obs_mode = check_choice("obs_mode", obs_mode, OBS_MODES)
     max_slots = check_int("max_slots", max_slots, 1)
     if not isinstance(share_observations, (bool, np.bool_)):
-        raise ValueError(f"share_observations must be True or False, got {share_observations!r}")
+        raise ConfigError(f"share_observations must be True or False, got {share_observations!r}")
     return WorldConfig(topo, activity, reward, n_uavs, obs_mode, max_slots, bool(share_observations))

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cw_marl.model.validation import check_int
+from cw_marl.model.validation import ConfigError, check_int
 
 TOPOLOGY_NAMES = ("two_user", "line", "ring")
 
@@ -105,15 +105,15 @@ def graph(n_users: int, edges: Iterable[Sequence[int]], travel_slots: int = 2,
     for e in edges:
         e = list(e)
         if len(e) not in (2, 3):
-            raise ValueError(f"edges: each edge is (i, j) or (i, j, travel_slots), got {e!r}")
+            raise ConfigError(f"edges: each edge is (i, j) or (i, j, travel_slots), got {e!r}")
         i = check_int("edge endpoint", e[0], 0, n_users - 1)
         j = check_int("edge endpoint", e[1], 0, n_users - 1)
         if i == j:
-            raise ValueError(f"edges: a self-loop ({i}, {j}) is not an edge; staying is always allowed")
+            raise ConfigError(f"edges: a self-loop ({i}, {j}) is not an edge; staying is always allowed")
         n = check_int(f"travel_slots of edge ({i}, {j})", e[2], 1) if len(e) == 3 else default
         seen[(min(i, j), max(i, j))] = n
     if not seen:
-        raise ValueError("edges: a graph needs at least one edge")
+        raise ConfigError("edges: a graph needs at least one edge")
     topo = Topology(name, n_users, tuple((i, j, n) for (i, j), n in sorted(seen.items())),
                     _circle(n_users) if positions is None else np.asarray(positions, dtype=float))
     _check_connected(topo)
@@ -138,24 +138,24 @@ def make_topology(topology: str | Topology, n_users: int | None = None,
     """Build a topology from its name (``"two_user" | "line" | "ring"``) or pass a Topology through."""
     if isinstance(topology, Topology):
         if n_users is not None and n_users != topology.n_users:
-            raise ValueError(f"n_users={n_users} does not match the topology's {topology.n_users} users")
+            raise ConfigError(f"n_users={n_users} does not match the topology's {topology.n_users} users")
         return topology
     if topology == "two_user":
         if n_users not in (None, 2):
-            raise ValueError(f"n_users must be 2 for topology 'two_user', got {n_users}")
+            raise ConfigError(f"n_users must be 2 for topology 'two_user', got {n_users}")
         return two_user(_edge_slots(travel_slots, 1)[0])
     if topology in ("line", "ring"):
         if n_users is None:
-            raise ValueError(f"n_users is required for topology {topology!r} (an integer >= 2)")
+            raise ConfigError(f"n_users is required for topology {topology!r} (an integer >= 2)")
         return (line if topology == "line" else ring)(n_users, travel_slots)
-    raise ValueError(f"topology must be one of {', '.join(map(repr, TOPOLOGY_NAMES))} or a Topology "
+    raise ConfigError(f"topology must be one of {', '.join(map(repr, TOPOLOGY_NAMES))} or a Topology "
                      f"object, got {topology!r}")
 
 
 def _edge_slots(travel_slots: int | Sequence[int], n_edges: int) -> list[int]:
     if isinstance(travel_slots, (list, tuple, np.ndarray)):
         if len(travel_slots) != n_edges:
-            raise ValueError(f"travel_slots has {len(travel_slots)} values but the topology has "
+            raise ConfigError(f"travel_slots has {len(travel_slots)} values but the topology has "
                              f"{n_edges} edges: give one integer or a list of length {n_edges}")
         return [check_int(f"travel_slots[{i}]", n, 1) for i, n in enumerate(travel_slots)]
     return [check_int("travel_slots", travel_slots, 1)] * n_edges
@@ -172,4 +172,4 @@ def _check_connected(topo: Topology) -> None:
                 frontier.append(int(j))
     if len(reached) != topo.n_users:
         missing = sorted(set(range(topo.n_users)) - reached)
-        raise ValueError(f"edges: the graph must be connected; users {missing} cannot be reached from user 0")
+        raise ConfigError(f"edges: the graph must be connected; users {missing} cannot be reached from user 0")

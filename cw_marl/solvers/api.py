@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import ConfigError
 from cw_marl.solvers import closed_form as cf
 from cw_marl.solvers.belief_mdp import cap_error, memory_cap_for
 from cw_marl.solvers.value_iteration import BeliefMDPSolution, solve, two_user_thresholds
@@ -40,16 +41,16 @@ def solve_world(world: WorldConfig, gamma: float, method: str | None = None, mem
                 tolerance: float = 1e-9, progress: bool = False) -> dict:
     """Solve and return the stable JSON-able summary (see ``docs/RESULTS.md`` for the fields)."""
     if method is not None and method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if world.n_uavs > 1:
         if method == "closed_form":
-            raise ValueError("method 'closed_form' applies to one UAV only; a fleet is solved by team value "
+            raise ConfigError("method 'closed_form' applies to one UAV only; a fleet is solved by team value "
                              "iteration (--method value_iteration)")
         return solve_team_world(world, gamma, memory_cap=memory_cap, tolerance=tolerance, progress=progress)
     method = method or ("closed_form" if is_two_user(world) else "value_iteration")
     if method == "closed_form":
         if not is_two_user(world):
-            raise ValueError("method 'closed_form' applies to the two-user topology with one UAV only; "
+            raise ConfigError("method 'closed_form' applies to the two-user topology with one UAV only; "
                              "use --method value_iteration")
         t0 = time.perf_counter()
         sol = cf.solve_two_user(world.activity.p, world.activity.q, int(world.topology.travel[0, 1]), gamma,
@@ -75,7 +76,7 @@ def solve_team_world(world: WorldConfig, gamma: float, memory_cap: int | None = 
     from cw_marl.solvers.team_value_iteration import TEAM_CAP_ERROR, solve_team, team_memory_cap
 
     if world.n_uavs > 1 and not world.share_observations:
-        raise ValueError("share_observations must be True for the exact team optimum: the belief MDP of a fleet "
+        raise ConfigError("share_observations must be True for the exact team optimum: the belief MDP of a fleet "
                          "holds one team memory")
     K = memory_cap if memory_cap is not None else team_memory_cap(world, TEAM_CAP_ERROR)
     sol = solve_team(world, gamma, K, tolerance=tolerance, progress=progress, evaluation_sweeps=5)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cw_marl.model.config import WorldConfig
-from cw_marl.model.validation import check_int
+from cw_marl.model.validation import ConfigError, check_int
 
 #: The exact solver refuses graphs with more users than this (state space (2K-1)^(N-1) grows too fast).
 MAX_EXACT_USERS = 8
@@ -128,16 +128,16 @@ class BeliefStateSpace:
 def check_solvable(world: WorldConfig, K: int, memory_limit_bytes: float) -> None:
     """Refuse, before allocating anything, a world the exact solver cannot hold."""
     if world.n_uavs != 1:
-        raise ValueError(f"n_uavs must be 1 for the exact solver (got {world.n_uavs}): the belief MDP is for "
+        raise ConfigError(f"n_uavs must be 1 for the exact solver (got {world.n_uavs}): the belief MDP is for "
                          "one UAV")
     if world.n_users > MAX_EXACT_USERS:
-        raise ValueError(f"n_users={world.n_users} is too large for exact solution (at most {MAX_EXACT_USERS}); "
+        raise ConfigError(f"n_users={world.n_users} is too large for exact solution (at most {MAX_EXACT_USERS}); "
                          "use a learner: `cw-marl tabular` for small tables or the recurrent DQN (`cw-marl train`)")
     n_max = int(world.topology.travel.max())
     check_int("memory_cap", K, n_max + 1)
     need = state_bytes(world.n_users, K)
     if need > memory_limit_bytes:
-        raise ValueError(
+        raise ConfigError(
             f"memory_cap K={K} on {world.n_users} users needs about {need / 2**30:.1f} GiB "
             f"({world.n_users * 2 * (2 * K - 1) ** (world.n_users - 1):,} states), over the limit of "
             f"{memory_limit_bytes / 2**30:.1f} GiB: lower --memory-cap or use a learner "

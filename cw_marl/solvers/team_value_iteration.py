@@ -44,7 +44,7 @@ import numba
 import numpy as np
 
 from cw_marl.model.config import WorldConfig
-from cw_marl.model.validation import check_int
+from cw_marl.model.validation import ConfigError, check_int
 from cw_marl.solvers.belief_mdp import BeliefStateSpace, cap_error, digit_of
 
 #: The default memory-cap rule of the team optimum: the smallest ``K`` with ``max_j |q_j - p_j|^K <= 3e-3``,
@@ -241,16 +241,16 @@ def team_state_bytes(world: WorldConfig, K: int) -> int:
 def check_team_solvable(world: WorldConfig, K: int, memory_limit_bytes: float = DEFAULT_TEAM_MEMORY_BYTES) -> None:
     """Refuse, before allocating anything, a world the team solver cannot hold (one line, with the memory)."""
     if not world.share_observations and world.n_uavs > 1:
-        raise ValueError("share_observations must be True for the exact team optimum with n_uavs > 1: the "
+        raise ConfigError("share_observations must be True for the exact team optimum with n_uavs > 1: the "
                          "belief MDP holds one team memory (decentralised memories are not a state it can hold)")
     if world.n_users > MAX_TEAM_USERS:
-        raise ValueError(f"n_users={world.n_users} is too large for the exact team optimum (at most "
+        raise ConfigError(f"n_users={world.n_users} is too large for the exact team optimum (at most "
                          f"{MAX_TEAM_USERS}); use fleet baselines or a learner")
     n_max = int(world.topology.travel.max())
     check_int("memory_cap", K, n_max + 1)
     need = team_state_bytes(world, K)
     if need > memory_limit_bytes:
-        raise ValueError(
+        raise ConfigError(
             f"memory_cap K={K} with n_users={world.n_users}, n_uavs={world.n_uavs} needs about "
             f"{need / 2**30:.1f} GiB ({team_state_count(world, K):,} states), over the team solver's limit of "
             f"{memory_limit_bytes / 2**30:.1f} GiB: lower --memory-cap, fewer users or fewer UAVs")

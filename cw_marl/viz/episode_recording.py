@@ -23,6 +23,7 @@ import numpy as np
 
 from cw_marl.core import BatchedCore
 from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import ConfigError
 from cw_marl.policies.base import belief
 
 ACTIVE = 0x2CA02CFF
@@ -91,7 +92,7 @@ def describe(core: BatchedCore, target: int, k_th: int | None) -> str:
 
 def run_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int) -> EpisodeTrace:
     if world.n_uavs != 1:
-        raise ValueError(f"inspect records one UAV (n_uavs = 1), got n_uavs = {world.n_uavs}")
+        raise ConfigError(f"inspect records one UAV (n_uavs = 1), got n_uavs = {world.n_uavs}")
     core = BatchedCore(world, 1, np.random.default_rng(seed))
     policy.reset(core)
     xy = layout(world)
@@ -198,7 +199,7 @@ def episode_paths(out: Path, episodes: int) -> list[Path]:
     """``out`` itself for one episode; ``NAME_ep0.rrd``, ``NAME_ep1.rrd`` ... for several."""
     out = Path(out)
     if out.suffix != ".rrd":
-        raise ValueError(f"--out must end in .rrd, got {str(out)!r}")
+        raise ConfigError(f"--out must end in .rrd, got {str(out)!r}")
     if episodes == 1:
         return [out]
     return [out.with_name(f"{out.stem}_ep{i}.rrd") for i in range(episodes)]
