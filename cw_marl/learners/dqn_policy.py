@@ -7,6 +7,8 @@ it is. That is the decision-level MDP the network was trained on.
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,40 +19,54 @@ from torch import nn
 from cw_marl.core import BatchedCore
 from cw_marl.learners.dqn import DQNConfig, QNetwork, features, n_max_of
 from cw_marl.model.config import WorldConfig, make_world
+from cw_marl.model.validation import ConfigError
 
 FORMAT = "cw-marl-dqn"
 FORMAT_VERSION = 1
 
 
 def save_checkpoint(path: str | Path, world: WorldConfig, cfg: DQNConfig, net: QNetwork, **extra) -> Path:
-    """Weights, the full env and learner config and the format version; loadable with weights_only=True."""
+    """Weights, the full env and learner config and the format version; loadable with weights_only=True.
+
+    Written to a temporary file of its own in the target's folder (``tempfile.mkstemp``), then moved over
+    ``path`` with ``os.replace``: a reader sees the old file or the new one, never a torn one, and two
+    writers of the same folder never share a temporary file.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"format": FORMAT, "format_version": FORMAT_VERSION, "world": world.env_kwargs(),
             "learner": cfg.to_dict(), "model": net.state_dict(), **extra}
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)  # never a half-written checkpoint
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(blob, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is an ordinary file
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return path
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """Load and check a checkpoint; refuse (one-line ``ValueError``) anything incompatible."""
+    """Load and check a checkpoint; refuse (one-line :class:`ConfigError`) anything incompatible."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such checkpoint")
+        raise ConfigError(f"{path}: no such checkpoint")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not our checkpoint"
-        raise ValueError(f"{path}: not a readable cw-marl checkpoint ({type(exc).__name__})") from None
+        raise ConfigError(f"{path}: not a readable cw-marl checkpoint ({type(exc).__name__})") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a {FORMAT} checkpoint")
+        raise ConfigError(f"{path}: not a {FORMAT} checkpoint")
     if blob.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: format version {blob.get('format_version')!r}, this cw-marl reads "
-                         f"version {FORMAT_VERSION}")
+        raise ConfigError(f"{path}: format version {blob.get('format_version')!r}, this cw-marl reads "
+                          f"version {FORMAT_VERSION}")
     for key in ("world", "learner", "model"):
         if key not in blob:
-            raise ValueError(f"{path}: checkpoint lacks {key!r}")
+            raise ConfigError(f"{path}: checkpoint lacks {key!r}")
     return blob
 
 
@@ -67,7 +83,7 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tupl
         net.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0]
-        raise ValueError(f"{path}: weights do not fit the network of its own config ({first})") from None
+        raise ConfigError(f"{path}: weights do not fit the network of its own config ({first})") from None
     net.eval()
     return world, cfg, net
 
