@@ -19,13 +19,17 @@ def best_of(repeats: int, run) -> tuple[float, float]:
     return rates[-1], rates[len(rates) // 2]
 
 
-def bench_pettingzoo(n_users: int = 8, slots: int = 20_000, seed: int = 0) -> float:
-    """Slots/s of the PettingZoo env (ring, one UAV) under a policy that acts every slot.
+def bench_pettingzoo(n_users: int = 8, slots: int = 20_000, seed: int = 0, action_space: str = "neighbour",
+                     passive_users: bool = True) -> float:
+    """Slots/s of the PettingZoo env (ring, one UAV; the default view, users listed) under a policy that acts
+    every slot.
 
-    The policy cycles through the legal actions the observation's mask allows (stay, neighbours), so the
-    UAV keeps flying and observing; users are passive and may be omitted from the action dict.
+    The policy cycles through the actions the observation's mask allows (stay, neighbours; in flight the one
+    "continue"), so the UAV keeps flying and observing; users are passive and may be omitted from the action
+    dict. The same policy in either action view: the mask names what it may choose.
     """
-    env = ChaseOrWaitEnv(topology="ring", n_users=n_users, max_slots=slots + 1)
+    env = ChaseOrWaitEnv(topology="ring", n_users=n_users, max_slots=slots + 1, action_space=action_space,
+                         passive_users=passive_users)
     obs, _ = env.reset(seed=seed)
     for i in range(200):  # warm-up (numba kernels compiled or loaded from cache)
         legal = np.flatnonzero(obs["uav_0"]["action_mask"])
@@ -36,6 +40,109 @@ def bench_pettingzoo(n_users: int = 8, slots: int = 20_000, seed: int = 0) -> fl
         legal = np.flatnonzero(obs["uav_0"]["action_mask"])
         obs, *_ = env.step({"uav_0": int(legal[i % legal.size])})
     return slots / (time.perf_counter() - t0)
+
+
+PPO_WORLD = dict(topology="ring", n_users=3, travel_slots=2, p=[0.1, 0.3, 0.2], q=[0.9, 0.7, 0.8], obs_mode="memory",
+                 max_slots=150)
+PPO_TARGET_FRACTION = 0.8  # the fraction of the exact optimum PPO is expected to reach (docs/PERFORMANCE.md)
+
+
+class SB3NeighbourPolicy:
+    """A Stable-Baselines3 model trained on the gymnasium view (neighbour actions) as a batched policy for
+    :func:`cw_marl.evaluate.evaluate`: observations and masks from the core, indices back to targets."""
+
+    def __init__(self, model, world, normalize=None, name: str = "ppo"):
+        from cw_marl.envs.pettingzoo_env import NeighbourView
+
+        self.model, self.world, self.normalize, self.name = model, world, normalize, name
+        self.view = NeighbourView(world.topology)
+
+    def reset(self, core: BatchedCore) -> None:
+        pass
+
+    def act(self, core: BatchedCore) -> np.ndarray:
+        pos, rem = core.position[:, 0], core.remaining[:, 0]
+        obs = {"observation": core.observations(self.world.obs_mode)[:, 0], "action_mask": self.view.mask(pos, rem)}
+        if self.normalize is not None:
+            obs = self.normalize.normalize_obs(obs)
+        action, _ = self.model.predict(obs, deterministic=True)
+        return self.view.to_target(pos, rem, action)[:, None]
+
+
+def bench_ppo(minutes: float = 3.0, seed: int = 0, episodes: int = 4000, gamma: float = 0.9,
+              n_envs: int = 8) -> dict:
+    """Stable-Baselines3 PPO on the gymnasium view (default: neighbour actions, memory observations) of a
+    3-user heterogeneous ring for ``minutes`` of wall clock, then Monte Carlo returns from the standard start
+    (common random numbers) of PPO, ``random`` and the exact optimum (value iteration, the oracle)."""
+    if not minutes > 0:
+        raise ValueError(f"minutes must be > 0 (the PPO training budget), got {minutes!r}")
+    try:
+        import torch
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    except ImportError:
+        raise ValueError("bench ppo needs the [rl] extra: pip install 'cw-marl[rl]' (stable-baselines3)") from None
+    from cw_marl.envs.gym_env import ChaseOrWaitGymEnv
+    from cw_marl.evaluate import evaluate, paired_diff, paired_ratio
+    from cw_marl.policies.baselines import RandomPolicy
+    from cw_marl.policies.optimal import TablePolicy
+    from cw_marl.solvers.api import default_memory_cap
+    from cw_marl.solvers.value_iteration import solve
+
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    world = make_world(**PPO_WORLD)
+    t0 = time.perf_counter()
+    sol = solve(world, gamma, default_memory_cap(world), tolerance=1e-7)
+    solve_s = time.perf_counter() - t0
+
+    venv = VecNormalize(DummyVecEnv([lambda: ChaseOrWaitGymEnv(**PPO_WORLD)] * n_envs), norm_obs=True,
+                        norm_reward=False, gamma=gamma)
+    budget = minutes * 60.0
+
+    class Clock(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.start = time.perf_counter()
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=round(budget), desc="bench ppo (s)", unit="s", leave=False)
+
+        def _on_step(self) -> bool:
+            done = time.perf_counter() - self.start
+            n = min(int(done), self.bar.total)
+            if n != self.bar.n:
+                self.bar.n = n
+                self.bar.refresh()
+            return done < budget
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    model = PPO("MultiInputPolicy", venv, n_steps=256, batch_size=256, n_epochs=4, gamma=gamma, ent_coef=0.01,
+                learning_rate=1e-3, seed=seed, device="cpu", policy_kwargs=dict(net_arch=[64, 64]))
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=10**9, callback=Clock())
+    train_s = time.perf_counter() - t0
+    venv.training = False
+
+    ppo = evaluate(world, SB3NeighbourPolicy(model, world, venv), gamma, episodes=episodes, seed=seed)
+    rnd = evaluate(world, RandomPolicy(seed), gamma, episodes=episodes, seed=seed)
+    opt = evaluate(world, TablePolicy(sol), gamma, episodes=episodes, seed=seed)
+    ratio, ci = paired_ratio(ppo, opt)
+    random_ratio, _ = paired_ratio(rnd, opt)
+    over_random, over_random_ci = paired_diff(ppo, rnd)
+    return {"ppo_mean_return": ppo.mean_return, "ppo_ci95": ppo.ci95, "random_mean_return": rnd.mean_return,
+            "optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,
+            "ratio_to_optimal": ratio, "ratio_ci95": ci, "random_ratio_to_optimal": random_ratio,
+            "ppo_minus_random": over_random, "ppo_minus_random_ci95": over_random_ci,
+            "target_fraction": PPO_TARGET_FRACTION, "beats_random": bool(over_random > over_random_ci),
+            "reaches_target_fraction": bool(ratio >= PPO_TARGET_FRACTION), "timesteps": int(model.num_timesteps),
+            "train_seconds": round(train_s, 1), "solve_seconds": round(solve_s, 1), "memory_cap": sol.memory_cap,
+            "episodes": episodes, "gamma": gamma,
+            "setup": (f"SB3 PPO (MultiInputPolicy 64x64, {n_envs} envs, n_steps 256, VecNormalize obs) on "
+                      f"ChaseOrWaitGymEnv({PPO_WORLD}) for {minutes:g} min; returns over {episodes} episodes from "
+                      "the standard start, seed-paired with random and the exact optimum")}
 
 
 def bench_batched_core(n_users: int = 8, batch_size: int = 4096, slots: int = 500, seed: int = 0) -> float:
@@ -152,7 +259,11 @@ def bench_train(frames: int = 300_000) -> dict:
     from cw_marl.learners.dqn import Collector, QNetwork, copy_network, make_replay, n_max_of, reshape_slices, td_loss
     from cw_marl.learners.dqn_train import load_config, train
 
-    _, world, cfg = load_config(Path(__file__).resolve().parent.parent / "train" / "ring4_hetero.toml")
+    config = Path(__file__).resolve().parent.parent / "train" / "ring4_hetero.toml"
+    if not config.is_file():  # an installed package has no train/ folder beside it
+        raise ValueError("bench train needs train/ring4_hetero.toml of a source checkout (the repository's "
+                         "train/ folder): run it from an editable install (pip install -e .)")
+    _, world, cfg = load_config(config)
     cfg = replace(cfg, total_frames=frames, eval_every_frames=frames, eval_episodes=256)
     with tempfile.TemporaryDirectory() as tmp:
         res = train(world, cfg, "bench", models_dir=tmp, logs_dir=tmp, progress=False)

@@ -96,12 +96,23 @@ def cmd_bench(args: argparse.Namespace) -> None:
     from cw_marl import bench
 
     if args.target == "env":
-        pz_best, pz_median = bench.best_of(args.repeats, lambda: bench.bench_pettingzoo(slots=args.slots or 20_000))
+        slots = args.slots or 20_000
+        views = {"pettingzoo_slots_per_s": {},  # the default env: neighbour actions, users listed
+                 "pettingzoo_target_view_slots_per_s": {"action_space": "target"},
+                 "pettingzoo_uav_only_slots_per_s": {"passive_users": False}}
+        best, median = {}, {}
+        for key, kw in views.items():
+            best[key], median[key] = bench.best_of(args.repeats,
+                                                   lambda kw=kw: bench.bench_pettingzoo(slots=slots, **kw))
         core_best, core_median = bench.best_of(args.repeats,
                                                lambda: bench.bench_batched_core(slots=args.slots or 500))
-        out = {"pettingzoo_slots_per_s": round(pz_best), "batched_env_slots_per_s": round(core_best),
-               "median": {"pettingzoo_slots_per_s": round(pz_median), "batched_env_slots_per_s": round(core_median)},
-               "repeats": args.repeats, "setup": "ring N=8, one UAV, travel_slots=2; batched core B=4096"}
+        out = {**{k: round(v) for k, v in best.items()}, "batched_env_slots_per_s": round(core_best),
+               "median": {**{k: round(v) for k, v in median.items()}, "batched_env_slots_per_s": round(core_median)},
+               "repeats": args.repeats,
+               "setup": "ring N=8, one UAV, travel_slots=2; PettingZoo env: default (action_space='neighbour', "
+                        "passive users listed), target view, UAV-only agents; batched core B=4096"}
+    elif args.target == "ppo":
+        out = bench.bench_ppo(minutes=args.minutes)
     elif args.target == "train":
         out = bench.bench_train()
     elif args.target == "tabular":
@@ -137,7 +148,12 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(f"cw-marl demo: rings of N = {', '.join(map(str, RING_USERS))} users, travel slots 2, gamma "
           f"{cmp.RING_GAMMA}, {args.episodes} episodes per policy on common random numbers; DQN checkpoints from "
           f"{args.models}/{' (training missing ones)' if args.train else ''}")
-    settings = cmp.demo_settings(args.episodes, Path(args.models), args.train, args.train_minutes)
+    models = Path(args.models)
+    if not any(models.glob("*.pt")):
+        print(f"cw-marl demo: no DQN checkpoints in {models}/ (they ship in the repository's models/ folder: pass "
+              f"--models PATH_TO_REPO/models{'' if args.train else ', or --train to train them'}); the dqn rows "
+              f"{'are trained' if args.train else 'and the episode recording are skipped'}")
+    settings = cmp.demo_settings(args.episodes, models, args.train, args.train_minutes)
     written = []
     for label in RING_PATTERNS:
         ring = cmp.compare_ring(label, settings)
@@ -145,21 +161,27 @@ def cmd_demo(args: argparse.Namespace) -> None:
         print(f"\n{label} users (p = {ring.p}, q = {ring.q}, repeated around the ring):")
         print(cmp.wide_table(ring.result))
         written += list(paths.values())
-    model = Path(args.models) / cmp.DEMO_RECORDING
-    policy = load_policy(model)
+    model = models / cmp.DEMO_RECORDING
     episode = out / "episode.rrd"
-    rec = record(policy.world, policy.batched, policy.config.gamma, episode, episodes=1, seed=0, name="demo")
-    written.append(rec[0]["path"])
+    if model.is_file():
+        policy = load_policy(model)
+        rec = record(policy.world, policy.batched, policy.config.gamma, episode, episodes=1, seed=0, name="demo")
+        written.append(rec[0]["path"])
     missing = [p for p in written if not Path(p).exists()]
     if missing:
         raise CliError(f"demo: expected files were not written: {missing}")
-    print(f"recorded one episode of {model} ({rec[0]['slots']} slots, return {rec[0]['return']:.3f})")
+    if model.is_file():
+        print(f"recorded one episode of {model} ({rec[0]['slots']} slots, return {rec[0]['return']:.3f})")
+    else:
+        print(f"no {model}: episode recording skipped (pass --models PATH_TO_REPO/models)")
     print(f"\nfiles ({time.perf_counter() - t0:.0f} s):")
     for p in written:
         print(f"  {p}")
     print(f"open the tables: cat {out}/compare_hotcold.md; the plots: {out}/compare_*.png")
-    print(f"open the episode: .venv/bin/rerun {episode}   (no display: .venv/bin/rerun --serve-web --bind "
-          f"127.0.0.1 {episode}, then http://127.0.0.1:9090)")
+    if model.is_file():
+        rerun = Path(sys.executable).parent / "rerun"
+        print(f"open the episode: {rerun} {episode}   (no display: {rerun} --serve-web --bind "
+              f"127.0.0.1 {episode}, then http://127.0.0.1:9090)")
 
 
 def cmd_solve(args: argparse.Namespace) -> None:
@@ -435,7 +457,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
 
 
-BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep")
+BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -453,6 +475,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slots", type=int, default=None, help="slots to time per run (default per target)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported, the median beside it")
     p.add_argument("--quick", action="store_true", help="solve: skip the ring N=6 case (about a minute)")
+    p.add_argument("--minutes", type=float, default=3.0,
+                   help="ppo: wall-clock training budget of Stable-Baselines3 PPO (needs the [rl] extra)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
