@@ -55,18 +55,23 @@ class WorldConfig:
 
 
 def make_world(topology: str | Topology | dict = "ring", n_users: int | None = None,
-               travel_slots: int | Sequence[int] = 2, p: float | Sequence[float] = 0.2,
+               travel_slots: int | Sequence[int] | None = None, p: float | Sequence[float] = 0.2,
                q: float | Sequence[float] = 0.8, reward: float = 1.0, n_uavs: int = 1,
-               obs_mode: str = "local", max_slots: int = 200, share_observations: bool = False) -> WorldConfig:
+               obs_mode: str = "local", max_slots: int = 200, share_observations: bool = False,
+               edges=None, graph_seed: int | None = None, grid: str | Sequence[int] | None = None) -> WorldConfig:
     """Validate every field and build a :class:`WorldConfig`. Errors name the field and its range.
 
     ``n_uavs`` lies in ``[1, n_users]``: more UAVs than users would leave a UAV with no user of its own.
+    ``travel_slots=None`` is the topology's default (2; a geometric graph's longest edge: 4). ``edges``
+    (topology ``"graph"``), ``graph_seed`` (``"geometric"``) and ``grid`` (``"grid"``) name a general graph:
+    :func:`cw_marl.model.topology.make_topology`. :meth:`WorldConfig.env_kwargs` records such a graph by
+    its edges and positions, so those keywords never appear there.
     """
     if isinstance(topology, dict):
         topology = from_dict(topology)
     if topology in ("line", "ring") and n_users is None:
         n_users = 4
-    topo = make_topology(topology, n_users, travel_slots)
+    topo = make_topology(topology, n_users, travel_slots, edges=edges, graph_seed=graph_seed, grid=grid)
     activity = Activity.from_values(p, q, topo.n_users)
     reward = check_real("reward", reward, 0.0, float("inf"), low_open=True, high_open=True)
     n_uavs = check_int("n_uavs", n_uavs, 1, topo.n_users)

@@ -2,18 +2,35 @@
 
 ``two_user`` is Fig. 1 (users A and B, ``n`` slots apart); ``line`` and ``ring`` are Section 5.2. A UAV
 hovering over user ``i`` may stay or fly to any neighbour ``j``; the flight takes ``travel[i, j]`` slots.
+
+General graphs (docs/model.md, "Topologies"): ``graph`` (an edge list ``(i, j, travel_slots)``, inline or
+read from a CSV/JSON/TOML file by :func:`read_edges`), ``geometric`` (a seeded random geometric graph,
+travel slots from distance) and ``grid`` (a street grid of ``rows x cols`` users).
 """
 
 from __future__ import annotations
 
+import csv
+import io
+import json
+import math
+import os
+import tomllib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from cw_marl.model.validation import ConfigError, check_int
+from cw_marl.model.validation import ConfigError, check_int, check_real
 
-TOPOLOGY_NAMES = ("two_user", "line", "ring")
+TOPOLOGY_NAMES = ("two_user", "line", "ring", "graph", "geometric", "grid")
+#: travel slots of an edge where none is given (line, ring, two_user, grid, a graph's ``(i, j)`` edges)
+DEFAULT_TRAVEL_SLOTS = 2
+#: ``geometric``: the travel slots of an edge as long as the connection radius, so slots lie in 1..4
+GEOMETRIC_TRAVEL_SLOTS = 4
+#: the names whose drawing is rebuilt from the name alone (the others record their positions)
+_DRAWN_BY_NAME = ("two_user", "line", "ring")
 
 
 @dataclass(frozen=True)
@@ -26,7 +43,7 @@ class Topology:
     name: str
     n_users: int
     edges: tuple[tuple[int, int, int], ...]
-    positions: np.ndarray = field(repr=False)
+    positions: np.ndarray = field(repr=False, compare=False)  # a drawing, not part of the decision problem
 
     def __post_init__(self) -> None:
         travel = np.zeros((self.n_users, self.n_users), dtype=np.int64)
@@ -61,8 +78,16 @@ class Topology:
         return int((self.travel > 0).sum(axis=1).max())
 
     def to_dict(self) -> dict:
-        """A JSON-able description, enough to rebuild the topology with :func:`from_dict`."""
-        return {"name": self.name, "n_users": self.n_users, "edges": [list(e) for e in self.edges]}
+        """A JSON-able description, enough to rebuild the topology with :func:`from_dict`.
+
+        A general graph (``graph``, ``geometric``, ``grid``) is recorded by its edges and its drawing
+        ``positions`` (rounded to 6 decimals), never by a generator and seed: a checkpoint then names its
+        world whatever later versions of the generator (or of numpy's random streams) do.
+        """
+        out: dict = {"name": self.name, "n_users": self.n_users, "edges": [list(e) for e in self.edges]}
+        if self.name not in _DRAWN_BY_NAME:
+            out["positions"] = np.round(np.asarray(self.positions, dtype=float), 6).tolist()
+        return out
 
 
 def _circle(n: int) -> np.ndarray:
@@ -96,9 +121,11 @@ def ring(n_users: int, travel_slots: int | Sequence[int] = 2) -> Topology:
     return Topology("ring", n_users, edges, _circle(n_users))
 
 
-def graph(n_users: int, edges: Iterable[Sequence[int]], travel_slots: int = 2,
-          positions: np.ndarray | None = None, name: str = "graph") -> Topology:
-    """A general connected undirected graph. ``edges`` holds ``(i, j)`` or ``(i, j, travel_slots)``."""
+def graph(n_users: int, edges: Iterable[Sequence[int]], travel_slots: int = DEFAULT_TRAVEL_SLOTS,
+          positions: np.ndarray | Sequence | None = None, name: str = "graph") -> Topology:
+    """A general connected undirected graph. ``edges`` holds ``(i, j)`` or ``(i, j, travel_slots)``
+    (``travel_slots`` is the default of a two-entry edge). ``positions``: ``[N, 2]`` drawing coordinates
+    (default: the users on a circle)."""
     n_users = check_int("n_users", n_users, 2)
     default = check_int("travel_slots", travel_slots, 1)
     seen: dict[tuple[int, int], int] = {}
@@ -106,24 +133,167 @@ def graph(n_users: int, edges: Iterable[Sequence[int]], travel_slots: int = 2,
         e = list(e)
         if len(e) not in (2, 3):
             raise ConfigError(f"edges: each edge is (i, j) or (i, j, travel_slots), got {e!r}")
-        i = check_int("edge endpoint", e[0], 0, n_users - 1)
-        j = check_int("edge endpoint", e[1], 0, n_users - 1)
+        i = check_int(f"edges: endpoint of edge {e!r}", e[0], 0, n_users - 1)
+        j = check_int(f"edges: endpoint of edge {e!r}", e[1], 0, n_users - 1)
         if i == j:
             raise ConfigError(f"edges: a self-loop ({i}, {j}) is not an edge; staying is always allowed")
         n = check_int(f"travel_slots of edge ({i}, {j})", e[2], 1) if len(e) == 3 else default
-        seen[(min(i, j), max(i, j))] = n
+        key = (min(i, j), max(i, j))
+        if seen.get(key, n) != n:
+            raise ConfigError(f"edges: edge {key} is listed twice with travel slots {seen[key]} and {n}")
+        seen[key] = n
     if not seen:
         raise ConfigError("edges: a graph needs at least one edge")
     topo = Topology(name, n_users, tuple((i, j, n) for (i, j), n in sorted(seen.items())),
-                    _circle(n_users) if positions is None else np.asarray(positions, dtype=float))
+                    _circle(n_users) if positions is None else _check_positions(positions, n_users))
     _check_connected(topo)
     return topo
+
+
+def _check_positions(positions, n_users: int) -> np.ndarray:
+    try:
+        pos = np.asarray(positions, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"positions must be {n_users} pairs of numbers (x, y), got {positions!r}") from None
+    if pos.shape != (n_users, 2) or not np.isfinite(pos).all():
+        raise ConfigError(f"positions must be {n_users} pairs of finite numbers (x, y), got shape {pos.shape}")
+    return pos
+
+
+def _pairwise_distances(pos: np.ndarray) -> np.ndarray:
+    diff = pos[:, None, :] - pos[None, :, :]
+    return np.sqrt((diff ** 2).sum(axis=-1))
+
+
+def connecting_radius(dist: np.ndarray) -> float:
+    """The smallest radius ``r`` at which "``i`` and ``j`` are neighbours when ``d(i, j) <= r``" gives a
+    connected graph: the longest edge of a minimum spanning tree (Prim, ``O(N^2)``)."""
+    n = dist.shape[0]
+    in_tree = np.zeros(n, dtype=bool)
+    in_tree[0] = True
+    best = dist[0].copy()
+    longest = 0.0
+    for _ in range(n - 1):
+        j = int(np.argmin(np.where(in_tree, np.inf, best)))
+        longest = max(longest, float(best[j]))
+        in_tree[j] = True
+        best = np.minimum(best, dist[j])
+    return longest
+
+
+def geometric(n_users: int, graph_seed: int = 0, travel_slots: int = GEOMETRIC_TRAVEL_SLOTS,
+              radius: float | None = None) -> Topology:
+    """A random geometric graph, deterministic from ``graph_seed``.
+
+    Users lie uniformly in the unit square (``numpy.random.default_rng(graph_seed)``, coordinates rounded
+    to 6 decimals, kept as the drawing). Two users are neighbours when they are at most ``radius`` apart;
+    the default radius is the smallest that connects the graph (:func:`connecting_radius`: "grow the
+    radius until connected", computed exactly). An edge of length ``d`` takes
+    ``ceil(travel_slots * d / radius)`` slots: the UAV flies ``radius / travel_slots`` per slot, so slots
+    lie in ``1 .. travel_slots`` (default :data:`GEOMETRIC_TRAVEL_SLOTS` = 4), the longest edge taking
+    ``travel_slots``.
+    """
+    n_users = check_int("n_users", n_users, 2)
+    seed = check_int("graph_seed", graph_seed, 0)
+    slots = check_int("travel_slots", travel_slots, 1)
+    pos = np.random.default_rng(seed).random((n_users, 2)).round(6)
+    dist = _pairwise_distances(pos)
+    r_min = connecting_radius(dist)
+    if radius is None:
+        r = r_min
+    else:
+        r = check_real("radius", radius, 0.0, math.sqrt(2.0), low_open=True)
+        if r < r_min:
+            raise ConfigError(f"radius must be >= {r_min:.6f} (the smallest that connects graph_seed {seed}'s "
+                              f"{n_users} users), got {r:g}")
+    i, j = np.nonzero(np.triu(dist <= r * (1 + 1e-12), k=1))
+    n = np.clip(np.ceil(slots * dist[i, j] / r - 1e-9), 1, slots).astype(int)
+    return graph(n_users, zip(i.tolist(), j.tolist(), n.tolist(), strict=True), positions=pos, name="geometric")
+
+
+def parse_grid(value) -> tuple[int, int]:
+    """``rows x cols`` from ``"4x8"`` or ``[4, 8]``."""
+    if isinstance(value, str):
+        parts = value.lower().replace("*", "x").split("x")
+        try:
+            value = [int(v) for v in parts]
+        except ValueError:
+            raise ConfigError(f"grid must be ROWSxCOLS (e.g. 4x8), got {value!r}") from None
+    if not isinstance(value, (list, tuple, np.ndarray)) or len(value) != 2:
+        raise ConfigError(f"grid must be ROWSxCOLS (e.g. 4x8) or [rows, cols], got {value!r}")
+    rows, cols = check_int("grid rows", value[0], 1), check_int("grid cols", value[1], 1)
+    if rows * cols < 2:
+        raise ConfigError(f"grid must have at least 2 users (rows x cols), got {rows}x{cols}")
+    return rows, cols
+
+
+def grid(rows: int, cols: int, travel_slots: int | Sequence[int] = DEFAULT_TRAVEL_SLOTS) -> Topology:
+    """A street grid: user ``r * cols + c`` at row ``r``, column ``c``, neighbours up, down, left and right.
+    ``travel_slots``: one integer, or one per edge in the order of :attr:`Topology.edges`."""
+    rows, cols = parse_grid([rows, cols])
+    pairs = sorted([(r * cols + c, r * cols + c + 1) for r in range(rows) for c in range(cols - 1)]
+                   + [(r * cols + c, (r + 1) * cols + c) for r in range(rows - 1) for c in range(cols)])
+    slots = _edge_slots(travel_slots, len(pairs))
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    pos = np.stack([c / max(cols - 1, 1), -r / max(rows - 1, 1)], axis=1)
+    return graph(rows * cols, [(i, j, n) for (i, j), n in zip(pairs, slots, strict=True)], positions=pos, name="grid")
+
+
+_grid_topology = grid  # make_topology's keyword ``grid`` shadows the function's name there
+
+
+def read_edges(path: str | os.PathLike) -> dict:
+    """An edge list from a file: ``{"edges": [[i, j, travel_slots], ...]}`` plus ``n_users`` and
+    ``positions`` where the file gives them.
+
+    - ``.csv`` / ``.txt``: one edge ``i,j[,travel_slots]`` a line; ``#`` comments, blank lines and a
+      header line (``i,j,travel_slots``) are skipped;
+    - ``.json``: a list of edges, or an object with ``edges`` and optionally ``n_users``, ``positions``;
+    - ``.toml``: top-level ``edges = [[0, 1, 2], ...]`` and optionally ``n_users``, ``positions``.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"edges: {path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"edges: {path}: cannot read ({exc.strerror})") from None
+    suffix = path.suffix.lower()
+    if suffix in (".json", ".toml"):
+        try:
+            raw = json.loads(text) if suffix == ".json" else tomllib.loads(text)
+        except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"edges: {path}: not valid {suffix[1:].upper()} ({exc})") from None
+        if isinstance(raw, list):
+            raw = {"edges": raw}
+        if not isinstance(raw, dict) or "edges" not in raw:
+            raise ConfigError(f"edges: {path}: expected a list of edges or a table with 'edges'")
+        unknown = sorted(set(raw) - {"edges", "n_users", "positions"})
+        if unknown:
+            raise ConfigError(f"edges: {path}: unknown key(s) {unknown}; allowed: edges, n_users, positions")
+        return dict(raw)
+    if suffix not in (".csv", ".txt"):
+        raise ConfigError(f"edges: {path}: the file must end in .csv, .txt, .json or .toml")
+    edges = []
+    for k, row in enumerate(csv.reader(io.StringIO(text)), 1):
+        cells = [c.strip() for c in row]
+        if not cells or not cells[0] or cells[0].startswith("#"):
+            continue
+        try:
+            edges.append([int(c) for c in cells if c != ""])
+        except ValueError:
+            if not edges and all(not c.lstrip("-").isdigit() for c in cells):
+                continue  # a header line before the first edge
+            raise ConfigError(f"edges: {path} line {k}: expected integers i,j[,travel_slots], got {row!r}") from None
+    return {"edges": edges}
 
 
 def from_dict(d: dict) -> Topology:
     """Inverse of :meth:`Topology.to_dict`."""
     name = d.get("name", "graph")
-    topo = graph(int(d["n_users"]), d["edges"], name=name)
+    if name not in TOPOLOGY_NAMES:
+        raise ConfigError(f"topology name must be one of {', '.join(map(repr, TOPOLOGY_NAMES))}, got {name!r}")
+    topo = graph(int(d["n_users"]), d["edges"], name=name, positions=d.get("positions"))
     if name == "ring":
         return Topology(name, topo.n_users, topo.edges, _circle(topo.n_users))
     if name in ("line", "two_user"):
@@ -134,8 +304,25 @@ def from_dict(d: dict) -> Topology:
 
 
 def make_topology(topology: str | Topology, n_users: int | None = None,
-                  travel_slots: int | Sequence[int] = 2) -> Topology:
-    """Build a topology from its name (``"two_user" | "line" | "ring"``) or pass a Topology through."""
+                  travel_slots: int | Sequence[int] | None = None, *, edges=None, graph_seed: int | None = None,
+                  grid: str | Sequence[int] | None = None) -> Topology:
+    """Build a topology from its name (one of :data:`TOPOLOGY_NAMES`) or pass a Topology through.
+
+    - ``"two_user" | "line" | "ring"``: ``n_users`` (two_user: 2) and ``travel_slots`` (one or one per edge;
+      default :data:`DEFAULT_TRAVEL_SLOTS`);
+    - ``"graph"``: ``edges`` (a list of ``(i, j[, travel_slots])`` or a file for :func:`read_edges`);
+      ``n_users`` defaults to the file's, else to the largest endpoint + 1; ``travel_slots`` (one integer)
+      is the slots of a two-entry edge;
+    - ``"geometric"``: ``n_users``, ``graph_seed`` (default 0), ``travel_slots`` = the slots of the longest
+      edge (default :data:`GEOMETRIC_TRAVEL_SLOTS`); see :func:`geometric`;
+    - ``"grid"``: ``grid`` = ``"ROWSxCOLS"`` or ``[rows, cols]`` (``n_users``, if given, must be rows x cols).
+    """
+    given = {"edges": edges, "graph_seed": graph_seed, "grid": grid}
+    owner = {"edges": "graph", "graph_seed": "geometric", "grid": "grid"}
+    for key, value in given.items():
+        if value is not None and topology != owner[key]:
+            what = "a Topology object" if isinstance(topology, Topology) else f"topology {topology!r}"
+            raise ConfigError(f"{key} applies to topology {owner[key]!r} only, got {what}")
     if isinstance(topology, Topology):
         if n_users is not None and n_users != topology.n_users:
             raise ConfigError(f"n_users={n_users} does not match the topology's {topology.n_users} users")
@@ -143,13 +330,56 @@ def make_topology(topology: str | Topology, n_users: int | None = None,
     if topology == "two_user":
         if n_users not in (None, 2):
             raise ConfigError(f"n_users must be 2 for topology 'two_user', got {n_users}")
-        return two_user(_edge_slots(travel_slots, 1)[0])
+        return two_user(_edge_slots(_default_slots(travel_slots), 1)[0])
     if topology in ("line", "ring"):
         if n_users is None:
             raise ConfigError(f"n_users is required for topology {topology!r} (an integer >= 2)")
-        return (line if topology == "line" else ring)(n_users, travel_slots)
+        return (line if topology == "line" else ring)(n_users, _default_slots(travel_slots))
+    if topology == "graph":
+        return _graph_from_edges(edges, n_users, travel_slots)
+    if topology == "geometric":
+        if n_users is None:
+            raise ConfigError("n_users is required for topology 'geometric' (an integer >= 2)")
+        slots = GEOMETRIC_TRAVEL_SLOTS if travel_slots is None else travel_slots
+        if isinstance(slots, (list, tuple, np.ndarray)):
+            raise ConfigError("travel_slots of topology 'geometric' is one integer (the slots of its longest edge), "
+                              f"got a list of {len(slots)}")
+        return geometric(n_users, 0 if graph_seed is None else graph_seed, slots)
+    if topology == "grid":
+        if grid is None:
+            raise ConfigError("grid is required for topology 'grid': ROWSxCOLS, e.g. 4x8")
+        rows, cols = parse_grid(grid)
+        if n_users is not None and n_users != rows * cols:
+            raise ConfigError(f"n_users={n_users} does not match grid {rows}x{cols} ({rows * cols} users)")
+        return _grid_topology(rows, cols, _default_slots(travel_slots))
     raise ConfigError(f"topology must be one of {', '.join(map(repr, TOPOLOGY_NAMES))} or a Topology "
-                     f"object, got {topology!r}")
+                      f"object, got {topology!r}")
+
+
+def _default_slots(travel_slots):
+    return DEFAULT_TRAVEL_SLOTS if travel_slots is None else travel_slots
+
+
+def _graph_from_edges(edges, n_users: int | None, travel_slots) -> Topology:
+    if edges is None:
+        raise ConfigError("edges is required for topology 'graph': --edges FILE (i,j,travel_slots a line) or "
+                          "edges = [[i, j, travel_slots], ...]")
+    positions = None
+    if isinstance(edges, (str, os.PathLike)):
+        spec = read_edges(edges)
+        edges, positions = spec["edges"], spec.get("positions")
+        if n_users is None and spec.get("n_users") is not None:
+            n_users = spec["n_users"]
+    if not isinstance(edges, (list, tuple)) or not all(isinstance(e, (list, tuple)) for e in edges):
+        raise ConfigError(f"edges must be a list of [i, j] or [i, j, travel_slots], got {edges!r}")
+    if n_users is None:
+        ends = [v for e in edges for v in e[:2] if isinstance(v, int) and not isinstance(v, bool)]
+        n_users = max(ends) + 1 if ends else 0
+    slots = _default_slots(travel_slots)
+    if isinstance(slots, (list, tuple, np.ndarray)):
+        raise ConfigError("travel_slots of topology 'graph' is one integer (the slots of an edge given as "
+                          "[i, j]); per-edge slots go in the edge list as [i, j, travel_slots]")
+    return graph(n_users, edges, slots, positions=positions)
 
 
 def _edge_slots(travel_slots: int | Sequence[int], n_edges: int) -> list[int]:
