@@ -1,6 +1,7 @@
 """The ``cw-marl`` command line: thin shells over the library.
 
-Bad input exits with code 2 and one line naming the field and its allowed range.
+Bad input (a :class:`~cw_marl.model.validation.ConfigError`) exits with code 2 and one line naming the field
+and its allowed range. Any other exception is a bug: exit code 1, the traceback and a request to report it.
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import numpy as np
 
+from cw_marl.model.validation import ConfigError
 
-class CliError(Exception):
-    """A user error: printed as one line, exit code 2."""
+
+class CliError(ConfigError):
+    """A user error found by the CLI itself: printed as one line, exit code 2 (a :class:`ConfigError`)."""
 
 
 def _number_or_list(cast, what: str):
@@ -258,29 +261,56 @@ def cmd_tabular(args: argparse.Namespace) -> None:
     emit(out, args.json)
 
 
-def cmd_train(args: argparse.Namespace) -> None:
-    from cw_marl.learners.dqn import DQNConfig
-    from cw_marl.learners.dqn_train import TrainingError, load_config, train
+TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "seed")
 
-    if args.config:
-        run, world, cfg = load_config(args.config)
-    else:
-        cfg = DQNConfig(gamma=check_gamma(args.gamma), seed=args.seed)
-        world = world_from_args(args, obs_mode="local", max_slots=cfg.max_slots)
-        run = f"{world.topology.name}{world.n_users}_cli_seed{args.seed}"
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from cw_marl.learners.dqn_train import TrainingError, resolve_options, train
+
+    # defaults < --config file < explicit flags (the train parser's flags default to None: "not given")
+    run, world, cfg = resolve_options(args.config, {k: getattr(args, k) for k in TRAIN_FLAGS})
     if args.minutes is not None:
         from cw_marl.model.validation import check_real
 
         check_real("minutes", args.minutes, 0.0, 1e6, low_open=True)
     try:
         res = train(world, cfg, args.run or run, minutes=args.minutes, resume=args.resume, out=args.out,
-                    progress=not args.json)
+                    force=args.force, reference=not args.no_optimum, progress=not args.json)
     except TrainingError as exc:
         raise CliError(str(exc)) from None
-    out = {"run": res.run, "model": str(res.model_path), "frames": res.frames, "slots": res.slots,
-           "updates": res.updates, "best_eval_return": res.best_eval, "seconds": round(res.seconds, 1),
-           "slots_per_s": round(res.slots / max(res.seconds, 1e-9)), "stopped_by": res.stopped_by}
+    out = {"run": res.run, "run_dir": str(res.run_dir), "model": str(res.published or res.model_path),
+           "published": None if res.published is None else str(res.published), "frames": res.frames,
+           "slots": res.slots, "updates": res.updates, "best_eval_return": res.best_eval,
+           "reference": res.reference,
+           "learning_curve": None if res.learning_curve is None else str(res.learning_curve),
+           "seconds": round(res.seconds, 1), "slots_per_s": round(res.slots / max(res.seconds, 1e-9)),
+           "stopped_by": res.stopped_by}
     emit(out, args.json)
+    if not args.json and res.published is None:
+        print(f"publish it with: cw-marl promote {res.run_dir}   (to models/{res.run}.pt; --out PATH elsewhere)")
+
+
+def cmd_promote(args: argparse.Namespace) -> None:
+    from cw_marl.learners.dqn_train import find_run, promote
+
+    run_dir = find_run(args.run)
+    path = promote(run_dir, out=args.out, force=args.force)
+    emit({"run_dir": str(run_dir), "published": str(path)}, args.json, f"{run_dir / 'best.pt'} -> {path}")
+
+
+def cmd_plot(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl.learners.dqn_train import RUNS, find_run
+    from cw_marl.viz.learning_curves import plot_curves, read_curve
+
+    dirs = [find_run(r) for r in args.runs]
+    out = Path(args.out) if args.out else (dirs[0] / "learning_curve.png" if len(dirs) == 1
+                                           else Path("logs") / RUNS / "learning_curves.png")
+    if out.suffix.lower() != ".png":
+        raise CliError(f"--out must end in .png, got {str(out)!r}")
+    path = plot_curves([read_curve(d) for d in dirs], out, args.title)
+    emit({"runs": [str(d) for d in dirs], "png": str(path)}, args.json, f"wrote {path}")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
@@ -425,6 +455,8 @@ def cmd_serve(args: argparse.Namespace) -> None:
 
     from cw_marl.model.validation import check_int, check_real
 
+    if not Path(args.models).is_dir():
+        raise CliError(f"--models {args.models}: not a directory")
     token = read_token(args.token_file)
     if not is_loopback(args.host) and token is None:
         raise CliError(f"--host {args.host}: binding a non-loopback address needs --token-file (every request "
@@ -516,13 +548,37 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train the recurrent DQN (a TOML config from train/, or env flags)")
     p.add_argument("--config", default=None, help="train/<name>.toml; without it the env flags below are used")
     add_world_flags(p)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="learner seed (default 0)")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
-    p.add_argument("--out", default=None, help="model path (default models/<run>.pt)")
+    p.add_argument("--out", default=None, help="also publish the best checkpoint here at the end (refused if the "
+                   "file exists, unless --force); without it the run writes only to logs/runs/<run>-<time>/")
+    p.add_argument("--force", action="store_true", help="let --out replace an existing file")
     p.add_argument("--run", default=None, help="run name (default: the config's name)")
-    p.add_argument("--resume", action="store_true", help="continue from logs/<run>/last.pt")
+    p.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN",
+                   help="continue a run from its last.pt: RUN is its folder, or without RUN the latest run "
+                        "of this name")
+    p.add_argument("--no-optimum", action="store_true",
+                   help="skip the exact optimum line of learning_curve.png (N <= 5: seconds to minutes)")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_train)
+    # every flag defaults to "not given": TrainDefaults < --config file < explicit flags
+    p.set_defaults(func=cmd_train, topology=None, travel_slots=None, p=None, q=None, reward=None, n_uavs=None,
+                   gamma=None)
+
+    p = sub.add_parser("promote", help="publish a training run's best checkpoint (never over a file without "
+                       "--force)")
+    p.add_argument("run", help="a run folder (logs/runs/NAME-TIME) or a run name (its latest run)")
+    p.add_argument("--out", default=None, help="checkpoint path (default models/<run name>.pt)")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_promote)
+
+    p = sub.add_parser("plot", help="learning curves of training runs, overlaid, with the exact optimum (PNG)")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run folders or run names (their latest run)")
+    p.add_argument("--out", default=None, help="PNG path (default: RUN/learning_curve.png for one run, "
+                   "logs/runs/learning_curves.png for several)")
+    p.add_argument("--title", default=None)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("evaluate", help="mean discounted return of a checkpoint from the standard start")
     p.add_argument("--model", required=True)
@@ -615,9 +671,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, CliError) as exc:
-        print(f"cw-marl {args.command}: error: {exc}", file=sys.stderr)
+    except ConfigError as exc:  # bad input: one line naming the field, exit 2
+        print(f"cw-marl {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except Exception:  # anything else is a bug: the traceback, and exit 1
+        import traceback
+
+        traceback.print_exc()
+        print(f"cw-marl {args.command}: internal error (a bug in cw-marl, not in your input); please report it "
+              "with the command line and the traceback above", file=sys.stderr)
+        return 1
     return 0
 
 

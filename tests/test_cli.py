@@ -69,3 +69,43 @@ def test_demo_runs_and_writes_what_it_names(capsys, tmp_path):
     assert len(named) == 9  # 2 x (md, csv, json, png) + episode.rrd
     assert all(Path(p).exists() and Path(p).stat().st_size > 0 for p in named)
     assert (tmp_path / "demo" / "episode.rrd").exists()
+
+
+# ------------------------------------------------------------------------- bad input versus bugs
+@pytest.mark.parametrize("argv, field", [
+    (["train", "--topology", "ring", "--n-users", "3", "--minutes", "-1"], "minutes"),
+    (["train", "--topology", "ring", "--n-users", "3", "--n-uavs", "2"], "n_uavs"),
+    (["train", "--config", "no/such/file.toml"], "no such config file"),
+    (["promote", "no_such_run_anywhere"], "no such run"),
+    (["plot", "no_such_run_anywhere"], "no such run"),
+    (["evaluate", "--model", "no/such.pt"], "no such checkpoint"),
+])
+def test_bad_flags_are_one_line_exit_2(capsys, argv, field):
+    rc, out, err = run(capsys, *argv)
+    assert rc == 2
+    assert field in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_validation_raises_config_error_which_is_a_value_error():
+    from cw_marl.model import make_world
+    from cw_marl.model.validation import ConfigError, check_int
+
+    with pytest.raises(ConfigError, match="episodes must be an integer"):
+        check_int("episodes", 0, 2)
+    with pytest.raises(ConfigError, match="q must be greater than p"):
+        make_world("ring", 3, 2, 0.5, 0.4)
+    assert issubclass(ConfigError, ValueError)
+
+
+def test_an_internal_value_error_is_a_bug_exit_1_with_the_traceback(capsys, monkeypatch):
+    """Only ConfigError means "your input": a plain ValueError from inside the library is a bug."""
+    import cw_marl.solvers.api as api
+
+    def broken(*a, **k):
+        raise ValueError("an internal invariant broke")
+
+    monkeypatch.setattr(api, "solve_world", broken)
+    rc, out, err = run(capsys, "solve", "--p", "0.2", "--q", "0.8", "--json")
+    assert rc == 1
+    assert "Traceback (most recent call last)" in err and "an internal invariant broke" in err
+    assert "internal error" in err and "please report it" in err

@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -146,9 +147,11 @@ def test_collector_stores_zero_states_at_episode_starts_and_real_ones_elsewhere(
 
 
 def test_train_writes_metrics_checkpoints_and_the_policy_api_drives_pettingzoo(tmp_path):
-    res = train(WORLD, TINY, "tiny", models_dir=tmp_path / "models", logs_dir=tmp_path / "logs", progress=False)
-    assert res.model_path.exists() and (tmp_path / "logs" / "tiny" / "last.pt").exists()
-    rows = (tmp_path / "logs" / "tiny" / "metrics.csv").read_text().strip().splitlines()
+    res = train(WORLD, TINY, "tiny", logs_dir=tmp_path / "logs", progress=False)
+    assert res.run_dir.parent == tmp_path / "logs" / "runs" and res.run_dir.name.startswith("tiny-")
+    assert res.model_path == res.run_dir / "best.pt" and (res.run_dir / "last.pt").exists()
+    assert not (tmp_path / "models").exists()  # nothing published without out=
+    rows = (res.run_dir / "metrics.csv").read_text().strip().splitlines()
     assert rows[0].startswith("frames,slots,updates") and len(rows) >= 3
     blob = torch.load(res.model_path, weights_only=True)
     assert blob["format_version"] == 1 and blob["world"]["n_users"] == 4 and "gamma" in blob["learner"]
@@ -168,8 +171,8 @@ def test_training_without_a_time_budget_is_repeatable(tmp_path):
     cfg = DQNConfig(**{**TINY.to_dict(), "opening_slices": 2, "opening_replay": 64})
     nets = []
     for i in range(2):
-        res = train(WORLD, cfg, f"rep{i}", models_dir=tmp_path, logs_dir=tmp_path, progress=False)
-        nets.append(torch.load(tmp_path / f"rep{i}" / "last.pt", weights_only=True)["model"])
+        res = train(WORLD, cfg, f"rep{i}", logs_dir=tmp_path, progress=False)
+        nets.append(torch.load(res.run_dir / "last.pt", weights_only=True)["model"])
         assert res.updates > 0
     assert nets[0].keys() == nets[1].keys()
     assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
@@ -268,28 +271,27 @@ def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, mo
     monkeypatch.setattr(dt, "td_loss", flaky)
     cfg = DQNConfig(**{**TINY.to_dict(), "total_frames": 4096, "eval_every_frames": 128})
     with pytest.raises(TrainingError, match="loss became nan"):
-        train(WORLD, cfg, "nan", models_dir=tmp_path / "m", logs_dir=tmp_path / "l", progress=False)
-    assert (tmp_path / "m" / "nan.pt").exists()
-    cw_marl.load_policy(tmp_path / "m" / "nan.pt")
+        train(WORLD, cfg, "nan", logs_dir=tmp_path / "l", progress=False)
+    (best,) = (tmp_path / "l" / "runs").glob("nan-*/best.pt")
+    cw_marl.load_policy(best)
 
 
 def test_resume_after_a_kill(tmp_path):
     cfg_text = Path("train/ring4_hetero.toml").read_text()
+    cfg_text = re.sub(r"eval_every_frames = \d+", "eval_every_frames = 8192", cfg_text)  # 400000 in the file
     for key, value in (("total_frames = 10000000", "total_frames = 50000000"),
-                       ("eval_every_frames = 200000", "eval_every_frames = 8192"),
                        ("learning_starts = 20000", "learning_starts = 2048"),
                        ("eval_episodes = 2000", "eval_episodes = 64"), ("batch_envs = 256", "batch_envs = 64")):
         cfg_text = cfg_text.replace(key, value)
     cfg = tmp_path / "resume.toml"
     cfg.write_text(cfg_text.replace('name = "ring4_hetero"', 'name = "resume_test"'))
     cmd = [sys.executable, "-m", "cw_marl.cli", "train", "--config", str(cfg), "--out", str(tmp_path / "m.pt"),
-           "--json"]
+           "--no-optimum", "--json"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    last = tmp_path / "logs" / "resume_test" / "last.pt"
     deadline = time.time() + 240
-    while not last.exists() and time.time() < deadline:
+    while not list(tmp_path.glob("logs/runs/resume_test-*/last.pt")) and time.time() < deadline:
         time.sleep(0.5)
-    assert last.exists(), "no checkpoint appeared"
+    (last,) = tmp_path.glob("logs/runs/resume_test-*/last.pt")
     time.sleep(2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -304,14 +306,17 @@ def test_resume_after_a_kill(tmp_path):
     cfg.write_text(cfg_text.replace('name = "ring4_hetero"', 'name = "resume_test"'))
     out = subprocess.run(cmd + ["--resume", "--minutes", "0.05"], cwd=tmp_path, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["frames"] > frames_before
+    done = json.loads(out.stdout)
+    assert done["frames"] > frames_before
+    assert tmp_path / done["run_dir"] == last.parent  # the same run folder, continued
+    assert done["published"] == str(tmp_path / "m.pt") and (tmp_path / "m.pt").exists()
 
 
 @pytest.mark.parametrize("network", ["gru", "mlp"])
 def test_memory_observation_variants_train_and_act(tmp_path, network):
     world = make_world("ring", 4, 2, 0.2, 0.8, obs_mode="memory", max_slots=40)
     cfg = DQNConfig(**{**TINY.to_dict(), "network": network})
-    res = train(world, cfg, f"abl_{network}", models_dir=tmp_path, logs_dir=tmp_path, progress=False)
+    res = train(world, cfg, f"abl_{network}", logs_dir=tmp_path, progress=False)
     pol = cw_marl.load_policy(res.model_path)
     env = cw_marl.ChaseOrWaitEnv(**pol.env_config)
     obs, _ = env.reset(seed=0)
