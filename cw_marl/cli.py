@@ -558,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue a run from its last.pt: RUN is its folder, or without RUN the latest run "
                         "of this name")
     p.add_argument("--no-optimum", action="store_true",
-                   help="skip the exact optimum line of learning_curve.png (N <= 5: seconds to minutes)")
+                   help="skip the exact optimum line of learning_curve.png (N <= 5: a minute or more)")
     p.add_argument("--json", action="store_true")
     # every flag defaults to "not given": TrainDefaults < --config file < explicit flags
     p.set_defaults(func=cmd_train, topology=None, travel_slots=None, p=None, q=None, reward=None, n_uavs=None,

@@ -332,7 +332,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
     ``resume``: ``True`` continues the latest run called ``run``, a path or folder name continues that run.
     ``out``: publish the best policy there at the end (refused up front if it exists, unless ``force``).
     ``reference``: compute the learning curve's reference line (:func:`reference_line`: the exact optimum
-    for N <= 5, seconds to minutes at N = 4 and 5; ``cw-marl train`` asks for it). ``models_dir`` is not
+    for N <= 5, about a minute of CPU at N = 4, more at N = 5; ``cw-marl train`` asks for it). ``models_dir`` is not
     used (training never writes to models/ unless ``out`` says so); it is accepted for callers of the old
     signature.
     """
