@@ -42,8 +42,9 @@ def run_one(d: dict, minutes: float, out_dir: Path, episodes: int) -> dict:
     flags = ["--topology", d["topology"], "--n-users", str(d["n_users"]), "--travel-slots", str(d["travel_slots"]),
              "--p", ",".join(map(str, d["p"])), "--q", ",".join(map(str, d["q"])), "--gamma", "0.9"]
     model = out_dir / f"draw{d['id']}.pt"
-    train = subprocess.run(cli + ["train", *flags, "--minutes", str(minutes), "--out", str(model),
-                                  "--run", f"generalization_draw{d['id']}", "--json"],
+    # --force: the study replaces its own drawK.pt of an earlier run; --no-optimum: evaluate --vs-optimal solves
+    train = subprocess.run(cli + ["train", *flags, "--minutes", str(minutes), "--out", str(model), "--force",
+                                  "--no-optimum", "--run", f"generalization_draw{d['id']}", "--json"],
                            cwd=ROOT, capture_output=True, text=True)
     if train.returncode != 0:
         return {**d, "error": train.stderr.strip().splitlines()[-1]}
