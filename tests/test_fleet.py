@@ -345,3 +345,21 @@ def test_cli_compare_runs_a_shared_fleet(tmp_path):
     assert res["worlds"][0]["n_uavs"] == 2 and res["worlds"][0]["share_observations"] is True
     assert [r["policy"] for r in res["rows"]] == ["optimal", "myopic", "myopic_coordinated", "partition"]
     assert all(r["mean_return"] is not None for r in res["rows"])
+
+
+@pytest.mark.parametrize("N,p,q", [(4, [0.3, 0.05], [0.9, 0.6]), (5, [0.2, 0.1, 0.3], [0.8, 0.7, 0.85])])
+def test_team_evaluation_of_always_stay_is_the_closed_form(N, p, q):
+    """Joint action 0 everywhere (every hovering UAV stays) from the standard start earns
+    sum_m b_H(z_m) / (1 - gamma) (eq. 5: each covered user stays stationary); the optimum is at least that,
+    and on the hot/cold ring N = 4 (both UAVs over hot users) it is exactly that: 2 x 0.75 / 0.1 = 15."""
+    world = make_world("ring", N, 2, [p[i % len(p)] for i in range(N)], [q[i % len(q)] for i in range(N)],
+                       n_uavs=2, share_observations=True)
+    K = 6
+    space = TeamStateSpace(world, K)
+    stay = solve_team(world, 0.9, K, tolerance=1e-10, policy=np.zeros(space.n_states, dtype=np.int16))
+    closed = world.activity.b_H[world.start_positions()].sum() / (1 - 0.9)
+    assert stay.value_stationary() == pytest.approx(closed, abs=1e-8)
+    opt = solve_team(world, 0.9, K, tolerance=1e-10)
+    assert opt.value_stationary() >= closed - 1e-9
+    if N == 4:
+        assert closed == pytest.approx(15.0) and opt.value_stationary() == pytest.approx(15.0, abs=1e-8)
