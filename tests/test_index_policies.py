@@ -226,3 +226,8 @@ def test_myopic_act_grows_its_power_table_past_long_memories():
     core.k_since_seen[:, 0, 1:] = 5000
     core.last_seen[:, 0, 1:] = 1
     assert np.array_equal(pol.act(core), pol.act_from_scores(core))
+
+
+def test_whittle_policy_needs_a_discount_below_one():
+    with pytest.raises(ValueError, match="gamma"):
+        Whittle(1.0)

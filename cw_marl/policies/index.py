@@ -365,6 +365,11 @@ class Whittle(_IndexPolicy):
     name = "whittle"
     _whittle = True
 
+    def __init__(self, gamma: float):
+        if not (0.0 < float(gamma) < 1.0):
+            raise ValueError(f"gamma must be in (0, 1) for the Whittle index (a discounted index), got {gamma}")
+        super().__init__(gamma)
+
     def reset(self, core: BatchedCore) -> None:
         self._prepare(core)
         act = core.world.activity
