@@ -216,7 +216,9 @@ def _mask_kernel(position, remaining, legal, out):  # pragma: no cover - compile
 
 
 @numba.njit(cache=True)
-def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memory, out):  # pragma: no cover
+def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memory, out, o_flight, o_slots, o_active,
+                    o_seen, o_last, o_k):  # pragma: no cover
+    """Fill ``out [B, M, D]`` at the offsets of an :class:`ObservationLayout` (the one-hot position at 0)."""
     B, M = position.shape
     N = last_seen.shape[2]
     for b in range(B):
@@ -225,17 +227,16 @@ def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memor
             for j in range(N):
                 out[b, m, j] = 1.0 if j == z else 0.0
             flying = remaining[b, m] > 0
-            out[b, m, N] = 1.0 if flying else 0.0
-            out[b, m, N + 1] = remaining[b, m]
-            out[b, m, N + 2] = 1.0 if covered[b, m] == 1 else 0.0
+            out[b, m, o_flight] = 1.0 if flying else 0.0
+            out[b, m, o_slots] = remaining[b, m]
+            out[b, m, o_active] = 1.0 if covered[b, m] == 1 else 0.0
             if memory:
                 for j in range(N):
                     k = k_since_seen[b, m, j]
                     seen = k >= 0
-                    out[b, m, N + 3 + j] = 1.0 if seen else 0.0
-                    out[b, m, 2 * N + 3 + j] = last_seen[b, m, j] if seen else 0.0
-                    out[b, m, 3 * N + 3 + j] = k if seen else 0.0
-
+                    out[b, m, o_seen + j] = 1.0 if seen else 0.0
+                    out[b, m, o_last + j] = last_seen[b, m, j] if seen else 0.0
+                    out[b, m, o_k + j] = k if seen else 0.0
 
 
 @dataclass
@@ -388,42 +389,128 @@ class BatchedCore:
         return self.covered.copy()
 
     def observations(self, mode: str | None = None) -> np.ndarray:
-        """``[B, M, D]`` float32 observation vectors (layout: :func:`observation_layout`).
+        """``[B, M, D]`` float32 observation vectors (layout: :class:`ObservationLayout`).
 
         ``"local"``: one-hot of the hovered user (the target in flight), in-flight flag, slots to arrival,
         covered user active. ``"memory"`` appends, per user, seen-ever flag, last observed state ``u`` and
         slots since observed ``k`` (0 for never-seen users): the paper's refined state (Section 5.1).
         """
-        mode = mode or self.world.obs_mode
-        N = self.world.n_users
-        out = np.empty((self.batch_size, self.world.n_uavs, observation_size(N, mode)), dtype=np.float32)
+        layout = ObservationLayout(self.world.n_users, mode or self.world.obs_mode)
+        out = np.empty((self.batch_size, self.world.n_uavs, layout.size), dtype=np.float32)
+        blocks = (layout.seen.start, layout.last_seen.start, layout.k_since_seen.start) if layout.memory else (0, 0, 0)
         _observe_kernel(self.position, self.remaining, self.covered, self.last_seen, self.k_since_seen,
-                        mode == "memory", out)
+                        layout.memory, out, layout.in_flight, layout.slots_to_arrival, layout.covered_active, *blocks)
         return out
 
 
+@dataclass(frozen=True)
+class ObservationLayout:
+    """The one description of a UAV's observation vector (:meth:`BatchedCore.observations`), used by the
+    core's kernel, the env adapters' spaces, the DQN's features, ``load_policy``'s checks and the service.
+
+    ``"local"``: one-hot of the hovered user (the flight target in flight) ``[0, N)``, in-flight flag ``N``,
+    slots to arrival ``N + 1``, covered user active ``N + 2``. ``"memory"`` appends per user the seen-ever
+    flag, the last observed state ``u`` and the slots since observed ``k`` (0 for never-seen users): the
+    paper's refined state (Section 5.1).
+    """
+
+    n_users: int
+    mode: str = "local"
+
+    def __post_init__(self) -> None:
+        from cw_marl.model.config import OBS_MODES
+        from cw_marl.model.validation import check_choice, check_int
+
+        check_int("n_users", self.n_users, 1)
+        check_choice("obs_mode", self.mode, OBS_MODES)
+
+    @classmethod
+    def of(cls, world: WorldConfig, mode: str | None = None) -> ObservationLayout:
+        return cls(world.n_users, mode or world.obs_mode)
+
+    @classmethod
+    def from_size(cls, size: int, mode: str) -> ObservationLayout:
+        """The layout whose vectors have ``size`` entries in ``mode`` (``ValueError`` if there is none)."""
+        per_user = 4 if mode == "memory" else 1
+        n, rest = divmod(int(size) - 3, per_user)
+        if rest or n < 1:
+            raise ValueError(f"no {mode!r} observation has {size} entries")
+        return cls(n, mode)
+
+    @property
+    def memory(self) -> bool:
+        return self.mode == "memory"
+
+    @property
+    def position(self) -> slice:
+        return slice(0, self.n_users)
+
+    @property
+    def in_flight(self) -> int:
+        return self.n_users
+
+    @property
+    def slots_to_arrival(self) -> int:
+        return self.n_users + 1
+
+    @property
+    def covered_active(self) -> int:
+        return self.n_users + 2
+
+    @property
+    def local_size(self) -> int:
+        return self.n_users + 3
+
+    def _block(self, i: int) -> slice:
+        if not self.memory:
+            raise ValueError(f"the {self.mode!r} observation has no memory block")
+        start = self.local_size + i * self.n_users
+        return slice(start, start + self.n_users)
+
+    @property
+    def seen(self) -> slice:
+        return self._block(0)
+
+    @property
+    def last_seen(self) -> slice:
+        return self._block(1)
+
+    @property
+    def k_since_seen(self) -> slice:
+        return self._block(2)
+
+    @property
+    def size(self) -> int:
+        return self.local_size + (3 * self.n_users if self.memory else 0)
+
+    def slices(self) -> dict[str, slice]:
+        """Named slices of the vector (for policies and for docs)."""
+        one = lambda i: slice(i, i + 1)  # noqa: E731
+        out = {"position": self.position, "in_flight": one(self.in_flight),
+               "slots_to_arrival": one(self.slots_to_arrival), "covered_active": one(self.covered_active)}
+        if self.memory:
+            out.update(seen=self.seen, last_seen=self.last_seen, k_since_seen=self.k_since_seen)
+        return out
+
+    def bounds(self, world: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of every entry on ``world`` (for the Box spaces)."""
+        low = np.zeros(self.size, dtype=np.float32)
+        high = np.ones(self.size, dtype=np.float32)
+        high[self.slots_to_arrival] = max(1, int(world.topology.travel.max()))
+        if self.memory:
+            high[self.k_since_seen] = world.max_slots
+        return low, high
+
+
 def observation_size(n_users: int, mode: str) -> int:
-    return n_users + 3 + (3 * n_users if mode == "memory" else 0)
+    return ObservationLayout(n_users, mode).size
 
 
 def observation_layout(n_users: int, mode: str) -> dict[str, slice]:
-    """Named slices of the observation vector (for policies and for docs)."""
-    N = n_users
-    layout = {"position": slice(0, N), "in_flight": slice(N, N + 1), "slots_to_arrival": slice(N + 1, N + 2),
-              "covered_active": slice(N + 2, N + 3)}
-    if mode == "memory":
-        layout.update(seen=slice(N + 3, 2 * N + 3), last_seen=slice(2 * N + 3, 3 * N + 3),
-                      k_since_seen=slice(3 * N + 3, 4 * N + 3))
-    return layout
+    """Named slices of the observation vector (:meth:`ObservationLayout.slices`)."""
+    return ObservationLayout(n_users, mode).slices()
 
 
 def observation_bounds(world: WorldConfig, mode: str) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds of every observation entry (for the Box spaces)."""
-    N = world.n_users
-    size = observation_size(N, mode)
-    low = np.zeros(size, dtype=np.float32)
-    high = np.ones(size, dtype=np.float32)
-    high[N + 1] = max(1, int(world.topology.travel.max()))
-    if mode == "memory":
-        high[3 * N + 3:] = world.max_slots
-    return low, high
+    return ObservationLayout(world.n_users, mode).bounds(world)

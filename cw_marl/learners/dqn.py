@@ -40,6 +40,7 @@ from torch import nn
 from torchrl.data import Categorical, LazyTensorStorage, ReplayBuffer, SliceSampler
 from torchrl.modules import MLP, EGreedyModule, GRUModule, QValueModule, set_recurrent_mode
 
+from cw_marl.core import ObservationLayout
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
@@ -122,17 +123,17 @@ def feature_size(n_users: int, obs_mode: str = "local", previous_position: bool 
     """The observation at a decision (local: one-hot position, in-flight flag, slots to arrival, covered
     active; memory adds seen, u and k per user), the slots the previous decision took and, with
     ``previous_position``, the previous decision's user one-hot."""
-    return n_users + 3 + (3 * n_users if obs_mode == "memory" else 0) + 1 + (n_users if previous_position else 0)
+    return ObservationLayout(n_users, obs_mode).size + 1 + (n_users if previous_position else 0)
 
 
 def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str = "local",
              previous: torch.Tensor | None = None) -> torch.Tensor:
     """``[..., D]`` observation, ``[...]`` slots of the previous decision and (optionally) ``[..., N]`` the
     previous decision's user one-hot -> network input."""
-    if obs_mode == "memory":  # the k block (last N entries) in "long ago" units
-        N = (obs.shape[-1] - 3) // 4
+    if obs_mode == "memory":  # the k block in "long ago" units
+        k = ObservationLayout.from_size(obs.shape[-1], obs_mode).k_since_seen
         obs = obs.clone()
-        obs[..., 3 * N + 3:] = (obs[..., 3 * N + 3:] / K_SCALE).clamp(max=1.0)
+        obs[..., k] = (obs[..., k] / K_SCALE).clamp(max=1.0)
     parts = [obs, (elapsed.float() / n_max).unsqueeze(-1)]
     if previous is not None:
         parts.append(previous.float())
@@ -314,7 +315,7 @@ class Collector:
             if self.opening_len:
                 self._keep_opening(rows[-1])
             self.state = td.get(("next", "recurrent_state"), self.state)
-            self.previous = self.obs[:, :self.net.n_users].float()
+            self.previous = self.obs[:, ObservationLayout(self.net.n_users, self.obs_mode).position].float()
             self.obs = out["uav", "observation"][:, 0]
             self.mask = out["uav", "action_mask"][:, 0]
             self.elapsed = slots

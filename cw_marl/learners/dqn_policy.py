@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cw_marl.core import BatchedCore
+from cw_marl.core import BatchedCore, ObservationLayout
 from cw_marl.learners.dqn import DQNConfig, QNetwork, features, n_max_of
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError
@@ -223,7 +223,8 @@ def check_uav_observation(world: WorldConfig, observation, action_mask) -> tuple
     one-hot, a mask that is not 0/1, has no legal action, or allows a target the UAV cannot take.
     """
     N = world.n_users
-    D = N + 3 if world.obs_mode == "local" else 4 * N + 3
+    layout = ObservationLayout.of(world)
+    D = layout.size
     try:
         obs = np.asarray(observation, dtype=np.float32)
         mask = np.asarray(action_mask)
@@ -233,13 +234,13 @@ def check_uav_observation(world: WorldConfig, observation, action_mask) -> tuple
         raise ValueError(f"observation must have length {D} ({world.obs_mode} mode, N={N}), got shape {obs.shape}")
     if not np.all(np.isfinite(obs)):
         raise ValueError("observation must hold finite numbers")
-    onehot = obs[:N]
+    onehot = obs[layout.position]
     if not (np.all((onehot == 0) | (onehot == 1)) and onehot.sum() == 1):
         raise ValueError(f"observation[0:{N}] must be a one-hot position (exactly one 1, the rest 0)")
     position = int(onehot.argmax())
-    if obs[N] not in (0.0, 1.0):
-        raise ValueError(f"observation[{N}] (in flight) must be 0 or 1")
-    deciding = bool(obs[N] == 0.0)
+    if obs[layout.in_flight] not in (0.0, 1.0):
+        raise ValueError(f"observation[{layout.in_flight}] (in flight) must be 0 or 1")
+    deciding = bool(obs[layout.in_flight] == 0.0)
     if mask.shape != (N,) or not np.all((mask == 0) | (mask == 1)):
         raise ValueError(f"action_mask must be {N} values of 0 or 1, got shape {mask.shape}")
     mask = mask.astype(np.int8)

@@ -40,6 +40,7 @@ import numpy as np
 from cw_marl.core import BatchedCore, _splitmix64, transition_kernels
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
+from cw_marl.solvers.memory import memory_count, memory_strides, others, table_digits_per_user
 
 FORMAT_VERSION = 1
 LR_SCHEDULES = ("paper", "robust")
@@ -73,14 +74,14 @@ class TabularConfig:
 def table_shape(world: WorldConfig, memory_cap: int) -> tuple[int, int, int, int]:
     """``(N, (2K)^(N-1), 2, 1 + max_degree)``: position, memory index, covered state, action."""
     N = world.n_users
-    return (N, (2 * memory_cap) ** (N - 1), 2, 1 + world.topology.max_degree)
+    return (N, memory_count(N, table_digits_per_user(memory_cap)), 2, 1 + world.topology.max_degree)
 
 
 def table_entries(world: WorldConfig, memory_cap: int) -> int:
     """Reachable state-action pairs: ``sum_z 2 (2K)^(N-1) (1 + degree(z))`` (``16K`` for two users)."""
     N = world.n_users
     deg = (world.topology.travel > 0).sum(axis=1)
-    return 2 * (2 * int(memory_cap)) ** (N - 1) * int((1 + deg).sum())  # Python ints: no overflow at large N
+    return 2 * memory_count(N, table_digits_per_user(memory_cap)) * int((1 + deg).sum())  # Python ints: no overflow
 
 
 def check_table_fits(world: WorldConfig, memory_cap: int, limit_bytes: float = DEFAULT_TABLE_LIMIT_BYTES) -> None:
@@ -206,8 +207,8 @@ class TabularQLearner:
         self.Q = np.zeros(shape)
         self.Qbar = np.zeros(shape) if config.lr_schedule == "robust" else np.zeros((1, 1, 1, 1))
         self.counts = np.zeros(shape, dtype=np.int64)
-        self.others = np.array([[i for i in range(N) if i != z] for z in range(N)], dtype=np.int64).reshape(N, N - 1)
-        self.axis_stride = (2 * K) ** np.arange(N - 2, -1, -1, dtype=np.int64)
+        self.others = others(N).reshape(N, N - 1)
+        self.axis_stride = memory_strides(N, table_digits_per_user(K))
         topo = world.topology
         self.degree = (topo.travel > 0).sum(axis=1).astype(np.int64)
         # action index -> target user and slots (0 = stay); illegal entries stay -inf in Q

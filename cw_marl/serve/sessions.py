@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cw_marl.core import ObservationLayout
 from cw_marl.learners.dqn_policy import (
     FORMAT_VERSION,
     LoadedPolicy,
@@ -262,7 +263,7 @@ class SessionStore:
 
     def describe_models(self) -> list[dict]:
         return [{"name": name, "env_config": p.env_config, "format_version": FORMAT_VERSION,
-                 "observation_size": p.world.n_users + 3 if p.world.obs_mode == "local" else 4 * p.world.n_users + 3,
+                 "observation_size": ObservationLayout.of(p.world).size,
                  "n_actions": p.world.n_users, "gamma": p.config.gamma} for name, p in self.models.items()]
 
     def expire(self) -> int:

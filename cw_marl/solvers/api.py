@@ -14,6 +14,7 @@ from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError
 from cw_marl.solvers import closed_form as cf
 from cw_marl.solvers.belief_mdp import cap_error, memory_cap_for
+from cw_marl.solvers.memory import belief_state_count
 from cw_marl.solvers.value_iteration import BeliefMDPSolution, solve, two_user_thresholds
 
 METHODS = ("closed_form", "value_iteration")
@@ -28,7 +29,7 @@ def default_memory_cap(world: WorldConfig, tolerance: float | None = None) -> in
     tol = tolerance if tolerance is not None else (1e-12 if N == 2 else 1e-3)
     K = memory_cap_for(world, tol)
     n_min = int(world.topology.travel.max()) + 1
-    while K > n_min and N * 2 * (2 * K - 1) ** (N - 1) > DEFAULT_STATE_BUDGET:
+    while K > n_min and belief_state_count(N, K) > DEFAULT_STATE_BUDGET:
         K -= 1
     return K
 

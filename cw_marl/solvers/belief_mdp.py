@@ -25,6 +25,7 @@ import numpy as np
 
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError, check_int
+from cw_marl.solvers.memory import belief_digits, belief_state_count, memory_count, memory_strides, others
 
 #: The exact solver refuses graphs with more users than this (state space (2K-1)^(N-1) grows too fast).
 MAX_EXACT_USERS = 8
@@ -54,8 +55,7 @@ def memory_cap_for(world: WorldConfig, tolerance: float) -> int:
 
 def state_bytes(n_users: int, K: int) -> int:
     """Estimated peak memory of value iteration: V (float64), policy (int8) and the digit table."""
-    D = 2 * K - 1
-    s_mem = D ** (n_users - 1)
+    s_mem = memory_count(n_users, belief_digits(K))
     return n_users * 2 * s_mem * (8 + 1) + s_mem * (n_users - 1) * 2
 
 
@@ -70,14 +70,14 @@ class BeliefStateSpace:
         w = self.world
         N = w.n_users
         self.K = K = int(self.K)
-        self.D = D = 2 * K - 1
+        self.D = D = belief_digits(K)
         self.stationary = D - 1
         self.n_axes = N - 1
-        self.s_mem = D ** (N - 1)
+        self.s_mem = memory_count(N, D)
         self.n_max = int(w.topology.travel.max())
         # others[z]: the users != z, in axis order; frame_stride[z, i]: stride of user i's digit in z's frame
-        self.others = np.array([[i for i in range(N) if i != z] for z in range(N)], dtype=np.int64)
-        axis_stride = D ** np.arange(N - 2, -1, -1, dtype=np.int64)
+        self.others = others(N)
+        axis_stride = memory_strides(N, D)
         self.axis_stride = axis_stride
         self.frame_stride = np.zeros((N, N), dtype=np.int64)
         for z in range(N):
@@ -139,6 +139,6 @@ def check_solvable(world: WorldConfig, K: int, memory_limit_bytes: float) -> Non
     if need > memory_limit_bytes:
         raise ConfigError(
             f"memory_cap K={K} on {world.n_users} users needs about {need / 2**30:.1f} GiB "
-            f"({world.n_users * 2 * (2 * K - 1) ** (world.n_users - 1):,} states), over the limit of "
+            f"({belief_state_count(world.n_users, K):,} states), over the limit of "
             f"{memory_limit_bytes / 2**30:.1f} GiB: lower --memory-cap or use a learner "
             "(`cw-marl tabular`, `cw-marl train`)")
