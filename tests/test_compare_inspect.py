@@ -14,7 +14,7 @@ from cw_marl import compare as cmp
 from cw_marl.cli import main
 from cw_marl.model.config import make_world
 from cw_marl.policies import registry
-from cw_marl.policies.search import best_round_robin_threshold
+from cw_marl.solvers.closed_form import solve_two_user
 from cw_marl.viz.episode_recording import record
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,11 +69,19 @@ def test_compare_files(small_compare, tmp_path):
     assert Path(paths["plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_compare_threshold_is_the_searched_best(small_compare):
-    world = small_compare.worlds[0]
-    pol, _ = best_round_robin_threshold(world, 0.9, episodes=500, seed=1)
-    row = next(r for r in small_compare.rows if r.n_users == 3 and r.policy == "threshold")
-    assert row.detail == f"k_th={pol.k_th}, tie={pol.tie_break}"
+def test_compare_on_two_users_matches_the_closed_form():
+    """On two users every number has an independent value: the optimum and the best threshold rule are the
+    closed form's (Section 4, k_th = 4 here), always-stay from the stationary start earns b_H / (1 - gamma)."""
+    p, q, n = 0.1, 0.9, 3
+    exact = solve_two_user(p, q, n, 0.9)
+    settings = cmp.CompareSettings(episodes=4000, policies=("optimal", "threshold", "always_stay"), progress=False)
+    res = cmp.compare([make_world("two_user", travel_slots=n, p=p, q=q)], 0.9, settings)
+    rows = {r.policy: r for r in res.rows}
+    assert rows["threshold"].detail.startswith(f"k_th={exact.k_th[0]},") and exact.k_th[0] == exact.k_th[1] == 4
+    for name in ("optimal", "threshold"):
+        assert abs(rows[name].mean_return - exact.value_stationary()) < 2 * rows[name].ci95, name
+    b_H = p / (1 - q + p)
+    assert abs(rows["always_stay"].mean_return - b_H / (1 - 0.9)) < 2 * rows["always_stay"].ci95
 
 
 def test_compare_model_json(capsys, tmp_path):
@@ -127,6 +135,21 @@ def test_compare_config_file(capsys, tmp_path):
     cfg.write_text("[compare]\nn_userz = [3]\n")
     rc, _, err = run(capsys, "compare", "--config", str(cfg), "--out", str(tmp_path))
     assert rc == 2 and "n_userz" in err
+
+
+def test_compare_flags_beat_the_config_file_and_the_file_beats_the_defaults(capsys, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[compare]\nn_users = [3, 4]\npolicies = "always_stay,round_robin"\nepisodes = 300\nseed = 5\n'
+                   'gamma = 0.8\n')
+    rc, out, _ = run(capsys, "compare", "--config", str(cfg), "--n-users", "3", "--episodes", "200", "--seed", "0",
+                     "--out", str(tmp_path), "--json")
+    d = json.loads(out)
+    assert rc == 0
+    assert d["episodes"] == 200 and d["seed"] == 0 and [w["n_users"] for w in d["worlds"]] == [3]  # the flags
+    assert d["gamma"] == 0.8 and [r["policy"] for r in d["rows"]] == ["always_stay", "round_robin"]  # the file
+    assert d["worlds"][0]["p"] == [0.2] * 3 and d["rows"][0]["episodes"] == 200  # the defaults, the flag
+    s = cmp.resolve_settings({"episodes": None, "seed": 3}, {"episodes": 50, "seed": 9})
+    assert (s.episodes, s.seed, s.search_episodes) == (50, 3, cmp.CompareSettings().search_episodes)
 
 
 # ----------------------------------------------------------------------------------------- inspect

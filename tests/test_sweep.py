@@ -41,6 +41,39 @@ def _cli(*args: str, **kw) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, **kw)
 
 
+def _own_ray_worker(pid: int) -> psutil.Process | None:
+    """A Ray worker running a sweep job that descends from process ``pid`` (the local Ray instance the
+    sweep started: its raylet forks the workers), never another one on the machine."""
+    try:
+        children = psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return None
+    for p in children:
+        try:
+            if p.cmdline() and p.cmdline()[0].startswith("ray::_sweep_job"):
+                return p
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+    return None
+
+
+def test_own_ray_worker_finds_only_descendants_of_the_given_process():
+    """A process named like a sweep worker is found under its own parent and not under another process."""
+    named = subprocess.Popen(["bash", "-c", "exec -a ray::_sweep_job sleep 60"])
+    other = subprocess.Popen(["sleep", "60"])
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 10 and _own_ray_worker(os.getpid()) is None:
+            time.sleep(0.05)
+        found = _own_ray_worker(os.getpid())
+        assert found is not None and found.pid == named.pid  # ours: a child of this test
+        assert _own_ray_worker(other.pid) is None  # not under another process
+    finally:
+        for p in (named, other):
+            p.kill()
+            p.wait()
+
+
 @pytest.fixture(scope="module")
 def serial(tmp_path_factory):
     out = tmp_path_factory.mktemp("serial")
@@ -75,11 +108,10 @@ def test_killing_a_ray_worker_loses_no_job(serial, tmp_path):
     killed = None
     t0 = time.time()
     while killed is None and time.time() - t0 < 240 and proc.poll() is None:
-        for p in psutil.process_iter(["cmdline"]):
-            if p.info["cmdline"] and p.info["cmdline"][0].startswith("ray::_sweep_job"):
-                p.send_signal(signal.SIGKILL)
-                killed = p.pid
-                break
+        p = _own_ray_worker(proc.pid)
+        if p is not None:
+            p.send_signal(signal.SIGKILL)
+            killed = p.pid
         time.sleep(0.2)
     out, err = proc.communicate(timeout=600)
     assert killed is not None, "no Ray worker was seen running a job"

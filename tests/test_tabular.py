@@ -66,15 +66,50 @@ def test_exact_evaluation_of_a_table_matches_monte_carlo_and_the_optimum():
     assert abs(ev.mean_return - ex.value_stationary()) < 4 * ev.ci95 / 1.96
 
 
-def test_tabular_runs_on_a_ring_and_a_line():
-    for world in (make_world("ring", 4, 2, 0.2, 0.8), make_world("line", 3, 1, 0.2, 0.8)):
+def test_tabular_on_a_ring_and_a_line_is_legal_and_bounded_by_the_optimum():
+    """The greedy table on a ring and a line: legal actions only; its Monte Carlo return equals its exact
+    return on the belief MDP (policy evaluation, an independent computation) and never beats the exact
+    optimum (value iteration)."""
+    for world in (make_world("ring", 3, 2, 0.2, 0.8), make_world("line", 3, 1, 0.2, 0.8)):
         learner = TabularQLearner(world, TabularConfig(memory_cap=6, streams=512)).train(2_000_000)
         g = learner.greedy()
         assert g.shape == (world.n_users, 12 ** (world.n_users - 1), 2)
         deg = (world.topology.travel > 0).sum(axis=1)
         assert np.all(g <= deg[:, None, None])  # never an illegal action
-        ev = evaluate(world, TabularPolicy(world, g, 6), 0.9, episodes=512)
-        assert np.isfinite(ev.mean_return)
+        K_vi = default_memory_cap(world)
+        exact = exact_return(world, 0.9, g, 6, solver_cap=K_vi).value_stationary()
+        optimum = solve(world, 0.9, K_vi, tolerance=1e-9).value_stationary()
+        assert exact <= optimum + 1e-6
+        ev = evaluate(world, TabularPolicy(world, g, 6), 0.9, episodes=4000, seed=5)
+        assert abs(ev.mean_return - exact) < 2 * ev.ci95
+
+
+def test_memory_index_is_one_bijection_for_the_table_and_the_belief_mdp():
+    """solvers/memory.py: every digit tuple of the other users gets its own index in 0..D^(N-1)-1, in the
+    belief MDP (D = 2K - 1) and the Q-table (D = 2K); the state counts follow."""
+    import itertools
+
+    from cw_marl.learners.tabular import table_shape
+    from cw_marl.learners.tabular_policy import table_index
+    from cw_marl.solvers.belief_mdp import BeliefStateSpace
+    from cw_marl.solvers.memory import belief_state_count, memory_index
+
+    world = make_world("ring", 4, 1, 0.2, 0.8)
+    K = 3
+    space = BeliefStateSpace(world, K)
+    assert space.n_states == belief_state_count(4, K) == 4 * 2 * 5**3
+    assert table_shape(world, K)[1] == 6**3
+    for D, index in ((2 * K - 1, lambda z, d: space.memory_index(z, d)),
+                     (2 * K, lambda z, d: table_index(world, K, np.full(len(d), z), d))):
+        for z in range(4):
+            digits = np.array([t[:z] + (0,) + t[z:] for t in itertools.product(range(D), repeat=3)])
+            flat = np.asarray(index(z, digits))
+            assert np.array_equal(np.sort(flat), np.arange(D**3))
+            assert np.array_equal(flat, memory_index(np.full(len(digits), z), digits, D))
+    # staying ages every other user by one slot: the flat belief index never decreases (belief_mdp docstring)
+    d = space.digits.astype(np.int64)
+    aged = space.succ[1][d]
+    assert np.all((aged * space.axis_stride).sum(axis=1) >= np.arange(space.s_mem))
 
 
 def test_save_load_roundtrip_and_refusals(tmp_path):
