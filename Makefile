@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean browser
+.PHONY: demo test test-fast lint bench clean browser
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,11 @@ demo: $(STAMP)
 test: $(STAMP) browser
 	$(PY) -m ruff check cw_marl tests
 	$(PY) -m pytest -q
+
+# The developers' lane: every test not marked slow (pyproject.toml [tool.pytest.ini_options] markers).
+test-fast: $(STAMP)
+	$(PY) -m ruff check cw_marl tests
+	$(PY) -m pytest -q -m "not slow"
 
 bench: $(STAMP)
 	$(VENV)/bin/cw-marl bench env --json

@@ -44,12 +44,13 @@ TABULAR_ENTRY_LIMIT = 3_000_000
 #: ``max_i |q_i - p_i|^K`` (``cap_error``, eq. 3 truncated at ``K``) is at most this.
 #:
 #: Why 3e-3 and not the 1e-3 ``evaluate --vs-optimal`` used: every optimum in docs/RESULTS.md (the compare
-#: tables, the DQN section) was solved at 3e-3, and at that cap the optimum's value agrees with the 1e-3
-#: one to far below any Monte Carlo CI we report (ring N = 4 and 5, p = 0.2, q = 0.8: measured in
-#: tests/test_policies.py::test_optimal_cap_rule_changes_the_value_below_the_monte_carlo_noise), while the
-#: state count grows as ``(2K - 1)^(N - 1)``: at N = 5 the 1e-3 cap (K = 14) has 1.9x the states of the
-#: 3e-3 one (K = 12). The cap is never lowered to fit: a world whose capped MDP is over the solver's state
-#: budget has no optimum row (a silently looser cap would be a different problem).
+#: tables, the DQN section) was solved at 3e-3, and the tighter cap moves the optimum far less than any
+#: Monte Carlo CI we report (about 0.02 at 20,000 episodes): ring N = 4, p = 0.2, q = 0.8, n = 2 gives
+#: V = 5.33241 at K = 12 (3e-3) and 5.33237 at K = 14 (1e-3) (``cw-marl solve --topology ring --n-users 4
+#: --memory-cap 12``, then ``--memory-cap 14``; tests/test_policies.py checks the same on N = 3), while the
+#: state count grows as ``(2K - 1)^(N - 1)``: at N = 5 the 1e-3 cap has 1.9x the states of the 3e-3 one.
+#: The cap is never lowered to fit: a world whose capped MDP is over the solver's state budget has no
+#: optimum row (a silently looser cap would be a different problem).
 OPTIMAL_CAP_ERROR = 3e-3
 
 
