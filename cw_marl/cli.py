@@ -481,11 +481,9 @@ def cmd_serve(args: argparse.Namespace) -> None:
         raise CliError(f"--models {args.models}: no loadable checkpoint (*.pt) to serve")
     print(f"cw-marl serve: {n} models from {args.models} on http://{args.host}:{args.port} "
           f"(OpenAPI: /openapi.json){'; bearer token required' if token else ''}", file=sys.stderr)
-    import gc
+    from cw_marl.serve.tuning import tune_gc_for_serving
 
-    gc.collect()
-    gc.freeze()  # the loaded models and libraries never become garbage: keep them out of every collection
-    gc.set_threshold(100_000, 50, 1000)  # fewer collections of the short-lived request objects (tail latency)
+    tune_gc_for_serving()
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
 
 
