@@ -50,13 +50,22 @@ def _int_list(text: str) -> list[int]:
 def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring", n_users_list: bool = False) -> None:
     """The environment flags shared by ``solve``, ``compare``, ``train`` ... (per-user lists allowed)."""
     g = p.add_argument_group("environment")
-    g.add_argument("--topology", default=default_topology, help="two_user | line | ring")
     if n_users_list:
+        g.add_argument("--topology", default=default_topology, help="two_user | line | ring")
         g.add_argument("--n-users", type=_int_list, default=None,
                        help="comma-separated user counts, e.g. 3,4,5,8,16,32 (line, ring)")
-    else:
-        g.add_argument("--n-users", type=int, default=None, help="number of users (line, ring)")
-    g.add_argument("--travel-slots", type=_ints, default=2, help="slots per edge (n), or one per edge")
+    else:  # one world: a general graph too (docs/model.md, "Topologies")
+        g.add_argument("--topology", default=default_topology,
+                       help="two_user | line | ring | graph (--edges) | geometric (--graph-seed) | grid (--grid)")
+        g.add_argument("--n-users", type=int, default=None, help="number of users (line, ring, geometric)")
+        g.add_argument("--edges", default=None, metavar="FILE",
+                       help="graph: edge list, one 'i,j,travel_slots' a line (.csv/.txt), or .json/.toml")
+        g.add_argument("--graph-seed", type=int, default=None,
+                       help="geometric: seed of the random geometric graph (default 0)")
+        g.add_argument("--grid", default=None, metavar="ROWSxCOLS", help="grid: a street grid, e.g. 4x8")
+    g.add_argument("--travel-slots", type=_ints, default=None,
+                   help="slots per edge (n; default 2), or one per edge; geometric: slots of the longest edge "
+                        "(default 4)")
     g.add_argument("--p", type=_floats, default=0.2, help="P(0->1), one value or one per user")
     g.add_argument("--q", type=_floats, default=0.8, help="P(1->1), one value or one per user")
     g.add_argument("--reward", type=float, default=1.0, help="reward R per served active user")
@@ -64,11 +73,16 @@ def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring
     g.add_argument("--gamma", type=float, default=0.9, help="discount factor in (0, 1)")
 
 
+#: the flags that name a general graph (make_world keywords of the same names)
+GRAPH_FLAGS = ("edges", "graph_seed", "grid")
+
+
 def world_from_args(args: argparse.Namespace, **overrides):
     from cw_marl.model.config import make_world
 
     kw = dict(topology=args.topology, n_users=args.n_users, travel_slots=args.travel_slots, p=args.p, q=args.q,
               reward=args.reward, n_uavs=args.n_uavs)
+    kw.update({k: getattr(args, k) for k in GRAPH_FLAGS if getattr(args, k, None) is not None})
     kw.update(overrides)
     return make_world(**kw)
 
@@ -261,7 +275,7 @@ def cmd_tabular(args: argparse.Namespace) -> None:
     emit(out, args.json)
 
 
-TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "seed")
+TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "seed", *GRAPH_FLAGS)
 
 
 def cmd_train(args: argparse.Namespace) -> None:

@@ -56,7 +56,8 @@ from cw_marl.learners.dqn_policy import DQNBatchedPolicy, read_checkpoint, save_
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError
 
-ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode")
+#: ``edges`` / ``graph_seed`` / ``grid`` name a general graph (docs/model.md, "Topologies")
+ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode", "edges", "graph_seed", "grid")
 #: run folders live under ``<logs>/runs/``; a folder's name is ``<name>-<UTC yyyymmdd-hhmmss>[-k]``
 RUNS = "runs"
 _STAMP = r"\d{8}-\d{6}(?:-\d+)?"
@@ -74,12 +75,15 @@ class TrainDefaults:
 
     topology: str = "ring"
     n_users: int | None = None
-    travel_slots: int | list[int] = 2
+    travel_slots: int | list[int] | None = None  # the topology's default: 2 (geometric: 4, its longest edge)
     p: float | list[float] = 0.2
     q: float | list[float] = 0.8
     reward: float = 1.0
     n_uavs: int = 1
     obs_mode: str = "local"
+    edges: list | str | None = None      # topology "graph": an edge list, or a file of one
+    graph_seed: int | None = None        # topology "geometric"
+    grid: str | list[int] | None = None  # topology "grid": "ROWSxCOLS"
 
     def env(self) -> dict:
         return asdict(self)
