@@ -95,7 +95,7 @@ def test_graph_errors_name_the_field(tmp_path):
     cases = [
         (dict(topology="graph"), "edges is required"),
         (dict(topology="graph", edges=[[0, 1], [2, 3]]), "edges: the graph must be connected"),
-        (dict(topology="graph", n_users=3, edges=[[0, 1], [1, 5]]), r"edges: endpoint of edge \[1, 5\]"),
+        (dict(topology="graph", n_users=3, edges=[[0, 1], [1, 5]]), r"edges: edge endpoint of \[1, 5\]"),
         (dict(topology="graph", edges=[[0, 1, 2], [1, 0, 3]]), "listed twice"),
         (dict(topology="graph", edges=[[0, 1, 0]]), "travel_slots of edge"),
         (dict(topology="graph", edges=[[0, 1]], travel_slots=[1, 2]), "travel_slots of topology 'graph'"),
@@ -153,7 +153,7 @@ def test_a_geometric_world_runs_in_the_env_and_through_a_saved_checkpoint(tmp_pa
 @pytest.mark.parametrize("argv, field", [
     (["solve", "--topology", "hexagon", "--n-users", "4"], "topology must be one of"),
     (["solve", "--topology", "graph", "--edges", "EDGES_DISCONNECTED"], "edges: the graph must be connected"),
-    (["solve", "--topology", "graph", "--edges", "EDGES_OUT_OF_RANGE", "--n-users", "3"], "edges: endpoint"),
+    (["solve", "--topology", "graph", "--edges", "EDGES_OUT_OF_RANGE", "--n-users", "3"], "edges: edge endpoint"),
     (["solve", "--topology", "graph"], "edges is required"),
     (["bound", "--topology", "ring", "--n-users", "4", "--graph-seed", "3"], "graph_seed applies"),
     (["train", "--topology", "grid", "--grid", "3x", "--json"], "grid must be ROWSxCOLS"),

@@ -133,8 +133,8 @@ def graph(n_users: int, edges: Iterable[Sequence[int]], travel_slots: int = DEFA
         e = list(e)
         if len(e) not in (2, 3):
             raise ConfigError(f"edges: each edge is (i, j) or (i, j, travel_slots), got {e!r}")
-        i = check_int(f"edges: endpoint of edge {e!r}", e[0], 0, n_users - 1)
-        j = check_int(f"edges: endpoint of edge {e!r}", e[1], 0, n_users - 1)
+        i = check_int(f"edges: edge endpoint of {e!r}", e[0], 0, n_users - 1)
+        j = check_int(f"edges: edge endpoint of {e!r}", e[1], 0, n_users - 1)
         if i == j:
             raise ConfigError(f"edges: a self-loop ({i}, {j}) is not an edge; staying is always allowed")
         n = check_int(f"travel_slots of edge ({i}, {j})", e[2], 1) if len(e) == 3 else default
