@@ -354,7 +354,7 @@ def test_team_evaluation_of_always_stay_is_the_closed_form(N, p, q):
     and on the hot/cold ring N = 4 (both UAVs over hot users) it is exactly that: 2 x 0.75 / 0.1 = 15."""
     world = make_world("ring", N, 2, [p[i % len(p)] for i in range(N)], [q[i % len(q)] for i in range(N)],
                        n_uavs=2, share_observations=True)
-    K = 6
+    K = 4  # any cap: the covered users' beliefs are exact
     space = TeamStateSpace(world, K)
     stay = solve_team(world, 0.9, K, tolerance=1e-10, policy=np.zeros(space.n_states, dtype=np.int16))
     closed = world.activity.b_H[world.start_positions()].sum() / (1 - 0.9)
