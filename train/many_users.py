@@ -13,7 +13,7 @@ resumable; a trained run whose evaluation did not finish is reused), and ``OUT/r
 ``OUT/results.csv`` (one row per world and policy) and ``OUT/results.md``. ``--write-docs`` puts the table
 into docs/RESULTS.md (section ``many_users``); only the full study should do that.
 
-    python train/many_users.py --minutes 10                          # the study: 15 draws
+    python train/many_users.py --minutes 10 --workers 2              # the study: 15 draws, two at a time
     python train/many_users.py --only 0,3 --minutes 1 --out logs/many_users_smoke   # a smoke run
 """
 
@@ -178,6 +178,15 @@ def tables(results: list[dict], out: Path) -> str:
     return "\n".join(lines) + "\n" + "".join(f"\n- {n}" for n in notes) + ("\n" if notes else "")
 
 
+def _one_thread() -> None:
+    """One torch thread per process, as training uses (``DQNConfig.torch_threads``): on shared cores torch's
+    default thread pool made a DQN decision step at N = 128 about 40x slower here (256 evaluation episodes
+    of draw 13: 248 s with the default 2 threads, 6 s with one)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=world_draws.DESIGN_SIZE, help="the first DRAWS draws of the design")
@@ -191,13 +200,13 @@ def main() -> None:
     ap.add_argument("--out", default="logs/many_users", help="results and training runs (OUT/runs/)")
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md (the full study)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--workers", type=int, default=1, help="worlds run side by side (one process and core each)")
     args = ap.parse_args()
-    import torch
     from tqdm import tqdm
 
-    # one thread, as training uses (DQNConfig.torch_threads): on shared cores torch's default thread pool
-    # made one DQN decision step at N = 128 40x slower here (6 s instead of 248 s for 256 episodes)
-    torch.set_num_threads(1)
+    if args.workers < 1:
+        ap.error(f"--workers must be >= 1, got {args.workers}")
+    _one_thread()
 
     out = ROOT / args.out
     if out.resolve().is_relative_to((ROOT / "models").resolve()):
@@ -210,10 +219,27 @@ def main() -> None:
         if bad:
             ap.error(f"--only: no draw(s) {bad} among the first {args.draws}")
         ds = [d for d in ds if d["id"] in ids]
-    results, t0 = [], time.perf_counter()
-    with tqdm(ds, desc="many users", unit="world", disable=args.quiet or None) as bar:
-        for d in bar:
-            results.append(finished(d, args, out) or run_draw(d, args, out, bar))
+    t0 = time.perf_counter()
+    done = {d["id"]: r for d in ds if (r := finished(d, args, out)) is not None}
+    todo = [d for d in ds if d["id"] not in done]
+    with tqdm(total=len(ds), initial=len(done), desc="many users", unit="world", disable=args.quiet or None) as bar:
+        if args.workers == 1:
+            for d in todo:
+                done[d["id"]] = run_draw(d, args, out, bar)
+                bar.update(1)
+        else:  # one process per world at a time (each trains on one thread), like train/generalization.py
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            args.quiet = True  # no nested bars from the workers
+            with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_one_thread) as pool:
+                jobs = {pool.submit(run_draw, d, args, out): d["id"] for d in todo}
+                for job in as_completed(jobs):
+                    done[jobs[job]] = job.result()
+                    bar.set_postfix(finished=jobs[job])
+                    bar.update(1)
+    results = [done[d["id"]] for d in ds]
     (out / "results.json").write_text(json.dumps(results, indent=2))
     body = tables(results, out)
     cmd = "python train/many_users.py " + " ".join(sys.argv[1:])
