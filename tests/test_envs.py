@@ -77,6 +77,22 @@ def test_passive_users_observe_themselves_and_are_rewarded_for_service():
     assert total_uav == total_users > 0
 
 
+def test_passive_users_rewards_are_the_cores_service_in_a_fleet():
+    """Two UAVs, often over one user (eq. 6: served once): each user's reward is the core's user_service."""
+    env = ChaseOrWaitEnv(topology="ring", n_users=4, n_uavs=2, max_slots=300, q=0.9)
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(2)
+    served = 0.0
+    while env.agents:
+        actions = {a: int(rng.choice(np.flatnonzero(obs[a]["action_mask"]))) for a in ("uav_0", "uav_1")}
+        obs, rew, *_ = env.step(actions)
+        service = env.last_user_service
+        assert [rew[f"user_{j}"] for j in range(4)] == service.tolist()
+        assert rew["uav_0"] + rew["uav_1"] == float(service.sum())
+        served += float(service.sum())
+    assert served > 0
+
+
 def test_pettingzoo_and_batched_env_give_identical_trajectories():
     kw = dict(topology="ring", n_users=6, travel_slots=2, p=[0.1, 0.2, 0.3, 0.1, 0.2, 0.3], q=0.8,
               obs_mode="memory", max_slots=150)

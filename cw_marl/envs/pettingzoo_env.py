@@ -189,6 +189,8 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         if self.passive_users:
             self._obs_spaces.update(dict.fromkeys(self.user_agents, spaces.Box(0.0, 1.0, (1,), dtype=np.float32)))
             self._act_spaces.update(dict.fromkeys(self.user_agents, spaces.Discrete(1)))
+        self._zero_rewards = dict.fromkeys(self.possible_agents, 0.0)
+        self._max_slots = self.world.max_slots
         self._false = dict.fromkeys(self.possible_agents, False)
         self._true = dict.fromkeys(self.possible_agents, True)
 
@@ -266,13 +268,21 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
             self._check_extra_actions(actions)
         result = core.step(buf)  # illegal targets (target view) raise here, naming the UAV and its mask
         self._slot += 1
-        self._service = result.user_service[0]
-        flat = result.uav_reward[0].tolist()
+        self._service = service = result.user_service[0]
+        uav_rewards = result.uav_reward[0].tolist()
         if self.passive_users:
-            flat += self._service.tolist()
-        rewards = dict(zip(self.possible_agents, flat, strict=True))
+            # every user's entry starts at 0 (a cached dict); only a UAV that earned a reward served someone
+            # (eq. 6: the user it hovered over), so only those users' service is read, not every user's
+            rewards = self._zero_rewards.copy()
+            for m, r in enumerate(uav_rewards):
+                rewards[self.uav_agents[m]] = r
+                if r:
+                    z = position[m]
+                    rewards[self.user_agents[z]] = float(service[z])
+        else:
+            rewards = dict(zip(self.uav_agents, uav_rewards, strict=True))
         obs = self._observe()
-        done = self._slot >= self.world.max_slots
+        done = self._slot >= self._max_slots
         terminations = self._false.copy()  # every agent is live until the episode ends
         truncations = (self._true if done else self._false).copy()
         infos = {a: {} for a in self.agents}
