@@ -140,6 +140,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = bench.bench_sweep()
     elif args.target == "inspect":
         out = bench.bench_inspect()
+    elif args.target == "compare":
+        out = bench.bench_compare(episodes=2_000 if args.quick else 20_000)
     elif args.target == "serve":
         from cw_marl.serve.loadgen import bench_serve
 
@@ -501,7 +503,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
 
 
-BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo")
+BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo", "compare")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -518,7 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("target", help=" | ".join(BENCH_TARGETS))
     p.add_argument("--slots", type=int, default=None, help="slots to time per run (default per target)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported, the median beside it")
-    p.add_argument("--quick", action="store_true", help="solve: skip the ring N=6 case (about a minute)")
+    p.add_argument("--quick", action="store_true",
+                   help="solve: skip the ring N=6 case (about a minute); compare: 2,000 episodes, not 20,000")
     p.add_argument("--minutes", type=float, default=3.0,
                    help="ppo: wall-clock training budget of Stable-Baselines3 PPO (needs the [rl] extra)")
     p.add_argument("--json", action="store_true")
