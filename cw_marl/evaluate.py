@@ -48,14 +48,14 @@ def evaluate(world: WorldConfig, policy: BatchedPolicy, gamma: float, episodes: 
 
 def evaluate_candidates(world: WorldConfig, bank: CandidateBank, gamma: float, episodes: int = 4096,
                         seed: int = 0, batch_size: int = 4096, horizon: int | None = None,
-                        max_user_copies: int = 1 << 25) -> list[Evaluation]:
+                        max_user_copies: int = 1 << 24) -> list[Evaluation]:
     """:func:`evaluate` of every candidate of ``bank`` on the same episodes: result ``c`` equals
     ``evaluate(world, candidate_c, gamma, episodes, seed, batch_size, horizon)`` to the bit.
 
     Each chunk of ``B`` episodes runs as one core of ``C x B`` copies, copy ``c B + b`` in the start state
     and on the random stream of episode ``b`` (common random numbers), so every slot of all ``C``
-    candidates is one compiled pass instead of ``C``. ``max_user_copies`` caps copies x users of one core
-    (memory: about 6 bytes each); past it the candidates run in groups.
+    candidates is one compiled pass instead of ``C``. ``max_user_copies`` caps copies x (users + 8) of one
+    core (about 10 bytes each: 160 MiB at the default); past it the candidates run in groups.
     """
     return _evaluate(world, bank, max_user_copies, gamma, episodes, seed, batch_size, horizon)
 
@@ -78,7 +78,7 @@ def _evaluate(world: WorldConfig, policy, max_user_copies: int | None, gamma: fl
         if max_user_copies is None:
             returns[0, done:done + B], hits[0, done:done + B] = _run_chunk(world, core, policy, gamma, T)
         else:
-            group = max(1, min(C, max_user_copies // (B * world.n_users)))
+            group = max(1, min(C, max_user_copies // (B * (world.n_users + 8))))
             for c0 in range(0, C, group):
                 cs = np.arange(c0, min(C, c0 + group))
                 ret, hit = _run_chunk(world, replicated_core(core, cs.size), policy.subset(cs), gamma, T)

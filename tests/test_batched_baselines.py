@@ -7,7 +7,7 @@ from cw_marl.core import BatchedCore
 from cw_marl.evaluate import evaluate, evaluate_candidates, replicated_core
 from cw_marl.model import make_world
 from cw_marl.policies.baselines import RandomPolicy, RoundRobin, RoundRobinBank
-from cw_marl.policies.search import best_round_robin_threshold
+from cw_marl.policies.search import MemorylessPolicy, best_memoryless, best_round_robin_threshold
 
 WORLDS = [make_world("line", 5, [1, 2, 3, 1], 0.2, 0.8),
           make_world("ring", 8, 2, [0.3, 0.05] * 4, [0.9, 0.6] * 4, n_uavs=2),
@@ -82,3 +82,20 @@ def test_bad_search_and_evaluation_sizes_are_refused():
         evaluate(WORLDS[0], RoundRobin(), 0.9, episodes=0)
     with pytest.raises(ValueError, match="rules"):
         RoundRobinBank([])
+
+
+def test_memoryless_search_is_the_best_of_its_rules_one_by_one():
+    """The exhaustive memoryless search (all rules side by side) keeps what evaluating each rule alone and
+    taking the first best keeps, with the same return."""
+    import itertools
+
+    world = make_world("ring", 4, 2, [0.3, 0.05] * 2, [0.9, 0.6] * 2)
+    options = [[z, *world.topology.neighbours(z).tolist()] for z in range(4)]
+    best, best_v = None, -np.inf
+    for idle in itertools.product(*options):
+        table = np.stack([np.array(idle), np.arange(4)], axis=1)
+        v = evaluate(world, MemorylessPolicy(table), 0.9, episodes=150, seed=2).mean_return
+        if v > best_v:
+            best, best_v = table, v
+    table, v = best_memoryless(world, 0.9, episodes=150, seed=2)
+    assert np.array_equal(table, best) and v == best_v

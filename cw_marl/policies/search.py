@@ -37,6 +37,37 @@ class MemorylessPolicy:
         return np.where(core.remaining[:, 0] > 0, pos, self.table[pos, x])[:, None]
 
 
+class MemorylessBank:
+    """Several memoryless tables as one :class:`~cw_marl.policies.base.CandidateBank` (one UAV): in a core
+    of ``C x B0`` copies, copies ``c B0 .. (c + 1) B0 - 1`` follow ``tables[c]``."""
+
+    name = "memoryless_bank"
+
+    def __init__(self, tables: np.ndarray):
+        self.tables = np.asarray(tables, dtype=np.int64)
+        if self.tables.ndim != 3 or self.tables.shape[0] == 0 or self.tables.shape[2] != 2:
+            raise ValueError(f"tables must be [C >= 1, N, 2] targets, got shape {self.tables.shape}")
+        self.names = [MemorylessPolicy.name] * self.tables.shape[0]
+
+    def subset(self, candidates: np.ndarray) -> MemorylessBank:
+        return MemorylessBank(self.tables[np.asarray(candidates)])
+
+    def reset(self, core: BatchedCore) -> None:
+        C = self.tables.shape[0]
+        if core.batch_size % C:
+            raise ValueError(f"batch_size {core.batch_size} is not a multiple of the {C} candidates")
+        legal = core.world.topology.stay_or_neighbour
+        z = np.arange(core.world.n_users)
+        if not np.all(legal[z[None, :, None], self.tables]):
+            raise ValueError("memoryless table holds a target that is no neighbour")
+        self._candidate = np.repeat(np.arange(C), core.batch_size // C)
+
+    def act(self, core: BatchedCore) -> np.ndarray:
+        pos = core.position[:, 0]
+        x = np.maximum(core.covered[:, 0], 0)
+        return np.where(core.remaining[:, 0] > 0, pos, self.tables[self._candidate, pos, x])[:, None]
+
+
 def best_memoryless(world: WorldConfig, gamma: float, episodes: int = 2000, seed: int = 0,
                     exhaustive_limit: int = 3000) -> tuple[np.ndarray, float]:
     """Best ``a(z, x)`` with "stay over an active user" (Lemma 1) and, over an idle user, stay or one
@@ -56,8 +87,12 @@ def best_memoryless(world: WorldConfig, gamma: float, episodes: int = 2000, seed
         return evaluate(world, MemorylessPolicy(make_table(idle_targets)), gamma, episodes=episodes,
                         seed=seed).mean_return
 
-    if n_rules <= exhaustive_limit:
-        best = max(itertools.product(*options), key=score)
+    if n_rules <= exhaustive_limit:  # every rule on the same episodes, side by side
+        rules = list(itertools.product(*options))
+        evals = evaluate_candidates(world, MemorylessBank(np.stack([make_table(r) for r in rules])), gamma,
+                                    episodes=episodes, seed=seed)
+        i = int(np.argmax([ev.mean_return for ev in evals]))  # the first best, as max() over the rules keeps
+        return make_table(rules[i]), evals[i].mean_return
     else:
         best = [o[1] for o in options]  # move to the first neighbour
         improved = True
