@@ -219,6 +219,17 @@ def cmd_solve(args: argparse.Namespace) -> None:
     emit(out, args.json, text)
 
 
+def cmd_bound(args: argparse.Namespace) -> None:
+    from cw_marl.bounds.api import upper_bounds
+
+    world = world_from_args(args)
+    out = upper_bounds(world, check_gamma(args.gamma), full_max_users=args.full_max_users, progress=not args.json)
+    text = "\n".join([f"{'upper_bound':>15}: {out['upper_bound']:.6f} ({out['best']})"]
+                     + [f"{k:>15}: {v:.6f}" for k, v in out["bounds"].items()]
+                     + [f"{'seconds':>15}: {out['seconds']:.3f}"])
+    emit(out, args.json, text)
+
+
 def cmd_figures(args: argparse.Namespace) -> None:
     from pathlib import Path
 
@@ -536,6 +547,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tolerance", type=float, default=1e-9, help="value iteration: bound on |V - V*|")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("bound", help="upper bounds on the optimum at any N: Lagrangian (Whittle) relaxations "
+                       "with travel, the fully observed MDP (small N)")
+    add_world_flags(p)
+    p.add_argument("--full-max-users", type=int, default=12,
+                   help="solve the fully observed MDP up to this many users (N 2^N states, at most 16)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bound)
 
     p = sub.add_parser("figures", help="reproduce the paper's figures as PNGs with their numbers in RESULTS.md")
     p.add_argument("--docs", default="docs", help="docs folder (figures go to DOCS/figures)")

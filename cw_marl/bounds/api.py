@@ -1,0 +1,46 @@
+"""One entry point: every valid upper bound on the optimum of a world, and the smallest (``cw-marl bound``).
+
+The JSON shape is stable: ``upper_bound`` (the smallest valid bound), ``bounds`` (name -> value),
+``seconds``, and ``details`` (per bound: the multiplier, the sweeps, or why a bound was skipped).
+"""
+
+from __future__ import annotations
+
+import time
+
+from cw_marl.bounds.fully_observed import MAX_FULL_USERS, fully_observed_bound
+from cw_marl.bounds.lagrangian import lagrangian_bound
+from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import check_int, check_real
+
+#: ``cw-marl bound`` solves the fully observed MDP up to this many users by default (N 2^N states; 12
+#: users take well under a second, 16 about a minute on this machine's shared cores)
+DEFAULT_FULL_MAX_USERS = 12
+
+
+def upper_bounds(world: WorldConfig, gamma: float, full_max_users: int = DEFAULT_FULL_MAX_USERS,
+                 progress: bool = False) -> dict:
+    """Every bound that applies to ``world`` (docs/theory.md, "Upper bounds on the optimum")."""
+    gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
+    full_max_users = check_int("full_max_users", full_max_users, 0, MAX_FULL_USERS)
+    t0 = time.perf_counter()
+    bounds: dict[str, float] = {}
+    details: dict[str, dict | str] = {}
+    for travel in (False, True):
+        t = time.perf_counter()
+        lb = lagrangian_bound(world, gamma, travel=travel)
+        bounds[lb.name] = lb.value
+        details[lb.name] = {"lambda": lb.lam, "theta": lb.theta if travel else None,
+                            "evaluations": lb.evaluations, "seconds": time.perf_counter() - t}
+    if world.n_uavs != 1:
+        details["fully_observed"] = f"skipped: n_uavs = {world.n_uavs} (one UAV only)"
+    elif world.n_users > full_max_users:
+        details["fully_observed"] = (f"skipped: N = {world.n_users} > full_max_users = {full_max_users} "
+                                     f"(N 2^N states; at most {MAX_FULL_USERS})")
+    else:
+        fo = fully_observed_bound(world, gamma, progress=progress)
+        bounds["fully_observed"] = fo.value
+        details["fully_observed"] = {"sweeps": fo.sweeps, "iterate": fo.iterate, "seconds": fo.seconds}
+    best = min(bounds, key=bounds.get)
+    return {"upper_bound": bounds[best], "best": best, "bounds": bounds, "gamma": gamma,
+            "n_users": world.n_users, "seconds": time.perf_counter() - t0, "details": details}
