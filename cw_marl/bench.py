@@ -20,14 +20,17 @@ def best_of(repeats: int, run) -> tuple[float, float]:
 
 
 def bench_pettingzoo(n_users: int = 8, slots: int = 20_000, seed: int = 0, action_space: str = "neighbour",
-                     passive_users: bool = True) -> float:
+                     passive_users: bool = True, clock: str = "wall") -> float:
     """Slots/s of the PettingZoo env (ring, one UAV; the default view, users listed) under a policy that acts
     every slot.
 
     The policy cycles through the actions the observation's mask allows (stay, neighbours; in flight the one
     "continue"), so the UAV keeps flying and observing; users are passive and may be omitted from the action
-    dict. The same policy in either action view: the mask names what it may choose.
+    dict. The same policy in either action view: the mask names what it may choose. ``clock="cpu"`` divides
+    by this process's CPU time instead of the wall clock (on a machine shared with other jobs it measures
+    what a slot costs, not how much of a core the neighbours left).
     """
+    timer = {"wall": time.perf_counter, "cpu": time.process_time}[clock]
     env = ChaseOrWaitEnv(topology="ring", n_users=n_users, max_slots=slots + 1, action_space=action_space,
                          passive_users=passive_users)
     obs, _ = env.reset(seed=seed)
@@ -35,11 +38,11 @@ def bench_pettingzoo(n_users: int = 8, slots: int = 20_000, seed: int = 0, actio
         legal = np.flatnonzero(obs["uav_0"]["action_mask"])
         obs, *_ = env.step({"uav_0": int(legal[i % legal.size])})
     obs, _ = env.reset(seed=seed)
-    t0 = time.perf_counter()
+    t0 = timer()
     for i in range(slots):
         legal = np.flatnonzero(obs["uav_0"]["action_mask"])
         obs, *_ = env.step({"uav_0": int(legal[i % legal.size])})
-    return slots / (time.perf_counter() - t0)
+    return slots / (timer() - t0)
 
 
 PPO_WORLD = dict(topology="ring", n_users=3, travel_slots=2, p=[0.1, 0.3, 0.2], q=[0.9, 0.7, 0.8], obs_mode="memory",
@@ -69,13 +72,15 @@ class SB3NeighbourPolicy:
         return self.view.to_target(pos, rem, action)[:, None]
 
 
-def bench_ppo(minutes: float = 3.0, seed: int = 0, episodes: int = 4000, gamma: float = 0.9,
+def bench_ppo(timesteps: int = 200_000, seed: int = 0, episodes: int = 4000, gamma: float = 0.9,
               n_envs: int = 8) -> dict:
     """Stable-Baselines3 PPO on the gymnasium view (default: neighbour actions, memory observations) of a
-    3-user heterogeneous ring for ``minutes`` of wall clock, then Monte Carlo returns from the standard start
+    3-user heterogeneous ring for ``timesteps`` env steps (a few minutes here; a step budget, not a clock,
+    so a rerun with the same seed gives the same policy), then Monte Carlo returns from the standard start
     (common random numbers) of PPO, ``random`` and the exact optimum (value iteration, the oracle)."""
-    if not minutes > 0:
-        raise ValueError(f"minutes must be > 0 (the PPO training budget), got {minutes!r}")
+    from cw_marl.model.validation import check_int
+
+    timesteps = check_int("timesteps", timesteps, n_envs * 256)
     try:
         import torch
         from stable_baselines3 import PPO
@@ -99,22 +104,18 @@ def bench_ppo(minutes: float = 3.0, seed: int = 0, episodes: int = 4000, gamma: 
 
     venv = VecNormalize(DummyVecEnv([lambda: ChaseOrWaitGymEnv(**PPO_WORLD)] * n_envs), norm_obs=True,
                         norm_reward=False, gamma=gamma)
-    budget = minutes * 60.0
 
-    class Clock(BaseCallback):
+    class Progress(BaseCallback):
         def _on_training_start(self) -> None:
-            self.start = time.perf_counter()
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=round(budget), desc="bench ppo (s)", unit="s", leave=False)
+            self.bar = tqdm(total=timesteps, desc="bench ppo (steps)", unit="step", leave=False, mininterval=1.0)
+
+        def _on_rollout_end(self) -> None:
+            self.bar.update(self.model.num_timesteps - self.bar.n)
 
         def _on_step(self) -> bool:
-            done = time.perf_counter() - self.start
-            n = min(int(done), self.bar.total)
-            if n != self.bar.n:
-                self.bar.n = n
-                self.bar.refresh()
-            return done < budget
+            return True
 
         def _on_training_end(self) -> None:
             self.bar.close()
@@ -122,7 +123,7 @@ def bench_ppo(minutes: float = 3.0, seed: int = 0, episodes: int = 4000, gamma: 
     model = PPO("MultiInputPolicy", venv, n_steps=256, batch_size=256, n_epochs=4, gamma=gamma, ent_coef=0.01,
                 learning_rate=1e-3, seed=seed, device="cpu", policy_kwargs=dict(net_arch=[64, 64]))
     t0 = time.perf_counter()
-    model.learn(total_timesteps=10**9, callback=Clock())
+    model.learn(total_timesteps=timesteps, callback=Progress())
     train_s = time.perf_counter() - t0
     venv.training = False
 
@@ -141,7 +142,8 @@ def bench_ppo(minutes: float = 3.0, seed: int = 0, episodes: int = 4000, gamma: 
             "train_seconds": round(train_s, 1), "solve_seconds": round(solve_s, 1), "memory_cap": sol.memory_cap,
             "episodes": episodes, "gamma": gamma,
             "setup": (f"SB3 PPO (MultiInputPolicy 64x64, {n_envs} envs, n_steps 256, VecNormalize obs) on "
-                      f"ChaseOrWaitGymEnv({PPO_WORLD}) for {minutes:g} min; returns over {episodes} episodes from "
+                      f"ChaseOrWaitGymEnv({PPO_WORLD}) for {timesteps:,} steps, seed {seed}; returns over {episodes} "
+                      "episodes from "
                       "the standard start, seed-paired with random and the exact optimum")}
 
 

@@ -116,7 +116,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         slots = args.slots or 20_000
         views = {"pettingzoo_slots_per_s": {},  # the default env: neighbour actions, users listed
                  "pettingzoo_target_view_slots_per_s": {"action_space": "target"},
-                 "pettingzoo_uav_only_slots_per_s": {"passive_users": False}}
+                 "pettingzoo_uav_only_slots_per_s": {"passive_users": False},
+                 "pettingzoo_cpu_slots_per_s": {"clock": "cpu"}}  # per CPU second: robust to busy neighbours
         best, median = {}, {}
         for key, kw in views.items():
             best[key], median[key] = bench.best_of(args.repeats,
@@ -127,9 +128,10 @@ def cmd_bench(args: argparse.Namespace) -> None:
                "median": {**{k: round(v) for k, v in median.items()}, "batched_env_slots_per_s": round(core_median)},
                "repeats": args.repeats,
                "setup": "ring N=8, one UAV, travel_slots=2; PettingZoo env: default (action_space='neighbour', "
-                        "passive users listed), target view, UAV-only agents; batched core B=4096"}
+                        "passive users listed), target view, UAV-only agents, the default per CPU second of "
+                        "this process; batched core B=4096"}
     elif args.target == "ppo":
-        out = bench.bench_ppo(minutes=args.minutes)
+        out = bench.bench_ppo(timesteps=args.timesteps)
     elif args.target == "train":
         out = bench.bench_train()
     elif args.target == "tabular":
@@ -533,8 +535,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported, the median beside it")
     p.add_argument("--quick", action="store_true",
                    help="solve: skip the ring N=6 case (about a minute); compare: 2,000 episodes, not 20,000")
-    p.add_argument("--minutes", type=float, default=3.0,
-                   help="ppo: wall-clock training budget of Stable-Baselines3 PPO (needs the [rl] extra)")
+    p.add_argument("--timesteps", type=int, default=200_000,
+                   help="ppo: env steps of Stable-Baselines3 PPO training (a few minutes; needs the [rl] extra)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
