@@ -291,6 +291,8 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
                compare_default=True),
     PolicySpec("whittle", _simple(_whittle), (), "the largest Whittle index", compare_default=True),
     PolicySpec("random", _simple(_random), (), "a uniformly random legal action", compare_default=True),
+    PolicySpec("planner", "cw_marl.policies.planner:build_planner", ("search",),
+               "rollouts of the best baseline from the exact belief, one-decision lookahead (issue 14)"),
     # fleets (issue 15; cw_marl/policies/fleet.py): on a world with n_uavs > 1 the rules above are the
     # independent ones (each UAV on its own memory); these add coordination, parts or spacing
     PolicySpec("threshold_coordinated", "cw_marl.policies.fleet:build_threshold_coordinated", ("search",),
