@@ -19,11 +19,12 @@ __version__ = "0.1.0"
 _LAZY = {"ChaseOrWaitEnv": "cw_marl.envs.pettingzoo_env", "make_world": "cw_marl.model"}
 
 
-def load_policy(path) -> LoadedPolicy:
-    """Load a trained recurrent DQN checkpoint (see :mod:`cw_marl.learners.dqn_policy`)."""
+def load_policy(path, world=None) -> LoadedPolicy:
+    """Load a trained recurrent DQN checkpoint (see :mod:`cw_marl.learners.dqn_policy`); ``world`` (a
+    ``make_world(...)``) runs a per_user checkpoint on another world than its own."""
     from cw_marl.learners.dqn_policy import load_policy as _load
 
-    return _load(path)
+    return _load(path, world)
 
 
 def __getattr__(name: str) -> Any:

@@ -290,7 +290,8 @@ def cmd_tabular(args: argparse.Namespace) -> None:
     emit(out, args.json)
 
 
-TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "seed", *GRAPH_FLAGS)
+TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "seed", "network",
+               *GRAPH_FLAGS)
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -346,9 +347,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     from cw_marl.evaluate import evaluate
     from cw_marl.learners.dqn_policy import load_policy
 
-    policy = load_policy(args.model)
+    policy = load_policy(args.model, world_override(args))
     world = policy.world
-    gamma = policy.config.gamma
+    gamma = policy.config.gamma if args.gamma is None else check_gamma(args.gamma)
     ev = evaluate(world, policy.batched, gamma, episodes=args.episodes, seed=args.seed)
     out = {"model": args.model, "mean_return": ev.mean_return, "ci95": ev.ci95, "episodes": ev.episodes,
            "horizon_slots": ev.horizon, "gamma": gamma, "hit_rate": ev.hit_rate}
@@ -361,6 +362,32 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         except PolicyUnavailableError as exc:
             raise CliError(f"--vs-optimal: {exc}") from None
     emit(out, args.json)
+
+
+#: the env flags of ``cw-marl evaluate`` (default None: not given) that override the checkpoint's world
+EVALUATE_WORLD_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", *GRAPH_FLAGS)
+
+
+def world_override(args: argparse.Namespace):
+    """``cw-marl evaluate --model M [env flags]``: the checkpoint's world with the given flags over it (None
+    where none is given). A new ``--topology`` drops the checkpoint's graph; the world is checked by
+    ``make_world`` (errors name the field) and the network by ``load_policy`` (a gru/mlp one runs only on
+    its own N)."""
+    from cw_marl.learners.dqn_policy import read_checkpoint
+    from cw_marl.model.config import make_world
+
+    given = {k: getattr(args, k) for k in EVALUATE_WORLD_FLAGS if getattr(args, k, None) is not None}
+    if not given:
+        return None
+    base = dict(read_checkpoint(args.model)["world"])
+    if "topology" in given:  # another topology: its own default travel slots unless --travel-slots says
+        base.pop("travel_slots", None)
+    if "n_users" in given:  # per-user p and q of another N would not fit: scalars stay, lists must be given
+        for k in ("p", "q"):
+            if k not in given and isinstance(base.get(k), list) and len(set(base[k])) == 1:
+                base[k] = base[k][0]
+    base.update(given)
+    return make_world(**base)
 
 
 def cmd_compare(args: argparse.Namespace) -> None:
@@ -585,6 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="train/<name>.toml; without it the env flags below are used")
     add_world_flags(p)
     p.add_argument("--seed", type=int, default=None, help="learner seed (default 0)")
+    p.add_argument("--network", default=None,
+                   help="gru (default) | mlp | per_user (one shared-weight cell per user: runs on any N and graph)")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
     p.add_argument("--out", default=None, help="also publish the best checkpoint here at the end (refused if the "
                    "file exists, unless --force); without it the run writes only to logs/runs/<run>-<time>/")
@@ -623,7 +652,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vs-optimal", action="store_true",
                    help="also evaluate the exact optimum on the same seeds and report the ratio with its CI")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_evaluate)
+    add_world_flags(p)  # given ones override the checkpoint's world (per_user networks run on any N and graph)
+    p.set_defaults(func=cmd_evaluate, topology=None, travel_slots=None, p=None, q=None, reward=None, n_uavs=None,
+                   gamma=None)
 
     p = sub.add_parser("compare", help="every policy on the same worlds (common random numbers): table, CSV, "
                        "plot, --json")

@@ -76,7 +76,8 @@ class DQNConfig:
     eval_episodes: int = 2_000
     max_slots: int = 200                  # training episode length in slots
     torch_threads: int = 1                # 1 measured fastest here: the 2 cores also run the env
-    network: str = "gru"                  # "gru" (recurrent) or "mlp" (no memory: the ablation)
+    network: str = "gru"                  # "gru" (recurrent), "mlp" (no memory: the ablation) or "per_user"
+                                          # (one shared-weight cell per user: any N, any graph; networks.py)
     previous_position: bool = True        # the previous decision's user (one-hot) as an input
     seed: int = 0
 
@@ -91,7 +92,7 @@ class DQNConfig:
         check_int("opening_replay", self.opening_replay, 1)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
         check_int("seed", self.seed, 0)
-        check_choice("network", self.network, ("gru", "mlp"))
+        check_choice("network", self.network, ("gru", "mlp", "per_user"))
         check_choice("loss", self.loss, ("mse", "huber"))
         if not isinstance(self.previous_position, bool):
             raise ConfigError(f"previous_position must be true or false, got {self.previous_position!r}")
@@ -143,11 +144,16 @@ def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str
 class QNetwork(nn.Module):
     """The recurrent Q-network as torchrl modules; :meth:`policy` adds the Q-value and exploration heads."""
 
-    def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local"):
+    def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None):
         super().__init__()
         self.n_users = n_users
-        self.recurrent = cfg.network == "gru"
+        self.network = cfg.network
+        self.recurrent = cfg.network in ("gru", "per_user")
         self.previous_position = cfg.previous_position
+        self.state_shape: tuple[int, ...] = (1, cfg.hidden)  # recurrent_state per copy (per_user: [N, H + 3])
+        if cfg.network == "per_user":  # cw_marl/learners/networks.py; ``travel``: the world's [N, N] slots
+            self._build_per_user(n_users, cfg, obs_mode, travel)
+            return
         self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode, cfg.previous_position),
                                             out_features=cfg.encoder,
                                             num_cells=[], activate_last_layer=True, activation_class=nn.ReLU),
@@ -166,13 +172,32 @@ class QNetwork(nn.Module):
         self.hidden_size = cfg.hidden
         self.greedy = TensorDictSequential(self.values, self.qvalue)
 
+    def _build_per_user(self, n_users: int, cfg: DQNConfig, obs_mode: str, travel: np.ndarray | None) -> None:
+        from cw_marl.learners.networks import PerUserQ
+
+        if travel is None:
+            raise ConfigError("network 'per_user' needs the world's travel slots (QNetwork(..., travel=...))")
+        self.per_user = PerUserQ(n_users, obs_mode, travel, cfg.encoder, cfg.hidden, cfg.head, cfg.previous_position)
+        self.state_shape = self.per_user.state_shape
+        self.hidden_size = cfg.hidden
+        self.values = TensorDictSequential(TensorDictModule(
+            self.per_user, in_keys=["features", "action_mask", "recurrent_state", "is_init"],
+            out_keys=["action_value", ("next", "recurrent_state")]))
+        self.qvalue = QValueModule(action_value_key="action_value", action_mask_key="action_mask",
+                                   spec=Categorical(n_users))
+        self.greedy = TensorDictSequential(self.values, self.qvalue)
+
     def greedy_step(self, features: torch.Tensor, action_mask: torch.Tensor, state: torch.Tensor,
                     is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One step of :attr:`greedy` on plain tensors: ``(action [B], masked Q [B, N], next state [B, 1, H])``.
+        """One step of :attr:`greedy` on plain tensors: ``(action [B], masked Q [B, N], next state [B, *state_shape])``.
 
         The same modules in the same order, without the TensorDict plumbing (0.74 -> 0.54 ms a call at batch 1
         here); tests/test_dqn.py checks it equals ``self.greedy`` exactly.
         """
+        if self.network == "per_user":
+            q, state = self.per_user(features, action_mask, state, is_init)
+            q = q.masked_fill(~action_mask, torch.finfo(torch.float32).min)
+            return q.argmax(dim=-1), q, state
         embed = self.encoder.module(features)
         if self.recurrent:
             h0 = torch.where(is_init[:, :, None], torch.zeros_like(state), state)
@@ -192,7 +217,7 @@ class QNetwork(nn.Module):
 
 def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
     """Q-values ``[S, L, N]`` of a batch of slices, in recurrent mode from each slice's stored state."""
-    td = batch.select("features", "recurrent_state", "is_init").clone(False)
+    td = batch.select("features", "action_mask", "recurrent_state", "is_init").clone(False)
     with set_recurrent_mode(True):
         td = net.values(td)
     return td["action_value"]
@@ -282,7 +307,7 @@ class Collector:
         self.mask = td["uav", "action_mask"][:, 0]
         self.elapsed = torch.zeros(B, dtype=torch.int64)
         self.previous = torch.zeros(B, self.net.n_users)  # previous decision's user, one-hot (none yet)
-        self.state = torch.zeros(B, 1, self.hidden)
+        self.state = torch.zeros(B, *self.net.state_shape)  # [B, 1, H] (gru); per_user: [B, N, H + 3]
         self.start = torch.ones(B, 1, dtype=torch.bool)
         self.episode = torch.arange(B, dtype=torch.int64)
         self.next_episode = B
@@ -369,8 +394,8 @@ def check_target_recompute(net: QNetwork, batch: TensorDict) -> float:
     worst = 0.0
     with torch.no_grad():
         for t in range(L):
-            td = TensorDict({"features": batch["features"][:, t], "recurrent_state": state,
-                             "is_init": batch["is_init"][:, t]}, batch_size=[S])
+            td = TensorDict({"features": batch["features"][:, t], "action_mask": batch["action_mask"][:, t],
+                             "recurrent_state": state, "is_init": batch["is_init"][:, t]}, batch_size=[S])
             td = net.values(td)
             worst = max(worst, float((td["action_value"] - q_seq[:, t]).abs().max()))
             state = td.get(("next", "recurrent_state"), state)

@@ -70,15 +70,25 @@ def read_checkpoint(path: str | Path) -> dict:
     return blob
 
 
-def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint") -> tuple[WorldConfig, DQNConfig, QNetwork]:
-    world = make_world(**blob["world"])
+def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: WorldConfig | None = None
+                            ) -> tuple[WorldConfig, DQNConfig, QNetwork]:
+    """The checkpoint's world, learner config and network; with ``world``, the network built for that world
+    instead (refused in one line where the checkpoint's network cannot run there:
+    :func:`cw_marl.learners.networks.check_world_override`)."""
+    trained = make_world(**blob["world"])
     learner = dict(blob["learner"])
     learner.setdefault("lr_end", learner.get("lr"))  # checkpoints from before lr_end trained at a constant rate
     learner.setdefault("loss", "huber")  # and with smooth L1
     learner.setdefault("opening_slices", 0)  # and without episode-opening slices
     learner.setdefault("previous_position", False)  # and without the previous position as an input
     cfg = DQNConfig.from_dict(learner)
-    net = QNetwork(world.n_users, cfg, world.obs_mode)
+    if world is None:
+        world = trained
+    else:
+        from cw_marl.learners.networks import check_world_override
+
+        check_world_override(path, cfg.network, trained, world)
+    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel)
     try:
         net.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -100,8 +110,11 @@ class RecurrentMemory:
     first: torch.Tensor
 
     @classmethod
-    def fresh(cls, batch: int, hidden_size: int, n_users: int) -> RecurrentMemory:
-        return cls(torch.zeros(batch, 1, hidden_size), torch.zeros(batch, dtype=torch.int64),
+    def fresh(cls, batch: int, hidden_size: int, n_users: int, state_shape: tuple[int, ...] | None = None
+              ) -> RecurrentMemory:
+        """Zero memory; the state is ``[batch, *state_shape]`` (default ``[batch, 1, hidden_size]``, the GRU's;
+        the per_user network's is ``[batch, N, H + 3]``, ``QNetwork.state_shape``)."""
+        return cls(torch.zeros(batch, *(state_shape or (1, hidden_size))), torch.zeros(batch, dtype=torch.int64),
                    torch.zeros(batch, n_users), torch.ones(batch, 1, dtype=torch.bool))
 
     @classmethod
@@ -150,6 +163,7 @@ class DQNBatchedPolicy:
         self.n_max = n_max_of(world)
         self.travel = world.topology.travel
         self.hidden_size = net.hidden_size
+        self.state_shape = net.state_shape  # recurrent state per copy: [1, H] (gru), [N, H + 3] (per_user)
         self.obs_mode = world.obs_mode
 
     def check_world(self, world: WorldConfig) -> None:
@@ -163,7 +177,7 @@ class DQNBatchedPolicy:
 
     def reset_memory(self, batch: int) -> None:
         """Fresh recurrent memory for ``batch`` copies (a new episode each)."""
-        self.memory = RecurrentMemory.fresh(batch, self.hidden_size, self.world.n_users)
+        self.memory = RecurrentMemory.fresh(batch, self.hidden_size, self.world.n_users, self.state_shape)
         self.last_q_values: np.ndarray | None = None  # [B, N] by target user, from the latest act()
 
     def act_arrays(self, obs: np.ndarray, mask: np.ndarray, position: np.ndarray, deciding: np.ndarray
@@ -190,10 +204,11 @@ class LoadedPolicy:
     memory between calls. ``batched`` is the form for the batched core and the evaluators.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, world: WorldConfig | None = None):
         blob = read_checkpoint(path)
         self.path = Path(path)
-        self.world, self.config, self.net = network_from_checkpoint(blob, path)
+        # ``world``: run on another world than the checkpoint's own (per_user checkpoints: any N, any graph)
+        self.world, self.config, self.net = network_from_checkpoint(blob, path, world)
         # act() emits target users: the env view that takes them (the env's default is "neighbour")
         self.env_config = {**self.world.env_kwargs(), "action_space": "target"}
         self.metadata = {k: blob[k] for k in blob if k not in ("model", "target", "optimizer", "rng")}
@@ -253,6 +268,7 @@ def check_uav_observation(world: WorldConfig, observation, action_mask) -> tuple
     return obs, mask, position, deciding
 
 
-def load_policy(path: str | Path) -> LoadedPolicy:
-    """Load a trained recurrent DQN checkpoint (``models/<run>.pt``)."""
-    return LoadedPolicy(path)
+def load_policy(path: str | Path, world: WorldConfig | None = None) -> LoadedPolicy:
+    """Load a trained recurrent DQN checkpoint (``models/<run>.pt``); ``world`` runs it on another world than
+    its own (a per_user checkpoint on any N and graph; a gru/mlp one only on the same N: ConfigError)."""
+    return LoadedPolicy(path, world)

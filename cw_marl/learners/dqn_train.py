@@ -90,7 +90,7 @@ class TrainDefaults:
 
 
 #: flags of ``cw-marl train`` that set a learner field (the others set world fields)
-LEARNER_FLAGS = ("gamma", "seed")
+LEARNER_FLAGS = ("gamma", "seed", "network")
 _NAME = r"[A-Za-z0-9_.-]+"
 
 
@@ -350,7 +350,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
         check_publish_target(out, force)
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
-    net = QNetwork(world.n_users, cfg, world.obs_mode)
+    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel)
     target = copy_network(net)
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     frames = slots = updates = 0

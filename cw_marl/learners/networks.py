@@ -1,0 +1,169 @@
+"""A Q-network whose parameter count does not depend on the number of users or on the graph.
+
+``network = "per_user"`` (``cw-marl train --network per_user``): one memory cell per user, the same
+weights for every user (a ``GRUCell`` applied to each user), fed at every decision what the UAV knows of
+that user:
+
+- whether it is the current position and, if so, whether it is active now (the covered user is observed);
+- whether it was ever seen, its last observed state ``u`` and the slots since ``k`` (the paper's refined
+  state, Section 5.1), kept exactly by the network itself from the local observation;
+- the travel slots from the current position to it (0 where it is not a neighbour), whether it is a legal
+  target, whether it was the previous decision's position (the way the UAV came), and the slots the
+  previous decision took.
+
+The Q-value of target ``i`` comes from cell ``i``'s output, those inputs (the travel to ``i`` among them)
+and a pooled summary of all cells (mean and max over users); "stay" is the current position's target.
+Nothing sized by ``N`` is a parameter, so one checkpoint runs on any topology and any ``N``
+(:func:`check_world_override`). The world enters only as a non-persistent buffer (the travel slots), which
+is not in the checkpoint's weights.
+
+The recurrent state is ``[B, N, H + 3]`` per copy: each user's GRU state ``H`` followed by its ``seen``,
+``u`` and ``k`` (raw slots). The GRU network's is ``[B, 1, H]``; :attr:`PerUserQ.state_shape` and
+``QNetwork.state_shape`` give the per-copy shape to the collector and the policy's memory, and the replay
+stores whatever the collector hands it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+from torchrl.modules import MLP
+
+from cw_marl.core import ObservationLayout
+from cw_marl.model.validation import ConfigError
+
+#: slots since seen ``k``: one feature ``min(k / K_SCALE, 1)`` and one ``log1p(k) / log1p(K_LOG)``, which does
+#: not saturate on large worlds (a ring of 128 users and 2 slots an edge has a round trip of 256 slots)
+K_SCALE = 50.0
+K_LOG = 1000.0
+#: travel slots (to a target, of the previous decision) are divided by this: a fixed unit, not the world's
+#: longest edge, so that a feature means the same number of slots on every world
+TRAVEL_SCALE = 10.0
+#: per-user inputs of a cell (see the module docstring; order in :meth:`PerUserQ.user_inputs`)
+N_INPUTS = 10
+#: memory channels after the GRU state: seen, u, k
+MEMORY = 3
+
+NETWORKS = ("gru", "mlp", "per_user")
+#: the networks whose input size depends on N (one checkpoint serves one N and one obs_mode)
+SIZED_BY_N = ("gru", "mlp")
+
+
+class PerUserQ(nn.Module):
+    """Shared-weight per-user GRU cells and a pooled Q head (the module docstring).
+
+    ``forward(features, action_mask, recurrent_state, is_init)`` takes one step (``features [B, D]``,
+    ``action_mask [B, N]``, ``recurrent_state [B, N, H + 3]``, ``is_init [B, 1]``) or a sequence
+    (``[S, L, D]``, ``[S, L, N]``, ``[S, L, N, H + 3]``, ``[S, L, 1]``; it starts from the first step's
+    stored state and resets to zero where ``is_init``), like ``GRUModule`` in recurrent mode. It returns
+    the Q-values ``[..., N]`` (unmasked) and the next recurrent state ``[..., N, H + 3]``.
+    """
+
+    def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
+                 previous_position: bool = True):
+        super().__init__()
+        travel = np.asarray(travel)
+        if travel.shape != (n_users, n_users):
+            raise ConfigError(f"travel must be [{n_users}, {n_users}] for N = {n_users}, got {travel.shape}")
+        self.n_users = n_users
+        self.layout = ObservationLayout(n_users, obs_mode)
+        self.n_max = max(1, int(travel.max()))  # features() divides the previous decision's slots by it
+        self.previous_position = previous_position
+        self.hidden = hidden
+        self.state_shape = (n_users, hidden + MEMORY)
+        # [N, N] travel slots of each edge, 0 where there is none: the world, not a weight
+        self.register_buffer("travel", torch.tensor(np.array(travel, dtype=np.float32)), persistent=False)
+        self.encoder = nn.Sequential(nn.Linear(N_INPUTS, encoder), nn.ReLU())
+        self.cell = nn.GRUCell(encoder, hidden)
+        self.head = MLP(in_features=3 * hidden + N_INPUTS, out_features=1, num_cells=[head],
+                        activation_class=nn.ReLU)
+
+    # ---------------------------------------------------------------------------------------- inputs
+    def _memory_step(self, feats: torch.Tensor, mask: torch.Tensor, memory: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One decision: ``feats [B, D]``, ``mask [B, N]``, ``memory [B, N, 3]`` (seen, u, k before it) ->
+        per-user inputs ``[B, N, N_INPUTS]`` and the memory after this observation."""
+        lay = self.layout
+        N = self.n_users
+        pos = feats[:, lay.position]                                   # [B, N] one-hot current position
+        covered = feats[:, lay.covered_active]                         # [B] the current user active now
+        elapsed = torch.round(feats[:, lay.size] * self.n_max)         # [B] slots the previous decision took
+        if self.previous_position:
+            previous = feats[:, lay.size + 1:lay.size + 1 + N]         # [B, N] previous decision's user
+        else:
+            previous = torch.zeros_like(pos)
+        seen, u, k = memory.unbind(-1)
+        k = (k + elapsed[:, None]) * seen                              # slots since seen (0: never seen)
+        here = pos > 0.5
+        seen = torch.where(here, 1.0, seen)
+        u = torch.where(here, covered[:, None], u)
+        k = torch.where(here, 0.0, k)
+        travel = (pos @ self.travel) / TRAVEL_SCALE                     # [B, N] from the current position
+        x = torch.stack([
+            pos,
+            pos * covered[:, None],
+            seen,
+            u,
+            (k / K_SCALE).clamp(max=1.0),
+            torch.log1p(k) / math.log1p(K_LOG),
+            travel,
+            mask.float(),
+            previous,
+            (elapsed / TRAVEL_SCALE)[:, None].expand(-1, N),
+        ], dim=-1)
+        return x, torch.stack([seen, u, k], dim=-1)
+
+    # --------------------------------------------------------------------------------------- forward
+    def forward(self, features: torch.Tensor, action_mask: torch.Tensor, recurrent_state: torch.Tensor,
+                is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        single = features.dim() == 2
+        if single:
+            features, action_mask = features[:, None], action_mask[:, None]
+            recurrent_state, is_init = recurrent_state[:, None], is_init[:, None]
+        S, L = features.shape[:2]
+        N, H = self.n_users, self.hidden
+        reset = is_init.reshape(S, L).bool()
+        state = recurrent_state[:, 0]
+        h, memory = state[..., :H], state[..., H:]
+        xs, mems = [], []
+        for t in range(L):  # the exact memory (seen, u, k): cheap, element-wise
+            memory = torch.where(reset[:, t, None, None], 0.0, memory)
+            x, memory = self._memory_step(features[:, t], action_mask[:, t], memory)
+            xs.append(x)
+            mems.append(memory)
+        x = torch.stack(xs, dim=1)                                     # [S, L, N, F]
+        embed = self.encoder(x)                                        # all steps at once
+        hs = []
+        for t in range(L):  # the cells: one GRUCell over every (copy, user)
+            h = torch.where(reset[:, t, None, None], 0.0, h)
+            h = self.cell(embed[:, t].reshape(S * N, -1), h.reshape(S * N, H)).reshape(S, N, H)
+            hs.append(h)
+        h_all = torch.stack(hs, dim=1)                                 # [S, L, N, H]
+        pooled = torch.cat([h_all.mean(dim=2), h_all.amax(dim=2)], dim=-1)  # [S, L, 2H]
+        head_in = torch.cat([h_all, pooled[:, :, None].expand(-1, -1, N, -1), x], dim=-1)
+        q = self.head(head_in).squeeze(-1)                             # [S, L, N]
+        next_state = torch.cat([h_all, torch.stack(mems, dim=1)], dim=-1)
+        if single:
+            return q[:, 0], next_state[:, 0]
+        return q, next_state
+
+
+def n_parameters(module: nn.Module) -> int:
+    """Distinct parameters of ``module`` (shared ones once)."""
+    return sum(p.numel() for p in module.parameters())
+
+
+def check_world_override(path: object, network: str, trained_world, world) -> None:
+    """Refuse (one-line :class:`ConfigError`) to run a checkpoint of ``trained_world`` on ``world`` where its
+    network cannot: the ``gru`` and ``mlp`` networks' input size depends on ``N`` and the observation mode;
+    ``per_user`` runs on any world with one UAV."""
+    if world.n_uavs != 1:
+        raise ConfigError(f"n_uavs must be 1 to run {path} (the DQN drives one UAV), got {world.n_uavs}")
+    if network in SIZED_BY_N and (world.n_users != trained_world.n_users or world.obs_mode != trained_world.obs_mode):
+        raise ConfigError(
+            f"{path}: its {network!r} network's input size depends on N (trained on N = {trained_world.n_users}, "
+            f"obs_mode {trained_world.obs_mode!r}), so it cannot run on N = {world.n_users}, obs_mode "
+            f"{world.obs_mode!r}; a checkpoint trained with --network per_user runs on any N")

@@ -1,0 +1,169 @@
+"""The per-user Q-network (``network = "per_user"``): one set of weights for any N and any graph."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+import cw_marl
+from cw_marl.cli import main
+from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+from cw_marl.learners.dqn import (
+    Collector,
+    DQNConfig,
+    QNetwork,
+    check_target_recompute,
+    feature_size,
+    make_replay,
+    n_max_of,
+    reshape_slices,
+)
+from cw_marl.learners.dqn_policy import save_checkpoint
+from cw_marl.learners.dqn_train import train
+from cw_marl.learners.networks import n_parameters
+from cw_marl.model import make_world
+from cw_marl.model.validation import ConfigError
+
+WORLD4 = make_world("ring", 4, 2, [0.1, 0.2, 0.15, 0.3], [0.9, 0.8, 0.85, 0.75], max_slots=40)
+TINY = DQNConfig(network="per_user", batch_envs=16, steps_per_collect=8, learning_starts=128, replay_frames=4096,
+                 slice_len=16, slices_per_batch=8, burn_in=4, total_frames=384, eval_every_frames=384,
+                 eval_episodes=32, max_slots=40, eps_frames=300, opening_slices=2, opening_replay=64)
+
+
+def _net(world, cfg=TINY):
+    return QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel)
+
+
+def test_parameter_count_does_not_depend_on_n_or_the_graph():
+    worlds = [make_world("ring", n, 2) for n in (3, 8, 64)] + [make_world("line", 8, 3), make_world("grid", grid="3x4")]
+    counts = {n_parameters(_net(w, DQNConfig(network="per_user"))) for w in worlds}
+    assert len(counts) == 1
+    # the GRU network's input layer is sized by N: the same count would mean the check measures nothing
+    gru = {n_parameters(QNetwork(w.n_users, DQNConfig())) for w in worlds[:3]}
+    assert len(gru) == 3
+    # and no weight is tied to the world: the state dicts have the same keys and shapes
+    a, b = _net(worlds[0]).state_dict(), _net(worlds[3]).state_dict()
+    assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
+
+
+def test_plain_tensor_greedy_step_equals_the_tensordict_path():
+    torch.manual_seed(1)
+    world = make_world("line", 5, [1, 2, 3, 1])
+    net = _net(world, DQNConfig(network="per_user")).eval()
+    B, N = 64, world.n_users
+    feats = torch.zeros(B, feature_size(N, "local", previous_position=True))
+    pos = torch.randint(0, N, (B,))
+    feats[torch.arange(B), pos] = 1.0
+    feats[:, N + 2] = (torch.rand(B) < 0.5).float()                       # covered user active
+    feats[:, N + 3] = torch.randint(0, 4, (B,)).float() / n_max_of(world)  # slots of the previous decision
+    state = torch.randn(B, *net.state_shape).abs()
+    first = torch.rand(B, 1) < 0.3
+    mask = torch.from_numpy(world.topology.stay_or_neighbour[pos.numpy()].astype(bool))
+    with torch.no_grad():
+        td = net.greedy(TensorDict({"features": feats, "action_mask": mask, "recurrent_state": state,
+                                    "is_init": first}, batch_size=[B]))
+        action, q, nxt = net.greedy_step(feats, mask, state, first)
+    assert torch.equal(td["action"], action)
+    assert torch.equal(td["action_value"], q)
+    assert torch.equal(td[("next", "recurrent_state")], nxt)
+    assert nxt.shape == (B, N, 64 + 3)
+    assert bool(mask[torch.arange(B), action].all())
+    # the memory channels: the current user was just seen (k = 0, u = what is seen now)
+    assert torch.equal(nxt[torch.arange(B), pos, 64], torch.ones(B))
+    assert torch.equal(nxt[torch.arange(B), pos, 65], feats[:, N + 2])
+    assert torch.equal(nxt[torch.arange(B), pos, 66], torch.zeros(B))
+
+
+def test_collector_and_replay_keep_per_user_states_and_slices_recompute_step_by_step():
+    net = _net(WORLD4)
+    policy, _ = net.exploring(TINY)
+    env = ChaseOrWaitTorchEnv(batch_size=TINY.batch_envs, seed=0, world=WORLD4, decision_level=True)
+    col = Collector(env, net, policy, TINY.hidden, n_max_of(WORLD4))
+    rb = make_replay(TINY)
+    rows = torch.cat([col.collect(8) for _ in range(6)], dim=1)  # [B, 48]: episodes of 40 slots, several
+    rb.extend(rows)
+    state = rows["recurrent_state"]
+    assert state.shape == (TINY.batch_envs, 48, 4, TINY.hidden + 3)
+    starts = rows["episode_start"]
+    assert starts[:, 0].all() and starts[:, 1:].any()
+    assert float(state[starts].abs().max()) == 0.0 and float(state[~starts].abs().amax(dim=(-1, -2)).min()) > 0
+    # the memory channel k: slots since seen, 0 at the user just seen, at most the episode length
+    k = state[..., -1]
+    assert float(k.min()) >= 0.0 and float(k.max()) <= WORLD4.max_slots
+    batch = reshape_slices(rb.sample(), TINY)
+    assert batch["recurrent_state"].shape == (TINY.slices_per_batch, TINY.slice_len, 4, TINY.hidden + 3)
+    assert check_target_recompute(net, batch) < 1e-5
+
+
+def test_checkpoint_trained_on_four_users_runs_on_nine_and_on_a_line(tmp_path, capsys):
+    res = train(WORLD4, TINY, "pu4", logs_dir=tmp_path / "logs", progress=False)
+    assert 300 <= res.frames <= 1000 and res.updates > 0
+    for world in (make_world("ring", 9, 2, 0.2, 0.8), make_world("line", 6, [1, 3, 2, 1, 2], 0.3, 0.7)):
+        pol = cw_marl.load_policy(res.model_path, world=world)
+        assert pol.world.n_users == world.n_users
+        env = cw_marl.ChaseOrWaitEnv(**pol.env_config)
+        obs, _ = env.reset(seed=0)
+        pol.reset()
+        moves = 0
+        for _ in range(60):
+            mask = obs["uav_0"]["action_mask"]
+            action = pol.act(obs)
+            assert mask[action["uav_0"]] == 1
+            assert pol.last_q_values.shape == (world.n_users,)
+            moves += action["uav_0"] != int(np.argmax(obs["uav_0"]["observation"][:world.n_users]))
+            obs, *_ = env.step(action)
+    rc = main(["evaluate", "--model", str(res.model_path), "--n-users", "9", "--p", "0.2", "--q", "0.8",
+               "--episodes", "256", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["episodes"] == 256 and np.isfinite(out["mean_return"])
+    rc = main(["evaluate", "--model", str(res.model_path), "--topology", "line", "--n-users", "7",
+               "--p", "0.2", "--q", "0.8", "--episodes", "256", "--json"])
+    assert rc == 0 and np.isfinite(json.loads(capsys.readouterr().out)["mean_return"])
+
+
+def test_a_gru_checkpoint_on_another_n_is_refused_in_one_line(tmp_path, capsys):
+    cfg = DQNConfig(max_slots=40)
+    path = save_checkpoint(tmp_path / "gru.pt", WORLD4, cfg, QNetwork(4, cfg))
+    with pytest.raises(ConfigError, match="input size depends on N"):
+        cw_marl.load_policy(path, world=make_world("ring", 9))
+    rc = main(["evaluate", "--model", str(path), "--n-users", "9", "--p", "0.2", "--q", "0.8", "--json"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "N = 9" in err and "per_user" in err
+    # the same N on another graph is the same input size: it runs
+    pol = cw_marl.load_policy(path, world=make_world("line", 4, 2, 0.2, 0.8, max_slots=40))
+    assert pol.world.topology.name == "line"
+
+
+def test_an_unknown_network_name_is_one_line_naming_the_field(tmp_path, capsys):
+    rc = main(["train", "--network", "transformer", "--n-users", "3", "--no-optimum"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "network" in err and "per_user" in err
+    cfg = tmp_path / "x.toml"
+    cfg.write_text('[env]\nn_users = 3\n[learner]\nnetwork = "lstm"\n')
+    rc = main(["train", "--config", str(cfg), "--no-optimum"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "network" in err
+
+
+@pytest.mark.slow
+def test_per_user_learns_the_two_user_optimum(tmp_path):
+    """Two users 3 slots apart, sticky users (p = 0.1, q = 0.9): the optimum (closed form, eqs. 6-11) moves
+    only after the covered user was idle long enough; always staying scores 92% of it. About 30 s here."""
+    from cw_marl.compare import versus_optimal
+    from cw_marl.evaluate import evaluate
+    from cw_marl.solvers.closed_form import solve_two_user
+
+    world = make_world("two_user", travel_slots=3, p=0.1, q=0.9, max_slots=100)
+    cfg = DQNConfig(network="per_user", batch_envs=32, learning_starts=1000, replay_frames=20_000,
+                    total_frames=20_000, eps_frames=10_000, eval_every_frames=20_000, eval_episodes=500,
+                    max_slots=100, slice_len=16, burn_in=4, slices_per_batch=16, opening_slices=4,
+                    opening_replay=512, updates_per_collect=4, lr=3e-3, seed=0)
+    res = train(world, cfg, "pu2", logs_dir=tmp_path / "logs", progress=False)
+    pol = cw_marl.load_policy(res.model_path)
+    ev = evaluate(pol.world, pol.batched, 0.9, episodes=4000, seed=7)
+    vs = versus_optimal(pol.world, 0.9, ev, 4000, 7)  # the exact optimum's policy on the same episodes
+    exact = solve_two_user(0.1, 0.9, 3, 0.9)
+    assert vs["optimal_value_exact"] == pytest.approx(exact.value_stationary(), rel=1e-3)
+    assert vs["ratio_to_optimal"] >= 0.97, vs
