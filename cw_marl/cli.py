@@ -224,6 +224,11 @@ def cmd_solve(args: argparse.Namespace) -> None:
 def cmd_bound(args: argparse.Namespace) -> None:
     from cw_marl.bounds.api import upper_bounds
 
+    if args.repeat and args.n_users:  # --p/--q lists repeated around the users (the hot/cold pattern)
+        for key in ("p", "q"):
+            v = getattr(args, key)
+            if isinstance(v, list):
+                setattr(args, key, [v[i % len(v)] for i in range(args.n_users)])
     world = world_from_args(args)
     out = upper_bounds(world, check_gamma(args.gamma), full_max_users=args.full_max_users, progress=not args.json)
     text = "\n".join([f"{'upper_bound':>15}: {out['upper_bound']:.6f} ({out['best']})"]
@@ -582,6 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_world_flags(p)
     p.add_argument("--full-max-users", type=int, default=12,
                    help="solve the fully observed MDP up to this many users (N 2^N states, at most 16)")
+    p.add_argument("--repeat", action="store_true", help="repeat --p/--q lists cyclically to --n-users")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bound)
 
