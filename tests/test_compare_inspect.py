@@ -39,6 +39,7 @@ def small_compare():
     return cmp.compare(worlds, 0.9, s)
 
 
+@pytest.mark.slow
 def test_compare_rows_and_the_optimum_bounds_everyone(small_compare):
     res = small_compare
     assert [(r.n_users, r.policy) for r in res.rows] == [(N, p) for N in (3, 4) for p in registry.compare_defaults()]
@@ -55,6 +56,7 @@ def test_compare_rows_and_the_optimum_bounds_everyone(small_compare):
         assert rows["random"].fraction_of_optimal < 0.5
 
 
+@pytest.mark.slow
 def test_compare_files(small_compare, tmp_path):
     paths = cmp.write_outputs(small_compare, tmp_path, "t")
     for p in paths.values():
@@ -84,6 +86,7 @@ def test_compare_on_two_users_matches_the_closed_form():
     assert abs(rows["always_stay"].mean_return - b_H / (1 - 0.9)) < 2 * rows["always_stay"].ci95
 
 
+@pytest.mark.slow
 def test_compare_model_json(capsys, tmp_path):
     rc, out, _ = run(capsys, "compare", "--model", str(ROOT / "models/ring5_hotcold.pt"), "--episodes", "300",
                      "--policies", "optimal,dqn,always_stay,myopic", "--out", str(tmp_path), "--json")
@@ -168,6 +171,7 @@ def _scalars(reader, entity: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(slots), np.asarray(values, dtype=float)
 
 
+@pytest.mark.slow
 def test_inspect_recording_read_back(tmp_path):
     """1,000 slots, 32 users: entity paths, one row per slot, beliefs in [0, 1], `rerun rrd verify` passes."""
     world = make_world("ring", 32, 2, [0.3, 0.05] * 16, [0.9, 0.6] * 16)

@@ -81,6 +81,7 @@ def serial(tmp_path_factory):
     return report, out
 
 
+@pytest.mark.slow
 def test_serial_sweep_table(serial):
     report, out = serial
     assert report.jobs == 24 and report.finished == 24 and report.failed == 0
@@ -93,6 +94,7 @@ def test_serial_sweep_table(serial):
     assert all(Path(v).exists() for v in report.files.values())
 
 
+@pytest.mark.slow
 def test_ray_sweep_equals_serial(serial, tmp_path):
     report, _ = serial
     ray_report = run_sweep(load_sweep(SMOKE), executor="ray", workers=2, out_root=tmp_path, progress=False)
@@ -102,6 +104,7 @@ def test_ray_sweep_equals_serial(serial, tmp_path):
     assert a == b  # exactly the same numbers (same seeds), row for row
 
 
+@pytest.mark.slow
 def test_killing_a_ray_worker_loses_no_job(serial, tmp_path):
     proc = _cli("sweep", "--config", str(_slow_sweep(tmp_path)), "--executor", "ray", "--workers", "2",
                 "--out", str(tmp_path), "--json")
@@ -122,6 +125,7 @@ def test_killing_a_ray_worker_loses_no_job(serial, tmp_path):
     assert {r["status"] for r in rows} <= {"finished", "failed"}
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_without_recomputing(tmp_path):
     cfg = _slow_sweep(tmp_path)
     # a shell's background job inherits SIGINT ignored (and Python then installs no handler): restore it
@@ -141,6 +145,7 @@ def test_interrupted_sweep_resumes_without_recomputing(tmp_path):
         assert (jobs_dir / name).stat().st_mtime_ns == mtime  # not recomputed
 
 
+@pytest.mark.slow
 def test_a_failing_job_is_retried_then_recorded(tmp_path, monkeypatch):
     sweep = load_sweep(SMOKE)
     bad = sweep.jobs[3].key
@@ -163,6 +168,7 @@ def test_a_failing_job_is_retried_then_recorded(tmp_path, monkeypatch):
     assert row["status"] == "failed" and "boom" in row["error"]
 
 
+@pytest.mark.slow
 def test_without_ray_the_process_pool_runs_and_says_so_once(tmp_path):
     code = ("import sys; sys.modules['ray'] = None; from cw_marl.cli import main; "
             f"sys.exit(main(['sweep', '--config', {str(SMOKE)!r}, '--workers', '2', '--out', {str(tmp_path)!r}, "

@@ -35,6 +35,7 @@ def test_table_size_is_16k_for_two_users_and_refused_past_the_limit():
         TabularQLearner(make_world("ring", 7, 2), TabularConfig(memory_cap=12, streams=8))
 
 
+@pytest.mark.slow
 def test_robust_schedule_recovers_k_th_4_in_the_fig7_setting():
     learner = TabularQLearner(FIG7, TabularConfig(lr_schedule="robust", seed=0)).train(100_000_000)
     decide = th.table_decider(FIG7, learner.greedy(), 12)
@@ -43,6 +44,7 @@ def test_robust_schedule_recovers_k_th_4_in_the_fig7_setting():
     assert exact == pytest.approx(solve_two_user(0.1, 0.9, 3, 0.9).value_stationary(), abs=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("qb, expected", [(0.7, [2, None]), (0.9, [5, 2])])
 def test_learning_non_identical_users_recovers_two_thresholds(qb, expected):
     world = make_world("two_user", travel_slots=2, p=[0.2, 1 - qb], q=[0.8, qb])
