@@ -266,3 +266,17 @@ def test_tensorboard_logger_when_installed(tmp_path):
     logger.close()
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     assert (tmp_path / "csv" / "scalars" / "eval_return.csv").read_text().strip() == "10,1.5"
+
+
+@pytest.mark.slow
+def test_past_the_exact_solver_the_curve_reference_is_an_upper_bound():
+    """N = 8: no exact optimum; the reference is cw_marl.bounds' smallest bound, which no policy beats."""
+    pytest.importorskip("cw_marl.bounds")
+    from cw_marl.evaluate import evaluate
+    from cw_marl.policies.baselines import RoundRobin
+
+    world = make_world("ring", 8, 2, 0.2, 0.8)
+    ref = dqn_train.reference_line(world, 0.9)
+    assert ref["kind"] == "bound"
+    rr = evaluate(world, RoundRobin(k_th=0, tie_break="low"), 0.9, episodes=2000, seed=0)
+    assert ref["value"] >= rr.mean_return - rr.ci95

@@ -293,16 +293,15 @@ def reference_line(world: WorldConfig, gamma: float) -> dict | None:
 
 
 def _bound_line(world: WorldConfig, gamma: float) -> dict | None:
-    """Where no exact optimum is computed: the Lagrangian (Whittle, with travel) upper bound of
-    :mod:`cw_marl.bounds.lagrangian` when that module is there (``lagrangian_bound(world, gamma)``, an
-    object with ``value``), else None."""
-    if any(importlib.util.find_spec(m) is None for m in ("cw_marl.bounds", "cw_marl.bounds.lagrangian")):
+    """Where no exact optimum is computed: the smallest valid upper bound of :mod:`cw_marl.bounds`
+    (``upper_bounds(world, gamma)``, the numbers of ``cw-marl bound``) when that package is there, else None."""
+    if importlib.util.find_spec("cw_marl.bounds") is None:
         return None
-    from cw_marl.bounds.lagrangian import lagrangian_bound
+    from cw_marl.bounds import upper_bounds
 
-    b = lagrangian_bound(world, gamma)
-    return {"kind": "bound", "value": float(b.value), "name": getattr(b, "name", "lagrangian"),
-            "command": "cw_marl.bounds.lagrangian.lagrangian_bound(world, gamma)"}
+    b = upper_bounds(world, gamma)
+    return {"kind": "bound", "value": float(b["upper_bound"]), "name": b["best"],
+            "command": "cw-marl bound (same world, gamma)"}
 
 
 # -------------------------------------------------------------------------------------------- training
