@@ -35,6 +35,7 @@ def test_solve_two_user_value_iteration_agrees(capsys):
     assert vi["value_stationary"] == pytest.approx(cf["value_stationary"], abs=1e-6)
 
 
+@pytest.mark.slow
 def test_solve_ring_json(capsys):
     rc, out, _ = run(capsys, "solve", "--topology", "ring", "--n-users", "4", "--memory-cap", "8", "--json")
     d = json.loads(out)
@@ -60,6 +61,7 @@ def test_bad_input_is_one_line_exit_2(capsys, argv, field):
     assert field in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_demo_runs_and_writes_what_it_names(capsys, tmp_path):
     from pathlib import Path
 
