@@ -339,7 +339,8 @@ def test_pickle_round_trip_keeps_the_config_and_the_spaces_follow_the_new_env():
     env.reset(seed=0)
     env.step({"uav_0": 1})
     copy = pickle.loads(pickle.dumps(env))
-    assert copy.world.env_kwargs() == env.world.env_kwargs() and copy.action_view == "target" and copy.metadata == env.metadata
+    assert copy.world.env_kwargs() == env.world.env_kwargs() and copy.action_view == "target"
+    assert copy.metadata == env.metadata
     copy.reset(seed=2)
     copy.step({"uav_0": 4})  # into a flight toward user 4: the only legal target is 4
     space = copy.action_space("uav_0")
