@@ -13,8 +13,8 @@ from cw_marl.bounds.lagrangian import lagrangian_bound
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import check_int, check_real
 
-#: ``cw-marl bound`` solves the fully observed MDP up to this many users by default (N 2^N states; 12
-#: users take well under a second, 16 about a minute on this machine's shared cores)
+#: ``cw-marl bound`` solves the fully observed MDP up to this many users by default (N 2^N states; 12 users
+#: took 2.4 s and 16 users 208 s on this machine's shared, loaded cores: ``--full-max-users 16`` asks for it)
 DEFAULT_FULL_MAX_USERS = 12
 
 
