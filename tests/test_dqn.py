@@ -276,6 +276,7 @@ def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, mo
     cw_marl.load_policy(best)
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill(tmp_path):
     cfg_text = Path("train/ring4_hetero.toml").read_text()
     cfg_text = re.sub(r"eval_every_frames = \d+", "eval_every_frames = 8192", cfg_text)  # 400000 in the file
@@ -324,6 +325,7 @@ def test_memory_observation_variants_train_and_act(tmp_path, network):
         obs, *_ = env.step(pol.act(obs))
 
 
+@pytest.mark.slow
 def test_evaluate_command_json_and_versus_optimal(tmp_path, capsys):
     net = QNetwork(4, TINY)
     path = save_checkpoint(tmp_path / "m.pt", WORLD, TINY, net)
