@@ -395,11 +395,10 @@ class BatchedCore:
         covered user active. ``"memory"`` appends, per user, seen-ever flag, last observed state ``u`` and
         slots since observed ``k`` (0 for never-seen users): the paper's refined state (Section 5.1).
         """
-        layout = ObservationLayout(self.world.n_users, mode or self.world.obs_mode)
-        out = np.empty((self.batch_size, self.world.n_uavs, layout.size), dtype=np.float32)
-        blocks = (layout.seen.start, layout.last_seen.start, layout.k_since_seen.start) if layout.memory else (0, 0, 0)
-        _observe_kernel(self.position, self.remaining, self.covered, self.last_seen, self.k_since_seen,
-                        layout.memory, out, layout.in_flight, layout.slots_to_arrival, layout.covered_active, *blocks)
+        size, memory, *offsets = _observe_offsets(self.world.n_users, mode or self.world.obs_mode)
+        out = np.empty((self.batch_size, self.world.n_uavs, size), dtype=np.float32)
+        _observe_kernel(self.position, self.remaining, self.covered, self.last_seen, self.k_since_seen, memory, out,
+                        *offsets)
         return out
 
 
@@ -500,6 +499,15 @@ class ObservationLayout:
         if self.memory:
             high[self.k_since_seen] = world.max_slots
         return low, high
+
+
+@functools.lru_cache(maxsize=256)
+def _observe_offsets(n_users: int, mode: str) -> tuple:
+    """What the observation kernel needs from an :class:`ObservationLayout`, built once per ``(N, mode)``
+    (observations() runs every slot of the PettingZoo env: no layout object and no validation per call)."""
+    L = ObservationLayout(n_users, mode)
+    blocks = (L.seen.start, L.last_seen.start, L.k_since_seen.start) if L.memory else (0, 0, 0)
+    return (L.size, L.memory, L.in_flight, L.slots_to_arrival, L.covered_active, *blocks)
 
 
 def observation_size(n_users: int, mode: str) -> int:
