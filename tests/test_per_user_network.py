@@ -167,3 +167,37 @@ def test_per_user_learns_the_two_user_optimum(tmp_path):
     exact = solve_two_user(0.1, 0.9, 3, 0.9)
     assert vs["optimal_value_exact"] == pytest.approx(exact.value_stationary(), rel=1e-3)
     assert vs["ratio_to_optimal"] >= 0.97, vs
+
+
+def test_the_policy_service_runs_a_per_user_checkpoint_like_load_policy(tmp_path):
+    """The service's sessions hold the per_user network's [N, H + 3] state, not the GRU's [1, H]."""
+    import asyncio
+
+    import httpx
+
+    from cw_marl.serve.app import ServeSettings, create_app
+
+    torch.manual_seed(3)
+    world = make_world("ring", 5, 2, 0.2, 0.8, max_slots=30)
+    save_checkpoint(tmp_path / "pu5.pt", world, TINY, _net(world))
+    local = cw_marl.load_policy(tmp_path / "pu5.pt")
+    app = create_app(ServeSettings(models_dir=tmp_path))
+    env = cw_marl.ChaseOrWaitEnv(**local.env_config)
+    obs, _ = env.reset(seed=0)
+    local.reset()
+
+    async def go():
+        nonlocal obs
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t") as c:
+            sid = (await c.post("/v1/sessions", json={"model": "pu5"})).json()["session_id"]
+            for slot in range(30):
+                o = obs["uav_0"]
+                r = await c.post(f"/v1/sessions/{sid}/act", json={
+                    "observation": o["observation"].tolist(), "action_mask": o["action_mask"].astype(int).tolist(),
+                    "slot": slot})
+                assert r.status_code == 200, r.text
+                a = local.act(obs)
+                assert r.json()["action"] == a["uav_0"], f"slot {slot}"
+                obs, *_ = env.step(a)
+
+    asyncio.run(go())

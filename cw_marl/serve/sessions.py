@@ -283,7 +283,7 @@ class SessionStore:
                                     f"(idle ones expire after {self.idle_seconds:g} s)")
         sid = secrets.token_urlsafe(16)
         pol = self.models[model].batched
-        s = Session(sid, model, RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users))
+        s = Session(sid, model, RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users, pol.state_shape))
         self.sessions[sid] = s
         return s
 
