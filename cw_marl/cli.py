@@ -69,7 +69,11 @@ def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring
     g.add_argument("--p", type=_floats, default=0.2, help="P(0->1), one value or one per user")
     g.add_argument("--q", type=_floats, default=0.8, help="P(1->1), one value or one per user")
     g.add_argument("--reward", type=float, default=1.0, help="reward R per served active user")
-    g.add_argument("--n-uavs", type=int, default=1)
+    if n_users_list:  # compare: one world per (N, M)
+        g.add_argument("--n-uavs", type=_int_list, default=1,
+                       help="fleet size M, or a comma-separated list (e.g. 1,2,3,4: the return against M)")
+    else:
+        g.add_argument("--n-uavs", type=int, default=1, help="fleet size M (UAVs)")
     g.add_argument("--gamma", type=float, default=0.9, help="discount factor in (0, 1)")
 
 
@@ -350,8 +354,10 @@ def cmd_plot(args: argparse.Namespace) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from cw_marl.evaluate import evaluate
-    from cw_marl.learners.dqn_policy import load_policy
+    from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
+    from cw_marl.model.worlds import refuse_fleet_checkpoint
 
+    refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
     policy = load_policy(args.model, world_override(args))
     world = policy.world
     gamma = policy.config.gamma if args.gamma is None else check_gamma(args.gamma)
@@ -405,17 +411,22 @@ def cmd_compare(args: argparse.Namespace) -> None:
     explicit.update(models_dir=args.models, out=args.out, progress=not args.json)
     loaded = None
     if args.model:
-        from cw_marl.learners.dqn_policy import load_policy
+        from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
+        from cw_marl.model.worlds import refuse_fleet_checkpoint
 
+        refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
         loaded = load_policy(args.model)
         explicit["dqn_model"] = Path(args.model)
+        explicit["n_uavs"] = None
     settings = cmp.resolve_settings(explicit, config)
     worlds = [loaded.world] if loaded else settings.worlds()
     gamma = loaded.config.gamma if loaded else settings.gamma
     result = cmp.compare(worlds, gamma, settings)
     w0 = worlds[0]
-    title = (f"{w0.topology.name}, N = {', '.join(str(w.n_users) for w in worlds)}, "
-             f"n = {int(w0.topology.travel.max())}, gamma = {gamma}")
+    fleets = sorted({w.n_uavs for w in worlds})
+    title = (f"{w0.topology.name}, N = {', '.join(str(n) for n in dict.fromkeys(w.n_users for w in worlds))}, "
+             + (f"M = {', '.join(map(str, fleets))} UAVs, " if fleets != [1] else "")
+             + f"n = {int(w0.topology.travel.max())}, gamma = {gamma}")
     paths = cmp.write_outputs(result, settings.out, title)
     if args.json:
         emit({**result.to_json(), "files": paths}, True)
@@ -432,8 +443,10 @@ def cmd_inspect(args: argparse.Namespace) -> None:
     if (args.model is None) == (args.policy is None):
         raise CliError("give exactly one of --model PATH or --policy NAME")
     if args.model:
-        from cw_marl.learners.dqn_policy import load_policy
+        from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
+        from cw_marl.model.worlds import refuse_fleet_checkpoint
 
+        refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
         loaded = load_policy(args.model)
         world, gamma, policy = loaded.world, loaded.config.gamma, loaded.batched
         name = Path(args.model).stem
@@ -445,7 +458,8 @@ def cmd_inspect(args: argparse.Namespace) -> None:
             raise CliError(f"--policy must be one of {', '.join(allowed)} (for the DQN use --model), "
                            f"got {args.policy!r}")
         gamma = check_gamma(args.gamma)
-        world = world_from_args(args)
+        world = world_from_args(args, n_uavs=1 if args.n_uavs is None else args.n_uavs,
+                                share_observations=args.share_observations)
         try:
             policy, _ = registry.make_policy(args.policy, world, gamma,
                                              registry.PolicySettings(seed=args.seed, progress=False))
@@ -702,9 +716,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1, help="one .rrd per episode")
     p.add_argument("--slots", type=int, default=None, help="slots per episode (default: gamma^T < 1e-6)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--share-observations", action="store_true",
+                   help="a fleet (--n-uavs > 1) with one team memory (recorded once); default: one memory per UAV")
     p.add_argument("--out", default=None, help="logs/NAME.rrd (several episodes: NAME_ep0.rrd, NAME_ep1.rrd ...)")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_inspect)
+    p.set_defaults(func=cmd_inspect, n_uavs=None)  # None: not given (a checkpoint flies its own fleet size)
 
     p = sub.add_parser("sweep", help="a grid of solve/train/evaluate jobs on Ray (or a process pool): one table")
     p.add_argument("--config", required=True, help="sweeps/NAME.toml")

@@ -44,7 +44,7 @@ class CompareSettings(PolicySettings):
     p: float | list[float] = 0.2
     q: float | list[float] = 0.8
     reward: float = 1.0
-    n_uavs: int = 1
+    n_uavs: int | tuple[int, ...] = 1             # a fleet size, or a list: one world per (N, M)
     share_observations: bool = False              # a fleet's one team memory (docs/model.md, "Several UAVs")
     repeat: bool = False                          # repeat p / q lists cyclically to each user count
     gamma: float = 0.9
@@ -60,10 +60,16 @@ class CompareSettings(PolicySettings):
             raise ConfigError(f"repeat must be true or false, got {self.repeat!r}")
         if not isinstance(self.share_observations, bool):
             raise ConfigError(f"share_observations must be true or false, got {self.share_observations!r}")
+        if not isinstance(self.n_uavs, int) and not self.n_uavs:
+            raise ConfigError("n_uavs: give one or more fleet sizes, e.g. --n-uavs 1,2,3,4")
         return self
 
+    def fleet_sizes(self) -> tuple[int, ...]:
+        """The fleet sizes asked for (one or several)."""
+        return (self.n_uavs,) if isinstance(self.n_uavs, int) else tuple(self.n_uavs)
+
     def worlds(self) -> list[WorldConfig]:
-        """One world per user count (``ValueError`` naming ``n_users`` where none is given)."""
+        """One world per user count and fleet size (``ValueError`` naming ``n_users`` where none is given)."""
         n_users = [2] if self.topology == "two_user" else list(self.n_users)
         if not n_users:
             raise ConfigError("n_users: give one or more user counts, e.g. --n-users 3,4,5")
@@ -83,6 +89,7 @@ class Row:
     fraction_ci95: float = math.nan
     episodes: int = 0
     detail: str = ""                    # k_th of the threshold rule, the checkpoint, or why there is no number
+    n_uavs: int = 1                     # the fleet size M of this row's world
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -134,6 +141,13 @@ def resolve_settings(explicit: dict, config: dict | None = None) -> CompareSetti
         values["n_users"] = tuple(values["n_users"])
     if isinstance(values.get("policies"), str):
         values["policies"] = tuple(p.strip() for p in values["policies"].split(",") if p.strip())
+    if isinstance(values.get("n_uavs"), (list, tuple)):
+        values["n_uavs"] = tuple(values["n_uavs"])
+        if len(values["n_uavs"]) == 1:
+            values["n_uavs"] = values["n_uavs"][0]
+    fleets = values.get("n_uavs", 1)
+    if "policies" not in values and max(fleets if isinstance(fleets, tuple) else (fleets,), default=1) > 1:
+        values["policies"] = registry.FLEET_POLICIES  # a fleet: the fleet table's policies by default
     for k in ("models_dir", "dqn_model", "out"):
         if values.get(k) is not None:
             values[k] = Path(values[k])
@@ -144,7 +158,10 @@ def resolve_settings(explicit: dict, config: dict | None = None) -> CompareSetti
 def compare(worlds: Sequence[WorldConfig], gamma: float, settings: CompareSettings | None = None,
             on_step: Callable[[str], None] | None = None) -> CompareResult:
     """Every policy of ``settings.policies`` on every world (built by :mod:`cw_marl.policies.registry`),
-    one evaluation seed for all (common random numbers), the paired fraction of the optimum where solved."""
+    one evaluation seed for all (common random numbers), the paired fraction of the optimum where solved.
+
+    On a one-UAV world a fleet policy is its single-UAV rule (:func:`~cw_marl.policies.registry.version_for`):
+    that rule is evaluated once and its numbers fill both rows, so each rule is one curve over the fleet size."""
     s = (settings or CompareSettings()).validated()
     result = CompareResult(gamma, s, list(worlds))
     bar = None
@@ -155,12 +172,18 @@ def compare(worlds: Sequence[WorldConfig], gamma: float, settings: CompareSettin
     try:
         for world in worlds:
             evals: dict[str, Evaluation] = {}
+            runs: dict[str, tuple] = {}            # by the name actually built on this world
             rows = []
             for name in s.policies:
                 if bar is not None:
-                    bar.set_postfix(N=world.n_users, policy=name)
-                row = Row(world.topology.name, world.n_users, name)
-                ev, row.detail = registry.run_policy(name, world, gamma, s)
+                    bar.set_postfix(N=world.n_users, M=world.n_uavs, policy=name)
+                row = Row(world.topology.name, world.n_users, name, n_uavs=world.n_uavs)
+                built = registry.version_for(name, world.n_uavs)
+                if built not in runs:
+                    runs[built] = registry.run_policy(built, world, gamma, s)
+                ev, row.detail = runs[built]
+                if built != name:
+                    row.detail = f"= {built} with one UAV; {row.detail}"
                 if ev is not None:
                     evals[name] = ev
                     row.mean_return, row.ci95, row.hit_rate, row.episodes = (ev.mean_return, ev.ci95, ev.hit_rate,
@@ -187,33 +210,44 @@ def _pm(v: float, ci: float, digits: int = 3) -> str:
     return "" if math.isnan(v) else f"{v:.{digits}f} ± {ci:.{digits}f}"
 
 
+def _fleet(result: CompareResult) -> bool:
+    """Whether the tables carry a fleet-size column M (any world with more than one UAV)."""
+    return any(w.n_uavs != 1 for w in result.worlds)
+
+
 def markdown_table(result: CompareResult) -> str:
-    """One row per world and policy: return ± CI, hit rate, fraction of the optimum, detail."""
-    lines = ["| topology | N | policy | mean discounted return ± 95% CI | hit rate / slot | fraction of optimum "
-             "| detail |", "|---|---|---|---|---|---|---|"]
+    """One row per world and policy: return ± CI, hit rate, fraction of the optimum, detail (and the fleet
+    size M where any world has several UAVs)."""
+    fleet = _fleet(result)
+    lines = ["| topology | N | " + ("M | " if fleet else "") + "policy | mean discounted return ± 95% CI | "
+             "hit rate / slot | fraction of optimum | detail |", "|---|---|---|---|---|---|---|" + "---|" * fleet]
     for r in result.rows:
         frac = "" if math.isnan(r.fraction_of_optimal) else f"{100 * r.fraction_of_optimal:.2f}% ± " \
                                                                f"{100 * r.fraction_ci95:.2f}"
         ret = _pm(r.mean_return, r.ci95) or "n/a"
         hit = "" if math.isnan(r.hit_rate) else f"{r.hit_rate:.3f}"
-        lines.append(f"| {r.topology} | {r.n_users} | {r.policy} | {ret} | {hit} | {frac} | {r.detail} |")
+        m = f" {r.n_uavs} |" if fleet else ""
+        lines.append(f"| {r.topology} | {r.n_users} |{m} {r.policy} | {ret} | {hit} | {frac} | {r.detail} |")
     return "\n".join(lines) + "\n"
 
 
 def wide_table(result: CompareResult) -> str:
-    """Policies as columns, one row per world (the summary for docs/RESULTS.md)."""
+    """Policies as columns, one row per world (the summary for docs/RESULTS.md); a column M where any world
+    has several UAVs."""
     names = [p for p in result.settings.policies]
-    lines = ["| N | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    by = {(r.n_users, r.policy): r for r in result.rows}
+    fleet = _fleet(result)
+    lines = ["| N | " + ("M | " if fleet else "") + " | ".join(names) + " |",
+             "|---|" + "---|" * (len(names) + fleet)]
+    by = {(r.n_users, r.n_uavs, r.policy): r for r in result.rows}
     for w in result.worlds:
         cells = []
         for p in names:
-            r = by[(w.n_users, p)]
+            r = by[(w.n_users, w.n_uavs, p)]
             cell = "n/a" if math.isnan(r.mean_return) else f"{r.mean_return:.3f} ± {r.ci95:.3f}"
             if not math.isnan(r.fraction_of_optimal) and p != "optimal":
                 cell += f" ({100 * r.fraction_of_optimal:.1f}%)"
             cells.append(cell)
-        lines.append(f"| {w.n_users} | " + " | ".join(cells) + " |")
+        lines.append(f"| {w.n_users} | " + (f"{w.n_uavs} | " if fleet else "") + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -236,9 +270,14 @@ def write_outputs(result: CompareResult, out_dir: Path, title: str = "policies v
     paths["markdown"].write_text(f"# {title}\n\n{wide_table(result)}\n{markdown_table(result)}")
     write_csv(result, paths["csv"])
     paths["json"].write_text(json.dumps(result.to_json(), indent=2))
-    from cw_marl.viz.compare_plot import plot_result
+    if len({w.n_uavs for w in result.worlds}) > 1:  # several fleet sizes: return against M per policy
+        from cw_marl.viz.fleet_plot import plot_fleet_result
 
-    plot_result(result, paths["plot"], title)
+        plot_fleet_result(result, paths["plot"], title)
+    else:
+        from cw_marl.viz.compare_plot import plot_result
+
+        plot_result(result, paths["plot"], title)
     return {k: str(v) for k, v in paths.items()}
 
 

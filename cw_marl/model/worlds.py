@@ -35,10 +35,30 @@ def expand_pattern(values: float | Sequence[float], n_users: int, name: str, rep
 
 
 def worlds_for(topology: str, n_users: Sequence[int], travel_slots=2, p=0.2, q=0.8, reward: float = 1.0,
-               repeat: bool = False, n_uavs: int = 1, share_observations: bool = False) -> list[WorldConfig]:
-    """One world per user count, ``p`` / ``q`` expanded by :func:`expand_pattern`."""
+               repeat: bool = False, n_uavs: int | Sequence[int] = 1,
+               share_observations: bool = False) -> list[WorldConfig]:
+    """One world per user count and fleet size (``n_uavs``: one count or a list, e.g. ``(1, 2, 3, 4)``; the
+    worlds ordered by user count, then fleet size), ``p`` / ``q`` expanded by :func:`expand_pattern`."""
+    fleets = [n_uavs] if np.isscalar(n_uavs) else list(n_uavs)
+    if not fleets:
+        raise ConfigError("n_uavs: give one or more fleet sizes, e.g. --n-uavs 1,2,3,4")
     return [make_world(topology, N, travel_slots, expand_pattern(p, N, "p", repeat), expand_pattern(q, N, "q", repeat),
-                       reward=reward, n_uavs=n_uavs, share_observations=share_observations) for N in n_users]
+                       reward=reward, n_uavs=M, share_observations=share_observations)
+            for N in n_users for M in fleets]
+
+
+def refuse_fleet_checkpoint(path, checkpoint_world: dict, n_uavs: int | Sequence[int] | None) -> None:
+    """ConfigError (one line naming ``n_uavs``) where a checkpoint trained for ``checkpoint_world["n_uavs"]``
+    UAVs (one for every DQN checkpoint so far) is asked to fly another fleet size; ``None``: not asked."""
+    if n_uavs is None:
+        return
+    asked = [n_uavs] if np.isscalar(n_uavs) else list(n_uavs)
+    trained = int(checkpoint_world.get("n_uavs", 1))
+    wrong = [int(m) for m in asked if int(m) != trained]
+    if wrong:
+        raise ConfigError(f"n_uavs: the checkpoint {path} flies {trained} UAV{'s' if trained != 1 else ''} "
+                          f"(its n_uavs = {trained}), got --n-uavs {','.join(map(str, asked))}; fleet checkpoints "
+                          f"do not exist yet (compare --n-uavs M runs the registry's fleet policies)")
 
 
 def ring_worlds(pattern: str, users: Sequence[int] = RING_USERS, travel_slots: int = 2) -> list[WorldConfig]:

@@ -315,6 +315,29 @@ FLEET_POLICIES = ("optimal", "threshold", "threshold_coordinated", "round_robin"
                   "always_stay", "random")
 
 
+#: The one mapping of a fleet policy to its single-UAV rule (``cw-marl compare --n-uavs 1,2,3,4``): with one
+#: UAV the coordination rule has nobody to yield to, one part is the whole graph and a lone UAV flying one way
+#: round from user 0 is round robin with ties to the lower index (the single rules' own tie break), so each of
+#: these *is* the named single-UAV rule at M = 1 and its row there is that rule's evaluation: one curve per
+#: rule over the fleet size. A name not listed here is its own version at every M (the single-UAV rules are
+#: the independent fleet rules at M > 1; the optimum is the single-UAV solver at M = 1, the team one above).
+SINGLE_UAV_VERSION: dict[str, str] = {
+    "threshold_coordinated": "threshold",
+    "round_robin_coordinated": "round_robin",
+    "myopic_coordinated": "myopic",
+    "whittle_coordinated": "whittle",
+    "partition": "round_robin",
+    "spaced_round_robin": "round_robin",
+}
+
+
+def version_for(name: str, n_uavs: int) -> str:
+    """The registry name that ``name`` stands for on a world of ``n_uavs`` UAVs (:data:`SINGLE_UAV_VERSION`
+    at one UAV, ``name`` itself otherwise)."""
+    spec(name)
+    return SINGLE_UAV_VERSION.get(name, name) if n_uavs == 1 else name
+
+
 def names() -> tuple[str, ...]:
     """Every registered name, in table order."""
     return tuple(REGISTRY)

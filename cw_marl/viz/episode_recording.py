@@ -8,6 +8,10 @@ series names static):
   edge while in flight;
 - ``belief``: the UAV's belief that each user is active, ``T^k(u)`` from its own memory (eq. 3; ``b_H``
   for users never seen), one series per user;
+- a fleet (``n_uavs = M > 1``): ``world/uav/m`` for every UAV (its own colour and label), ``world/route/m``
+  its route (the last :data:`ROUTE_TAIL` slots of its path, a line strip per slot), and its memory:
+  ``belief/uav_m`` per UAV (decentralised) or one ``belief/team`` (``share_observations``, the team memory);
+  decision lines start ``UAV m:``; Q-values are recorded for one UAV only;
 - ``q_values``: the policy's Q-values per action (stay, neighbour 1, neighbour 2 ...) at decision slots,
   for policies that have them (the DQN, the optimum);
 - ``reward``: the reward of each slot; ``return``: the discounted return so far;
@@ -29,6 +33,10 @@ from cw_marl.policies.base import belief
 ACTIVE = 0x2CA02CFF
 IDLE = 0x9A9A9AFF
 UAV = 0xD62728FF
+#: a fleet's UAV colours (UAV 0 keeps the single UAV's red), cycled past eight UAVs
+FLEET_COLOURS = (UAV, 0x1F77B4FF, 0xFF7F0EFF, 0x9467BDFF, 0x8C564BFF, 0xE377C2FF, 0x17BECFFF, 0xBCBD22FF)
+#: slots of path drawn as a fleet UAV's route
+ROUTE_TAIL = 24
 
 
 def layout(world: WorldConfig) -> np.ndarray:
@@ -45,8 +53,8 @@ class EpisodeTrace:
     """Everything one episode shows, one row per slot (``T`` slots)."""
 
     user_state: np.ndarray     # [T, N]
-    belief: np.ndarray         # [T, N]
-    uav_xy: np.ndarray         # [T, 2]
+    belief: np.ndarray         # [T, N] one UAV; a fleet: [T, M, N] one memory per UAV, [T, 1, N] the team's
+    uav_xy: np.ndarray         # [T, 2] one UAV; a fleet: [T, M, 2]
     reward: np.ndarray         # [T]
     q_values: np.ndarray       # [T, A] (nan where not deciding / not available)
     decisions: list[tuple[int, str]]
@@ -71,11 +79,11 @@ def q_values_of(policy, core: BatchedCore) -> np.ndarray | None:
     return None
 
 
-def describe(core: BatchedCore, target: int, k_th: int | None) -> str:
-    """The text-log line of a decision, in the paper's terms."""
-    z = int(core.position[0, 0])
-    x = int(core.covered[0, 0])
-    k = core.k_since_seen[0, 0]
+def describe(core: BatchedCore, target: int, k_th: int | None, uav: int = 0) -> str:
+    """The text-log line of UAV ``uav``'s decision, in the paper's terms."""
+    z = int(core.position[0, uav])
+    x = int(core.covered[0, uav])
+    k = core.k_since_seen[0, uav]
     state = "active" if x == 1 else "idle"
     nbrs = [int(j) for j in core.world.topology.neighbours(z)]
     ks = ", ".join(f"k_{j} = {'never' if k[j] < 0 else int(k[j])}" for j in nbrs)
@@ -92,7 +100,7 @@ def describe(core: BatchedCore, target: int, k_th: int | None) -> str:
 
 def run_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int) -> EpisodeTrace:
     if world.n_uavs != 1:
-        raise ConfigError(f"inspect records one UAV (n_uavs = 1), got n_uavs = {world.n_uavs}")
+        return run_fleet_episode(world, policy, gamma, slots, seed)
     core = BatchedCore(world, 1, np.random.default_rng(seed))
     policy.reset(core)
     xy = layout(world)
@@ -124,6 +132,48 @@ def run_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int)
     return out
 
 
+def run_fleet_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int) -> EpisodeTrace:
+    """One episode of a fleet (``M = world.n_uavs``): every UAV's drawing position, its memory (one per UAV,
+    or the team memory once with ``share_observations``), the team reward and each UAV's decisions."""
+    core = BatchedCore(world, 1, np.random.default_rng(seed))
+    policy.reset(core)
+    xy = layout(world)
+    N, M = world.n_users, world.n_uavs
+    K = 1 if world.share_observations else M
+    A = world.topology.action_targets.shape[1]
+    k_th = getattr(policy, "k_th", None)
+    T = slots
+    out = EpisodeTrace(np.empty((T, N), np.int8), np.empty((T, K, N)), np.empty((T, M, 2)), np.empty(T),
+                       np.full((T, A), np.nan), [], 0.0)
+    discount = 1.0
+    for t in range(T):
+        out.user_state[t] = core.user_state[0]
+        out.belief[t] = belief(core)[0, :K]
+        rem, n = core.remaining[0], core.edge_slots[0]
+        frac = np.where(rem == 0, 1.0, (n - rem) / np.maximum(n, 1))[:, None]
+        a, b = xy[core.origin[0]], xy[core.position[0]]
+        out.uav_xy[t] = a + frac * (b - a)
+        deciding = rem == 0
+        action = policy.act(core)
+        for m in np.flatnonzero(deciding):
+            out.decisions.append((t, f"UAV {m}: {describe(core, int(action[0, m]), k_th, int(m))}"))
+        r = float(core.step(action).uav_reward.sum())
+        out.reward[t] = r
+        out.ret += discount * r
+        discount *= gamma
+    return out
+
+
+def memory_entities(world: WorldConfig) -> list[str]:
+    """The belief entities of a recording: ``belief`` (one UAV), ``belief/team`` (a fleet with one team
+    memory) or ``belief/uav_0`` ... (a fleet, one memory per UAV)."""
+    if world.n_uavs == 1:
+        return ["belief"]
+    if world.share_observations:
+        return ["belief/team"]
+    return [f"belief/uav_{m}" for m in range(world.n_uavs)]
+
+
 def blueprint(world: WorldConfig, has_q_values: bool):
     """The default layout: the graph (users, UAV) above the decision log on the left; the belief plot, large,
     above the Q-values (only where the policy has them), the reward and the return on the right. Paused on the
@@ -131,9 +181,20 @@ def blueprint(world: WorldConfig, has_q_values: bool):
     import rerun.blueprint as rrb
 
     N = world.n_users
-    plots = [rrb.TimeSeriesView(origin="belief", name="belief b_j that each user is active (UAV's memory, eq. 3)",
-                                axis_y=rrb.ScalarAxis(range=(0.0, 1.0)), plot_legend=rrb.PlotLegend(visible=N <= 12))]
-    shares = [3.0]
+    if world.n_uavs == 1:
+        plots = [rrb.TimeSeriesView(origin="belief", name="belief b_j that each user is active (UAV's memory, eq. 3)",
+                                    axis_y=rrb.ScalarAxis(range=(0.0, 1.0)),
+                                    plot_legend=rrb.PlotLegend(visible=N <= 12))]
+        shares = [3.0]
+    else:  # a fleet: one belief plot per memory (each UAV's, or the team's)
+        mems = memory_entities(world)
+        plots = [rrb.TimeSeriesView(origin=e, name=("team memory: belief b_j (any UAV's latest observation, eq. 3)"
+                                                    if e == "belief/team" else
+                                                    f"UAV {e.rsplit('_', 1)[1]}'s memory: belief b_j (eq. 3)"),
+                                    axis_y=rrb.ScalarAxis(range=(0.0, 1.0)),
+                                    plot_legend=rrb.PlotLegend(visible=N <= 12 and i == 0))
+                 for i, e in enumerate(mems)]
+        shares = [3.0 / len(mems) + 0.5] * len(mems)
     if has_q_values:
         plots.append(rrb.TimeSeriesView(origin="q_values", name="Q-values per action (at decisions)"))
         shares.append(1.5)
@@ -141,8 +202,8 @@ def blueprint(world: WorldConfig, has_q_values: bool):
               rrb.TimeSeriesView(origin="return", name="discounted return so far",
                                  plot_legend=rrb.PlotLegend(visible=False))]
     shares += [1.0, 1.0]
-    graph = rrb.Spatial2DView(origin="world",
-                              name=f"{world.topology.name}: users (green active, grey idle), the UAV (red)")
+    who = "the UAV (red)" if world.n_uavs == 1 else f"{world.n_uavs} UAVs (labelled) and their routes"
+    graph = rrb.Spatial2DView(origin="world", name=f"{world.topology.name}: users (green active, grey idle), {who}")
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(graph, rrb.TextLogView(origin="decisions", name="decisions"), row_shares=[3, 2]),
@@ -160,7 +221,7 @@ def write_recording(world: WorldConfig, trace: EpisodeTrace, path: Path, recordi
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    T, N = trace.belief.shape
+    T, N = trace.belief.shape[0], trace.belief.shape[-1]
     xy = layout(world)
     ts = rr.TimeColumn("slot", sequence=np.arange(T))
     with rr.RecordingStream("cw-marl", recording_id=recording_id) as rec:
@@ -170,17 +231,22 @@ def write_recording(world: WorldConfig, trace: EpisodeTrace, path: Path, recordi
         rec.log("world/edges", rr.LineStrips2D(edges, colors=[0x555555FF], radii=0.005), static=True)
         rec.log("world/users", rr.Points2D(xy, labels=[f"user {i}" for i in range(N)], radii=0.05,
                                            show_labels=N <= 16), static=True)
-        rec.log("world/uav", rr.Points2D.from_fields(draw_order=40.0), static=True)  # above the users
-        rec.log("belief", rr.SeriesLines(names=[f"user {i}" for i in range(N)]), static=True)
+        fleet = trace.uav_xy.ndim == 3
+        if not fleet:
+            rec.log("world/uav", rr.Points2D.from_fields(draw_order=40.0), static=True)  # above the users
+            rec.log("belief", rr.SeriesLines(names=[f"user {i}" for i in range(N)]), static=True)
+        else:
+            _log_fleet(rec, world, trace, ts)
         A = trace.q_values.shape[1]
         rec.log("q_values", rr.SeriesLines(names=["stay"] + [f"neighbour {a}" for a in range(1, A)]), static=True)
         colors = np.where(trace.user_state == 1, ACTIVE, IDLE).astype(np.uint32)
         rec.send_columns("world/users", indexes=[ts],
                          columns=rr.Points2D.columns(colors=colors.reshape(-1)).partition([N] * T))
-        rec.send_columns("world/uav", indexes=[ts],
-                         columns=rr.Points2D.columns(positions=trace.uav_xy, radii=np.full(T, 0.08),
-                                                     colors=np.full(T, UAV, dtype=np.uint32)))
-        rec.send_columns("belief", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.belief))
+        if not fleet:
+            rec.send_columns("world/uav", indexes=[ts],
+                             columns=rr.Points2D.columns(positions=trace.uav_xy, radii=np.full(T, 0.08),
+                                                         colors=np.full(T, UAV, dtype=np.uint32)))
+            rec.send_columns("belief", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.belief))
         decided = ~np.isnan(trace.q_values).all(axis=1)
         if decided.any():
             rec.send_columns("q_values", indexes=[rr.TimeColumn("slot", sequence=np.flatnonzero(decided))],
@@ -193,6 +259,30 @@ def write_recording(world: WorldConfig, trace: EpisodeTrace, path: Path, recordi
             rec.send_columns("decisions", indexes=[rr.TimeColumn("slot", sequence=np.array(t_dec))],
                              columns=rr.TextLog.columns(text=list(text), level=["INFO"] * len(text)))
     return path
+
+
+def _log_fleet(rec, world: WorldConfig, trace: EpisodeTrace, ts) -> None:
+    """A fleet's entities: ``world/uav/m`` (position per slot), ``world/route/m`` (the last
+    :data:`ROUTE_TAIL` slots of its path, one strip per slot) and one belief entity per memory."""
+    import rerun as rr
+
+    T, M = trace.uav_xy.shape[:2]
+    N = trace.belief.shape[-1]
+    for m in range(M):
+        colour = FLEET_COLOURS[m % len(FLEET_COLOURS)]
+        rec.log(f"world/uav/{m}", rr.Points2D.from_fields(labels=[f"UAV {m}"], show_labels=True, draw_order=40.0,
+                                                          radii=0.08, colors=[colour]), static=True)
+        rec.send_columns(f"world/uav/{m}", indexes=[ts], columns=rr.Points2D.columns(positions=trace.uav_xy[:, m]))
+        rec.log(f"world/route/{m}", rr.LineStrips2D.from_fields(colors=[colour], radii=0.012, draw_order=30.0),
+                static=True)
+        path = trace.uav_xy[:, m]
+        for t in range(1, T):
+            rec.set_time("slot", sequence=t)
+            rec.log(f"world/route/{m}", rr.LineStrips2D.from_fields(strips=[path[max(0, t - ROUTE_TAIL):t + 1]]))
+    rec.reset_time()
+    for k, entity in enumerate(memory_entities(world)):
+        rec.log(entity, rr.SeriesLines(names=[f"user {i}" for i in range(N)]), static=True)
+        rec.send_columns(entity, indexes=[ts], columns=rr.Scalars.columns(scalars=trace.belief[:, k]))
 
 
 def episode_paths(out: Path, episodes: int) -> list[Path]:
