@@ -8,7 +8,8 @@ STAMP  := $(VENV)/.installed
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	# The CPU wheel of torch first, explicitly: a plain `torch` requirement would pull a CUDA build.
+	# torch==2.13.0 first, explicitly: this machine's registry serves it as the CPU wheel. On a machine that
+	# installs from the default PyPI it is the CUDA build on Linux x86_64; see the README for the CPU index.
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $(STAMP)

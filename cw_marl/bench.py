@@ -11,6 +11,7 @@ import numpy as np
 from cw_marl.core import BatchedCore
 from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
 from cw_marl.model.config import make_world
+from cw_marl.model.validation import ConfigError
 
 
 def best_of(repeats: int, run) -> tuple[float, float]:
@@ -87,7 +88,7 @@ def bench_ppo(timesteps: int = 200_000, seed: int = 0, episodes: int = 4000, gam
         from stable_baselines3.common.callbacks import BaseCallback
         from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
     except ImportError:
-        raise ValueError("bench ppo needs the [rl] extra: pip install 'cw-marl[rl]' (stable-baselines3)") from None
+        raise ConfigError("bench ppo needs the [rl] extra: pip install 'cw-marl[rl]' (stable-baselines3)") from None
     from cw_marl.envs.gym_env import ChaseOrWaitGymEnv
     from cw_marl.evaluate import evaluate, paired_diff, paired_ratio
     from cw_marl.policies.baselines import RandomPolicy
@@ -263,7 +264,7 @@ def bench_train(frames: int = 300_000) -> dict:
 
     config = Path(__file__).resolve().parent.parent / "train" / "ring4_hetero.toml"
     if not config.is_file():  # an installed package has no train/ folder beside it
-        raise ValueError("bench train needs train/ring4_hetero.toml of a source checkout (the repository's "
+        raise ConfigError("bench train needs train/ring4_hetero.toml of a source checkout (the repository's "
                          "train/ folder): run it from an editable install (pip install -e .)")
     _, world, cfg = load_config(config)
     cfg = replace(cfg, total_frames=frames, eval_every_frames=frames, eval_episodes=256)
