@@ -78,7 +78,8 @@ def test_solve_refuses_too_large_problems_before_allocating():
         solve_world(make_world("ring", 9, 2), 0.9)
     with pytest.raises(ValueError, match="memory_cap"):
         solve_world(make_world("ring", 4, 3), 0.9, memory_cap=2)
-    with pytest.raises(ValueError, match="n_uavs must be 1"):
+    # a decentralised fleet has no belief MDP of its own (each UAV its own memory): only the team one
+    with pytest.raises(ValueError, match="share_observations must be True"):
         solve_world(make_world("ring", 4, 2, n_uavs=2), 0.9)
     with pytest.raises(ValueError, match="closed_form"):
         solve_world(make_world("ring", 4, 2), 0.9, method="closed_form")
