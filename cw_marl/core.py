@@ -351,12 +351,30 @@ class BatchedCore:
 
         Raises ``ValueError`` (and changes nothing) if any action is outside its action mask.
         """
+        self.advance(actions)
+        return StepResult(self._uav_reward.copy(), self._user_service.copy())
+
+    def advance(self, actions: np.ndarray) -> None:
+        """:meth:`step` without copying what the slot produced: it stays readable in :attr:`last_uav_reward`
+        and :attr:`last_user_service` until the next slot (for per-slot adapters such as the PettingZoo env)."""
         actions = np.asarray(actions)
         if actions.dtype != np.int64 or actions.shape != self._action_shape:
             actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(self._action_shape)
         bad = self._kernels.step(actions, self.stream, *self._state_args())
-        self._raise_if_illegal(bad, actions)
-        return StepResult(self._uav_reward.copy(), self._user_service.copy())
+        if bad >= 0:
+            self._raise_if_illegal(bad, actions)
+
+    @property
+    def last_uav_reward(self) -> np.ndarray:
+        """``[B, M]`` float32 rewards of the last slot: the core's own buffer, overwritten by the next slot
+        (copy it to keep it; do not write to it)."""
+        return self._uav_reward
+
+    @property
+    def last_user_service(self) -> np.ndarray:
+        """``[B, N]`` float32 service of each user in the last slot: the core's own buffer, overwritten by
+        the next slot (copy it to keep it; do not write to it)."""
+        return self._user_service
 
     def step_decision(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One UAV: advance each copy through one whole decision (the action's slot and, for a move, the

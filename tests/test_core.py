@@ -131,3 +131,23 @@ def test_masks_never_empty_and_memory_consistent_under_random_play(seed, topo, n
         b, m = np.nonzero(hovering)
         assert np.all(core.k_since_seen[b, m, core.position[b, m]] == 0)
         assert np.all(core.last_seen[b, m, core.position[b, m]] == core.user_state[b, core.position[b, m]])
+
+
+def test_advance_is_step_without_the_copies():
+    """``advance`` + ``last_*`` (the PettingZoo env's per-slot path) equals ``step`` on a twin core."""
+    world = make_world("ring", 5, 2, [0.1, 0.3, 0.2, 0.5, 0.05], [0.9, 0.7, 0.8, 0.6, 0.95], n_uavs=2)
+    a, b = (BatchedCore(world, 16, np.random.default_rng(4)) for _ in range(2))
+    rng = np.random.default_rng(0)
+    total = 0.0
+    for _ in range(60):
+        mask = a.action_mask()
+        acts = np.array([[rng.choice(np.flatnonzero(mask[i, m])) for m in range(2)] for i in range(16)])
+        res = a.step(acts)
+        b.advance(acts)
+        assert np.array_equal(res.uav_reward, b.last_uav_reward)
+        assert np.array_equal(res.user_service, b.last_user_service)
+        total += float(res.uav_reward.sum())
+    assert np.array_equal(a.user_state, b.user_state) and np.array_equal(a.k_since_seen, b.k_since_seen)
+    assert total > 0  # the UAVs served someone: the comparison saw non-zero rewards
+    with pytest.raises(ValueError, match="outside its action mask"):
+        b.advance(np.full((16, 2), 99))

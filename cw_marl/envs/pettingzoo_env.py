@@ -266,10 +266,10 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
                 buf[0, m] = a
         if len(actions) != len(self.uav_agents):
             self._check_extra_actions(actions)
-        result = core.step(buf)  # illegal targets (target view) raise here, naming the UAV and its mask
+        core.advance(buf)  # illegal targets (target view) raise here, naming the UAV and its mask
         self._slot += 1
-        self._service = service = result.user_service[0]
-        uav_rewards = result.uav_reward[0].tolist()
+        self._service = service = core.last_user_service[0]  # the core's buffer: last_user_service copies it
+        uav_rewards = core.last_uav_reward[0].tolist()
         if self.passive_users:
             # every user's entry starts at 0 (a cached dict); only a UAV that earned a reward served someone
             # (eq. 6: the user it hovered over), so only those users' service is read, not every user's
