@@ -1,5 +1,7 @@
 import os
 
+import pytest
+
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".venv", "numba_cache"))
 
 
@@ -28,3 +30,14 @@ def pytest_runtest_logreport(report):
         cpu = _cpu_seconds() - _CPU.get(report.nodeid, _cpu_seconds())
         with open(path, "a") as f:
             f.write(f"{report.duration:.2f}\t{cpu:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")
+
+
+@pytest.fixture
+def one_numba_thread():
+    """Value iteration on one thread: on a shared, loaded machine its parallel sweeps ran ~100x slower."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(before)

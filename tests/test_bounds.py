@@ -88,15 +88,7 @@ def world_draws(count: int, seed: int, sizes=(0.4, 0.4, 0.14, 0.06)):
         yield i, world, gamma
 
 
-@pytest.fixture(autouse=True)
-def one_numba_thread():
-    """Value iteration on one thread: on a shared, loaded machine its parallel sweeps ran ~100x slower."""
-    import numba
-
-    before = numba.get_num_threads()
-    numba.set_num_threads(1)
-    yield
-    numba.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_numba_thread")  # tests/conftest.py
 
 
 def check_bounds_above_optimum(count: int, seed: int, **draws) -> list[dict]:

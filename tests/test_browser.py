@@ -38,6 +38,7 @@ from urllib.parse import quote, urlsplit
 
 import numpy as np
 import pytest
+from helpers import rerun_binary
 
 ROOT = Path(__file__).resolve().parents[1]
 SCREENSHOT = ROOT / "logs" / "episode_viewer.png"
@@ -60,11 +61,6 @@ def chromium_path() -> str | None:
         if candidate and os.access(candidate, os.X_OK):
             return candidate
     return None
-
-
-def rerun_binary() -> str:
-    exe = Path(sys.executable).parent / "rerun"
-    return str(exe) if exe.exists() else shutil.which("rerun")
 
 
 def protobuf_fields(data: bytes) -> list[tuple[int, int | bytes]]:

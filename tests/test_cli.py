@@ -3,14 +3,7 @@
 import json
 
 import pytest
-
-from cw_marl.cli import main
-
-
-def run(capsys, *argv):
-    rc = main(list(argv))
-    out, err = capsys.readouterr()
-    return rc, out, err
+from helpers import run
 
 
 def test_solve_two_user_json(capsys):

@@ -4,31 +4,19 @@ import csv
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import rerun_binary, run
 
 from cw_marl import compare as cmp
-from cw_marl.cli import main
 from cw_marl.model.config import make_world
 from cw_marl.policies import registry
 from cw_marl.solvers.closed_form import solve_two_user
 from cw_marl.viz.episode_recording import record
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def run(capsys, *argv):
-    rc = main(list(argv))
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def rerun_binary() -> str:
-    exe = Path(sys.executable).parent / "rerun"
-    return str(exe) if exe.exists() else shutil.which("rerun")
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +87,6 @@ def test_compare_model_json(capsys, tmp_path):
 
 
 def test_compare_model_uses_that_checkpoint_even_beside_others_of_the_same_world(capsys, tmp_path):
-    import shutil
 
     for name in ("a_other.pt", "z_mine.pt"):  # the search of the folder would pick a_other.pt
         shutil.copy(ROOT / "models/ring5_hotcold.pt", tmp_path / name)

@@ -2,16 +2,14 @@
 the refusal of a single-UAV checkpoint asked to fly a fleet (issue 15, deliverables 5 and 6)."""
 
 import json
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import rerun_binary, run
 
 from cw_marl import compare as cmp
-from cw_marl.cli import main
 from cw_marl.evaluate import evaluate
 from cw_marl.model.config import make_world
 from cw_marl.policies import registry
@@ -24,17 +22,6 @@ from cw_marl.viz.fleet_plot import FleetPoint, plot_fleet_points
 ROOT = Path(__file__).resolve().parent.parent
 CHECKPOINT = ROOT / "models" / "ring4_hetero.pt"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def run(capsys, *argv):
-    rc = main(list(argv))
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def rerun_binary() -> str:
-    exe = Path(sys.executable).parent / "rerun"
-    return str(exe) if exe.exists() else shutil.which("rerun")
 
 
 # ------------------------------------------------------------------------------------ the n-uavs list

@@ -15,15 +15,7 @@ from cw_marl.policies.planner import RolloutPlanner, base_candidate, decision_la
 from cw_marl.policies.registry import PolicySettings, PolicyUnavailableError, make_policy
 from cw_marl.solvers.value_iteration import solve
 
-
-@pytest.fixture(autouse=True)
-def one_numba_thread():
-    import numba
-
-    before = numba.get_num_threads()
-    numba.set_num_threads(1)
-    yield
-    numba.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_numba_thread")  # tests/conftest.py
 
 
 def run_slots(world, policy, batch: int, slots: int, seed: int = 0):
