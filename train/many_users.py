@@ -31,12 +31,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cw_marl.evaluate import Evaluation, paired_ratio  # noqa: E402
+from cw_marl.evaluate import Evaluation, evaluate, paired_ratio  # noqa: E402
 from cw_marl.model import draws as world_draws  # noqa: E402
 from cw_marl.policies import registry  # noqa: E402
 
 #: the baselines: every policy of ``cw-marl compare``'s default table that needs no solver, no Q-table and
 #: no checkpoint (the exact optimum stops at N <= 5; tabular_q's tables do not fit these worlds)
+#: the planner's episode set starts from seed ``--eval-seed`` + this (its own common random numbers)
+PLANNER_SEED_OFFSET = 1_000_003
+
 BASELINES = tuple(n for n in registry.compare_defaults() if n not in ("optimal", "tabular_q", "dqn"))
 
 
@@ -56,7 +59,8 @@ def reference_policies() -> tuple[tuple[str, ...], list[str]]:
 def settings_key(args: argparse.Namespace) -> dict:
     """What a finished draw's numbers depend on besides the draw itself (a match means: skip it)."""
     return {"minutes": args.minutes, "episodes": args.episodes, "search_episodes": args.search_episodes,
-            "eval_seed": args.eval_seed, "full_max_users": args.full_max_users}
+            "eval_seed": args.eval_seed, "full_max_users": args.full_max_users,
+            "planner": [args.planner_seconds, args.planner_chunk, args.planner_max_episodes]}
 
 
 def train_draw(d: dict, world, args: argparse.Namespace, out: Path) -> dict:
@@ -88,6 +92,28 @@ def upper_bound(world, gamma: float, full_max_users: int) -> dict | None:
     return {"upper_bound": b["upper_bound"], "best": b["best"], "bounds": b["bounds"], "seconds": b["seconds"]}
 
 
+def planner_set(world, gamma: float, built: dict, args: argparse.Namespace) -> dict:
+    """The planner on a time-budgeted episode set, and every other built policy on the same episodes.
+
+    The rollout planner costs about (evaluation slots) x (rollout slots) x N per episode: at gamma = 0.99 and
+    N = 128 one episode takes minutes here, so it cannot run the study's ``--episodes``. It runs
+    ``K x --planner-chunk`` episodes from seed ``--eval-seed + PLANNER_SEED_OFFSET``, K from the first
+    chunk's time and ``--planner-seconds`` (at most ``--planner-max-episodes``), and so does every other
+    policy (cheap), so the planner is compared in pairs (common random numbers) on its own set."""
+    chunk, seed = args.planner_chunk, args.eval_seed + PLANNER_SEED_OFFSET
+    t = time.perf_counter()
+    first = evaluate(world, built["planner"], gamma, episodes=chunk, seed=seed, batch_size=chunk)
+    t1 = time.perf_counter() - t
+    k = max(1, min(args.planner_max_episodes // chunk, int(args.planner_seconds // max(t1, 1e-9))))
+    ev = first if k == 1 else evaluate(world, built["planner"], gamma, episodes=k * chunk, seed=seed,
+                                       batch_size=chunk)
+    out = {"planner": ev, "_seconds": time.perf_counter() - t}
+    for name, policy in built.items():
+        if name != "planner":
+            out[name] = evaluate(world, policy, gamma, episodes=k * chunk, seed=seed, batch_size=chunk)
+    return out
+
+
 def run_draw(d: dict, args: argparse.Namespace, out: Path, bar=None) -> dict:
     """Train, bound and evaluate one draw; returns (and writes) its result."""
     world = world_draws.world(d)
@@ -105,28 +131,49 @@ def run_draw(d: dict, args: argparse.Namespace, out: Path, bar=None) -> dict:
                                        progress=False).validated()
     evals: dict[str, Evaluation] = {}
     rows: dict[str, dict] = {}
+    built = {}
     for name in (*names, "dqn"):
         stage(name)
         t = time.perf_counter()
-        ev, detail = registry.run_policy(name, world, gamma, settings)
+        try:
+            policy, detail = registry.make_policy(name, world, gamma, settings)
+        except registry.PolicyUnavailableError as exc:
+            rows[name] = {"detail": str(exc), "seconds": time.perf_counter() - t}
+            continue
+        built[name] = policy
+        if name != "planner":  # the planner is evaluated on its own, smaller, paired episode set below
+            evals[name] = evaluate(world, policy, gamma, episodes=args.episodes, seed=args.eval_seed)
         rows[name] = {"detail": detail, "seconds": time.perf_counter() - t}
-        if ev is not None:
-            evals[name] = ev
-            rows[name].update(mean_return=ev.mean_return, ci95=ev.ci95, hit_rate=ev.hit_rate)
+    for name, ev in evals.items():
+        rows[name].update(mean_return=ev.mean_return, ci95=ev.ci95, hit_rate=ev.hit_rate, episodes=ev.episodes)
+    small: dict[str, Evaluation] = {}
+    if "planner" in built:
+        stage("planner")
+        small = planner_set(world, gamma, built, args)
+        ev = small["planner"]
+        rows["planner"].update(mean_return=ev.mean_return, ci95=ev.ci95, hit_rate=ev.hit_rate, episodes=ev.episodes,
+                               seconds=rows["planner"]["seconds"] + small.pop("_seconds"))
+        evals["planner"] = ev
     refs = [n for n in names if n in evals]
     best = max(refs, key=lambda n: evals[n].mean_return)
-    for name, ev in evals.items():
-        rows[name]["fraction_of_best"], rows[name]["fraction_of_best_ci95"] = paired_ratio(ev, evals[best])
+
+    def ratio(a: str, b: str) -> tuple[float, float]:
+        """``a / b`` paired on common episodes: the planner's set where either is the planner."""
+        if "planner" in (a, b):
+            return paired_ratio(small[a], small[b])
+        return paired_ratio(evals[a], evals[b])
+
+    for name in evals:
+        rows[name]["fraction_of_best"], rows[name]["fraction_of_best_ci95"] = ratio(name, best)
         if bound is not None:
-            rows[name]["fraction_of_bound"] = ev.mean_return / bound["upper_bound"]
-            rows[name]["fraction_of_bound_ci95"] = ev.ci95 / bound["upper_bound"]
+            rows[name]["fraction_of_bound"] = evals[name].mean_return / bound["upper_bound"]
+            rows[name]["fraction_of_bound_ci95"] = evals[name].ci95 / bound["upper_bound"]
     result = {"draw": d, "settings": settings_key(args), "world": world.env_kwargs(), "gamma": gamma,
               "train": trained, "bound": bound, "bound_seconds": bound_seconds, "policies": rows, "best": best,
               "notes": notes}
     if "dqn" in evals:
         r, ci = rows["dqn"]["fraction_of_best"], rows["dqn"]["fraction_of_best_ci95"]
-        beaten = [n for n in refs if paired_ratio(evals[n], evals["dqn"])[0] - 1
-                  > paired_ratio(evals[n], evals["dqn"])[1]]
+        beaten = [n for n in refs if (rc := ratio(n, "dqn"))[0] - 1 > rc[1]]
         result.update(dqn_fraction_of_best=r, dqn_fraction_of_best_ci95=ci, baselines_above_dqn_beyond_ci=beaten)
     (out / f"draw{d['id']}.json").write_text(json.dumps(result, indent=2))
     return result
@@ -195,6 +242,10 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4000, help="evaluation episodes per policy (common random numbers)")
     ap.add_argument("--search-episodes", type=int, default=2000, help="episodes per k_th candidate of threshold")
     ap.add_argument("--seed", type=int, default=world_draws.STUDY_SEED, help="seed of the world draws")
+    ap.add_argument("--planner-seconds", type=float, default=120.0,
+                    help="planner: evaluation time budget per world (its episode set, see planner_set)")
+    ap.add_argument("--planner-chunk", type=int, default=16, help="planner: episodes per chunk")
+    ap.add_argument("--planner-max-episodes", type=int, default=1024, help="planner: at most this many episodes")
     ap.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes")
     ap.add_argument("--full-max-users", type=int, default=12, help="bound: fully observed MDP up to this many users")
     ap.add_argument("--out", default="logs/many_users", help="results and training runs (OUT/runs/)")
@@ -206,6 +257,8 @@ def main() -> None:
 
     if args.workers < 1:
         ap.error(f"--workers must be >= 1, got {args.workers}")
+    if not args.planner_seconds > 0 or args.planner_chunk < 1 or args.planner_max_episodes < args.planner_chunk:
+        ap.error("--planner-seconds must be > 0, --planner-chunk >= 1 and --planner-max-episodes >= --planner-chunk")
     _one_thread()
 
     out = ROOT / args.out
@@ -221,7 +274,9 @@ def main() -> None:
         ds = [d for d in ds if d["id"] in ids]
     t0 = time.perf_counter()
     done = {d["id"]: r for d in ds if (r := finished(d, args, out)) is not None}
-    todo = [d for d in ds if d["id"] not in done]
+    # the costliest worlds first (the planner's and the evaluation's cost grow with N and gamma), so the
+    # workers do not wait on one long world at the end
+    todo = sorted((d for d in ds if d["id"] not in done), key=lambda d: (-d["n_users"], -d["gamma"]))
     with tqdm(total=len(ds), initial=len(done), desc="many users", unit="world", disable=args.quiet or None) as bar:
         if args.workers == 1:
             for d in todo:
