@@ -225,6 +225,268 @@ def tables(results: list[dict], out: Path) -> str:
     return "\n".join(lines) + "\n" + "".join(f"\n- {n}" for n in notes) + ("\n" if notes else "")
 
 
+# ------------------------------------------------------------------------------------------ the report
+#: every policy reaches this fraction of its best evaluation return at "minutes to 98%"
+TIME_TO_FRACTION = 0.98
+#: decisions timed for the decision latency (after LATENCY_WARMUP untimed ones)
+LATENCY_CALLS, LATENCY_WARMUP = 200, 10
+FIGURE = "many_users_bound.png"
+
+
+def policy_order(results: list[dict]) -> list[str]:
+    """The policies of the results, baselines first, then the planner and the DQN (first-seen order)."""
+    seen: list[str] = []
+    for r in results:
+        seen += [n for n in r["policies"] if n not in seen]
+    return seen
+
+
+def _world(r: dict) -> str:
+    d = r["draw"]
+    return f"draw {d['id']} ({d['topology']}, N = {d['n_users']}, gamma {d['gamma']})"
+
+
+def fraction_table(results: list[dict]) -> str:
+    """World rows x policy columns: ``fraction of the bound / fraction of the best`` (percent)."""
+    names = policy_order(results)
+    head = ["draw", "N", "gamma", "bound", *names]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        d, ub = r["draw"], (r["bound"] or {}).get("upper_bound")
+        best = r["policies"][r["best"]]["mean_return"]
+        cells = [str(d["id"]), str(d["n_users"]), str(d["gamma"]),
+                 "n/a" if ub is None else f"100 / {100 * ub / best:.1f}"]
+        for n in names:
+            row = r["policies"].get(n, {})
+            if "mean_return" not in row:
+                cells.append("n/a")
+                continue
+            fb = row.get("fraction_of_bound")
+            cell = f"{'n/a' if fb is None else f'{100 * fb:.1f}'} / {100 * row['fraction_of_best']:.1f}"
+            cells.append(f"**{cell}**" if n == r["best"] else cell)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def worst_worlds(results: list[dict]) -> str:
+    """Per policy: its worst world (lowest fraction of the best), the mean over the worlds, and how often
+    it is the best."""
+    lines = ["| policy | worst world | there: fraction of best ± 95% CI | there: fraction of bound | "
+             "mean fraction of best (worlds) | best on |", "|---|---|---|---|---|---|"]
+    for n in policy_order(results):
+        mine = [r for r in results if "fraction_of_best" in r["policies"].get(n, {})]
+        if not mine:
+            lines.append(f"| {n} | n/a (no evaluation) | | | | |")
+            continue
+        w = min(mine, key=lambda r: r["policies"][n]["fraction_of_best"])
+        row = w["policies"][n]
+        mean = sum(r["policies"][n]["fraction_of_best"] for r in mine) / len(mine)
+        wins = sum(r["best"] == n for r in mine)
+        fb = row.get("fraction_of_bound")
+        lines.append(f"| {n} | {_world(w)} | {_pct(row['fraction_of_best'], row.get('fraction_of_best_ci95'))} | "
+                     f"{'n/a' if fb is None else _pct(fb)} | {_pct(mean)} ({len(mine)}) | {wins} |")
+    return "\n".join(lines) + "\n"
+
+
+def _checkpoint(r: dict, out: Path) -> tuple[Path | None, Path | None]:
+    """The draw's checkpoint and run folder: the recorded paths, else the same folder name under
+    ``OUT/runs/`` (a study output moved or copied elsewhere); None where neither exists."""
+    t = r["train"]
+    run = Path(t.get("run_dir", ""))
+    runs = [run, out / "runs" / run.name] if run.name else []
+    run_dir = next((p for p in runs if p.is_dir()), None)
+    model = Path(t.get("model", ""))
+    models = [model, *([] if run_dir is None else [run_dir / model.name])] if model.name else []
+    return next((p for p in models if p.is_file()), None), run_dir
+
+
+def parameters_of(model: Path) -> int:
+    """Numbers in the checkpoint's weights: the elements of every tensor of its ``model`` state dict (the
+    online network; :func:`cw_marl.learners.dqn_policy.save_checkpoint` saves it under ``model``)."""
+    from cw_marl.learners.dqn_policy import read_checkpoint
+
+    return sum(int(t.numel()) for t in read_checkpoint(model)["model"].values())
+
+
+def replay_bytes(model: Path) -> tuple[int, int]:
+    """Bytes of the training replay for this checkpoint's world and learner config: ``(replay, openings)``.
+
+    Builds :func:`~cw_marl.learners.dqn.make_replay` and :func:`~cw_marl.learners.dqn.make_opening_replay`
+    of the checkpoint's DQNConfig on torch's ``meta`` device (shapes and dtypes, no memory), fills them
+    from one batch the training :class:`~cw_marl.learners.dqn.Collector` collects (4 decisions of every
+    copy, the checkpoint's network exploring), so the storages take their full training shapes, and adds
+    up their tensors' bytes: what the replay holds once full."""
+    import torch
+
+    from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+    from cw_marl.learners.dqn import SLICE_KEYS, Collector, make_opening_replay, make_replay, n_max_of
+    from cw_marl.learners.dqn_policy import network_from_checkpoint, read_checkpoint
+
+    world, cfg, net = network_from_checkpoint(read_checkpoint(model), model)
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed, world=world, decision_level=True)
+    policy, _ = net.exploring(cfg)
+    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode)
+    batch = collector.collect(4)
+
+    def nbytes(buffer, data) -> int:
+        buffer._storage.device = torch.device("meta")
+        buffer.extend(data)
+        return sum(v.numel() * v.element_size() for v in buffer._storage._storage.values(True, True))
+
+    main = nbytes(make_replay(cfg), batch)
+    # an opening is [slice_len] steps of the SLICE_KEYS (Collector._keep_opening)
+    opening = batch.select(*SLICE_KEYS)[:1, :1].expand(1, cfg.slice_len).clone()
+    return main, nbytes(make_opening_replay(cfg), opening) if cfg.opening_slices else 0
+
+
+def decision_latency_ms(model: Path, calls: int = LATENCY_CALLS, seed: int = 0) -> float:
+    """Median wall time of one greedy decision, batch 1, in ms: ``load_policy(model).batched.act`` (the
+    path of the evaluators and of ``LoadedPolicy.act``: :func:`~cw_marl.learners.dqn_policy.greedy_step`)
+    on a one-copy core of the checkpoint's world, timing only the slots where the UAV decides."""
+    import numpy as np
+
+    from cw_marl.core import BatchedCore
+    from cw_marl.learners.dqn_policy import load_policy
+
+    policy = load_policy(model).batched
+    core = BatchedCore(policy.world, 1, np.random.default_rng(seed))
+    policy.reset(core)
+    times: list[float] = []
+    while len(times) < calls + LATENCY_WARMUP:
+        deciding = bool(core.remaining[0, 0] == 0)
+        t = time.perf_counter()
+        actions = policy.act(core)
+        if deciding:
+            times.append(time.perf_counter() - t)
+        core.step(actions)
+    return 1e3 * float(np.median(times[LATENCY_WARMUP:]))
+
+
+def minutes_to_fraction(run_dir: Path, fraction: float = TIME_TO_FRACTION) -> tuple[float, float]:
+    """Training minutes (wall, evaluations included) to the first evaluation with a return of at least
+    ``fraction`` x the best evaluation return of the run (the best one is the checkpoint ``best.pt``), and
+    that best return. From ``evaluations.csv`` (else the evaluation columns of ``metrics.csv``)."""
+    for name, ret in (("evaluations.csv", "eval_return"), ("metrics.csv", "eval_return")):
+        path = run_dir / name
+        if path.is_file():
+            with open(path, newline="") as f:
+                rows = [(float(row["seconds"]), float(row[ret])) for row in csv.DictReader(f)
+                        if row.get(ret) not in (None, "") and math.isfinite(float(row[ret]))]
+            if rows:
+                break
+    else:
+        raise FileNotFoundError(f"{run_dir}: no evaluations.csv or metrics.csv with an evaluation")
+    best = max(v for _, v in rows)
+    if not best > 0:
+        raise ValueError(f"{run_dir}: best evaluation return {best:.4g} is not positive (no 98% of it)")
+    return next(s for s, v in rows if v >= fraction * best) / 60.0, best
+
+
+def draw_costs(r: dict, out: Path) -> tuple[dict, list[str]]:
+    """Cost numbers of one finished draw, computed now from its checkpoint and run folder; None (and a
+    note) where a file is missing or a measurement fails."""
+    d, t = r["draw"], r["train"]
+    notes: list[str] = []
+    c: dict = {"draw": d["id"], "n_users": d["n_users"]}
+    secs = t.get("seconds")
+    ok = isinstance(secs, (int, float)) and secs > 0
+    c["decisions_per_s"] = t["frames"] / secs if ok else None
+    c["slots_per_s"] = t["slots"] / secs if ok else None
+    model, run_dir = _checkpoint(r, out)
+    if model is None:
+        notes.append(f"draw {d['id']}: no checkpoint at {t.get('model')}: parameters, memory, latency n/a")
+    jobs = (("parameters", model, parameters_of), ("replay_bytes", model, replay_bytes),
+            ("latency_ms", model, decision_latency_ms), ("minutes_to_98", run_dir, minutes_to_fraction))
+    for key, path, fn in jobs:
+        if path is None:
+            c[key] = None
+            continue
+        try:
+            c[key] = fn(path)
+        except Exception as exc:  # noqa: BLE001 - a report never crashes on one draw's files
+            c[key] = None
+            notes.append(f"draw {d['id']}: {key} n/a ({type(exc).__name__}: {str(exc).splitlines()[0][:160]})")
+    if run_dir is None:
+        notes.append(f"draw {d['id']}: no run folder at {t.get('run_dir')}: minutes to 98% n/a")
+    rb = c.pop("replay_bytes")
+    c["replay_bytes"], c["opening_bytes"] = rb if rb is not None else (None, None)
+    m = c.pop("minutes_to_98")
+    c["minutes_to_98"], c["best_eval_return"] = m if m is not None else (None, None)
+    return c, notes
+
+
+def _spread(values: list, fmt: str) -> str:
+    """``mean`` of one value or ``mean (min-max)`` of several; n/a where none (and ``k of n`` if some)."""
+    v = [x for x in values if x is not None]
+    if not v:
+        return "n/a"
+    text = format(v[0], fmt) if len(set(v)) == 1 else (
+        f"{format(sum(v) / len(v), fmt)} ({format(min(v), fmt)}–{format(max(v), fmt)})")
+    return text + ("" if len(v) == len(values) else f" [{len(v)} of {len(values)}]")
+
+
+def cost_table(costs: list[dict]) -> str:
+    """One row per N: the mean over that N's draws and, where they differ, the range."""
+    lines = ["| N | worlds | decisions/s trained | env slots/s trained | parameters | replay memory (MiB) | "
+             "decision latency, batch 1 (ms) | minutes to 98% of best eval |", "|---|---|---|---|---|---|---|---|"]
+    for n in sorted({c["n_users"] for c in costs}):
+        mine = [c for c in costs if c["n_users"] == n]
+        mib = [None if c["replay_bytes"] is None else (c["replay_bytes"] + c["opening_bytes"]) / 2**20 for c in mine]
+        lines.append(f"| {n} | {len(mine)} | {_spread([c['decisions_per_s'] for c in mine], ',.0f')} | "
+                     f"{_spread([c['slots_per_s'] for c in mine], ',.0f')} | "
+                     f"{_spread([c['parameters'] for c in mine], ',.0f')} | {_spread(mib, ',.1f')} | "
+                     f"{_spread([c['latency_ms'] for c in mine], '.3f')} | "
+                     f"{_spread([c['minutes_to_98'] for c in mine], '.2f')} |")
+    return "\n".join(lines) + "\n"
+
+
+COST_NOTES = (
+    "Cost columns are computed at report time from each draw's checkpoint (`best.pt`) and run folder; the "
+    "training numbers were measured while the study ran its worlds side by side on shared cores (noisy). "
+    "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training wall time "
+    "(evaluations during training included). Parameters: the elements of every tensor of the checkpoint's "
+    "`model` state dict. Replay memory: the `make_replay` (plus episode-opening `make_opening_replay`) storage "
+    "of the checkpoint's DQNConfig, given its full shape from one collected batch on torch's meta device, "
+    "tensors' bytes summed (what the buffer holds once full). Decision latency: median of "
+    f"{LATENCY_CALLS} greedy decisions, batch 1, one torch thread, through `load_policy(...).batched.act` "
+    "(the evaluator's path), measured now. Minutes to 98%: training wall minutes to the first evaluation "
+    f"(`evaluations.csv`) with at least {100 * TIME_TO_FRACTION:g}% of the run's best evaluation return (the "
+    "best one is the checkpoint evaluated above; training-time evaluations use their own episodes).")
+
+
+def report(results: list[dict], out: Path, figure_link: str | None) -> tuple[str, list[dict]]:
+    """The markdown body (the per-world table, fractions, worst worlds, costs, figure) and the costs."""
+    costs, cost_notes = [], []
+    for r in results:
+        c, notes = draw_costs(r, out)
+        costs.append(c)
+        cost_notes += notes
+    parts = [tables(results, out),
+             "\n### Every policy as a fraction of the bound and of the best\n\n"
+             "Per world, percent: mean return / upper bound / mean return / best of planner + baselines (bold: "
+             "that best; the planner's ratio is paired on its own smaller episode set, the DQN's can exceed "
+             "100). Column `bound`: the bound itself. CIs: `results.csv`.\n\n" + fraction_table(results),
+             "\n### Each policy's worst world\n\n" + worst_worlds(results),
+             "\n### Cost against N\n\n" + cost_table(costs) + "\n" + COST_NOTES + "\n"
+             + "".join(f"\n- {n}" for n in cost_notes) + ("\n" if cost_notes else "")]
+    if figure_link is not None:
+        parts.append(f"\n![fraction of the bound against N]({figure_link})\n\nMean over each N's worlds (markers) and "
+                     f"every world (faint points); dashed: {100 * TIME_TO_FRACTION:g}% of the bound.\n")
+    return "".join(parts), costs
+
+
+def figure(results: list[dict], path: Path) -> Path | None:
+    """The fraction-of-bound figure, or None where no world has a bound."""
+    from cw_marl.viz.many_users_plot import WorldPoint, plot_fraction_of_bound
+
+    pts = [WorldPoint(r["draw"]["n_users"], n, row["fraction_of_bound"]) for r in results
+           for n, row in r["policies"].items() if row.get("fraction_of_bound") is not None]
+    if not pts:
+        return None
+    return plot_fraction_of_bound(pts, policy_order(results), path,
+                                  f"Many users: every policy as a fraction of the upper bound ({len(results)} worlds)")
+
+
 def _one_thread() -> None:
     """One torch thread per process, as training uses (``DQNConfig.torch_threads``): on shared cores torch's
     default thread pool made a DQN decision step at N = 128 about 40x slower here (256 evaluation episodes
@@ -252,6 +514,9 @@ def main() -> None:
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md (the full study)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--workers", type=int, default=1, help="worlds run side by side (one process and core each)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="train and evaluate nothing: re-render the report from the finished draws in --out "
+                         "(those matching these flags; the others are left out with a note)")
     args = ap.parse_args()
     from tqdm import tqdm
 
@@ -274,6 +539,12 @@ def main() -> None:
         ds = [d for d in ds if d["id"] in ids]
     t0 = time.perf_counter()
     done = {d["id"]: r for d in ds if (r := finished(d, args, out)) is not None}
+    left_out = []
+    if args.report_only:
+        left_out = [d["id"] for d in ds if d["id"] not in done]
+        ds = [d for d in ds if d["id"] in done]
+        if not ds:
+            ap.error(f"--report-only: no finished draw in {out} matches these flags (settings {settings_key(args)})")
     # the costliest worlds first (the planner's and the evaluation's cost grow with N and gamma), so the
     # workers do not wait on one long world at the end
     todo = sorted((d for d in ds if d["id"] not in done), key=lambda d: (-d["n_users"], -d["gamma"]))
@@ -296,16 +567,26 @@ def main() -> None:
                     bar.update(1)
     results = [done[d["id"]] for d in ds]
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    body = tables(results, out)
-    cmd = "python train/many_users.py " + " ".join(sys.argv[1:])
-    md = (f"Made by `{cmd}` (draw seed {args.seed}, evaluation seed {args.eval_seed}, {args.episodes:,} episodes "
-          f"per policy, {args.minutes:g} minutes of training per world, default learner settings).\n\n" + body)
+    fig = figure(results, out / FIGURE)
+    if fig is not None and args.write_docs:
+        docs_fig = ROOT / "docs" / "figures" / FIGURE
+        docs_fig.parent.mkdir(parents=True, exist_ok=True)
+        docs_fig.write_bytes(fig.read_bytes())
+    cmd = "python train/many_users.py " + " ".join(a for a in sys.argv[1:] if a != "--report-only")
+    head = (f"Made by `{cmd}` (draw seed {args.seed}, evaluation seed {args.eval_seed}, {args.episodes:,} episodes "
+            f"per policy, {args.minutes:g} minutes of training per world, default learner settings)"
+            + (f"; draws {left_out} had no finished result matching these flags and are left out" if left_out
+               else "") + ".\n\n")
+    body, costs = report(results, out, None if fig is None else FIGURE)
+    (out / "costs.json").write_text(json.dumps(costs, indent=2))
+    md = head + body
     (out / "results.md").write_text(md)
     if args.write_docs:
         from cw_marl.viz.results_doc import write_section
 
+        docs_body = body if fig is None else body.replace(f"]({FIGURE})", f"](figures/{FIGURE})")
         write_section(ROOT / "docs" / "RESULTS.md", "many_users",
-                      "## Many users: untuned large worlds (issue 14)\n\n" + md)
+                      "## Many users: untuned large worlds (issue 14)\n\n" + head + docs_body)
     print(md)
     print(f"{len(results)} world(s) in {time.perf_counter() - t0:.0f} s; files in {out}/")
 
