@@ -10,11 +10,18 @@ planner and the baselines, with its paired 95% CI, and every policy as a fractio
 
 Writes ``OUT/draw<i>.json`` per finished draw (a rerun skips it when the draw and the settings match:
 resumable; a trained run whose evaluation did not finish is reused), and ``OUT/results.json``,
-``OUT/results.csv`` (one row per world and policy) and ``OUT/results.md``. ``--write-docs`` puts the table
-into docs/RESULTS.md (section ``many_users``); only the full study should do that.
+``OUT/results.csv`` (one row per world and policy) and ``OUT/results.md``: the per-world table, every policy
+as a fraction of the bound and of the best per world, each policy's worst world, and the cost against N
+(training speed, parameters, replay bytes, batch-1 decision latency, minutes to 98% of the best evaluation:
+computed when the report is made, from each draw's checkpoint and run folder, also in ``OUT/costs.json``),
+with the figure ``OUT/many_users_bound.png`` (:mod:`cw_marl.viz.many_users_plot`). ``--write-docs`` puts
+all of it into docs/RESULTS.md (section ``many_users``, figure docs/figures/many_users_bound.png); only the
+full study should do that. ``--report-only`` trains and evaluates nothing: it re-renders the report from the
+finished draws of ``--out`` that match the other flags.
 
     python train/many_users.py --minutes 10 --workers 2              # the study: 15 draws, two at a time
     python train/many_users.py --only 0,3 --minutes 1 --out logs/many_users_smoke   # a smoke run
+    python train/many_users.py --minutes 10 --workers 2 --report-only --write-docs   # re-render the study's report
 """
 
 from __future__ import annotations
@@ -394,7 +401,8 @@ def draw_costs(r: dict, out: Path) -> tuple[dict, list[str]]:
     c["slots_per_s"] = t["slots"] / secs if ok else None
     model, run_dir = _checkpoint(r, out)
     if model is None:
-        notes.append(f"draw {d['id']}: no checkpoint at {t.get('model')}: parameters, memory, latency n/a")
+        notes.append(f"draw {d['id']}: no checkpoint at {t.get('model')} (nor in {out / 'runs'}): parameters, "
+                     "memory, latency n/a")
     jobs = (("parameters", model, parameters_of), ("replay_bytes", model, replay_bytes),
             ("latency_ms", model, decision_latency_ms), ("minutes_to_98", run_dir, minutes_to_fraction))
     for key, path, fn in jobs:
@@ -407,7 +415,7 @@ def draw_costs(r: dict, out: Path) -> tuple[dict, list[str]]:
             c[key] = None
             notes.append(f"draw {d['id']}: {key} n/a ({type(exc).__name__}: {str(exc).splitlines()[0][:160]})")
     if run_dir is None:
-        notes.append(f"draw {d['id']}: no run folder at {t.get('run_dir')}: minutes to 98% n/a")
+        notes.append(f"draw {d['id']}: no run folder at {t.get('run_dir')} (nor in {out / 'runs'}): minutes to 98% n/a")
     rb = c.pop("replay_bytes")
     c["replay_bytes"], c["opening_bytes"] = rb if rb is not None else (None, None)
     m = c.pop("minutes_to_98")
@@ -440,38 +448,44 @@ def cost_table(costs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-COST_NOTES = (
-    "Cost columns are computed at report time from each draw's checkpoint (`best.pt`) and run folder; the "
-    "training numbers were measured while the study ran its worlds side by side on shared cores (noisy). "
-    "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training wall time "
-    "(evaluations during training included). Parameters: the elements of every tensor of the checkpoint's "
-    "`model` state dict. Replay memory: the `make_replay` (plus episode-opening `make_opening_replay`) storage "
-    "of the checkpoint's DQNConfig, given its full shape from one collected batch on torch's meta device, "
-    "tensors' bytes summed (what the buffer holds once full). Decision latency: median of "
-    f"{LATENCY_CALLS} greedy decisions, batch 1, one torch thread, through `load_policy(...).batched.act` "
-    "(the evaluator's path), measured now. Minutes to 98%: training wall minutes to the first evaluation "
-    f"(`evaluations.csv`) with at least {100 * TIME_TO_FRACTION:g}% of the run's best evaluation return (the "
-    "best one is the checkpoint evaluated above; training-time evaluations use their own episodes).")
+def cost_notes(workers: int) -> str:
+    """How the cost columns were measured (the text under the cost table)."""
+    side = f"{workers} worlds side by side, one core each" if workers > 1 else "one world at a time"
+    return (
+        "Cost columns are computed at report time from each draw's checkpoint (`best.pt`) and run folder; the "
+        f"training numbers were measured while the study ran ({side}, on cores shared with other work: noisy). "
+        "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training wall time "
+        "(evaluations during training included). Parameters: the elements of every tensor of the checkpoint's "
+        "`model` state dict. Replay memory: the `make_replay` (plus episode-opening `make_opening_replay`) storage "
+        "of the checkpoint's DQNConfig, given its full shape from one collected batch on torch's meta device, "
+        "tensors' bytes summed (what the buffer holds once full). Decision latency: median of "
+        f"{LATENCY_CALLS} greedy decisions, batch 1, one torch thread, through `load_policy(...).batched.act` "
+        "(the evaluator's path), measured now. Minutes to 98%: training wall minutes to the first evaluation "
+        f"(`evaluations.csv`) with at least {100 * TIME_TO_FRACTION:g}% of the run's best evaluation return (the "
+        "best one is the checkpoint evaluated above; training-time evaluations use their own episodes).")
 
 
-def report(results: list[dict], out: Path, figure_link: str | None) -> tuple[str, list[dict]]:
+def report(results: list[dict], out: Path, figure_link: str | None, workers: int = 1) -> tuple[str, list[dict]]:
     """The markdown body (the per-world table, fractions, worst worlds, costs, figure) and the costs."""
-    costs, cost_notes = [], []
+    costs, missing = [], []
     for r in results:
         c, notes = draw_costs(r, out)
         costs.append(c)
-        cost_notes += notes
+        missing += notes
+    fig = "" if figure_link is None else (
+        f"\n![fraction of the bound against N]({figure_link})\n\nEvery policy's mean return over the upper bound "
+        f"against N: the mean over each N's worlds (markers) and every world (faint points); dashed: "
+        f"{100 * TIME_TO_FRACTION:g}% of the bound.\n")
     parts = [tables(results, out),
              "\n### Every policy as a fraction of the bound and of the best\n\n"
-             "Per world, percent: mean return / upper bound / mean return / best of planner + baselines (bold: "
-             "that best; the planner's ratio is paired on its own smaller episode set, the DQN's can exceed "
-             "100). Column `bound`: the bound itself. CIs: `results.csv`.\n\n" + fraction_table(results),
-             "\n### Each policy's worst world\n\n" + worst_worlds(results),
-             "\n### Cost against N\n\n" + cost_table(costs) + "\n" + COST_NOTES + "\n"
-             + "".join(f"\n- {n}" for n in cost_notes) + ("\n" if cost_notes else "")]
-    if figure_link is not None:
-        parts.append(f"\n![fraction of the bound against N]({figure_link})\n\nMean over each N's worlds (markers) and "
-                     f"every world (faint points); dashed: {100 * TIME_TO_FRACTION:g}% of the bound.\n")
+             "Per world, in percent, `fraction of the bound / fraction of the best`: the policy's mean return over "
+             "the upper bound, then over the best of the planner and the baselines (in bold; the planner's ratio is "
+             "paired on its own smaller episode set; the DQN's can exceed 100). Column `bound`: the bound itself. "
+             "95% CIs: `results.csv`.\n\n" + fraction_table(results) + fig,
+             "\n### Each policy's worst world\n\nThe world where the policy's fraction of the best is lowest.\n\n"
+             + worst_worlds(results),
+             "\n### Cost against N\n\n" + cost_table(costs) + "\n" + cost_notes(workers) + "\n"
+             + "".join(f"\n- {n}" for n in missing) + ("\n" if missing else "")]
     return "".join(parts), costs
 
 
@@ -577,7 +591,7 @@ def main() -> None:
             f"per policy, {args.minutes:g} minutes of training per world, default learner settings)"
             + (f"; draws {left_out} had no finished result matching these flags and are left out" if left_out
                else "") + ".\n\n")
-    body, costs = report(results, out, None if fig is None else FIGURE)
+    body, costs = report(results, out, None if fig is None else FIGURE, args.workers)
     (out / "costs.json").write_text(json.dumps(costs, indent=2))
     md = head + body
     (out / "results.md").write_text(md)
