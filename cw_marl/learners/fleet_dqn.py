@@ -1,0 +1,313 @@
+"""A fleet of UAVs that learn together: one recurrent Q-network shared by all ``M`` UAVs (CleanRL style).
+
+Read top to bottom: config, features, network, mixer, collector, loss. The training loop, checkpoints and
+the evaluator's policy are in :mod:`cw_marl.learners.fleet_train`; the choices in ``docs/dqn.md``, "Fleets".
+
+**Slot level, every UAV every slot.** The UAVs' decisions fall in different slots (one hovers while the
+other is in flight), so there is no common "decision" step for the team. Training therefore steps the
+batched torchrl env at slot level (:class:`cw_marl.envs.torchrl_env.ChaseOrWaitTorchEnv`,
+``decision_level=False``): at every slot every UAV acts, and a UAV in flight has one legal action,
+"continue" (its target; the action mask says so). Each slot is one joint transition with one team reward
+(the sum of the UAVs' rewards) and one discount ``gamma``: exactly what a value-decomposition mixer needs
+(``Q_tot(s_t, a_t)`` mixes the ``M`` UAVs' Q-values *of the same slot*), and the TD target chains through
+a flight by the forced steps, whose Q-value is the only legal one.
+
+**What a UAV sees** (decentralised execution): its own row of the core's ``"memory"`` observation (one-hot
+position or flight target, in-flight flag, slots to arrival, covered user active, and per user: seen,
+last state ``u``, slots since ``k``), which is its own memory on a decentralised world and the team memory
+with ``share_observations``; its index, one-hot (the network is shared, so the index is what lets the
+UAVs specialise); optionally (``see_others``) how many other UAVs hover over or head for each user (the
+announced targets the coordinated fleet baselines read; off by default).
+
+**Network** (weights shared by the ``M`` UAVs, one GRU state per UAV): features -> torchrl ``MLP``
+encoder -> ``nn.GRU`` (the UAV axis folded into the batch) -> ``MLP`` head -> Q-values ``[..., M, N]``,
+masked to the legal targets.
+
+**Learners on the team reward** (``mixer``): ``"vdn"`` (torchrl's ``VDNMixer``: ``Q_tot = sum_m Q_m``,
+target ``r + gamma sum_m Q'_m(next, a*_m)``), ``"qmix"`` (torchrl's ``QMixer`` over the concatenated
+features of all UAVs as the state; training only, execution stays per UAV), or ``"independent"`` (each
+UAV's ``Q_m`` regressed on ``r + gamma Q'_m(next, a*_m)`` with the shared reward ``r``: independent
+learners). Double DQN (the online net picks ``a*`` under the *next* mask, the soft-updated target values
+it), squared error, R2D2 replay as in :mod:`cw_marl.learners.dqn`: ``SliceSampler`` over whole episodes of
+one env copy, each stored step keeps the GRU states it was collected with, a slice starts from its first
+step's stored state and its first ``burn_in`` steps are not trained on, except where the slice starts an
+episode (its state is exactly zero). Episodes end only by truncation, so every target bootstraps; the last
+step of a slice has no next step inside it and is not trained on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+from torchrl.modules import MLP, QMixer, VDNMixer
+
+from cw_marl.core import ObservationLayout
+from cw_marl.learners.dqn import K_SCALE
+from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
+
+MIXERS = ("vdn", "qmix", "independent")
+
+
+@dataclass(frozen=True)
+class FleetDQNConfig:
+    """Every hyper-parameter of the fleet learner. A frame is one slot of one env copy (all UAVs act)."""
+
+    gamma: float = 0.9
+    mixer: str = "vdn"                    # "vdn", "qmix" or "independent" (module docstring)
+    batch_envs: int = 128                 # parallel env copies (B)
+    steps_per_collect: int = 16           # slots per copy between updates (16 x 128 = 2,048 frames)
+    updates_per_collect: int = 2
+    learning_starts: int = 10_000         # frames before the first update
+    replay_frames: int = 200_000
+    slice_len: int = 24
+    slices_per_batch: int = 64
+    burn_in: int = 6
+    lr: float = 1e-3
+    lr_end: float = 1e-4                  # linear decay over the run (frames or minutes, whichever is further)
+    grad_clip: float = 10.0
+    tau: float = 0.01                     # soft target update per gradient step
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_frames: int = 300_000
+    encoder: int = 64
+    hidden: int = 64
+    head: int = 64
+    qmix_embed: int = 32
+    see_others: bool = False              # other UAVs' positions / flight targets as an input
+    total_frames: int = 5_000_000         # --minutes stops earlier
+    eval_every_frames: int = 100_000
+    eval_episodes: int = 1_000
+    max_slots: int = 100                  # training episode length (gamma^100 = 3e-5 at 0.9)
+    torch_threads: int = 1
+    seed: int = 0
+
+    def validated(self) -> FleetDQNConfig:
+        check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
+        check_choice("mixer", self.mixer, MIXERS)
+        for name in ("batch_envs", "steps_per_collect", "updates_per_collect", "replay_frames", "slice_len",
+                     "slices_per_batch", "eps_frames", "encoder", "hidden", "head", "qmix_embed", "total_frames",
+                     "eval_every_frames", "eval_episodes", "max_slots", "torch_threads"):
+            check_int(name, getattr(self, name), 1)
+        check_int("slice_len", self.slice_len, 3)
+        check_int("learning_starts", self.learning_starts, 0)
+        check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
+        check_int("seed", self.seed, 0)
+        if not isinstance(self.see_others, bool):
+            raise ConfigError(f"see_others must be true or false, got {self.see_others!r}")
+        check_real("lr", self.lr, 0.0, 1.0, low_open=True)
+        check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
+        check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
+        check_real("tau", self.tau, 0.0, 1.0, low_open=True)
+        check_real("eps_start", self.eps_start, 0.0, 1.0)
+        check_real("eps_end", self.eps_end, 0.0, self.eps_start)
+        return self
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FleetDQNConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown fleet learner key(s) {unknown}; known keys: {sorted(known)}")
+        return cls(**d).validated()
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------------------------------- features
+def training_world(world: WorldConfig, max_slots: int) -> WorldConfig:
+    """The world the collector steps: the same dynamics, observed in ``"memory"`` mode (what the network
+    reads; the observation mode changes no transition), episodes of ``max_slots`` slots."""
+    return replace(world, obs_mode="memory", max_slots=max_slots)
+
+
+def feature_size(n_users: int, n_uavs: int, see_others: bool = False) -> int:
+    return ObservationLayout(n_users, "memory").size + n_uavs + (n_users if see_others else 0)
+
+
+def fleet_features(obs: torch.Tensor, see_others: bool = False) -> torch.Tensor:
+    """``[..., M, D]`` memory-mode observations of the ``M`` UAVs -> ``[..., M, F]`` network inputs: each
+    UAV's own observation (``k`` in "long ago" units), its index one-hot and, with ``see_others``, how many
+    *other* UAVs hover over or head for each user."""
+    M, D = obs.shape[-2:]
+    lay = ObservationLayout.from_size(D, "memory")
+    obs = obs.clone()
+    obs[..., lay.k_since_seen] = (obs[..., lay.k_since_seen] / K_SCALE).clamp(max=1.0)
+    index = torch.eye(M, dtype=obs.dtype).expand(*obs.shape[:-1], M)
+    parts = [obs, index]
+    if see_others:
+        pos = obs[..., lay.position]                                  # [..., M, N]
+        parts.append(pos.sum(dim=-2, keepdim=True) - pos)
+    return torch.cat(parts, dim=-1)
+
+
+# -------------------------------------------------------------------------------------------- network
+class FleetQNetwork(nn.Module):
+    """One recurrent Q-network for every UAV of the fleet: per-UAV inputs ``[..., M, F]`` and GRU states
+    ``[..., M, H]``; the weights are shared, the states are not."""
+
+    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig):
+        super().__init__()
+        self.n_users, self.n_uavs, self.hidden = n_users, n_uavs, cfg.hidden
+        self.see_others = cfg.see_others
+        self.encoder = MLP(in_features=feature_size(n_users, n_uavs, cfg.see_others), out_features=cfg.encoder,
+                           num_cells=[], activate_last_layer=True, activation_class=nn.ReLU)
+        self.gru = nn.GRU(cfg.encoder, cfg.hidden, batch_first=True)
+        self.head = MLP(in_features=cfg.hidden, out_features=n_users, num_cells=[cfg.head], activation_class=nn.ReLU)
+
+    def initial_state(self, batch: int) -> torch.Tensor:
+        return torch.zeros(batch, self.n_uavs, self.hidden)
+
+    def step(self, feats: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One slot: ``feats [B, M, F]``, ``state [B, M, H]`` -> Q-values ``[B, M, N]`` (unmasked), next state."""
+        B, M, _ = feats.shape
+        x = self.encoder(feats).reshape(B * M, 1, -1)
+        out, h = self.gru(x, state.reshape(1, B * M, self.hidden).contiguous())
+        return self.head(out[:, 0]).reshape(B, M, -1), h[0].reshape(B, M, self.hidden)
+
+    def sequence(self, feats: torch.Tensor, state0: torch.Tensor) -> torch.Tensor:
+        """Slices: ``feats [S, L, M, F]`` from the states ``state0 [S, M, H]`` -> Q-values ``[S, L, M, N]``."""
+        S, L, M, _ = feats.shape
+        x = self.encoder(feats).permute(0, 2, 1, 3).reshape(S * M, L, -1)
+        out, _ = self.gru(x, state0.reshape(1, S * M, self.hidden).contiguous())
+        return self.head(out).reshape(S, M, L, -1).permute(0, 2, 1, 3)
+
+
+def masked(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return q.masked_fill(~mask, torch.finfo(q.dtype).min)
+
+
+def greedy(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``[..., M]`` the best legal target of each UAV (in flight: its target, the only legal one)."""
+    return masked(q, mask).argmax(dim=-1)
+
+
+def explore(q: torch.Tensor, mask: torch.Tensor, eps: float) -> torch.Tensor:
+    """Epsilon-greedy over the *legal* targets only, independently per UAV."""
+    g = greedy(q, mask)
+    N = mask.shape[-1]
+    rand = torch.multinomial(mask.reshape(-1, N).float(), 1).reshape(g.shape)
+    return torch.where(torch.rand(g.shape) < eps, rand, g)
+
+
+# --------------------------------------------------------------------------------------------- mixer
+class FleetLearner(nn.Module):
+    """The shared Q-network and, for ``vdn`` / ``qmix``, torchrl's mixer (the trainable whole; the target
+    network is a copy of it). ``mix(q [..., M, 1], feats [..., M, F]) -> [..., 1]`` (``independent``: the
+    per-UAV values unchanged, ``[..., M, 1]``)."""
+
+    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig):
+        super().__init__()
+        self.net = FleetQNetwork(n_users, n_uavs, cfg)
+        self.kind = cfg.mixer
+        F = feature_size(n_users, n_uavs, cfg.see_others)
+        if cfg.mixer == "vdn":
+            self.mixer = VDNMixer(n_agents=n_uavs, device="cpu")
+        elif cfg.mixer == "qmix":
+            self.mixer = QMixer(state_shape=(n_uavs * F,), mixing_embed_dim=cfg.qmix_embed, n_agents=n_uavs,
+                                device="cpu")
+        else:
+            self.mixer = None
+
+    def mix(self, q: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        if self.mixer is None:
+            return q
+        if self.kind == "qmix":
+            return self.mixer(q, feats.flatten(-2))
+        return self.mixer(q)
+
+
+# ------------------------------------------------------------------------------------------ collector
+SLICE_KEYS = ("features", "action_mask", "action", "reward", "recurrent_state", "episode_start", "traj")
+
+
+def make_replay(cfg: FleetDQNConfig) -> ReplayBuffer:
+    """``[env copy, time]`` rows, sliced along time within one episode of one copy (``traj``)."""
+    return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_frames // cfg.batch_envs * cfg.batch_envs, ndim=2),
+                        sampler=SliceSampler(slice_len=cfg.slice_len, traj_key="traj", strict_length=True),
+                        batch_size=cfg.slice_len * cfg.slices_per_batch)
+
+
+def training_batch(replay: ReplayBuffer, cfg: FleetDQNConfig) -> TensorDict:
+    """``[S, L]`` slices (SliceSampler hands them out flat)."""
+    return replay.sample().reshape(cfg.slices_per_batch, cfg.slice_len).select(*SLICE_KEYS)
+
+
+@dataclass
+class FleetCollector:
+    """Steps the batched slot-level env (``M`` UAVs) with the exploring shared network; keeps the GRU
+    state of every UAV of every copy and the episode bookkeeping for the replay."""
+
+    env: object  # ChaseOrWaitTorchEnv on training_world(world)
+    net: FleetQNetwork
+
+    def __post_init__(self) -> None:
+        B = self.env.batch_size[0]
+        td = self.env.reset()
+        self.obs = td["uav", "observation"]                   # [B, M, D]
+        self.mask = td["uav", "action_mask"]                  # [B, M, N]
+        self.state = self.net.initial_state(B)
+        self.start = torch.ones(B, dtype=torch.bool)
+        self.episode = torch.arange(B, dtype=torch.int64)
+        self.next_episode = B
+
+    @torch.no_grad()
+    def collect(self, steps: int, eps: float) -> TensorDict:
+        """``steps`` slots of every copy as a ``[B, steps]`` TensorDict (reward: the team's)."""
+        B = self.env.batch_size[0]
+        rows = []
+        for _ in range(steps):
+            feats = fleet_features(self.obs, self.net.see_others)
+            q, next_state = self.net.step(feats, self.state)
+            action = explore(q, self.mask, eps)
+            out = self.env.step(TensorDict({("uav", "action"): action}, batch_size=[B]))["next"]
+            reward = out["uav", "reward"][..., 0].sum(-1)     # the team reward: the sum over UAVs
+            done = out["done"][:, 0]
+            rows.append(TensorDict({"features": feats, "action_mask": self.mask, "action": action,
+                                    "reward": reward, "recurrent_state": self.state,
+                                    "episode_start": self.start, "traj": self.episode.clone(),
+                                    ("next", "done"): done.unsqueeze(-1),
+                                    ("next", "truncated"): done.unsqueeze(-1)}, batch_size=[B]))
+            self.state = next_state
+            self.obs, self.mask = out["uav", "observation"], out["uav", "action_mask"]
+            self.start = torch.zeros(B, dtype=torch.bool)
+            if done.any():  # truncation: new episodes in those copies
+                reset = self.env.reset(TensorDict({"_reset": done.unsqueeze(-1)}, batch_size=[B]))
+                self.obs = torch.where(done[:, None, None], reset["uav", "observation"], self.obs)
+                self.mask = torch.where(done[:, None, None], reset["uav", "action_mask"], self.mask)
+                self.state = torch.where(done[:, None, None], 0.0, self.state)
+                self.start = done.clone()
+                n_new = int(done.sum())
+                self.episode[done] = torch.arange(self.next_episode, self.next_episode + n_new)
+                self.next_episode += n_new
+        return torch.stack(rows, dim=1)  # [B, T]
+
+
+# ----------------------------------------------------------------------------------------------- loss
+def td_loss(learner: FleetLearner, target: FleetLearner, batch: TensorDict, cfg: FleetDQNConfig
+            ) -> tuple[torch.Tensor, dict]:
+    """Double-DQN loss on the team reward over slices ``[S, L]`` (steps ``burn_in .. L-2``), mixed by the
+    learner's mixer (``independent``: one regression per UAV, each on the team reward)."""
+    feats, mask = batch["features"], batch["action_mask"]            # [S, L, M, F], [S, L, M, N]
+    state0 = batch["recurrent_state"][:, 0]                          # [S, M, H]
+    q = learner.net.sequence(feats, state0)                           # [S, L, M, N]
+    q_taken = q[:, :-1].gather(-1, batch["action"][:, :-1, :, None])  # [S, L-1, M, 1]
+    with torch.no_grad():
+        a_star = greedy(q.detach()[:, 1:], mask[:, 1:]).unsqueeze(-1)  # the online net's pick, next mask
+        v_next = target.net.sequence(feats, state0)[:, 1:].gather(-1, a_star)  # [S, L-1, M, 1]
+        v_next = target.mix(v_next, feats[:, 1:])
+        r = batch["reward"][:, :-1, None]                             # [S, L-1, 1]
+        if learner.mixer is None:
+            r = r[..., None]                                          # [S, L-1, 1, 1]: every UAV's target
+        y = r + cfg.gamma * v_next
+    pred = learner.mix(q_taken, feats[:, :-1])
+    L = pred.shape[1]
+    steps = torch.arange(L)[None, :].expand(pred.shape[0], L)
+    trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
+    loss = nn.functional.mse_loss(pred[trained], y[trained])
+    return loss, {"q_mean": float(q_taken.detach().mean())}

@@ -1,0 +1,286 @@
+"""Training loop, checkpoints and the evaluator's policy of the learned fleet (:mod:`cw_marl.learners.fleet_dqn`).
+
+A run writes to its own folder ``logs/runs/<name>-<UTC time>/`` (the helpers of
+:mod:`cw_marl.learners.dqn_train`): ``metrics.csv`` (one row per collect), ``evaluations.csv`` (the learning
+curve), ``csv/scalars/*.csv`` through torchrl's loggers, ``best.pt`` (best evaluation) and ``last.pt``
+(with the target network and optimizer), ``run.json`` and ``learning_curve.png``.
+
+A checkpoint is ``{"format": "cw-marl-fleet-dqn", "format_version": 1, "world": ..., "learner": ...,
+"n_uavs": M, "mixer": ..., "model": state_dict}`` (``torch.load(weights_only=True)``). Loading it for a world
+of another ``n_uavs`` or ``n_users``, or loading a single-UAV checkpoint (``cw-marl-dqn``) for a fleet,
+is refused with one :class:`~cw_marl.model.validation.ConfigError` line naming the field.
+
+Evaluation runs the greedy fleet through :func:`cw_marl.evaluate.evaluate` as a
+:class:`FleetBatchedPolicy`, slot by slot as in training, on the user's world (common random numbers with
+the team optimum and the fleet baselines).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cw_marl.core import BatchedCore
+from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+from cw_marl.evaluate import evaluate
+from cw_marl.learners.dqn import copy_network, epsilon_at, learning_rate_at, seed_everything, soft_update
+from cw_marl.learners.dqn_policy import FORMAT as SINGLE_FORMAT
+from cw_marl.learners.dqn_policy import save_checkpoint
+from cw_marl.learners.dqn_train import (
+    EVAL_FIELDS,
+    RunLogger,
+    TrainingError,
+    TrainResult,
+    _write_json,
+    new_run_dir,
+)
+from cw_marl.learners.fleet_dqn import (
+    FleetCollector,
+    FleetDQNConfig,
+    FleetLearner,
+    FleetQNetwork,
+    fleet_features,
+    greedy,
+    make_replay,
+    td_loss,
+    training_batch,
+    training_world,
+)
+from cw_marl.model.config import WorldConfig, make_world
+from cw_marl.model.validation import ConfigError
+
+FORMAT = "cw-marl-fleet-dqn"
+FORMAT_VERSION = 1
+
+
+# ------------------------------------------------------------------------------------------ the policy
+class FleetBatchedPolicy:
+    """The greedy learned fleet on the batched core: every UAV, every slot, reads its own memory-mode
+    observation (the team memory with ``share_observations``) and its own GRU state, as in training."""
+
+    name = "fleet_dqn"
+
+    def __init__(self, world: WorldConfig, net: FleetQNetwork):
+        check_fleet_world(world, net.n_users, net.n_uavs, "the fleet network")
+        self.world = world
+        self.net = net
+
+    def reset(self, core: BatchedCore) -> None:
+        check_fleet_world(core.world, self.net.n_users, self.net.n_uavs, "the fleet network")
+        self.state = self.net.initial_state(core.batch_size)
+
+    @torch.no_grad()
+    def act(self, core: BatchedCore) -> np.ndarray:
+        feats = fleet_features(torch.from_numpy(core.observations("memory")), self.net.see_others)
+        q, self.state = self.net.step(feats, self.state)
+        mask = torch.from_numpy(core.action_mask().astype(bool))
+        return greedy(q, mask).numpy()
+
+
+def check_fleet_world(world: WorldConfig, n_users: int, n_uavs: int, what: object) -> None:
+    """Refuse (one-line ConfigError naming the field) a world the fleet network cannot fly."""
+    if world.n_uavs != n_uavs:
+        raise ConfigError(f"n_uavs: {what} was trained for n_uavs = {n_uavs}, this world has n_uavs = "
+                          f"{world.n_uavs} (train a fleet of {world.n_uavs}: cw-marl train --n-uavs {world.n_uavs})")
+    if world.n_users != n_users:
+        raise ConfigError(f"n_users: {what} was trained for n_users = {n_users}, this world has n_users = "
+                          f"{world.n_users}")
+
+
+# ---------------------------------------------------------------------------------------- checkpoints
+def save_fleet_checkpoint(path: str | Path, world: WorldConfig, cfg: FleetDQNConfig, learner: FleetLearner,
+                          **extra) -> Path:
+    """The single-UAV writer (atomic, weights_only-loadable) with this format, ``n_uavs`` and the mixer."""
+    return save_checkpoint(path, world, cfg, learner, format=FORMAT, format_version=FORMAT_VERSION,
+                           n_uavs=world.n_uavs, mixer=cfg.mixer, **extra)
+
+
+def read_fleet_checkpoint(path: str | Path, n_uavs: int | None = None) -> dict:
+    """Load and check a fleet checkpoint; refuse anything else in one line (``n_uavs``: the fleet size it is
+    asked to fly, for the message about a single-UAV checkpoint)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such checkpoint")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not our checkpoint"
+        raise ConfigError(f"{path}: not a readable cw-marl checkpoint ({type(exc).__name__})") from None
+    if isinstance(blob, dict) and blob.get("format") == SINGLE_FORMAT:
+        asked = f"a fleet of {n_uavs}" if n_uavs else "a fleet"
+        raise ConfigError(f"n_uavs: {path} is a single-UAV DQN checkpoint (n_uavs = 1) and cannot fly {asked}; "
+                          f"train a fleet checkpoint (cw-marl train --n-uavs M)")
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise ConfigError(f"{path}: not a {FORMAT} checkpoint")
+    if blob.get("format_version") != FORMAT_VERSION:
+        raise ConfigError(f"{path}: format version {blob.get('format_version')!r}, this cw-marl reads "
+                          f"version {FORMAT_VERSION}")
+    for key in ("world", "learner", "model", "n_uavs"):
+        if key not in blob:
+            raise ConfigError(f"{path}: checkpoint lacks {key!r}")
+    return blob
+
+
+def load_fleet(path: str | Path, world: WorldConfig | None = None
+               ) -> tuple[WorldConfig, FleetDQNConfig, FleetLearner]:
+    """The checkpoint's world (or ``world``, which must have its ``n_uavs`` and ``n_users``), learner config
+    and learner (network and mixer), in eval mode."""
+    blob = read_fleet_checkpoint(path, None if world is None else world.n_uavs)
+    trained = make_world(**blob["world"])
+    cfg = FleetDQNConfig.from_dict(dict(blob["learner"]))
+    if world is None:
+        world = trained
+    check_fleet_world(world, trained.n_users, int(blob["n_uavs"]), path)
+    learner = FleetLearner(trained.n_users, trained.n_uavs, cfg)
+    try:
+        learner.load_state_dict(blob["model"], strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ConfigError(f"{path}: weights do not fit the network of its own config ({first})") from None
+    learner.eval()
+    return world, cfg, learner
+
+
+def load_fleet_policy(path: str | Path, world: WorldConfig | None = None) -> FleetBatchedPolicy:
+    """A fleet checkpoint as a batched policy for :func:`cw_marl.evaluate.evaluate` (``cw-marl evaluate``)."""
+    world, _, learner = load_fleet(path, world)
+    return FleetBatchedPolicy(world, learner.net)
+
+
+# ------------------------------------------------------------------------------------------- training
+def reference_line(world: WorldConfig, gamma: float) -> dict | None:
+    """The exact team optimum (shared observations; on a decentralised world the centralised reference)
+    where the team solver holds the world (M = 2, N <= 5), else None."""
+    if world.n_uavs != 2 or world.n_users > 5:
+        return None
+    from cw_marl.solvers.api import solve_world
+
+    sol = solve_world(replace(world, share_observations=True), gamma)
+    return {"kind": "optimum", "value": float(sol["value_stationary"]), "method": sol["method"],
+            "command": "cw-marl solve --n-uavs 2 (same world, gamma)"}
+
+
+def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: str | Path = "logs",
+                minutes: float | None = None, progress: bool = False, reference: bool = False) -> TrainResult:
+    """Train the fleet of ``world`` (``n_uavs`` >= 1) in a new run folder ``<logs_dir>/runs/<name>-<time>/``.
+
+    Stops at ``cfg.total_frames`` or after ``minutes``, then evaluates once more; ``best.pt`` is the best
+    evaluated policy. ``reference``: solve the team optimum for the learning curve (M = 2, N <= 5).
+    """
+    cfg = cfg.validated()
+    if minutes is not None and not (isinstance(minutes, (int, float)) and minutes > 0 and math.isfinite(minutes)):
+        raise ConfigError(f"minutes must be a number > 0, got {minutes!r}")
+    seed_everything(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
+    M, N = world.n_uavs, world.n_users
+    learner = FleetLearner(N, M, cfg)
+    target = copy_network(learner)
+    optim = torch.optim.Adam(learner.parameters(), lr=cfg.lr)
+    run_dir = new_run_dir(logs_dir, name)
+    info = {"name": name, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "kind": "fleet",
+            "world": world.env_kwargs(), "learner": cfg.to_dict(), "gamma": cfg.gamma, "n_uavs": M,
+            "status": "running", "run_dir": str(run_dir)}
+    _write_json(run_dir / "run.json", info)
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed, world=training_world(world, cfg.max_slots))
+    collector = FleetCollector(env, learner.net)
+    replay = make_replay(cfg)
+    best_path, last_path = run_dir / "best.pt", run_dir / "last.pt"
+    metrics = (run_dir / "metrics.csv").open("w", newline="")
+    evals = (run_dir / "evaluations.csv").open("w", newline="")
+    writer, eval_writer = csv.writer(metrics), csv.writer(evals)
+    writer.writerow(["frames", "slots", "updates", "seconds", "frames_per_s", "epsilon", "lr", "loss", "q_mean",
+                     "eval_return", "eval_ci95"])
+    eval_writer.writerow(EVAL_FIELDS)
+    logger = RunLogger(run_dir)
+    frames = updates = 0
+    best = -math.inf
+    eval_return = eval_ci = loss_value = q_mean = float("nan")
+    stopped_by = "total_frames"
+    frames_per_collect = cfg.batch_envs * cfg.steps_per_collect
+    next_eval = cfg.eval_every_frames
+    t0 = time.perf_counter()
+    deadline = None if minutes is None else t0 + 60.0 * minutes
+
+    def evaluation() -> None:
+        nonlocal eval_return, eval_ci, best
+        learner.eval()
+        ev = evaluate(world, FleetBatchedPolicy(world, learner.net), cfg.gamma, episodes=cfg.eval_episodes,
+                      seed=12345, batch_size=min(cfg.eval_episodes, 4096))
+        learner.train()
+        eval_return, eval_ci = ev.mean_return, ev.ci95
+        if eval_return > best:
+            best = eval_return
+            save_fleet_checkpoint(best_path, world, cfg, learner, frames=frames, updates=updates, best_eval=best,
+                                  eval_ci95=eval_ci, run=name)
+        eval_writer.writerow([frames, frames, updates, round(time.perf_counter() - t0, 2), eval_return, eval_ci, best])
+        evals.flush()
+        logger.log({"eval_return": eval_return, "eval_ci95": eval_ci, "best_eval": best}, step=frames)
+
+    try:
+        while frames < cfg.total_frames:
+            if deadline is not None and time.perf_counter() > deadline:
+                stopped_by = "minutes"
+                break
+            eps = epsilon_at(cfg, frames)
+            replay.extend(collector.collect(cfg.steps_per_collect, eps))
+            frames += frames_per_collect
+            done = frames / cfg.total_frames
+            if deadline is not None:
+                done = max(done, (time.perf_counter() - t0) / (60.0 * minutes))
+            lr_now = learning_rate_at(cfg, done)
+            if frames >= max(cfg.learning_starts, cfg.slice_len * cfg.batch_envs):
+                for _ in range(cfg.updates_per_collect):
+                    loss, stats = td_loss(learner, target, training_batch(replay, cfg), cfg)
+                    loss_value, q_mean = float(loss.detach()), stats["q_mean"]
+                    if not math.isfinite(loss_value):
+                        raise TrainingError(f"loss became {loss_value} at frame {frames}; the best checkpoint "
+                                            f"so far is kept ({best_path})")
+                    optim.zero_grad()
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(learner.parameters(), cfg.grad_clip)
+                    for group in optim.param_groups:
+                        group["lr"] = lr_now
+                    optim.step()
+                    soft_update(target, learner, cfg.tau)
+                    updates += 1
+            if frames >= next_eval:
+                next_eval += cfg.eval_every_frames
+                evaluation()
+            elapsed = time.perf_counter() - t0
+            writer.writerow([frames, frames, updates, round(elapsed, 2), round(frames / elapsed), round(eps, 4),
+                             lr_now, loss_value, q_mean, eval_return, eval_ci])
+            logger.log({"loss": loss_value, "epsilon": eps, "lr": lr_now, "frames_per_s": frames / elapsed,
+                        "updates": updates}, step=frames)
+            if progress:
+                print(f"\r{name}: {frames:,} frames, {frames / elapsed:,.0f}/s, eps {eps:.2f}, loss {loss_value:.4f},"
+                      f" eval {eval_return:.3f}", end="", flush=True)
+        evaluation()
+        save_fleet_checkpoint(last_path, world, cfg, learner, target=target.state_dict(),
+                              optimizer=optim.state_dict(), frames=frames, updates=updates, best_eval=best)
+        info["status"] = "finished"
+    except BaseException as exc:
+        info["status"] = f"stopped: {type(exc).__name__}"
+        raise
+    finally:
+        if progress:
+            print()
+        metrics.close()
+        evals.close()
+        logger.close()
+        seconds = time.perf_counter() - t0
+        info.update(frames=frames, slots=frames, updates=updates, best_eval=best, stopped_by=stopped_by,
+                    seconds=round(seconds, 1))
+        _write_json(run_dir / "run.json", info)
+    ref = reference_line(world, cfg.gamma) if reference else None
+    if ref is not None:
+        info["reference"] = ref
+        _write_json(run_dir / "run.json", info)
+    from cw_marl.viz.learning_curves import write_learning_curve
+
+    curve = write_learning_curve(run_dir)
+    return TrainResult(name, run_dir, best_path, None, frames, frames, updates, best, seconds, stopped_by, curve, ref)

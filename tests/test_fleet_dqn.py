@@ -1,0 +1,213 @@
+"""The learned fleet (cw_marl/learners/fleet_dqn.py, fleet_train.py): shapes, masks, loss, checkpoints, learning."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cw_marl.core import BatchedCore, ObservationLayout
+from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+from cw_marl.evaluate import evaluate
+from cw_marl.learners.dqn import DQNConfig, QNetwork
+from cw_marl.learners.dqn_policy import save_checkpoint
+from cw_marl.learners.fleet_dqn import (
+    FleetCollector,
+    FleetDQNConfig,
+    FleetLearner,
+    FleetQNetwork,
+    explore,
+    feature_size,
+    fleet_features,
+    greedy,
+    make_replay,
+    td_loss,
+    training_batch,
+    training_world,
+)
+from cw_marl.learners.fleet_train import (
+    FleetBatchedPolicy,
+    load_fleet,
+    load_fleet_policy,
+    save_fleet_checkpoint,
+    train_fleet,
+)
+from cw_marl.model import make_world
+from cw_marl.model.validation import ConfigError
+from cw_marl.policies.registry import make_policy
+
+TINY = FleetDQNConfig(batch_envs=8, replay_frames=4096, slice_len=8, slices_per_batch=16, burn_in=2, encoder=16,
+                      hidden=16, head=16, qmix_embed=8, max_slots=30)
+
+
+def _world(n_uavs=2, share=True, n_users=4):
+    return make_world(topology="ring", n_users=n_users, travel_slots=2, p=0.2, q=0.8, n_uavs=n_uavs,
+                      share_observations=share)
+
+
+def _batch(cfg=TINY, world=None, mixer="vdn"):
+    torch.manual_seed(0)
+    world = world or _world()
+    cfg = FleetDQNConfig(**{**cfg.to_dict(), "mixer": mixer})
+    learner = FleetLearner(world.n_users, world.n_uavs, cfg)
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=0, world=training_world(world, cfg.max_slots))
+    collector = FleetCollector(env, learner.net)
+    replay = make_replay(cfg)
+    for _ in range(6):
+        replay.extend(collector.collect(16, eps=0.5))
+    return learner, training_batch(replay, cfg), cfg
+
+
+def test_features_and_q_values_have_one_row_per_uav():
+    world = _world(n_uavs=3, n_users=6)
+    core = BatchedCore(world, 5, np.random.default_rng(0))
+    obs = torch.from_numpy(core.observations("memory"))
+    for see in (False, True):
+        feats = fleet_features(obs, see_others=see)
+        assert feats.shape == (5, 3, feature_size(6, 3, see))
+        D = ObservationLayout(6, "memory").size
+        assert torch.equal(feats[..., D:D + 3], torch.eye(3).expand(5, 3, 3))  # the UAV's index, one-hot
+    others = fleet_features(obs, see_others=True)[..., -6:]
+    # UAVs start over users 0, 2, 4: UAV 0 sees the other two at 2 and 4
+    assert others[0, 0].tolist() == [0, 0, 1, 0, 1, 0]
+    net = FleetQNetwork(6, 3, FleetDQNConfig(encoder=8, hidden=8, head=8))
+    q, state = net.step(fleet_features(obs), net.initial_state(5))
+    assert q.shape == (5, 3, 6) and state.shape == (5, 3, 8)
+
+
+def test_sequence_q_values_equal_a_step_by_step_recompute_from_the_stored_states():
+    learner, batch, _ = _batch()
+    net = learner.net
+    with torch.no_grad():
+        q_seq = net.sequence(batch["features"], batch["recurrent_state"][:, 0])
+        state = batch["recurrent_state"][:, 0]
+        for t in range(batch.shape[1]):
+            q, state_next = net.step(batch["features"][:, t], state)
+            assert (q - q_seq[:, t]).abs().max() < 1e-5
+            if t + 1 < batch.shape[1]:  # the collector stored exactly this state (slices follow time)
+                assert (state_next - batch["recurrent_state"][:, t + 1]).abs().max() < 1e-5
+                assert (batch["traj"][:, t + 1] == batch["traj"][:, 0]).all()
+            state = state_next
+
+
+def test_only_legal_targets_are_chosen_and_uavs_in_flight_continue():
+    world = _world()
+    core = BatchedCore(world, 64, np.random.default_rng(1))
+    net = FleetQNetwork(world.n_users, world.n_uavs, TINY)
+    policy = FleetBatchedPolicy(world, net)
+    policy.reset(core)
+    for _ in range(40):
+        mask = torch.from_numpy(core.action_mask().astype(bool))
+        q = torch.randn(64, 2, world.n_users) * 100
+        for a in (explore(q, mask, 1.0), explore(q, mask, 0.3), greedy(q, mask)):
+            assert mask.gather(-1, a[..., None]).all()
+        flying = core.remaining > 0
+        act = policy.act(core)
+        assert np.array_equal(act[flying], core.position[flying])
+        core.step(act)  # raises on an illegal action
+
+
+def test_vdn_mixes_by_the_sum_and_its_target_sums_the_uavs_next_values():
+    learner, batch, cfg = _batch(mixer="vdn")
+    q = torch.randn(7, 3, 2, 1)
+    feats = torch.randn(7, 3, 2, feature_size(4, 2))
+    assert torch.allclose(learner.mix(q, feats), q.sum(dim=-2))
+    qmix = FleetLearner(4, 2, FleetDQNConfig(mixer="qmix", encoder=8, hidden=8, head=8, qmix_embed=4))
+    assert qmix.mix(q, feats).shape == (7, 3, 1)
+    indep = FleetLearner(4, 2, FleetDQNConfig(mixer="independent", encoder=8, hidden=8, head=8))
+    assert torch.equal(indep.mix(q, feats), q)
+    # the VDN loss recomputed by hand: r + gamma * sum_m Q'_m(next, argmax online under the next mask)
+    target = FleetLearner(4, 2, FleetDQNConfig(**{**cfg.to_dict(), "mixer": "vdn"}))
+    loss, _ = td_loss(learner, target, batch, cfg)
+    with torch.no_grad():
+        s0 = batch["recurrent_state"][:, 0]
+        q_on = learner.net.sequence(batch["features"], s0)
+        q_tg = target.net.sequence(batch["features"], s0)
+        S, L, M, N = q_on.shape
+        pred = np.zeros((S, L - 1))
+        y = np.zeros((S, L - 1))
+        for s in range(S):
+            for t in range(L - 1):
+                for m in range(M):
+                    legal = batch["action_mask"][s, t + 1, m].numpy()
+                    a_star = int(np.where(legal, q_on[s, t + 1, m].numpy(), -np.inf).argmax())
+                    y[s, t] += cfg.gamma * float(q_tg[s, t + 1, m, a_star])
+                    pred[s, t] += float(q_on[s, t, m, int(batch["action"][s, t, m])])
+                y[s, t] += float(batch["reward"][s, t])
+        trained = (np.arange(L - 1)[None] >= cfg.burn_in) | batch["episode_start"][:, :1].numpy()
+    assert float(loss.detach()) == pytest.approx(float(np.mean((pred - y)[trained] ** 2)), rel=1e-4)
+
+
+def test_independent_learners_regress_each_uav_on_the_team_reward():
+    learner, batch, cfg = _batch(mixer="independent")
+    loss, _ = td_loss(learner, learner, batch, cfg)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    loss.backward()
+    assert all(p.grad is not None for p in learner.net.parameters())
+
+
+def test_collector_reward_is_the_team_reward():
+    world = _world(n_uavs=2, share=False)
+    net = FleetQNetwork(4, 2, TINY)
+    env = ChaseOrWaitTorchEnv(batch_size=4, seed=3, world=training_world(world, 30))
+    twin = ChaseOrWaitTorchEnv(batch_size=4, seed=3, world=training_world(world, 30))
+    twin.reset()
+    torch.manual_seed(0)
+    rows = FleetCollector(env, net).collect(12, eps=1.0)
+    for t in range(12):
+        out = twin.step(_action_td(rows["action"][:, t]))["next"]
+        assert torch.equal(rows["reward"][:, t], out["uav", "reward"][..., 0].sum(-1))
+
+
+def _action_td(action):
+    from tensordict import TensorDict
+
+    return TensorDict({("uav", "action"): action}, batch_size=[action.shape[0]])
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    world = _world()
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "mixer": "qmix"})
+    learner = FleetLearner(4, 2, cfg)
+    path = save_fleet_checkpoint(tmp_path / "fleet.pt", world, cfg, learner)
+    blob = torch.load(path, weights_only=True)
+    assert blob["n_uavs"] == 2 and blob["mixer"] == "qmix" and blob["learner"]["mixer"] == "qmix"
+    w2, cfg2, l2 = load_fleet(path)
+    assert w2.env_kwargs() == world.env_kwargs() and cfg2 == cfg
+    for a, b in zip(learner.state_dict().values(), l2.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    ev = [evaluate(world, FleetBatchedPolicy(world, n), 0.9, episodes=64, seed=0, batch_size=64).mean_return
+          for n in (learner.net, load_fleet_policy(path).net)]
+    assert ev[0] == ev[1]
+    with pytest.raises(ConfigError, match=r"^n_uavs: .* trained for n_uavs = 2, this world has n_uavs = 3"):
+        load_fleet_policy(path, _world(n_uavs=3))
+    with pytest.raises(ConfigError, match=r"^n_users: .* trained for n_users = 4"):
+        load_fleet_policy(path, _world(n_users=5))
+    single = make_world(topology="ring", n_users=4, travel_slots=2)
+    dqn_cfg = DQNConfig(encoder=8, hidden=8, head=8)
+    one = save_checkpoint(tmp_path / "one.pt", single, dqn_cfg, QNetwork(4, dqn_cfg, travel=single.topology.travel))
+    with pytest.raises(ConfigError, match=r"^n_uavs: .*single-UAV DQN checkpoint .* cannot fly a fleet of 2") as exc:
+        load_fleet_policy(one, world)
+    assert "\n" not in str(exc.value)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="not a readable"):
+        load_fleet(tmp_path / "junk.pt")
+    with pytest.raises(ConfigError, match="no such checkpoint"):
+        load_fleet(tmp_path / "absent.pt")
+    with pytest.raises(ConfigError, match="^mixer"):
+        FleetDQNConfig(mixer="sum").validated()
+
+
+def test_a_short_training_run_beats_random_and_writes_its_run_folder(tmp_path):
+    world = _world()
+    cfg = FleetDQNConfig(total_frames=61_440, eps_frames=40_000, learning_starts=4096, eval_every_frames=30_720,
+                         eval_episodes=500, seed=0)
+    result = train_fleet(world, cfg, "fleet_test", logs_dir=tmp_path)
+    for name in ("metrics.csv", "evaluations.csv", "best.pt", "last.pt", "run.json", "learning_curve.png"):
+        assert (result.run_dir / name).is_file()
+    assert result.run_dir.parent == tmp_path / "runs"
+    random_policy, _ = make_policy("random", world, 0.9)
+    ev_random = evaluate(world, random_policy, 0.9, episodes=1000, seed=7).mean_return
+    ev_fleet = evaluate(world, load_fleet_policy(result.model_path), 0.9, episodes=1000, seed=7).mean_return
+    # random ~2.0 here (flights earn nothing); always staying ~10.0, the team optimum 10.46
+    assert ev_fleet > 2.5 * ev_random
