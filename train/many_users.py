@@ -233,7 +233,7 @@ def tables(results: list[dict], out: Path) -> str:
 
 
 # ------------------------------------------------------------------------------------------ the report
-#: every policy reaches this fraction of its best evaluation return at "minutes to 98%"
+#: "minutes to 98%": the first training evaluation with this fraction of the run's best evaluation return
 TIME_TO_FRACTION = 0.98
 #: decisions timed for the decision latency (after LATENCY_WARMUP untimed ones)
 LATENCY_CALLS, LATENCY_WARMUP = 200, 10
