@@ -1,0 +1,59 @@
+"""train/transfer.py's worlds: the targets are the study's N = 64 / 128 draws, and every N = 16 training world
+is of the target's family with the target's discount, deterministic (issue 14, transfer)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from cw_marl.model import draws as world_draws
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _transfer():
+    spec = importlib.util.spec_from_file_location("transfer_study", ROOT / "train" / "transfer.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+transfer = _transfer()
+
+#: the design's discounts (draws.py: gamma index (a + b) mod 3 of DRAW_GAMMAS = 0.9, 0.95, 0.99), by hand
+EXPECTED_GAMMA = {("ring", 64): 0.9, ("line", 64): 0.95, ("geometric", 64): 0.99,
+                  ("ring", 128): 0.95, ("line", 128): 0.99, ("geometric", 128): 0.9}
+
+
+def test_targets_are_the_study_draws_9_to_14():
+    ts = transfer.targets()
+    assert [t["id"] for t in ts] == [9, 10, 11, 12, 13, 14]
+    assert {(t["topology"], t["n_users"]): t["gamma"] for t in ts} == EXPECTED_GAMMA
+    assert all(t == world_draws.draw(t["id"]) for t in ts)
+
+
+def test_training_worlds_match_the_targets_family_and_gamma():
+    for t in transfer.targets():
+        w = transfer.training_draw(t)
+        assert (w["n_users"], w["topology"], w["gamma"]) == (16, t["topology"], t["gamma"])
+        assert w == transfer.training_draw(t)  # deterministic
+        study16 = world_draws.draw(3 + world_draws.DRAW_TOPOLOGIES.index(t["topology"]))
+        if t["n_users"] == 128:  # the study's N = 16 draw of the family has the N = 128 draw's gamma
+            assert {k: v for k, v in w.items() if k != "source"} == study16
+        else:  # a fresh world of the family, not the study's
+            assert study16["gamma"] != t["gamma"] and w["p"] != study16["p"]
+            assert sorted(w["kinds"]) == sorted(study16["kinds"])  # the same mixture counts at N = 16
+            assert ("graph_seed" in w) == (t["topology"] == "geometric")
+            assert w.get("travel_slots", 1) in world_draws.RING_TRAVEL_SLOTS
+        assert world_draws.world(w).n_users == 16
+
+
+def test_only_parses_family_and_size():
+    ap = argparse.ArgumentParser()
+    assert transfer.parse_only("ring:128,line", ap) == {"ring-128", "line-64", "line-128"}
+    for bad in ("ring:32", "torus", ","):
+        with pytest.raises(SystemExit):
+            transfer.parse_only(bad, ap)
