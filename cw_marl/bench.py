@@ -11,7 +11,7 @@ import numpy as np
 from cw_marl.core import BatchedCore
 from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
 from cw_marl.model.config import make_world
-from cw_marl.model.validation import ConfigError
+from cw_marl.model.validation import ConfigError, check_int
 
 
 def best_of(repeats: int, run) -> tuple[float, float]:
@@ -79,7 +79,6 @@ def bench_ppo(timesteps: int = 200_000, seed: int = 0, episodes: int = 4000, gam
     3-user heterogeneous ring for ``timesteps`` env steps (a few minutes here; a step budget, not a clock,
     so a rerun with the same seed gives the same policy), then Monte Carlo returns from the standard start
     (common random numbers) of PPO, ``random`` and the exact optimum (value iteration, the oracle)."""
-    from cw_marl.model.validation import check_int
 
     timesteps = check_int("timesteps", timesteps, n_envs * 256)
     try:
@@ -249,10 +248,14 @@ def bench_tabular(updates: int = 100_000_000) -> dict:
     return out
 
 
-def bench_train(frames: int = 300_000) -> dict:
+def bench_train(frames: int = 300_000, draw: int | None = None) -> dict:
     """Recurrent DQN training throughput on the ring4_hetero config (B = 256 copies): decisions/s and env
     slots/s of the whole loop (collection, replay, updates), gradient steps/s, and one gradient step's time
-    with 1 and with 2 PyTorch threads."""
+    with 1 and with 2 PyTorch threads.
+
+    ``draw``: a world of the many-users study instead (:mod:`cw_marl.model.draws`, e.g. 12 = a ring of 128
+    users) with the default learner settings at that draw's discount (issue 14: >= 10,000 env slots/s at
+    N = 128 on one core)."""
     import tempfile
     from dataclasses import replace
 
@@ -262,11 +265,21 @@ def bench_train(frames: int = 300_000) -> dict:
     from cw_marl.learners.dqn import Collector, QNetwork, copy_network, make_replay, n_max_of, reshape_slices, td_loss
     from cw_marl.learners.dqn_train import load_config, train
 
-    config = Path(__file__).resolve().parent.parent / "train" / "ring4_hetero.toml"
-    if not config.is_file():  # an installed package has no train/ folder beside it
-        raise ConfigError("bench train needs train/ring4_hetero.toml of a source checkout (the repository's "
-                         "train/ folder): run it from an editable install (pip install -e .)")
-    _, world, cfg = load_config(config)
+    if draw is not None:
+        from cw_marl.learners.dqn import DQNConfig
+        from cw_marl.model import draws
+
+        d = draws.draw(check_int("draw", draw, 0))
+        world, cfg = draws.world(d), DQNConfig(gamma=d["gamma"])
+        setup = f"many-users draw {draw} ({d['topology']}, N = {d['n_users']}, gamma {d['gamma']})"
+    else:
+        config = Path(__file__).resolve().parent.parent / "train" / "ring4_hetero.toml"
+        if not config.is_file():  # an installed package has no train/ folder beside it
+            raise ConfigError("bench train needs train/ring4_hetero.toml of a source checkout (the repository's "
+                             "train/ folder): run it from an editable install (pip install -e .), or use --draw")
+        _, world, cfg = load_config(config)
+        setup = "train/ring4_hetero.toml"
+    check_int("frames", frames, 1)
     cfg = replace(cfg, total_frames=frames, eval_every_frames=frames, eval_episodes=256)
     with tempfile.TemporaryDirectory() as tmp:
         res = train(world, cfg, "bench", models_dir=tmp, logs_dir=tmp, progress=False)
@@ -291,7 +304,7 @@ def bench_train(frames: int = 300_000) -> dict:
             times.append(time.perf_counter() - t0)
         out[f"gradient_step_ms_{threads}_threads"] = round(1e3 * float(np.median(times[1:])), 1)
     torch.set_num_threads(1)
-    out["setup"] = (f"train/ring4_hetero.toml, {frames:,} decisions from scratch (learning starts at "
+    out["setup"] = (f"{setup}, {frames:,} decisions from scratch (learning starts at "
                     f"{cfg.learning_starts:,}); gradient step: 64 slices x 32 decisions")
     return out
 

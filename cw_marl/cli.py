@@ -137,7 +137,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
     elif args.target == "ppo":
         out = bench.bench_ppo(timesteps=args.timesteps)
     elif args.target == "train":
-        out = bench.bench_train()
+        out = bench.bench_train(**({} if args.frames is None else {"frames": args.frames}), draw=args.draw)
     elif args.target == "tabular":
         out = bench.bench_tabular()
     elif args.target == "solve":
@@ -583,6 +583,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="solve: skip the ring N=6 case (about a minute); compare: 2,000 episodes, not 20,000")
     p.add_argument("--timesteps", type=int, default=200_000,
                    help="ppo: env steps of Stable-Baselines3 PPO training (a few minutes; needs the [rl] extra)")
+    p.add_argument("--draw", type=int, default=None,
+                   help="train: a world of the many-users study (cw_marl/model/draws.py; 12 = ring of 128 users) "
+                        "instead of train/ring4_hetero.toml")
+    p.add_argument("--frames", type=int, default=None, help="train: decisions to train (default 300,000)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 

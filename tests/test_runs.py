@@ -280,3 +280,13 @@ def test_past_the_exact_solver_the_curve_reference_is_an_upper_bound():
     assert ref["kind"] == "bound"
     rr = evaluate(world, RoundRobin(k_th=0, tie_break="low"), 0.9, episodes=2000, seed=0)
     assert ref["value"] >= rr.mean_return - rr.ci95
+
+
+def test_a_cpu_clock_budget_stops_training_and_a_bad_clock_is_named(tmp_path):
+    """``clock="cpu"``: ``minutes`` count this process's CPU time (the many-users study's budget on busy cores)."""
+    world = make_world("ring", 3, 2, 0.2, 0.8, max_slots=40)
+    cfg = DQNConfig(**{**TINY, "total_frames": 10_000_000, "eval_every_frames": 10_000_000})
+    with pytest.raises(ConfigError, match="clock"):
+        train(world, cfg, "c", logs_dir=tmp_path, minutes=0.01, progress=False, clock="gpu")
+    res = train(world, cfg, "c", logs_dir=tmp_path, minutes=0.02, progress=False, clock="cpu")
+    assert res.stopped_by == "minutes" and 0 < res.frames < cfg.total_frames

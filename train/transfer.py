@@ -115,7 +115,8 @@ def _marker_ok(path: Path, d: dict, minutes: float) -> dict | None:
     if not path.is_file():
         return None
     done = json.loads(path.read_text())
-    if done.get("draw") != d or done.get("minutes") != minutes or not done.get("model"):
+    if (done.get("draw") != d or done.get("minutes") != minutes or done.get("clock") != many_users.TRAIN_CLOCK
+            or not done.get("model")):
         return None
     model = Path(done["model"])
     moved = path.parent / "runs" / Path(done.get("run_dir", "")).name / model.name
@@ -151,9 +152,10 @@ def train_per_user(d: dict, args: argparse.Namespace, out: Path) -> dict:
     if done is not None:
         return done
     cfg = DQNConfig(gamma=d["gamma"], network="per_user")
-    res = train(world_draws.world(d), cfg, name, logs_dir=out, minutes=args.minutes, progress=not args.quiet,
-                reference=False)
-    done = {"draw": d, "minutes": args.minutes, "network": "per_user", "model": str(res.model_path),
+    res = train(world_draws.world(d), cfg, name, logs_dir=out, minutes=args.minutes, clock=many_users.TRAIN_CLOCK,
+                progress=not args.quiet, reference=False)
+    done = {"draw": d, "minutes": args.minutes, "clock": many_users.TRAIN_CLOCK, "network": "per_user",
+            "model": str(res.model_path),
             "run_dir": str(res.run_dir), "frames": res.frames, "slots": res.slots, "updates": res.updates,
             "seconds": res.seconds, "best_eval_return": res.best_eval, "stopped_by": res.stopped_by}
     marker.write_text(json.dumps(done, indent=2))
@@ -196,6 +198,11 @@ def run_target(target: dict, args: argparse.Namespace, out: Path) -> dict:
               "eval_seconds": {"per_user_own": t_own, "per_user_target": t_moved, "reference": t_ref}}
     (out / f"transfer-{key(target)}.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def train_target_only(target: dict, args: argparse.Namespace, out: Path) -> dict:
+    """``--train-only``: the per_user network of ``target``'s training world, nothing evaluated."""
+    return train_per_user(training_draw(target), args, out)
 
 
 def finished(target: dict, args: argparse.Namespace, out: Path) -> dict | None:
@@ -261,7 +268,8 @@ def parse_only(spec: str, ap: argparse.ArgumentParser) -> set[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default=None, help="comma-separated targets family[:N], e.g. ring:128,line")
-    ap.add_argument("--minutes", type=float, default=10.0, help="training wall-clock per network (both kinds)")
+    ap.add_argument("--minutes", type=float, default=10.0,
+                    help="training per network (both kinds): one core's CPU minutes")
     ap.add_argument("--episodes", type=int, default=4000, help="evaluation episodes (common random numbers)")
     ap.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes")
     ap.add_argument("--seed", type=int, default=world_draws.STUDY_SEED, help="seed of the world draws (the study's)")
@@ -271,6 +279,9 @@ def main() -> None:
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md (the full study)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--workers", type=int, default=1, help="targets run side by side (one process and core each)")
+    ap.add_argument("--train-only", action="store_true",
+                    help="only train the per_user networks (e.g. while the study still trains the references); "
+                         "a later run without it reuses them")
     args = ap.parse_args()
     from tqdm import tqdm
 
@@ -295,11 +306,12 @@ def main() -> None:
     t0 = time.perf_counter()
     done = {key(t): r for t in ts if (r := finished(t, args, out)) is not None}
     todo = sorted((t for t in ts if key(t) not in done), key=lambda t: (-t["n_users"], -t["gamma"]))
+    job_fn = train_target_only if args.train_only else run_target
     with tqdm(total=len(ts), initial=len(done), desc="transfer", unit="target", disable=args.quiet or None) as bar:
         if args.workers == 1:
             for t in todo:
                 bar.set_postfix(target=key(t))
-                done[key(t)] = run_target(t, args, out)
+                done[key(t)] = job_fn(t, args, out)
                 bar.update(1)
         else:  # one process per target at a time, one torch thread each (like train/many_users.py)
             import multiprocessing
@@ -308,11 +320,14 @@ def main() -> None:
             args.quiet = True  # no nested bars from the workers
             with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=many_users._one_thread) as pool:
-                jobs = {pool.submit(run_target, t, args, out): key(t) for t in todo}
+                jobs = {pool.submit(job_fn, t, args, out): key(t) for t in todo}
                 for job in as_completed(jobs):
                     done[jobs[job]] = job.result()
                     bar.set_postfix(finished=jobs[job])
                     bar.update(1)
+    if args.train_only:
+        print(f"trained {len(todo)} per_user network(s) in {time.perf_counter() - t0:.0f} s; files in {out}/")
+        return
     results = [done[key(t)] for t in ts]
     (out / "results.json").write_text(json.dumps(results, indent=2))
     cmd = "python train/transfer.py " + " ".join(sys.argv[1:])

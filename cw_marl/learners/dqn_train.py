@@ -54,7 +54,7 @@ from cw_marl.learners.dqn import (
 )
 from cw_marl.learners.dqn_policy import DQNBatchedPolicy, read_checkpoint, save_checkpoint
 from cw_marl.model.config import WorldConfig, make_world
-from cw_marl.model.validation import ConfigError
+from cw_marl.model.validation import ConfigError, check_choice
 
 #: ``edges`` / ``graph_seed`` / ``grid`` name a general graph (docs/model.md, "Topologies")
 ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode", "edges", "graph_seed", "grid")
@@ -329,7 +329,8 @@ def _evaluate(world: WorldConfig, net: QNetwork, cfg: DQNConfig, episodes: int, 
 
 def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "logs", minutes: float | None = None,
           resume: bool | str | Path = False, progress: bool = True, out: str | Path | None = None,
-          force: bool = False, reference: bool = False, models_dir: str | Path | None = None) -> TrainResult:
+          force: bool = False, reference: bool = False, models_dir: str | Path | None = None,
+          clock: str = "wall") -> TrainResult:
     """Train in a new run folder ``<logs_dir>/runs/<run>-<time>/`` (see the module docstring).
 
     ``resume``: ``True`` continues the latest run called ``run``, a path or folder name continues that run.
@@ -337,9 +338,13 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
     ``reference``: compute the learning curve's reference line (:func:`reference_line`: the exact optimum
     for N <= 5, about a minute of CPU at N = 4, more at N = 5; ``cw-marl train`` asks for it). ``models_dir`` is not
     used (training never writes to models/ unless ``out`` says so); it is accepted for callers of the old
-    signature.
+    signature. ``clock``: what ``minutes`` counts, ``"wall"`` (wall-clock) or ``"cpu"`` (this process's CPU time,
+    i.e. one core's minutes with one torch thread: a study running several trainings beside other work on
+    shared cores gives each the same training however busy the machine is).
     """
     del models_dir
+    check_choice("clock", clock, ("wall", "cpu"))
+    now = time.process_time if clock == "cpu" else time.perf_counter
     cfg = cfg.validated()
     if world.n_uavs != 1:
         raise ConfigError(f"n_uavs must be 1 for the recurrent DQN (it trains one UAV), got {world.n_uavs}")
@@ -402,8 +407,8 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.total_frames, initial=frames, unit="fr", unit_scale=True, desc=run, disable=None)
-    t0 = time.perf_counter()
-    deadline = None if minutes is None else t0 + 60.0 * minutes
+    t0, c0 = time.perf_counter(), now()
+    deadline = None if minutes is None else c0 + 60.0 * minutes
     frames_per_collect = cfg.batch_envs * cfg.steps_per_collect
     next_eval = (frames // cfg.eval_every_frames + 1) * cfg.eval_every_frames
     loss_value = float("nan")
@@ -430,7 +435,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
     try:
         try:
             while frames < cfg.total_frames:
-                if deadline is not None and time.perf_counter() > deadline:
+                if deadline is not None and now() > deadline:
                     stopped_by = "minutes"
                     break
                 batch = collector.collect(cfg.steps_per_collect)
@@ -443,7 +448,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
                 egreedy.step(frames_per_collect)
                 done = frames / cfg.total_frames
                 if deadline is not None:
-                    done = max(done, (time.perf_counter() - t0) / (60.0 * minutes))
+                    done = max(done, (now() - c0) / (60.0 * minutes))
                 lr_now = learning_rate_at(cfg, done)
                 # updates need enough replay: after a resume the buffer refills first (one slice per copy)
                 if frames >= cfg.learning_starts and frames - start_frames >= cfg.slice_len * cfg.batch_envs:
