@@ -44,6 +44,10 @@ from cw_marl.policies import registry  # noqa: E402
 
 #: the baselines: every policy of ``cw-marl compare``'s default table that needs no solver, no Q-table and
 #: no checkpoint (the exact optimum stops at N <= 5; tabular_q's tables do not fit these worlds)
+#: what ``--minutes`` of training counts: one core's CPU minutes (``dqn_train.train(clock="cpu")``), so that
+#: every world gets the same training however busy the shared cores are while the study runs
+TRAIN_CLOCK = "cpu"
+
 #: the planner's episode set starts from seed ``--eval-seed`` + this (its own common random numbers)
 PLANNER_SEED_OFFSET = 1_000_003
 
@@ -67,7 +71,7 @@ def settings_key(args: argparse.Namespace) -> dict:
     """What a finished draw's numbers depend on besides the draw itself (a match means: skip it)."""
     return {"minutes": args.minutes, "episodes": args.episodes, "search_episodes": args.search_episodes,
             "eval_seed": args.eval_seed, "full_max_users": args.full_max_users,
-            "planner": [args.planner_seconds, args.planner_chunk, args.planner_max_episodes]}
+            "planner": [args.planner_seconds, args.planner_chunk, args.planner_max_episodes], "clock": TRAIN_CLOCK}
 
 
 def train_draw(d: dict, world, args: argparse.Namespace, out: Path) -> dict:
@@ -78,12 +82,14 @@ def train_draw(d: dict, world, args: argparse.Namespace, out: Path) -> dict:
     marker = out / f"draw{d['id']}.train.json"
     if marker.is_file():
         done = json.loads(marker.read_text())
-        if done.get("draw") == d and done.get("minutes") == args.minutes and Path(done["model"]).is_file():
+        if (done.get("draw") == d and done.get("minutes") == args.minutes and done.get("clock") == TRAIN_CLOCK
+                and Path(done["model"]).is_file()):
             return done
     cfg = DQNConfig(gamma=d["gamma"])  # the default learner settings; only the world's discount
     res = train(world, cfg, f"draw{d['id']}", logs_dir=out, minutes=args.minutes, progress=not args.quiet,
-                reference=False)
-    done = {"draw": d, "minutes": args.minutes, "model": str(res.model_path), "run_dir": str(res.run_dir),
+                reference=False, clock=TRAIN_CLOCK)
+    done = {"draw": d, "minutes": args.minutes, "clock": TRAIN_CLOCK, "model": str(res.model_path),
+            "run_dir": str(res.run_dir),
             "frames": res.frames, "slots": res.slots, "updates": res.updates, "seconds": res.seconds,
             "best_eval_return": res.best_eval, "stopped_by": res.stopped_by}
     marker.write_text(json.dumps(done, indent=2))
@@ -108,9 +114,9 @@ def planner_set(world, gamma: float, built: dict, args: argparse.Namespace) -> d
     chunk's time and ``--planner-seconds`` (at most ``--planner-max-episodes``), and so does every other
     policy (cheap), so the planner is compared in pairs (common random numbers) on its own set."""
     chunk, seed = args.planner_chunk, args.eval_seed + PLANNER_SEED_OFFSET
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     first = evaluate(world, built["planner"], gamma, episodes=chunk, seed=seed, batch_size=chunk)
-    t1 = time.perf_counter() - t
+    t1 = time.process_time() - c  # CPU seconds: the budget does not shrink on busy shared cores
     k = max(1, min(args.planner_max_episodes // chunk, int(args.planner_seconds // max(t1, 1e-9))))
     ev = first if k == 1 else evaluate(world, built["planner"], gamma, episodes=k * chunk, seed=seed,
                                        batch_size=chunk)
@@ -514,12 +520,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=world_draws.DESIGN_SIZE, help="the first DRAWS draws of the design")
     ap.add_argument("--only", default=None, help="comma-separated draw ids (of the first --draws) to run")
-    ap.add_argument("--minutes", type=float, default=10.0, help="training wall-clock per draw")
+    ap.add_argument("--minutes", type=float, default=10.0, help="training per draw: one core's CPU minutes")
     ap.add_argument("--episodes", type=int, default=4000, help="evaluation episodes per policy (common random numbers)")
     ap.add_argument("--search-episodes", type=int, default=2000, help="episodes per k_th candidate of threshold")
     ap.add_argument("--seed", type=int, default=world_draws.STUDY_SEED, help="seed of the world draws")
     ap.add_argument("--planner-seconds", type=float, default=120.0,
-                    help="planner: evaluation time budget per world (its episode set, see planner_set)")
+                    help="planner: evaluation CPU-time budget per world (its episode set, see planner_set)")
     ap.add_argument("--planner-chunk", type=int, default=16, help="planner: episodes per chunk")
     ap.add_argument("--planner-max-episodes", type=int, default=1024, help="planner: at most this many episodes")
     ap.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes")
