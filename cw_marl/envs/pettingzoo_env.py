@@ -41,6 +41,7 @@ from cw_marl.model.topology import Topology
 
 ACTION_SPACES = ("neighbour", "target")
 DEFAULT_ACTION_SPACE = "neighbour"
+_LOCAL_TABLE_ENTRIES = 1 << 21  # most float32 entries (8 MiB) of the per-state "local" observation table
 
 
 class MaskedDiscrete(spaces.Discrete):
@@ -120,6 +121,10 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
 
     A UAV's observation is ``{"observation": float32 Box, "action_mask": int8 Box}``. Episodes end by
     truncation at ``max_slots``.
+
+    What ``reset``/``step`` return is never changed by later steps: every dict is new each call, the UAVs'
+    arrays are new each slot (writable), and the passive users' observations are two shared read-only
+    arrays (``[0.]`` and ``[1.]``).
     """
 
     metadata = {"name": "chase_or_wait_v1", "render_modes": ["ansi", "human"], "render_fps": 10,
@@ -175,6 +180,17 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         table.setflags(write=False)
         self._mask_rows = list(table)
         self._live = [()]  # the UAVs' current mask rows, replaced every slot (observations keep theirs)
+        # A "local" observation depends only on (user z, slots to arrival r, covered user active c): one
+        # read-only row per (z, r, c), from the core's own observation kernel, paired with its mask row and
+        # copied out every slot (no kernel call per slot). "memory" observations (or a table too large for
+        # long edges) call the kernel every slot.
+        self._span = int(self.world.topology.travel.max()) + 1  # r in 0 .. max travel
+        self._states: list[tuple[np.ndarray, np.ndarray]] | None = None
+        if self.world.obs_mode == "local" and 2 * N * self._span * (N + 3) <= _LOCAL_TABLE_ENTRIES:
+            obs_rows = _local_observation_rows(self.world, self._span)
+            obs_rows.setflags(write=False)
+            self._states = [(obs_rows[i], self._mask_rows[2 * (i // (2 * self._span)) + (i // 2 % self._span > 0)])
+                            for i in range(len(obs_rows))]
         A = self._neighbour.n_actions if action_space == "neighbour" else N
         self.n_actions = A
         low, high = observation_bounds(self.world, self.world.obs_mode)
@@ -217,7 +233,11 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         if seed is not None:
             self.np_random, _ = seeding.np_random(seed)
             self._core.rng = self.np_random
-        self._core.reset()
+        core = self._core
+        core.reset()
+        # row views of copy 0 of the core's state and slot buffers (updated in place by the core), read every slot
+        self._rows = (core.position[0], core.remaining[0], core.covered[0], core.user_state[0],
+                      core.last_uav_reward[0], core.last_user_service[0])
         self.agents = list(self.possible_agents)
         self._slot = 0
         self._service = np.zeros(self.world.n_users, dtype=np.float32)
@@ -237,8 +257,7 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     def step(self, actions: dict):
         if not self.agents:
             raise ValueError("step() called on a finished episode (all agents truncated): call reset() first")
-        core = self._core
-        buf = self._actions
+        buf = self._actions[0]
         neighbour = self.action_view == "neighbour"
         position, remaining = self._where  # as of the last observation: the state the actions answer
         A = self.n_actions
@@ -258,18 +277,19 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
                 if a is None or not 0 <= a < A:
                     raise ValueError(f"action of {agent} must be an integer in [0, {A - 1}] (0 = stay, i = the "
                                      f"i-th neighbour), got {actions[agent]!r}")
-                buf[0, m] = position[m] if remaining[m] else self._targets[position[m]][a]
+                buf[m] = position[m] if remaining[m] else self._targets[position[m]][a]
             else:
                 if a is None:
                     raise ValueError(f"action of {agent} must be an integer in [0, {self.world.n_users - 1}], "
                                      f"got {actions[agent]!r}")
-                buf[0, m] = a
+                buf[m] = a
         if len(actions) != len(self.uav_agents):
             self._check_extra_actions(actions)
-        core.advance(buf)  # illegal targets (target view) raise here, naming the UAV and its mask
+        self._core.advance(self._actions)  # illegal targets (target view) raise here, naming the UAV and its mask
         self._slot += 1
-        self._service = service = core.last_user_service[0]  # the core's buffer: last_user_service copies it
-        uav_rewards = core.last_uav_reward[0].tolist()
+        rows = self._rows
+        self._service = service = rows[5]  # the core's buffer: last_user_service copies it
+        uav_rewards = rows[4].tolist()
         if self.passive_users:
             # every user's entry starts at 0 (a cached dict); only a UAV that earned a reward served someone
             # (eq. 6: the user it hovered over), so only those users' service is read, not every user's
@@ -282,15 +302,16 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         else:
             rewards = dict(zip(self.uav_agents, uav_rewards, strict=True))
         obs = self._observe()
-        done = self._slot >= self._max_slots
-        terminations = self._false.copy()  # every agent is live until the episode ends
-        truncations = (self._true if done else self._false).copy()
-        infos = {a: {} for a in self.agents}
-        if done:
-            self.agents = []
+        if self._slot >= self._max_slots:
+            self.agents, agents = [], self.agents
+            truncations = self._true.copy()
+        else:
+            agents = self.agents
+            truncations = self._false.copy()
         if self.render_mode == "human":
             print(self.render())
-        return obs, rewards, terminations, truncations, infos
+        # terminations: every agent is live until the episode ends; infos: fresh dicts (callers may write to them)
+        return obs, rewards, self._false.copy(), truncations, {a: {} for a in agents}
 
     def _check_extra_actions(self, actions: dict) -> None:
         for agent, a in actions.items():
@@ -306,28 +327,49 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         return self._service.copy()
 
     def _observe(self) -> dict:
-        core = self._core
-        rows = self._mask_rows
-        position = core.position[0].tolist()
-        flying = core.remaining[0].tolist()
+        """The observation dict of the current slot. Everything handed out is fresh or read-only: the UAVs'
+        dicts and arrays are new every slot (copies of read-only table rows, or row views of a fresh kernel
+        output), the users' arrays are two shared read-only ones, so a caller holding an earlier slot's dict
+        never sees it change."""
+        position_row, remaining_row, covered_row, user_row = self._rows[:4]
+        position = position_row.tolist()
+        flying = remaining_row.tolist()
         self._where = (position, flying)
-        vec = core.observations()[0]  # a fresh array every slot: handing out row views is safe
-        if len(position) == 1:
-            mask = (rows[2 * position[0] + (flying[0] > 0)].copy(),)
-            obs = {"uav_0": {"observation": vec[0], "action_mask": mask[0]}}
+        states = self._states
+        if states is not None:  # "local": one table row per (z, r, c), no kernel call
+            S = self._span
+            if len(position) == 1:
+                o, k = states[(position[0] * S + flying[0]) * 2 + (covered_row.item() == 1)]
+                mask = (k.copy(),)
+                uavs = ({"observation": o.copy(), "action_mask": mask[0]},)
+            else:
+                pairs = [states[(z * S + r) * 2 + (c == 1)]
+                         for z, r, c in zip(position, flying, covered_row.tolist(), strict=True)]
+                mask = tuple(k.copy() for _, k in pairs)
+                uavs = tuple({"observation": o.copy(), "action_mask": k}
+                             for (o, _), k in zip(pairs, mask, strict=True))
         else:
+            rows = self._mask_rows
+            vec = self._core.observations()[0]  # a fresh array every slot: handing out row views is safe
             mask = tuple(rows[2 * z + (f > 0)].copy() for z, f in zip(position, flying, strict=True))
-            obs = {a: {"observation": vec[m], "action_mask": mask[m]} for m, a in enumerate(self.uav_agents)}
+            uavs = tuple({"observation": vec[m], "action_mask": mask[m]} for m in range(len(position)))
         self._live[0] = mask
-        if self.passive_users:  # no work per user: the users' entries by their joint state, cached
-            key = core.user_state[0].tobytes()
-            users = self._users_obs.get(key)
-            if users is None:
-                users = dict(zip(self.user_agents, map(self._state_obs.__getitem__, core.user_state[0].tolist()),
-                                 strict=True))
-                if len(self._users_obs) < 4096:
-                    self._users_obs[key] = users
-            obs.update(users)
+        if not self.passive_users:
+            return {"uav_0": uavs[0]} if len(uavs) == 1 else dict(zip(self.uav_agents, uavs, strict=True))
+        # the users' entries by their joint state, cached (bounded) in dicts that start with placeholder UAV
+        # keys (the agents' order): a copy and the UAVs' entries, no work per user
+        key = user_row.tobytes()
+        template = self._users_obs.get(key)
+        if template is None:
+            template = dict.fromkeys(self.uav_agents)
+            template.update(zip(self.user_agents, map(self._state_obs.__getitem__, user_row.tolist()), strict=True))
+            if len(self._users_obs) < 4096:
+                self._users_obs[key] = template
+        obs = template.copy()
+        if len(uavs) == 1:
+            obs["uav_0"] = uavs[0]
+        else:
+            obs.update(zip(self.uav_agents, uavs, strict=True))
         return obs
 
     def state(self) -> np.ndarray:
@@ -348,6 +390,20 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
 
     def close(self) -> None:
         pass
+
+
+def _local_observation_rows(world: WorldConfig, span: int) -> np.ndarray:
+    """``[2 N span, N + 3]`` float32 "local" observations of one UAV by (user z, slots to arrival r < span,
+    covered user active c), row ``(z span + r) 2 + c``, computed by the core's own observation kernel
+    (:meth:`BatchedCore.observations`) on one copy per row."""
+    N = world.n_users
+    core = BatchedCore(make_world(world.topology, N, 1, world.activity.p, world.activity.q, world.reward, 1),
+                       2 * N * span)
+    z, r, c = np.unravel_index(np.arange(2 * N * span), (N, span, 2))
+    core.position[:, 0] = core.origin[:, 0] = z
+    core.remaining[:, 0] = core.edge_slots[:, 0] = r
+    core.covered[:, 0] = c
+    return core.observations("local")[:, 0].copy()
 
 
 def _target_mask_rows(world: WorldConfig) -> np.ndarray:
