@@ -70,9 +70,12 @@ def test_features_and_q_values_have_one_row_per_uav():
     others = fleet_features(obs, see_others=True)[..., -6:]
     # UAVs start over users 0, 2, 4: UAV 0 sees the other two at 2 and 4
     assert others[0, 0].tolist() == [0, 0, 1, 0, 1, 0]
-    net = FleetQNetwork(6, 3, FleetDQNConfig(encoder=8, hidden=8, head=8))
-    q, state = net.step(fleet_features(obs), net.initial_state(5))
-    assert q.shape == (5, 3, 6) and state.shape == (5, 3, 8)
+    for dueling in (False, True):
+        net = FleetQNetwork(6, 3, FleetDQNConfig(encoder=8, hidden=8, head=8, dueling=dueling))
+        q, state = net.step(fleet_features(obs), net.initial_state(5))
+        assert q.shape == (5, 3, 6) and state.shape == (5, 3, 8)
+        q_seq = net.sequence(fleet_features(obs)[:, None], net.initial_state(5))
+        assert q_seq.shape == (5, 1, 3, 6) and torch.allclose(q_seq[:, 0], q, atol=1e-6)
 
 
 def test_sequence_q_values_equal_a_step_by_step_recompute_from_the_stored_states():
@@ -116,7 +119,10 @@ def test_vdn_mixes_by_the_sum_and_its_target_sums_the_uavs_next_values():
     assert qmix.mix(q, feats).shape == (7, 3, 1)
     indep = FleetLearner(4, 2, FleetDQNConfig(mixer="independent", encoder=8, hidden=8, head=8))
     assert torch.equal(indep.mix(q, feats), q)
-    # the VDN loss recomputed by hand: r + gamma * sum_m Q'_m(next, argmax online under the next mask)
+    # the VDN loss recomputed by hand: r_t + gamma r_{t+1} + ... + gamma^n sum_m Q'_m(t + n, a*_m), a*_m the
+    # online net's best legal target at t + n (that slot's mask)
+    n = cfg.n_step
+    assert n >= 2
     target = FleetLearner(4, 2, FleetDQNConfig(**{**cfg.to_dict(), "mixer": "vdn"}))
     loss, _ = td_loss(learner, target, batch, cfg)
     with torch.no_grad():
@@ -124,17 +130,17 @@ def test_vdn_mixes_by_the_sum_and_its_target_sums_the_uavs_next_values():
         q_on = learner.net.sequence(batch["features"], s0)
         q_tg = target.net.sequence(batch["features"], s0)
         S, L, M, N = q_on.shape
-        pred = np.zeros((S, L - 1))
-        y = np.zeros((S, L - 1))
+        pred = np.zeros((S, L - n))
+        y = np.zeros((S, L - n))
         for s in range(S):
-            for t in range(L - 1):
+            for t in range(L - n):
                 for m in range(M):
-                    legal = batch["action_mask"][s, t + 1, m].numpy()
-                    a_star = int(np.where(legal, q_on[s, t + 1, m].numpy(), -np.inf).argmax())
-                    y[s, t] += cfg.gamma * float(q_tg[s, t + 1, m, a_star])
+                    legal = batch["action_mask"][s, t + n, m].numpy()
+                    a_star = int(np.where(legal, q_on[s, t + n, m].numpy(), -np.inf).argmax())
+                    y[s, t] += cfg.gamma ** n * float(q_tg[s, t + n, m, a_star])
                     pred[s, t] += float(q_on[s, t, m, int(batch["action"][s, t, m])])
-                y[s, t] += float(batch["reward"][s, t])
-        trained = (np.arange(L - 1)[None] >= cfg.burn_in) | batch["episode_start"][:, :1].numpy()
+                y[s, t] += sum(cfg.gamma ** i * float(batch["reward"][s, t + i]) for i in range(n))
+        trained = (np.arange(L - n)[None] >= cfg.burn_in) | batch["episode_start"][:, :1].numpy()
     assert float(loss.detach()) == pytest.approx(float(np.mean((pred - y)[trained] ** 2)), rel=1e-4)
 
 
@@ -200,7 +206,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
 
 def test_a_short_training_run_beats_random_and_writes_its_run_folder(tmp_path):
     world = _world()
-    cfg = FleetDQNConfig(total_frames=61_440, eps_frames=40_000, learning_starts=4096, eval_every_frames=30_720,
+    cfg = FleetDQNConfig(total_frames=40_960, eps_frames=30_000, learning_starts=4096, eval_every_frames=20_480,
                          eval_episodes=500, seed=0)
     result = train_fleet(world, cfg, "fleet_test", logs_dir=tmp_path)
     for name in ("metrics.csv", "evaluations.csv", "best.pt", "last.pt", "run.json", "learning_curve.png"):

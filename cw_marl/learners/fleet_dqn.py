@@ -20,19 +20,21 @@ UAVs specialise); optionally (``see_others``) how many other UAVs hover over or 
 announced targets the coordinated fleet baselines read; off by default).
 
 **Network** (weights shared by the ``M`` UAVs, one GRU state per UAV): features -> torchrl ``MLP``
-encoder -> ``nn.GRU`` (the UAV axis folded into the batch) -> ``MLP`` head -> Q-values ``[..., M, N]``,
-masked to the legal targets.
+encoder -> ``nn.GRU`` (the UAV axis folded into the batch) -> ``MLP`` head -> Q-values ``[..., M, N]``
+(``dueling``: a state value plus mean-centred advantages), masked to the legal targets.
 
 **Learners on the team reward** (``mixer``): ``"vdn"`` (torchrl's ``VDNMixer``: ``Q_tot = sum_m Q_m``,
 target ``r + gamma sum_m Q'_m(next, a*_m)``), ``"qmix"`` (torchrl's ``QMixer`` over the concatenated
 features of all UAVs as the state; training only, execution stays per UAV), or ``"independent"`` (each
 UAV's ``Q_m`` regressed on ``r + gamma Q'_m(next, a*_m)`` with the shared reward ``r``: independent
 learners). Double DQN (the online net picks ``a*`` under the *next* mask, the soft-updated target values
-it), squared error, R2D2 replay as in :mod:`cw_marl.learners.dqn`: ``SliceSampler`` over whole episodes of
-one env copy, each stored step keeps the GRU states it was collected with, a slice starts from its first
-step's stored state and its first ``burn_in`` steps are not trained on, except where the slice starts an
-episode (its state is exactly zero). Episodes end only by truncation, so every target bootstraps; the last
-step of a slice has no next step inside it and is not trained on.
+it), ``n_step``-slot targets (3 by default: a reward reaches the value of the slots before it three
+times faster than with one-step targets), squared error, R2D2 replay as in :mod:`cw_marl.learners.dqn`:
+``SliceSampler`` over whole episodes of one env copy, each stored step keeps the GRU states it was
+collected with, a slice starts from its first step's stored state and its first ``burn_in`` steps are
+not trained on, except where the slice starts an episode (its state is exactly zero). Episodes end only
+by truncation, so every target bootstraps; the last ``n_step`` slots of a slice have no bootstrap slot
+inside it and are not trained on.
 """
 
 from __future__ import annotations
@@ -59,25 +61,27 @@ class FleetDQNConfig:
 
     gamma: float = 0.9
     mixer: str = "vdn"                    # "vdn", "qmix" or "independent" (module docstring)
-    batch_envs: int = 128                 # parallel env copies (B)
-    steps_per_collect: int = 16           # slots per copy between updates (16 x 128 = 2,048 frames)
+    batch_envs: int = 64                  # parallel env copies (B)
+    steps_per_collect: int = 8            # slots per copy between updates (8 x 64 = 512 frames)
     updates_per_collect: int = 2
-    learning_starts: int = 10_000         # frames before the first update
+    learning_starts: int = 5_000          # frames before the first update
     replay_frames: int = 200_000
-    slice_len: int = 24
-    slices_per_batch: int = 64
-    burn_in: int = 6
+    slice_len: int = 20
+    slices_per_batch: int = 32
+    burn_in: int = 4
+    n_step: int = 3                       # TD target n slots ahead (1: one-step)
     lr: float = 1e-3
     lr_end: float = 1e-4                  # linear decay over the run (frames or minutes, whichever is further)
     grad_clip: float = 10.0
-    tau: float = 0.01                     # soft target update per gradient step
+    tau: float = 0.02                     # soft target update per gradient step
     eps_start: float = 1.0
     eps_end: float = 0.05
-    eps_frames: int = 300_000
+    eps_frames: int = 200_000
     encoder: int = 64
     hidden: int = 64
     head: int = 64
     qmix_embed: int = 32
+    dueling: bool = False                 # head = state value + advantages (mean-centred), Wang et al. 2016
     see_others: bool = False              # other UAVs' positions / flight targets as an input
     total_frames: int = 5_000_000         # --minutes stops earlier
     eval_every_frames: int = 100_000
@@ -95,10 +99,12 @@ class FleetDQNConfig:
             check_int(name, getattr(self, name), 1)
         check_int("slice_len", self.slice_len, 3)
         check_int("learning_starts", self.learning_starts, 0)
-        check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
+        check_int("n_step", self.n_step, 1, self.slice_len - 1)
+        check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)
-        if not isinstance(self.see_others, bool):
-            raise ConfigError(f"see_others must be true or false, got {self.see_others!r}")
+        for name in ("see_others", "dueling"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_real("lr", self.lr, 0.0, 1.0, low_open=True)
         check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
         check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
@@ -158,7 +164,9 @@ class FleetQNetwork(nn.Module):
         self.encoder = MLP(in_features=feature_size(n_users, n_uavs, cfg.see_others), out_features=cfg.encoder,
                            num_cells=[], activate_last_layer=True, activation_class=nn.ReLU)
         self.gru = nn.GRU(cfg.encoder, cfg.hidden, batch_first=True)
-        self.head = MLP(in_features=cfg.hidden, out_features=n_users, num_cells=[cfg.head], activation_class=nn.ReLU)
+        self.dueling = cfg.dueling
+        self.head = MLP(in_features=cfg.hidden, out_features=n_users + (1 if cfg.dueling else 0), num_cells=[cfg.head],
+                        activation_class=nn.ReLU)
 
     def initial_state(self, batch: int) -> torch.Tensor:
         return torch.zeros(batch, self.n_uavs, self.hidden)
@@ -168,14 +176,21 @@ class FleetQNetwork(nn.Module):
         B, M, _ = feats.shape
         x = self.encoder(feats).reshape(B * M, 1, -1)
         out, h = self.gru(x, state.reshape(1, B * M, self.hidden).contiguous())
-        return self.head(out[:, 0]).reshape(B, M, -1), h[0].reshape(B, M, self.hidden)
+        return self._q(self.head(out[:, 0])).reshape(B, M, -1), h[0].reshape(B, M, self.hidden)
 
     def sequence(self, feats: torch.Tensor, state0: torch.Tensor) -> torch.Tensor:
         """Slices: ``feats [S, L, M, F]`` from the states ``state0 [S, M, H]`` -> Q-values ``[S, L, M, N]``."""
         S, L, M, _ = feats.shape
         x = self.encoder(feats).permute(0, 2, 1, 3).reshape(S * M, L, -1)
         out, _ = self.gru(x, state0.reshape(1, S * M, self.hidden).contiguous())
-        return self.head(out).reshape(S, M, L, -1).permute(0, 2, 1, 3)
+        return self._q(self.head(out)).reshape(S, M, L, -1).permute(0, 2, 1, 3)
+
+    def _q(self, out: torch.Tensor) -> torch.Tensor:
+        """The head's output as Q-values (dueling: ``V + A - mean(A)``; the mask is applied afterwards)."""
+        if not self.dueling:
+            return out
+        value, adv = out[..., :1], out[..., 1:]
+        return value + adv - adv.mean(dim=-1, keepdim=True)
 
 
 def masked(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -291,23 +306,29 @@ class FleetCollector:
 # ----------------------------------------------------------------------------------------------- loss
 def td_loss(learner: FleetLearner, target: FleetLearner, batch: TensorDict, cfg: FleetDQNConfig
             ) -> tuple[torch.Tensor, dict]:
-    """Double-DQN loss on the team reward over slices ``[S, L]`` (steps ``burn_in .. L-2``), mixed by the
-    learner's mixer (``independent``: one regression per UAV, each on the team reward)."""
+    """Double-DQN loss on the team reward over slices ``[S, L]``, ``n = n_step`` slots ahead, mixed by the
+    learner's mixer (``independent``: one regression per UAV, each on the team reward).
+
+    Target of slot ``t``: ``r_t + gamma r_{t+1} + ... + gamma^(n-1) r_{t+n-1} + gamma^n V'(t + n)``, with
+    ``V'`` the target network's (mixed) value of the online network's greedy legal actions at ``t + n``.
+    Trained: slots ``burn_in .. L-1-n`` (all from 0 where the slice starts an episode)."""
+    n = cfg.n_step
     feats, mask = batch["features"], batch["action_mask"]            # [S, L, M, F], [S, L, M, N]
     state0 = batch["recurrent_state"][:, 0]                          # [S, M, H]
     q = learner.net.sequence(feats, state0)                           # [S, L, M, N]
-    q_taken = q[:, :-1].gather(-1, batch["action"][:, :-1, :, None])  # [S, L-1, M, 1]
+    L = q.shape[1]
+    q_taken = q[:, :L - n].gather(-1, batch["action"][:, :L - n, :, None])  # [S, L-n, M, 1]
     with torch.no_grad():
-        a_star = greedy(q.detach()[:, 1:], mask[:, 1:]).unsqueeze(-1)  # the online net's pick, next mask
-        v_next = target.net.sequence(feats, state0)[:, 1:].gather(-1, a_star)  # [S, L-1, M, 1]
-        v_next = target.mix(v_next, feats[:, 1:])
-        r = batch["reward"][:, :-1, None]                             # [S, L-1, 1]
+        a_star = greedy(q.detach()[:, n:], mask[:, n:]).unsqueeze(-1)  # the online net's pick, that slot's mask
+        v_boot = target.net.sequence(feats, state0)[:, n:].gather(-1, a_star)  # [S, L-n, M, 1]
+        v_boot = target.mix(v_boot, feats[:, n:])
+        r = batch["reward"]
+        ret = sum(cfg.gamma ** i * r[:, i:L - n + i] for i in range(n))[..., None]  # [S, L-n, 1]
         if learner.mixer is None:
-            r = r[..., None]                                          # [S, L-1, 1, 1]: every UAV's target
-        y = r + cfg.gamma * v_next
-    pred = learner.mix(q_taken, feats[:, :-1])
-    L = pred.shape[1]
-    steps = torch.arange(L)[None, :].expand(pred.shape[0], L)
+            ret = ret[..., None]                                      # [S, L-n, 1, 1]: every UAV's target
+        y = ret + cfg.gamma ** n * v_boot
+    pred = learner.mix(q_taken, feats[:, :L - n])
+    steps = torch.arange(L - n)[None, :].expand(pred.shape[0], L - n)
     trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
     loss = nn.functional.mse_loss(pred[trained], y[trained])
     return loss, {"q_mean": float(q_taken.detach().mean())}
