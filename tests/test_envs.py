@@ -367,3 +367,37 @@ def test_torchrl_pettingzoo_wrapper(passive):
     check_env_specs(env)
     td = env.rollout(25, break_when_any_done=False)
     assert td["uav", "observation", "observation"].shape[:2] == (25, 2)
+
+
+@pytest.mark.parametrize("name", ["ring8", "ring6_2uav"])
+def test_local_observation_table_and_the_kernel_fallback_agree(name, monkeypatch):
+    """The env's precomputed "local" observation rows (a table built from the core's kernel) and the
+    per-slot kernel call it falls back to for very long edges give the same episode, dict for dict."""
+    from cw_marl.envs import pettingzoo_env
+
+    def episode():
+        env = ChaseOrWaitEnv(**CONFIGS[name], max_slots=60)
+        obs, _ = env.reset(seed=7)
+        rng = np.random.default_rng(0)
+        out = [obs]
+        while env.agents:
+            acts = {a: int(rng.choice(np.flatnonzero(obs[a]["action_mask"]))) for a in env.agents
+                    if a.startswith("uav")}
+            obs, rew, term, trunc, info = env.step(acts)
+            out.append((obs, rew, term, trunc))
+        return out
+
+    table = episode()
+    monkeypatch.setattr(pettingzoo_env, "_LOCAL_TABLE_ENTRIES", 0)
+    kernel = episode()
+    assert len(table) == len(kernel)
+    for a, b in zip(table, kernel, strict=True):
+        a, b = (a, b) if isinstance(a, tuple) else ((a,), (b,))
+        for da, db in zip(a, b, strict=True):
+            assert list(da) == list(db)
+            for k in da:
+                va, vb = da[k], db[k]
+                if isinstance(va, dict):
+                    assert va.keys() == vb.keys() and all(np.array_equal(va[f], vb[f]) for f in va)
+                else:
+                    assert np.array_equal(va, vb)
