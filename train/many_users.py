@@ -442,13 +442,16 @@ def _spread(values: list, fmt: str) -> str:
 def cost_table(costs: list[dict]) -> str:
     """One row per N: the mean over that N's draws and, where they differ, the range."""
     lines = ["| N | worlds | decisions/s trained | env slots/s trained | parameters | replay memory (MiB) | "
-             "decision latency, batch 1 (ms) | minutes to 98% of best eval |", "|---|---|---|---|---|---|---|---|"]
+             "of it: episode openings (MiB) | decision latency, batch 1 (ms) | minutes to 98% of best eval |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for n in sorted({c["n_users"] for c in costs}):
         mine = [c for c in costs if c["n_users"] == n]
         mib = [None if c["replay_bytes"] is None else (c["replay_bytes"] + c["opening_bytes"]) / 2**20 for c in mine]
+        opening = [None if c["opening_bytes"] is None else c["opening_bytes"] / 2**20 for c in mine]
         lines.append(f"| {n} | {len(mine)} | {_spread([c['decisions_per_s'] for c in mine], ',.0f')} | "
                      f"{_spread([c['slots_per_s'] for c in mine], ',.0f')} | "
                      f"{_spread([c['parameters'] for c in mine], ',.0f')} | {_spread(mib, ',.1f')} | "
+                     f"{_spread(opening, ',.1f')} | "
                      f"{_spread([c['latency_ms'] for c in mine], '.3f')} | "
                      f"{_spread([c['minutes_to_98'] for c in mine], '.2f')} |")
     return "\n".join(lines) + "\n"
@@ -457,18 +460,20 @@ def cost_table(costs: list[dict]) -> str:
 def cost_notes(workers: int) -> str:
     """How the cost columns were measured (the text under the cost table)."""
     side = f"{workers} worlds side by side, one core each" if workers > 1 else "one world at a time"
-    return (
-        "Cost columns are computed at report time from each draw's checkpoint (`best.pt`) and run folder; the "
-        f"training numbers were measured while the study ran ({side}, on cores shared with other work: noisy). "
-        "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training wall time "
-        "(evaluations during training included). Parameters: the elements of every tensor of the checkpoint's "
-        "`model` state dict. Replay memory: the `make_replay` (plus episode-opening `make_opening_replay`) storage "
-        "of the checkpoint's DQNConfig, given its full shape from one collected batch on torch's meta device, "
-        "tensors' bytes summed (what the buffer holds once full). Decision latency: median of "
-        f"{LATENCY_CALLS} greedy decisions, batch 1, one torch thread, through `load_policy(...).batched.act` "
-        "(the evaluator's path), measured now. Minutes to 98%: training wall minutes to the first evaluation "
-        f"(`evaluations.csv`) with at least {100 * TIME_TO_FRACTION:g}% of the run's best evaluation return (the "
-        "best one is the checkpoint evaluated above; training-time evaluations use their own episodes).")
+    return " ".join((
+        "Cost columns are computed at report time from each draw's checkpoint (`best.pt`) and run folder; the",
+        f"training numbers were measured while the study ran ({side}, on cores shared with other work: noisy).",
+        "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training wall time",
+        "(evaluations during training included). Parameters: the elements of every tensor of the checkpoint's",
+        "`model` state dict. Replay memory: the `make_replay` storage plus the episode-opening",
+        "`make_opening_replay` one, of the checkpoint's DQNConfig, given their full shapes from one collected",
+        "batch on torch's meta device, tensors' bytes summed (what the buffers hold once full). Decision",
+        f"latency: median of {LATENCY_CALLS} greedy decisions, batch 1, one torch thread, through",
+        "`load_policy(...).batched.act` (the evaluator's path), measured now. Minutes to 98%: wall minutes",
+        "from the start of training (its budget `--minutes` counts CPU time, so on busy cores the wall",
+        "minutes run longer) to the first evaluation (`evaluations.csv`) with at least",
+        f"{100 * TIME_TO_FRACTION:g}% of the run's best evaluation return (the best one is the checkpoint",
+        "evaluated above; training-time evaluations use their own episodes)."))
 
 
 def report(results: list[dict], out: Path, figure_link: str | None, workers: int = 1) -> tuple[str, list[dict]]:
