@@ -283,9 +283,9 @@ def fraction_table(results: list[dict]) -> str:
 
 def worst_worlds(results: list[dict]) -> str:
     """Per policy: its worst world (lowest fraction of the best), the mean over the worlds, and how often
-    it is the best."""
+    it reaches the best (is it, ties with it, or, the DQN and the planner, exceeds it)."""
     lines = ["| policy | worst world | there: fraction of best ± 95% CI | there: fraction of bound | "
-             "mean fraction of best (worlds) | best on |", "|---|---|---|---|---|---|"]
+             "mean fraction of best (worlds) | worlds at 100% of best or above |", "|---|---|---|---|---|---|"]
     for n in policy_order(results):
         mine = [r for r in results if "fraction_of_best" in r["policies"].get(n, {})]
         if not mine:
@@ -294,7 +294,7 @@ def worst_worlds(results: list[dict]) -> str:
         w = min(mine, key=lambda r: r["policies"][n]["fraction_of_best"])
         row = w["policies"][n]
         mean = sum(r["policies"][n]["fraction_of_best"] for r in mine) / len(mine)
-        wins = sum(r["best"] == n for r in mine)
+        wins = sum(r["policies"][n]["fraction_of_best"] >= 1 - 1e-9 for r in mine)  # the best, or tied with it
         fb = row.get("fraction_of_bound")
         lines.append(f"| {n} | {_world(w)} | {_pct(row['fraction_of_best'], row.get('fraction_of_best_ci95'))} | "
                      f"{'n/a' if fb is None else _pct(fb)} | {_pct(mean)} ({len(mine)}) | {wins} |")
