@@ -402,6 +402,8 @@ def draw_costs(r: dict, out: Path) -> tuple[dict, list[str]]:
     notes: list[str] = []
     c: dict = {"draw": d["id"], "n_users": d["n_users"]}
     secs = t.get("seconds")
+    if t.get("clock") == "cpu" and t.get("stopped_by") == "minutes":
+        secs = 60.0 * t["minutes"]  # the CPU budget it trained for: per one core's second, not per busy wall second
     ok = isinstance(secs, (int, float)) and secs > 0
     c["decisions_per_s"] = t["frames"] / secs if ok else None
     c["slots_per_s"] = t["slots"] / secs if ok else None
@@ -463,8 +465,9 @@ def cost_notes(workers: int) -> str:
     return " ".join((
         "Cost columns are computed at report time from each draw's checkpoint (`best.pt`) and run folder; the",
         f"training numbers were measured while the study ran ({side}, on cores shared with other work: noisy).",
-        "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training wall time",
-        "(evaluations during training included). Parameters: the elements of every tensor of the checkpoint's",
+        "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training CPU time",
+        "(one core; the `--minutes` budget; its wall time where a run stopped otherwise), evaluations during",
+        "training included. Parameters: the elements of every tensor of the checkpoint's",
         "`model` state dict. Replay memory: the `make_replay` storage plus the episode-opening",
         "`make_opening_replay` one, of the checkpoint's DQNConfig, given their full shapes from one collected",
         "batch on torch's meta device, tensors' bytes summed (what the buffers hold once full). Decision",
