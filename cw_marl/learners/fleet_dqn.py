@@ -21,7 +21,8 @@ announced targets the coordinated fleet baselines read; off by default).
 
 **Network** (weights shared by the ``M`` UAVs, one GRU state per UAV): features -> torchrl ``MLP``
 encoder -> ``nn.GRU`` (the UAV axis folded into the batch) -> ``MLP`` head -> Q-values ``[..., M, N]``
-(``dueling``: a state value plus mean-centred advantages), masked to the legal targets.
+(``dueling``: a state value plus mean-centred advantages) in units of ``R / (1 - gamma)``
+(``value_scale``: the head's outputs stay O(1)), masked to the legal targets.
 
 **Learners on the team reward** (``mixer``): ``"vdn"`` (torchrl's ``VDNMixer``: ``Q_tot = sum_m Q_m``,
 target ``r + gamma sum_m Q'_m(next, a*_m)``), ``"qmix"`` (torchrl's ``QMixer`` over the concatenated
@@ -157,9 +158,14 @@ class FleetQNetwork(nn.Module):
     """One recurrent Q-network for every UAV of the fleet: per-UAV inputs ``[..., M, F]`` and GRU states
     ``[..., M, H]``; the weights are shared, the states are not."""
 
-    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig):
+    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0):
         super().__init__()
         self.n_users, self.n_uavs, self.hidden = n_users, n_uavs, cfg.hidden
+        # Q = value_scale x the head's output. Adam moves each weight by about lr per step whatever the
+        # gradient's size, so an unscaled head needs thousands of steps just to reach values near
+        # R / (1 - gamma) (10 at gamma 0.9); in those units the head's outputs are O(1) (a persistent buffer:
+        # the checkpoint carries it)
+        self.register_buffer("value_scale", torch.tensor(float(value_scale)))
         self.see_others = cfg.see_others
         self.encoder = MLP(in_features=feature_size(n_users, n_uavs, cfg.see_others), out_features=cfg.encoder,
                            num_cells=[], activate_last_layer=True, activation_class=nn.ReLU)
@@ -187,10 +193,10 @@ class FleetQNetwork(nn.Module):
 
     def _q(self, out: torch.Tensor) -> torch.Tensor:
         """The head's output as Q-values (dueling: ``V + A - mean(A)``; the mask is applied afterwards)."""
-        if not self.dueling:
-            return out
-        value, adv = out[..., :1], out[..., 1:]
-        return value + adv - adv.mean(dim=-1, keepdim=True)
+        if self.dueling:
+            value, adv = out[..., :1], out[..., 1:]
+            out = value + adv - adv.mean(dim=-1, keepdim=True)
+        return out * self.value_scale
 
 
 def masked(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -216,9 +222,9 @@ class FleetLearner(nn.Module):
     network is a copy of it). ``mix(q [..., M, 1], feats [..., M, F]) -> [..., 1]`` (``independent``: the
     per-UAV values unchanged, ``[..., M, 1]``)."""
 
-    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig):
+    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0):
         super().__init__()
-        self.net = FleetQNetwork(n_users, n_uavs, cfg)
+        self.net = FleetQNetwork(n_users, n_uavs, cfg, value_scale)
         self.kind = cfg.mixer
         F = feature_size(n_users, n_uavs, cfg.see_others)
         if cfg.mixer == "vdn":

@@ -136,7 +136,7 @@ def load_fleet(path: str | Path, world: WorldConfig | None = None
     if world is None:
         world = trained
     check_fleet_world(world, trained.n_users, int(blob["n_uavs"]), path)
-    learner = FleetLearner(trained.n_users, trained.n_uavs, cfg)
+    learner = FleetLearner(trained.n_users, trained.n_uavs, cfg, value_scale(trained, cfg))
     try:
         learner.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -153,6 +153,11 @@ def load_fleet_policy(path: str | Path, world: WorldConfig | None = None) -> Fle
 
 
 # ------------------------------------------------------------------------------------------- training
+def value_scale(world: WorldConfig, cfg: FleetDQNConfig) -> float:
+    """One UAV's largest discounted return, ``R / (1 - gamma)``: the network's unit of value."""
+    return float(world.reward / (1.0 - cfg.gamma))
+
+
 def reference_line(world: WorldConfig, gamma: float) -> dict | None:
     """The exact team optimum (shared observations; on a decentralised world the centralised reference)
     where the team solver holds the world (M = 2, N <= 5), else None."""
@@ -178,7 +183,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     M, N = world.n_uavs, world.n_users
-    learner = FleetLearner(N, M, cfg)
+    learner = FleetLearner(N, M, cfg, value_scale(world, cfg))
     target = copy_network(learner)
     optim = torch.optim.Adam(learner.parameters(), lr=cfg.lr)
     run_dir = new_run_dir(logs_dir, name)
