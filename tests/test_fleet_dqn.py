@@ -31,6 +31,7 @@ from cw_marl.learners.fleet_train import (
     load_fleet_policy,
     save_fleet_checkpoint,
     train_fleet,
+    value_scale,
 )
 from cw_marl.model import make_world
 from cw_marl.model.validation import ConfigError
@@ -144,12 +145,13 @@ def test_vdn_mixes_by_the_sum_and_its_target_sums_the_uavs_next_values():
     assert float(loss.detach()) == pytest.approx(float(np.mean((pred - y)[trained] ** 2)), rel=1e-4)
 
 
-def test_independent_learners_regress_each_uav_on_the_team_reward():
-    learner, batch, cfg = _batch(mixer="independent")
+@pytest.mark.parametrize("mixer", ["independent", "qmix"])
+def test_independent_and_qmix_losses_train_every_weight(mixer):
+    learner, batch, cfg = _batch(mixer=mixer)
     loss, _ = td_loss(learner, learner, batch, cfg)
     assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
-    assert all(p.grad is not None for p in learner.net.parameters())
+    assert all(p.grad is not None for p in learner.parameters())
 
 
 def test_collector_reward_is_the_team_reward():
@@ -173,13 +175,14 @@ def _action_td(action):
 
 def test_checkpoint_round_trip_and_refusals(tmp_path):
     world = _world()
-    cfg = FleetDQNConfig(**{**TINY.to_dict(), "mixer": "qmix"})
-    learner = FleetLearner(4, 2, cfg)
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "mixer": "qmix", "scale_values": True})
+    learner = FleetLearner(4, 2, cfg, value_scale(world, cfg))
     path = save_fleet_checkpoint(tmp_path / "fleet.pt", world, cfg, learner)
     blob = torch.load(path, weights_only=True)
     assert blob["n_uavs"] == 2 and blob["mixer"] == "qmix" and blob["learner"]["mixer"] == "qmix"
     w2, cfg2, l2 = load_fleet(path)
     assert w2.env_kwargs() == world.env_kwargs() and cfg2 == cfg
+    assert float(l2.net.value_scale) == pytest.approx(1.0 / (1.0 - 0.9))  # R / (1 - gamma), from the file
     for a, b in zip(learner.state_dict().values(), l2.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     ev = [evaluate(world, FleetBatchedPolicy(world, n), 0.9, episodes=64, seed=0, batch_size=64).mean_return

@@ -21,8 +21,8 @@ announced targets the coordinated fleet baselines read; off by default).
 
 **Network** (weights shared by the ``M`` UAVs, one GRU state per UAV): features -> torchrl ``MLP``
 encoder -> ``nn.GRU`` (the UAV axis folded into the batch) -> ``MLP`` head -> Q-values ``[..., M, N]``
-(``dueling``: a state value plus mean-centred advantages) in units of ``R / (1 - gamma)``
-(``value_scale``: the head's outputs stay O(1)), masked to the legal targets.
+(``dueling``: a state value plus mean-centred advantages; ``scale_values``: in units of
+``R / (1 - gamma)``), masked to the legal targets.
 
 **Learners on the team reward** (``mixer``): ``"vdn"`` (torchrl's ``VDNMixer``: ``Q_tot = sum_m Q_m``,
 target ``r + gamma sum_m Q'_m(next, a*_m)``), ``"qmix"`` (torchrl's ``QMixer`` over the concatenated
@@ -83,6 +83,8 @@ class FleetDQNConfig:
     head: int = 64
     qmix_embed: int = 32
     dueling: bool = False                 # head = state value + advantages (mean-centred), Wang et al. 2016
+    scale_values: bool = False            # Q in units of R / (1 - gamma) (fleet_train.value_scale); measured
+                                          # no better in 3-minute runs (docs/dqn.md, "Fleets")
     see_others: bool = False              # other UAVs' positions / flight targets as an input
     total_frames: int = 5_000_000         # --minutes stops earlier
     eval_every_frames: int = 100_000
@@ -103,7 +105,7 @@ class FleetDQNConfig:
         check_int("n_step", self.n_step, 1, self.slice_len - 1)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)
-        for name in ("see_others", "dueling"):
+        for name in ("see_others", "dueling", "scale_values"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_real("lr", self.lr, 0.0, 1.0, low_open=True)
@@ -239,7 +241,7 @@ class FleetLearner(nn.Module):
         if self.mixer is None:
             return q
         if self.kind == "qmix":
-            return self.mixer(q, feats.flatten(-2))
+            return self.mixer(q, feats.flatten(-2).contiguous())  # QMixer views its state
         return self.mixer(q)
 
 

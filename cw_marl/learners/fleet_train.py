@@ -154,8 +154,9 @@ def load_fleet_policy(path: str | Path, world: WorldConfig | None = None) -> Fle
 
 # ------------------------------------------------------------------------------------------- training
 def value_scale(world: WorldConfig, cfg: FleetDQNConfig) -> float:
-    """One UAV's largest discounted return, ``R / (1 - gamma)``: the network's unit of value."""
-    return float(world.reward / (1.0 - cfg.gamma))
+    """The network's unit of value: one UAV's largest discounted return ``R / (1 - gamma)`` with
+    ``scale_values``, else 1."""
+    return float(world.reward / (1.0 - cfg.gamma)) if cfg.scale_values else 1.0
 
 
 def reference_line(world: WorldConfig, gamma: float) -> dict | None:
