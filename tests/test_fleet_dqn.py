@@ -220,3 +220,22 @@ def test_a_short_training_run_beats_random_and_writes_its_run_folder(tmp_path):
     ev_fleet = evaluate(world, load_fleet_policy(result.model_path), 0.9, episodes=1000, seed=7).mean_return
     # random ~2.0 here (flights earn nothing); always staying ~10.0, the team optimum 10.46
     assert ev_fleet > 2.5 * ev_random
+
+
+def test_the_registry_builder_finds_a_checkpoint_of_this_world_or_says_why(tmp_path):
+    from cw_marl.learners.fleet_train import build_fleet_policy, is_fleet_checkpoint
+    from cw_marl.policies.registry import PolicySettings, PolicyUnavailableError
+
+    world = _world()
+    settings = PolicySettings(models_dir=tmp_path, progress=False)
+    with pytest.raises(PolicyUnavailableError, match="no fleet checkpoint"):
+        build_fleet_policy(world, 0.9, settings)
+    with pytest.raises(PolicyUnavailableError, match="n_uavs >= 2"):
+        build_fleet_policy(_world(n_uavs=1), 0.9, settings)
+    cfg = FleetDQNConfig(**TINY.to_dict())
+    path = save_fleet_checkpoint(tmp_path / "mine.pt", world, cfg, FleetLearner(4, 2, cfg))
+    assert is_fleet_checkpoint(path) and not is_fleet_checkpoint(tmp_path / "absent.pt")
+    policy, detail = build_fleet_policy(world, 0.9, settings)
+    assert detail == str(path) and isinstance(policy, FleetBatchedPolicy)
+    with pytest.raises(PolicyUnavailableError):  # another world: not this checkpoint
+        build_fleet_policy(_world(share=False), 0.9, settings)

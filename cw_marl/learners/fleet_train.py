@@ -290,3 +290,46 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
 
     curve = write_learning_curve(run_dir)
     return TrainResult(name, run_dir, best_path, None, frames, frames, updates, best, seconds, stopped_by, curve, ref)
+
+
+# ------------------------------------------------------------------------------------- for the registry
+def is_fleet_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` is a readable fleet checkpoint (for ``cw-marl evaluate`` to pick its loader)."""
+    try:
+        read_fleet_checkpoint(path)
+    except ConfigError:
+        return False
+    return True
+
+
+def find_fleet_checkpoint(world: WorldConfig, models_dir: str | Path, gamma: float) -> Path | None:
+    """The newest fleet checkpoint in ``models_dir`` trained on exactly ``world`` with this ``gamma``."""
+    root = Path(models_dir)
+    found = []
+    for path in sorted(root.glob("*.pt")) if root.is_dir() else []:
+        try:
+            blob = read_fleet_checkpoint(path)
+        except ConfigError:
+            continue
+        if blob["world"] == world.env_kwargs() and blob["learner"].get("gamma") == gamma:
+            found.append(path)
+    return max(found, key=lambda p: p.stat().st_mtime) if found else None
+
+
+def build_fleet_policy(world: WorldConfig, gamma: float, settings) -> tuple[FleetBatchedPolicy, str]:
+    """The registry's ``fleet_dqn``: ``settings.dqn_model`` if it is a fleet checkpoint, else one of this
+    world in ``settings.models_dir``, else (``settings.train``) a fresh ``train_fleet`` run of
+    ``settings.train_minutes`` under ``logs/``; ``PolicyUnavailableError`` otherwise."""
+    from cw_marl.policies.registry import PolicyUnavailableError
+
+    if world.n_uavs < 2:
+        raise PolicyUnavailableError("the learned fleet needs n_uavs >= 2 (one UAV: dqn)")
+    path = settings.dqn_model if settings.dqn_model is not None and is_fleet_checkpoint(settings.dqn_model) else None
+    path = path or find_fleet_checkpoint(world, settings.models_dir, gamma)
+    if path is None and settings.train:
+        name = f"fleet_{world.topology.name}{world.n_users}_m{world.n_uavs}"
+        path = train_fleet(world, FleetDQNConfig(gamma=gamma), name, minutes=settings.train_minutes).model_path
+    if path is None:
+        raise PolicyUnavailableError(f"no fleet checkpoint in {settings.models_dir}/ for this world (pass --train "
+                                     f"to train one)")
+    return load_fleet_policy(path, world), str(path)
