@@ -312,6 +312,8 @@ def cmd_train(args: argparse.Namespace) -> None:
         from cw_marl.model.validation import check_real
 
         check_real("minutes", args.minutes, 0.0, 1e6, low_open=True)
+    if world.n_uavs > 1 or args.mixer is not None or args.share_observations:
+        return _train_fleet(args, run, world, cfg)
     try:
         res = train(world, cfg, args.run or run, minutes=args.minutes, resume=args.resume, out=args.out,
                     force=args.force, reference=not args.no_optimum, progress=not args.json)
@@ -327,6 +329,33 @@ def cmd_train(args: argparse.Namespace) -> None:
     emit(out, args.json)
     if not args.json and res.published is None:
         print(f"publish it with: cw-marl promote {res.run_dir}   (to models/{res.run}.pt; --out PATH elsewhere)")
+
+
+def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
+    """``cw-marl train --n-uavs M`` (M > 1): the learned fleet (cw_marl/learners/fleet_train.py), one shared
+    recurrent Q-network with VDN by default (docs/dqn.md, "Fleets")."""
+    from dataclasses import replace
+
+    from cw_marl.learners.fleet_dqn import FleetDQNConfig
+    from cw_marl.learners.fleet_train import train_fleet
+
+    if world.n_uavs < 2:
+        raise CliError(f"n_uavs: --mixer and --share-observations train a fleet, give --n-uavs >= 2 (got "
+                       f"{world.n_uavs})")
+    for flag, given in (("--resume", args.resume), ("--out", args.out), ("--network", args.network)):
+        if given:
+            raise CliError(f"{flag}: not available for a fleet (--n-uavs {world.n_uavs}) yet; train it into "
+                           f"logs/runs/ and evaluate it with cw-marl evaluate --model RUN/best.pt")
+    if args.share_observations:
+        world = replace(world, share_observations=True)
+    fleet_cfg = FleetDQNConfig(gamma=cfg.gamma, seed=cfg.seed, mixer=args.mixer or "vdn").validated()
+    res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, progress=not args.json,
+                      reference=not args.no_optimum)
+    emit({"run": res.run, "run_dir": str(res.run_dir), "model": str(res.model_path), "n_uavs": world.n_uavs,
+          "share_observations": world.share_observations, "mixer": fleet_cfg.mixer, "frames": res.frames,
+          "updates": res.updates, "best_eval_return": res.best_eval, "reference": res.reference,
+          "learning_curve": None if res.learning_curve is None else str(res.learning_curve),
+          "seconds": round(res.seconds, 1), "stopped_by": res.stopped_by}, args.json)
 
 
 def cmd_promote(args: argparse.Namespace) -> None:
@@ -355,13 +384,18 @@ def cmd_plot(args: argparse.Namespace) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from cw_marl.evaluate import evaluate
     from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
+    from cw_marl.learners.fleet_train import is_fleet_checkpoint, load_fleet, load_fleet_policy, read_fleet_checkpoint
     from cw_marl.model.worlds import refuse_fleet_checkpoint
 
-    refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
-    policy = load_policy(args.model, world_override(args))
-    world = policy.world
-    gamma = policy.config.gamma if args.gamma is None else check_gamma(args.gamma)
-    ev = evaluate(world, policy.batched, gamma, episodes=args.episodes, seed=args.seed)
+    if is_fleet_checkpoint(args.model):  # a learned fleet: flags override its world like a DQN checkpoint's
+        fleet = load_fleet_policy(args.model, world_override(args, read_fleet_checkpoint(args.model)["world"]))
+        world, batched, trained_gamma = fleet.world, fleet, load_fleet(args.model)[1].gamma
+    else:
+        refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
+        policy = load_policy(args.model, world_override(args))
+        world, batched, trained_gamma = policy.world, policy.batched, policy.config.gamma
+    gamma = trained_gamma if args.gamma is None else check_gamma(args.gamma)
+    ev = evaluate(world, batched, gamma, episodes=args.episodes, seed=args.seed)
     out = {"model": args.model, "mean_return": ev.mean_return, "ci95": ev.ci95, "episodes": ev.episodes,
            "horizon_slots": ev.horizon, "gamma": gamma, "hit_rate": ev.hit_rate}
     if args.vs_optimal:
@@ -379,7 +413,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 EVALUATE_WORLD_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", *GRAPH_FLAGS)
 
 
-def world_override(args: argparse.Namespace):
+def world_override(args: argparse.Namespace, checkpoint_world: dict | None = None):
     """``cw-marl evaluate --model M [env flags]``: the checkpoint's world with the given flags over it (None
     where none is given). A new ``--topology`` drops the checkpoint's graph; the world is checked by
     ``make_world`` (errors name the field) and the network by ``load_policy`` (a gru/mlp one runs only on
@@ -390,7 +424,7 @@ def world_override(args: argparse.Namespace):
     given = {k: getattr(args, k) for k in EVALUATE_WORLD_FLAGS if getattr(args, k, None) is not None}
     if not given:
         return None
-    base = dict(read_checkpoint(args.model)["world"])
+    base = dict(read_checkpoint(args.model)["world"] if checkpoint_world is None else checkpoint_world)
     if "topology" in given:  # another topology: its own default travel slots unless --travel-slots says
         base.pop("travel_slots", None)
     if "n_users" in given:  # per-user p and q of another N would not fit: scalars stay, lists must be given
@@ -648,6 +682,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "of this name")
     p.add_argument("--no-optimum", action="store_true",
                    help="skip the exact optimum line of learning_curve.png (N <= 5: a minute or more)")
+    p.add_argument("--mixer", choices=["vdn", "qmix", "independent"], default=None,
+                   help="a fleet (--n-uavs > 1): value decomposition of the shared Q-network (default vdn)")
+    p.add_argument("--share-observations", action="store_true",
+                   help="a fleet with one team memory: every UAV knows what any UAV has seen")
     p.add_argument("--json", action="store_true")
     # every flag defaults to "not given": TrainDefaults < --config file < explicit flags
     p.set_defaults(func=cmd_train, topology=None, travel_slots=None, p=None, q=None, reward=None, n_uavs=None,

@@ -181,5 +181,5 @@ def test_a_single_uav_checkpoint_asked_to_fly_a_fleet_is_refused(capsys, tmp_pat
                          else []))
     assert rc == 2 and out == ""
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and "n_uavs" in lines[0] and "1 UAV" in lines[0] and "fleet checkpoints" in lines[0]
+    assert len(lines) == 1 and "n_uavs" in lines[0] and "1 UAV" in lines[0] and "train --n-uavs" in lines[0]
     assert not (tmp_path / "x.rrd").exists() and not (tmp_path / "c").exists()

@@ -239,3 +239,29 @@ def test_the_registry_builder_finds_a_checkpoint_of_this_world_or_says_why(tmp_p
     assert detail == str(path) and isinstance(policy, FleetBatchedPolicy)
     with pytest.raises(PolicyUnavailableError):  # another world: not this checkpoint
         build_fleet_policy(_world(share=False), 0.9, settings)
+
+
+def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path, monkeypatch, capsys):
+    """``cw-marl train --n-uavs 2`` trains the learned fleet into logs/runs/; ``cw-marl evaluate`` runs it
+    (same return as the evaluator on its policy) and refuses another fleet size in one line (exit 2)."""
+    import json
+
+    from cw_marl.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["train", "--topology", "ring", "--n-users", "4", "--n-uavs", "2", "--minutes", "0.03",
+                 "--no-optimum", "--run", "f", "--json"]) == 0
+    trained = json.loads(capsys.readouterr().out)
+    assert trained["n_uavs"] == 2 and trained["mixer"] == "vdn" and trained["stopped_by"] == "minutes"
+    model = trained["model"]
+    assert main(["evaluate", "--model", model, "--episodes", "300", "--seed", "3", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    world = load_fleet_policy(model).world
+    want = evaluate(world, load_fleet_policy(model), 0.9, episodes=300, seed=3).mean_return
+    assert got["mean_return"] == pytest.approx(want, rel=1e-12)
+    for argv, field in ((["evaluate", "--model", model, "--n-uavs", "3"], "n_uavs"),
+                        (["train", "--n-users", "4", "--mixer", "vdn"], "n_uavs"),
+                        (["train", "--n-users", "4", "--n-uavs", "2", "--out", "x.pt"], "--out")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"error: {field}" in err[0]

@@ -57,8 +57,8 @@ def refuse_fleet_checkpoint(path, checkpoint_world: dict, n_uavs: int | Sequence
     wrong = [int(m) for m in asked if int(m) != trained]
     if wrong:
         raise ConfigError(f"n_uavs: the checkpoint {path} flies {trained} UAV{'s' if trained != 1 else ''} "
-                          f"(its n_uavs = {trained}), got --n-uavs {','.join(map(str, asked))}; fleet checkpoints "
-                          f"do not exist yet (compare --n-uavs M runs the registry's fleet policies)")
+                          f"(its n_uavs = {trained}), got --n-uavs {','.join(map(str, asked))}; train a fleet "
+                          f"checkpoint with cw-marl train --n-uavs M (compare --n-uavs M runs the fleet rules)")
 
 
 def ring_worlds(pattern: str, users: Sequence[int] = RING_USERS, travel_slots: int = 2) -> list[WorldConfig]:

@@ -305,6 +305,8 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
                "Whittle with no two UAVs heading for one user"),
     PolicySpec("partition", "cw_marl.policies.fleet:build_partition", (),
                "each UAV patrols its own arc or segment, round robin inside it"),
+    PolicySpec("fleet_dqn", "cw_marl.learners.fleet_train:build_fleet_policy", ("load", "train"),
+               "the learned fleet: one recurrent Q-network shared by the UAVs, VDN (cw_marl/learners/fleet_dqn.py)"),
     PolicySpec("spaced_round_robin", "cw_marl.policies.fleet:build_spaced_round_robin", (),
                "ring: UAVs evenly spaced, all flying the same way round, never onto a claimed user"),
 )}
