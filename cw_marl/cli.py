@@ -116,6 +116,8 @@ def _jsonable(o):
 def cmd_bench(args: argparse.Namespace) -> None:
     from cw_marl import bench
 
+    if args.target != "train" and (args.draw is not None or args.frames is not None):
+        raise CliError(f"--draw and --frames are options of bench train, not of bench {args.target}")
     if args.target == "env":
         slots = args.slots or 20_000
         views = {"pettingzoo_slots_per_s": {},  # the default env: neighbour actions, users listed
@@ -348,9 +350,14 @@ def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
                            f"logs/runs/ and evaluate it with cw-marl evaluate --model RUN/best.pt")
     if args.share_observations:
         world = replace(world, share_observations=True)
+    from cw_marl.learners.dqn_train import TrainingError
+
     fleet_cfg = FleetDQNConfig(gamma=cfg.gamma, seed=cfg.seed, mixer=args.mixer or "vdn").validated()
-    res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, progress=not args.json,
-                      reference=not args.no_optimum)
+    try:
+        res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, progress=not args.json,
+                          reference=not args.no_optimum)
+    except TrainingError as exc:
+        raise CliError(str(exc)) from None
     emit({"run": res.run, "run_dir": str(res.run_dir), "model": str(res.model_path), "n_uavs": world.n_uavs,
           "share_observations": world.share_observations, "mixer": fleet_cfg.mixer, "frames": res.frames,
           "updates": res.updates, "best_eval_return": res.best_eval, "reference": res.reference,

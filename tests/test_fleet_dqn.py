@@ -265,3 +265,10 @@ def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and f"error: {field}" in err[0]
+
+
+def test_settings_torchrl_would_crash_on_are_refused_naming_the_field():
+    with pytest.raises(ConfigError, match="^max_slots"):  # no slice fits in an episode
+        FleetDQNConfig(max_slots=10, slice_len=20).validated()
+    with pytest.raises(ConfigError, match="^replay_frames"):  # not one episode per env copy
+        FleetDQNConfig(replay_frames=100, batch_envs=64).validated()

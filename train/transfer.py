@@ -104,7 +104,8 @@ def key(target: dict) -> str:
 
 def settings_key(args: argparse.Namespace) -> dict:
     """What a finished target's numbers depend on besides the target and its reference (a match: skip it)."""
-    return {"minutes": args.minutes, "episodes": args.episodes, "eval_seed": args.eval_seed, "seed": args.seed}
+    return {"minutes": args.minutes, "episodes": args.episodes, "eval_seed": args.eval_seed, "seed": args.seed,
+            "clock": many_users.TRAIN_CLOCK}
 
 
 def _marker_ok(path: Path, d: dict, minutes: float) -> dict | None:

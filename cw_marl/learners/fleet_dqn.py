@@ -105,6 +105,9 @@ class FleetDQNConfig:
         check_int("n_step", self.n_step, 1, self.slice_len - 1)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)
+        # a slice lies inside one episode, and the replay holds at least one episode of every env copy
+        check_int("max_slots", self.max_slots, self.slice_len)
+        check_int("replay_frames", self.replay_frames, self.batch_envs * self.max_slots)
         for name in ("see_others", "dueling", "scale_values"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
