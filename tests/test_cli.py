@@ -69,7 +69,7 @@ def test_demo_runs_and_writes_what_it_names(capsys, tmp_path):
 # ------------------------------------------------------------------------- bad input versus bugs
 @pytest.mark.parametrize("argv, field", [
     (["train", "--topology", "ring", "--n-users", "3", "--minutes", "-1"], "minutes"),
-    (["train", "--topology", "ring", "--n-users", "3", "--n-uavs", "2"], "n_uavs"),
+    (["train", "--topology", "ring", "--n-users", "3", "--n-uavs", "4"], "n_uavs"),
     (["train", "--config", "no/such/file.toml"], "no such config file"),
     (["promote", "no_such_run_anywhere"], "no such run"),
     (["plot", "no_such_run_anywhere"], "no such run"),
