@@ -45,6 +45,17 @@ from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
 
+def check_optimiser(cfg) -> None:
+    """The optimiser and exploration settings every learner config shares (``lr``, ``lr_end``,
+    ``grad_clip``, ``tau``, ``eps_start``, ``eps_end``): one-line ConfigErrors naming the field."""
+    check_real("lr", cfg.lr, 0.0, 1.0, low_open=True)
+    check_real("lr_end", cfg.lr_end, 0.0, cfg.lr, low_open=True)
+    check_real("grad_clip", cfg.grad_clip, 0.0, 1e9, low_open=True)
+    check_real("tau", cfg.tau, 0.0, 1.0, low_open=True)
+    check_real("eps_start", cfg.eps_start, 0.0, 1.0)
+    check_real("eps_end", cfg.eps_end, 0.0, cfg.eps_start)
+
+
 @dataclass(frozen=True)
 class DQNConfig:
     """Every hyper-parameter of the learner (a ``[learner]`` table in the TOML configs)."""
@@ -96,12 +107,7 @@ class DQNConfig:
         check_choice("loss", self.loss, ("mse", "huber"))
         if not isinstance(self.previous_position, bool):
             raise ConfigError(f"previous_position must be true or false, got {self.previous_position!r}")
-        check_real("lr", self.lr, 0.0, 1.0, low_open=True)
-        check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
-        check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
-        check_real("tau", self.tau, 0.0, 1.0, low_open=True)
-        check_real("eps_start", self.eps_start, 0.0, 1.0)
-        check_real("eps_end", self.eps_end, 0.0, self.eps_start)
+        check_optimiser(self)
         return self
 
     @classmethod

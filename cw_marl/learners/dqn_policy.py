@@ -50,15 +50,22 @@ def save_checkpoint(path: str | Path, world: WorldConfig, cfg: DQNConfig, net: Q
     return path
 
 
-def read_checkpoint(path: str | Path) -> dict:
-    """Load and check a checkpoint; refuse (one-line :class:`ConfigError`) anything incompatible."""
+def load_blob(path: str | Path):
+    """The unpickled contents of a checkpoint file (``weights_only``), or a one-line :class:`ConfigError`
+    where there is no file or it does not unpickle; the format checks are the caller's."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such checkpoint")
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not our checkpoint"
         raise ConfigError(f"{path}: not a readable cw-marl checkpoint ({type(exc).__name__})") from None
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load and check a checkpoint; refuse (one-line :class:`ConfigError`) anything incompatible."""
+    path = Path(path)
+    blob = load_blob(path)
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ConfigError(f"{path}: not a {FORMAT} checkpoint")
     if blob.get("format_version") != FORMAT_VERSION:

@@ -49,7 +49,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
 from torchrl.modules import MLP, QMixer, VDNMixer
 
 from cw_marl.core import ObservationLayout
-from cw_marl.learners.dqn import K_SCALE
+from cw_marl.learners.dqn import K_SCALE, check_optimiser
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
@@ -111,12 +111,7 @@ class FleetDQNConfig:
         for name in ("see_others", "dueling", "scale_values"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
-        check_real("lr", self.lr, 0.0, 1.0, low_open=True)
-        check_real("lr_end", self.lr_end, 0.0, self.lr, low_open=True)
-        check_real("grad_clip", self.grad_clip, 0.0, 1e9, low_open=True)
-        check_real("tau", self.tau, 0.0, 1.0, low_open=True)
-        check_real("eps_start", self.eps_start, 0.0, 1.0)
-        check_real("eps_end", self.eps_end, 0.0, self.eps_start)
+        check_optimiser(self)
         return self
 
     @classmethod

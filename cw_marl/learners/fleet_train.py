@@ -31,7 +31,7 @@ from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
 from cw_marl.evaluate import evaluate
 from cw_marl.learners.dqn import copy_network, epsilon_at, learning_rate_at, seed_everything, soft_update
 from cw_marl.learners.dqn_policy import FORMAT as SINGLE_FORMAT
-from cw_marl.learners.dqn_policy import save_checkpoint
+from cw_marl.learners.dqn_policy import load_blob, save_checkpoint
 from cw_marl.learners.dqn_train import (
     EVAL_FIELDS,
     RunLogger,
@@ -105,12 +105,7 @@ def read_fleet_checkpoint(path: str | Path, n_uavs: int | None = None) -> dict:
     """Load and check a fleet checkpoint; refuse anything else in one line (``n_uavs``: the fleet size it is
     asked to fly, for the message about a single-UAV checkpoint)."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such checkpoint")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not our checkpoint"
-        raise ConfigError(f"{path}: not a readable cw-marl checkpoint ({type(exc).__name__})") from None
+    blob = load_blob(path)
     if isinstance(blob, dict) and blob.get("format") == SINGLE_FORMAT:
         asked = f"a fleet of {n_uavs}" if n_uavs else "a fleet"
         raise ConfigError(f"n_uavs: {path} is a single-UAV DQN checkpoint (n_uavs = 1) and cannot fly {asked}; "
