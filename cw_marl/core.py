@@ -239,6 +239,23 @@ def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memor
                     out[b, m, o_k + j] = k if seen else 0.0
 
 
+_KERNEL_ARRAYS = frozenset({"user_state", "position", "origin", "remaining", "edge_slots", "last_seen", "k_since_seen",
+                            "covered", "slot", "stream", "_p", "_q", "_travel", "_legal", "_reward32", "_uav_reward",
+                            "_user_service"})
+
+
+def _compiled_entry(dispatcher, args: tuple):
+    """The compiled overload ``dispatcher`` chose for arguments of exactly these numba types, called without
+    the dispatcher's per-call type resolution (~0.7 us of 18 arguments, a tenth of a PettingZoo slot).
+
+    Safe only for arguments of the same types: :meth:`BatchedCore.advance` passes its own arrays (fixed
+    dtypes, replaced only through ``__setattr__``, which drops this entry) and actions it made int64 and
+    C-contiguous. Falls back to the dispatcher where the overload is not found.
+    """
+    compiled = dispatcher.overloads.get(tuple(numba.typeof(a) for a in args))
+    return dispatcher if compiled is None else compiled.entry_point
+
+
 @dataclass
 class StepResult:
     """What one slot produced: ``uav_reward [B, M]`` and ``user_service [B, N]`` (float32)."""
@@ -265,11 +282,14 @@ class BatchedCore:
     def __init__(self, world: WorldConfig, batch_size: int, rng: np.random.Generator | None = None):
         if batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size}")
+        self._args: tuple | None = None  # the kernels' state arguments, cached (rebuilt if an array is replaced)
+        self._step_entry = None  # the step kernel's compiled overload for exactly these argument types
         self.world = world
         self.batch_size = B = int(batch_size)
         N, M = world.n_users, world.n_uavs
         self.rng = rng if rng is not None else np.random.default_rng()
         self._action_shape = (B, M)
+        self._action_buffer = np.zeros((B, M), dtype=np.int64)
         self._kernels = transition_kernels(N, M, world.share_observations)
         self._reward32 = np.float32(world.reward)
         self._p = np.ascontiguousarray(world.activity.p)
@@ -354,15 +374,41 @@ class BatchedCore:
         self.advance(actions)
         return StepResult(self._uav_reward.copy(), self._user_service.copy())
 
-    def advance(self, actions: np.ndarray) -> None:
+    def advance(self, actions: np.ndarray | None = None) -> None:
         """:meth:`step` without copying what the slot produced: it stays readable in :attr:`last_uav_reward`
-        and :attr:`last_user_service` until the next slot (for per-slot adapters such as the PettingZoo env)."""
-        actions = np.asarray(actions)
-        if actions.dtype != np.int64 or actions.shape != self._action_shape:
-            actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(self._action_shape)
-        bad = self._kernels.step(actions, self.stream, *self._state_args())
+        and :attr:`last_user_service` until the next slot (for per-slot adapters such as the PettingZoo env).
+
+        ``actions=None`` steps with the targets written into :attr:`action_buffer` (no conversion: the
+        per-slot adapters' path)."""
+        if actions is None:
+            actions = self._action_buffer
+        else:
+            actions = np.asarray(actions)
+            if actions.dtype != np.int64 or actions.shape != self._action_shape or not actions.flags.c_contiguous:
+                actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(self._action_shape)
+        args = self._args
+        if args is None:
+            args = self._args = self._state_args()
+        step = self._step_entry
+        if step is None:  # first slot on these arrays: the dispatcher picks (compiles or loads) the overload
+            bad = self._kernels.step(actions, self.stream, *args)
+            self._step_entry = _compiled_entry(self._kernels.step, (actions, self.stream, *args))
+        else:
+            bad = step(actions, self.stream, *args)
         if bad >= 0:
             self._raise_if_illegal(bad, actions)
+
+    @property
+    def action_buffer(self) -> np.ndarray:
+        """``[B, M]`` int64 targets that :meth:`advance` steps with when called without actions (the core's
+        own buffer: write into it, do not replace it)."""
+        return self._action_buffer
+
+    def __setattr__(self, name: str, value) -> None:
+        object.__setattr__(self, name, value)
+        if name in _KERNEL_ARRAYS:  # a state array replaced: the cached argument tuple and entry are stale
+            object.__setattr__(self, "_args", None)
+            object.__setattr__(self, "_step_entry", None)
 
     @property
     def last_uav_reward(self) -> np.ndarray:

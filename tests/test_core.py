@@ -151,3 +151,28 @@ def test_advance_is_step_without_the_copies():
     assert total > 0  # the UAVs served someone: the comparison saw non-zero rewards
     with pytest.raises(ValueError, match="outside its action mask"):
         b.advance(np.full((16, 2), 99))
+
+
+def test_advance_from_the_action_buffer_and_after_a_state_array_is_replaced():
+    """``advance()`` (no argument) steps with :attr:`action_buffer`, and a state array assigned anew is the
+    one the next slot advances (the cached kernel arguments follow the assignment)."""
+    world = make_world("ring", 4, 2, [0.1, 0.3, 0.2, 0.5], [0.9, 0.7, 0.8, 0.6])
+    a, b = (BatchedCore(world, 8, np.random.default_rng(7)) for _ in range(2))
+    rng = np.random.default_rng(1)
+    for t in range(40):
+        mask = a.action_mask()
+        acts = np.array([[rng.choice(np.flatnonzero(mask[i, 0]))] for i in range(8)])
+        a.advance(acts)
+        b.action_buffer[:] = acts
+        b.advance()
+        if t == 20:  # replace every state array of b by a copy: the old arrays must stop changing
+            old = b.remaining
+            for name in ("user_state", "position", "origin", "remaining", "edge_slots", "last_seen", "k_since_seen",
+                         "covered", "slot", "stream"):
+                setattr(b, name, getattr(b, name).copy())
+            frozen = old.copy()
+        assert np.array_equal(a.last_uav_reward, b.last_uav_reward)
+        for name in ("user_state", "position", "remaining", "k_since_seen", "slot"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert np.array_equal(old, frozen)  # the replaced array was left alone after the replacement
+    assert not np.array_equal(b.slot, 0)

@@ -161,7 +161,10 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         self._core = BatchedCore(self.world, 1, self.np_random)
         self._neighbour = NeighbourView(self.world.topology)
         self._targets = self.world.topology.action_targets.tolist()
-        self._actions = np.zeros((1, M), dtype=np.int64)
+        self._action_row = self._core.action_buffer[0]
+        self._uav_index = tuple(enumerate(self.uav_agents))
+        self._n_uav_agents = M
+        self._neighbour_view = action_space == "neighbour"
         self._slot = 0
         self._where: tuple[list, list] = ([], [])
         self._service = np.zeros(N, dtype=np.float32)
@@ -257,50 +260,54 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     def step(self, actions: dict):
         if not self.agents:
             raise ValueError("step() called on a finished episode (all agents truncated): call reset() first")
-        buf = self._actions[0]
-        neighbour = self.action_view == "neighbour"
+        buf = self._action_row  # the core's own action buffer (row of copy 0): advance() reads it unconverted
         position, remaining = self._where  # as of the last observation: the state the actions answer
-        A = self.n_actions
-        for m, agent in enumerate(self.uav_agents):
+        for m, agent in self._uav_index:
             try:
                 a = actions[agent]
             except KeyError:
-                raise ValueError(f"actions has no entry for {agent}; every UAV acts every slot "
-                                 "(in flight: any action continues)" if neighbour else
-                                 f"actions has no entry for {agent}; every UAV acts every slot "
-                                 "(in flight: its target)") from None
+                raise ValueError(self._missing_action(agent)) from None
             try:
                 a = int(a)
             except (TypeError, ValueError):
                 a = None
-            if neighbour:
-                if a is None or not 0 <= a < A:
-                    raise ValueError(f"action of {agent} must be an integer in [0, {A - 1}] (0 = stay, i = the "
-                                     f"i-th neighbour), got {actions[agent]!r}")
+            if self._neighbour_view:
+                if a is None or not 0 <= a < self.n_actions:
+                    raise ValueError(f"action of {agent} must be an integer in [0, {self.n_actions - 1}] (0 = stay, "
+                                     f"i = the i-th neighbour), got {actions[agent]!r}")
                 buf[m] = position[m] if remaining[m] else self._targets[position[m]][a]
             else:
                 if a is None:
                     raise ValueError(f"action of {agent} must be an integer in [0, {self.world.n_users - 1}], "
                                      f"got {actions[agent]!r}")
                 buf[m] = a
-        if len(actions) != len(self.uav_agents):
+        if len(actions) != self._n_uav_agents:
             self._check_extra_actions(actions)
-        self._core.advance(self._actions)  # illegal targets (target view) raise here, naming the UAV and its mask
+        self._core.advance()  # illegal targets (target view) raise here, naming the UAV and its mask
         self._slot += 1
         rows = self._rows
         self._service = service = rows[5]  # the core's buffer: last_user_service copies it
-        uav_rewards = rows[4].tolist()
-        if self.passive_users:
-            # every user's entry starts at 0 (a cached dict); only a UAV that earned a reward served someone
-            # (eq. 6: the user it hovered over), so only those users' service is read, not every user's
+        if self._n_uav_agents == 1:
+            r = rows[4].item()
+            if self.passive_users:
+                # every user's entry starts at 0 (a cached dict); a UAV that earned a reward served the user
+                # it hovered over (eq. 6), and alone it is that user's whole service
+                rewards = self._zero_rewards.copy()
+                rewards["uav_0"] = r
+                if r:
+                    rewards[self.user_agents[position[0]]] = r
+            else:
+                rewards = {"uav_0": r}
+        elif self.passive_users:
+            # as above; with several UAVs a served user's service is read from the core (served once)
             rewards = self._zero_rewards.copy()
-            for m, r in enumerate(uav_rewards):
+            for m, r in enumerate(rows[4].tolist()):
                 rewards[self.uav_agents[m]] = r
                 if r:
                     z = position[m]
                     rewards[self.user_agents[z]] = float(service[z])
         else:
-            rewards = dict(zip(self.uav_agents, uav_rewards, strict=True))
+            rewards = dict(zip(self.uav_agents, rows[4].tolist(), strict=True))
         obs = self._observe()
         if self._slot >= self._max_slots:
             self.agents, agents = [], self.agents
@@ -312,6 +319,10 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
             print(self.render())
         # terminations: every agent is live until the episode ends; infos: fresh dicts (callers may write to them)
         return obs, rewards, self._false.copy(), truncations, {a: {} for a in agents}
+
+    def _missing_action(self, agent: str) -> str:
+        return (f"actions has no entry for {agent}; every UAV acts every slot "
+                + ("(in flight: any action continues)" if self._neighbour_view else "(in flight: its target)"))
 
     def _check_extra_actions(self, actions: dict) -> None:
         for agent, a in actions.items():
@@ -331,17 +342,27 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         dicts and arrays are new every slot (copies of read-only table rows, or row views of a fresh kernel
         output), the users' arrays are two shared read-only ones, so a caller holding an earlier slot's dict
         never sees it change."""
-        position_row, remaining_row, covered_row, user_row = self._rows[:4]
+        position_row, remaining_row, covered_row, user_row, _, _ = self._rows
         position = position_row.tolist()
         flying = remaining_row.tolist()
         self._where = (position, flying)
         states = self._states
         if states is not None:  # "local": one table row per (z, r, c), no kernel call
             S = self._span
-            if len(position) == 1:
+            if self._n_uav_agents == 1:
                 o, k = states[(position[0] * S + flying[0]) * 2 + (covered_row.item() == 1)]
-                mask = (k.copy(),)
-                uavs = ({"observation": o.copy(), "action_mask": mask[0]},)
+                k = k.copy()
+                mask = (k,)
+                uav = {"observation": o.copy(), "action_mask": k}
+                self._live[0] = mask
+                if not self.passive_users:
+                    return {"uav_0": uav}
+                template = self._users_obs.get(user_row.tobytes())
+                if template is not None:
+                    obs = template.copy()
+                    obs["uav_0"] = uav
+                    return obs
+                uavs = (uav,)
             else:
                 pairs = [states[(z * S + r) * 2 + (c == 1)]
                          for z, r, c in zip(position, flying, covered_row.tolist(), strict=True)]
