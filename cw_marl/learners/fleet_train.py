@@ -53,7 +53,7 @@ from cw_marl.learners.fleet_dqn import (
     training_world,
 )
 from cw_marl.model.config import WorldConfig, make_world
-from cw_marl.model.validation import ConfigError
+from cw_marl.model.validation import ConfigError, check_choice
 
 FORMAT = "cw-marl-fleet-dqn"
 FORMAT_VERSION = 1
@@ -167,18 +167,24 @@ def reference_line(world: WorldConfig, gamma: float) -> dict | None:
 
 
 def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: str | Path = "logs",
-                minutes: float | None = None, progress: bool = False, reference: bool = False) -> TrainResult:
+                minutes: float | None = None, progress: bool = False, reference: bool = False,
+                clock: str = "wall") -> TrainResult:
     """Train the fleet of ``world`` (``n_uavs`` >= 1) in a new run folder ``<logs_dir>/runs/<name>-<time>/``.
 
     Stops at ``cfg.total_frames`` or after ``minutes``, then evaluates once more; ``best.pt`` is the best
     evaluated policy. ``reference``: solve the team optimum for the learning curve (M = 2, N <= 5).
+    ``clock``: what ``minutes`` counts, as in :func:`cw_marl.learners.dqn_train.train` (``"wall"`` or
+    ``"cpu"``, this process's CPU time, so runs side by side on shared cores get the same work).
     """
     cfg = cfg.validated()
+    check_choice("clock", clock, ("wall", "cpu"))
+    now = time.process_time if clock == "cpu" else time.perf_counter
     if minutes is not None and not (isinstance(minutes, (int, float)) and minutes > 0 and math.isfinite(minutes)):
         raise ConfigError(f"minutes must be a number > 0, got {minutes!r}")
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     M, N = world.n_uavs, world.n_users
+    cpu0 = time.process_time()
     learner = FleetLearner(N, M, cfg, value_scale(world, cfg))
     target = copy_network(learner)
     optim = torch.optim.Adam(learner.parameters(), lr=cfg.lr)
@@ -204,8 +210,8 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     stopped_by = "total_frames"
     frames_per_collect = cfg.batch_envs * cfg.steps_per_collect
     next_eval = cfg.eval_every_frames
-    t0 = time.perf_counter()
-    deadline = None if minutes is None else t0 + 60.0 * minutes
+    t0, c0 = time.perf_counter(), now()
+    deadline = None if minutes is None else c0 + 60.0 * minutes
 
     def evaluation() -> None:
         nonlocal eval_return, eval_ci, best
@@ -224,7 +230,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
 
     try:
         while frames < cfg.total_frames:
-            if deadline is not None and time.perf_counter() > deadline:
+            if deadline is not None and now() > deadline:
                 stopped_by = "minutes"
                 break
             eps = epsilon_at(cfg, frames)
@@ -232,7 +238,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
             frames += frames_per_collect
             done = frames / cfg.total_frames
             if deadline is not None:
-                done = max(done, (time.perf_counter() - t0) / (60.0 * minutes))
+                done = max(done, (now() - c0) / (60.0 * minutes))
             lr_now = learning_rate_at(cfg, done)
             if frames >= max(cfg.learning_starts, cfg.slice_len * cfg.batch_envs):
                 for _ in range(cfg.updates_per_collect):
@@ -275,7 +281,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
         logger.close()
         seconds = time.perf_counter() - t0
         info.update(frames=frames, slots=frames, updates=updates, best_eval=best, stopped_by=stopped_by,
-                    seconds=round(seconds, 1))
+                    seconds=round(seconds, 1), cpu_seconds=round(time.process_time() - cpu0, 1), clock=clock)
         _write_json(run_dir / "run.json", info)
     ref = reference_line(world, cfg.gamma) if reference else None
     if ref is not None:
