@@ -111,9 +111,11 @@ class PolicyClient:
     def models(self) -> list[dict]:
         return self.request("GET", "/v1/models")
 
-    def create_session(self, model: str) -> str:
+    def create_session(self, model: str, uav: int | None = None) -> str:
+        """A new session of ``model``; ``uav``: which UAV of a fleet model it flies (one session per UAV)."""
         # safe to resend: a lost answer leaves at most an unused session, which expires when idle
-        sid = self.request("POST", "/v1/sessions", {"model": model}, retry=True)["session_id"]
+        body = {"model": model} if uav is None else {"model": model, "uav": uav}
+        sid = self.request("POST", "/v1/sessions", body, retry=True)["session_id"]
         self._next_slot[sid] = 0
         return sid
 
@@ -161,6 +163,10 @@ class PolicyClient:
     def session(self, model: str, agent: str = "uav_0") -> RemotePolicy:
         return RemotePolicy(self, model, agent)
 
+    def fleet(self, model: str, n_uavs: int) -> RemoteFleet:
+        """A served fleet model as one policy for all its UAVs (a session per UAV, one request per slot)."""
+        return RemoteFleet(self, model, n_uavs)
+
 
 class RemotePolicy:
     """A served policy with the interface of ``cw_marl.load_policy``: ``reset()`` and
@@ -189,3 +195,38 @@ class RemotePolicy:
             except PolicyServiceError:
                 pass  # already expired
             self.session_id = None
+
+
+class RemoteFleet:
+    """A served fleet with the interface of ``LoadedFleetPolicy``: ``reset()`` and
+    ``act(observations) -> {uav_m: action}`` on the PettingZoo observations of every UAV. It holds one
+    session per UAV (``uav`` = m) and sends every UAV's act of a slot in one ``POST /v1/act``; each UAV
+    still acts on its own observation only (decentralised execution)."""
+
+    def __init__(self, client: PolicyClient, model: str, n_uavs: int):
+        self.client, self.model = client, model
+        self.agents = [f"uav_{m}" for m in range(n_uavs)]
+        self.session_ids: list[str] = []
+        self.last_q_values: list[list] | None = None
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode: fresh sessions (fresh GRU states)."""
+        self.close()
+        self.session_ids = [self.client.create_session(self.model, uav=m) for m in range(len(self.agents))]
+
+    def act(self, observations: dict) -> dict:
+        items = [(sid, observations[a]["observation"], observations[a]["action_mask"])
+                 for sid, a in zip(self.session_ids, self.agents, strict=True)]
+        results = self.client.act_many(items)
+        self.last_q_values = [r["q_values"] for r in results]
+        return {a: r["action"] for a, r in zip(self.agents, results, strict=True)}
+
+    def close(self) -> None:
+        for sid in self.session_ids:
+            try:
+                self.client.delete_session(sid)
+            except PolicyServiceError:
+                pass  # already expired
+        self.session_ids = []
+

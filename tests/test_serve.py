@@ -588,3 +588,78 @@ def test_fuzz_totals_and_still_healthy():
     o, m = _first_obs("ring4_hetero")
     assert call(FUZZ_APP, "POST", f"/v1/sessions/{FUZZ_SESSION()}/act",
                 json={"observation": o, "action_mask": m}).status_code == 200
+
+
+# ---------------------------------------------------------------------------------------------- fleets
+def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_path):
+    """A fleet checkpoint (M = 2, random weights: arbitrary but fixed actions) served by a real uvicorn
+    server: RemoteFleet (a session per UAV, one POST /v1/act per slot) drives the PettingZoo fleet env
+    exactly as LoadedFleetPolicy.act does (actions and Q-values), whose actions equal FleetBatchedPolicy's
+    (the evaluators' form) slot by slot on the batched core; bad uav fields are refused naming the field."""
+    from cw_marl.client import RemoteFleet
+    from cw_marl.core import BatchedCore
+    from cw_marl.learners.fleet_dqn import FleetDQNConfig, FleetLearner
+    from cw_marl.learners.fleet_train import FleetBatchedPolicy, LoadedFleetPolicy, save_fleet_checkpoint
+    from cw_marl.model import make_world
+
+    world = make_world("ring", 4, 2, [0.1, 0.3, 0.2, 0.5], [0.9, 0.7, 0.8, 0.6], n_uavs=2, share_observations=True,
+                       max_slots=40)
+    cfg = FleetDQNConfig(encoder=16, hidden=16, head=16)
+    torch.manual_seed(3)
+    learner = FleetLearner(4, 2, cfg)
+    save_fleet_checkpoint(tmp_path / "fleet2.pt", world, cfg, learner)
+    local = LoadedFleetPolicy(tmp_path / "fleet2.pt")
+    env = cw_marl.ChaseOrWaitEnv(**local.env_config)
+    app = create_app(ServeSettings(models_dir=tmp_path))
+    info = call(app, "GET", "/v1/models").json()
+    assert [(m["name"], m["kind"], m["n_uavs"]) for m in info] == [("fleet2", "fleet_dqn", 2)]
+    for body, field in (({"model": "fleet2"}, "uav"), ({"model": "fleet2", "uav": 2}, "uav"),
+                        ({"model": "fleet2", "uav": -1}, "uav")):
+        r = call(app, "POST", "/v1/sessions", json=body)
+        assert r.status_code == 422 and field in json.dumps(r.json()), r.text
+    port = free_port()
+    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=srv.run, daemon=True)
+    th.start()
+    try:
+        for _ in range(200):
+            if srv.started:
+                break
+            time.sleep(0.05)
+        with PolicyClient(f"http://127.0.0.1:{port}") as client:
+            remote = client.fleet("fleet2", 2)
+            assert isinstance(remote, RemoteFleet)
+            moves = 0
+            for seed in range(3):
+                obs, _ = env.reset(seed=seed)
+                local.reset()
+                remote.reset()
+                slot = 0
+                while env.agents:
+                    a_local = local.act(obs)
+                    assert remote.act(obs) == a_local, f"seed {seed} slot {slot}"
+                    for m, agent in enumerate(local.agents):
+                        legal = np.asarray(obs[agent]["action_mask"], dtype=bool)
+                        q = np.array([np.nan if v is None else v for v in remote.last_q_values[m]])
+                        assert np.allclose(q[legal], local.last_q_values[m][legal], rtol=0, atol=1e-5)
+                    moves += sum(a != int(np.argmax(obs[a_]["observation"][:4])) for a_, a in a_local.items())
+                    obs, *_ = env.step(a_local)
+                    slot += 1
+            remote.close()
+        assert moves > 0  # the random network flies: the comparison covers flights, not only stays
+    finally:
+        srv.should_exit = True
+        th.join(timeout=10)
+    # the evaluators' form, slot by slot on the batched core, fed the same observations
+    core_world = make_world(**{k: v for k, v in local.env_config.items() if k != "action_space"})
+    core = BatchedCore(core_world, 1, np.random.default_rng(11))
+    batched = FleetBatchedPolicy(core_world, local.net)
+    batched.reset(core)
+    local.reset()
+    for _ in range(40):
+        o = core.observations("memory")[0]
+        k = core.action_mask()[0]
+        obs = {f"uav_{m}": {"observation": o[m], "action_mask": k[m]} for m in range(2)}
+        want = batched.act(core)[0]
+        assert [local.act(obs)[f"uav_{m}"] for m in range(2)] == want.tolist()
+        core.step(want[None])

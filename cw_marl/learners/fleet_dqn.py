@@ -137,20 +137,26 @@ def feature_size(n_users: int, n_uavs: int, see_others: bool = False) -> int:
     return ObservationLayout(n_users, "memory").size + n_uavs + (n_users if see_others else 0)
 
 
-def fleet_features(obs: torch.Tensor, see_others: bool = False) -> torch.Tensor:
-    """``[..., M, D]`` memory-mode observations of the ``M`` UAVs -> ``[..., M, F]`` network inputs: each
-    UAV's own observation (``k`` in "long ago" units), its index one-hot and, with ``see_others``, how many
-    *other* UAVs hover over or head for each user."""
-    M, D = obs.shape[-2:]
-    lay = ObservationLayout.from_size(D, "memory")
+def uav_features(obs: torch.Tensor, uav: torch.Tensor, n_uavs: int) -> torch.Tensor:
+    """``[..., D]`` memory-mode observations of single UAVs with indices ``uav [...]`` (of a fleet of
+    ``n_uavs``) -> ``[..., D + n_uavs]`` network inputs: the observation (``k`` in "long ago" units) and the
+    UAV's index one-hot. What one UAV needs to act alone (the policy service's per-UAV sessions)."""
+    lay = ObservationLayout.from_size(obs.shape[-1], "memory")
     obs = obs.clone()
     obs[..., lay.k_since_seen] = (obs[..., lay.k_since_seen] / K_SCALE).clamp(max=1.0)
-    index = torch.eye(M, dtype=obs.dtype).expand(*obs.shape[:-1], M)
-    parts = [obs, index]
-    if see_others:
-        pos = obs[..., lay.position]                                  # [..., M, N]
-        parts.append(pos.sum(dim=-2, keepdim=True) - pos)
-    return torch.cat(parts, dim=-1)
+    return torch.cat([obs, torch.nn.functional.one_hot(uav, n_uavs).to(obs.dtype)], dim=-1)
+
+
+def fleet_features(obs: torch.Tensor, see_others: bool = False) -> torch.Tensor:
+    """``[..., M, D]`` memory-mode observations of the ``M`` UAVs -> ``[..., M, F]`` network inputs: each
+    UAV's :func:`uav_features` and, with ``see_others``, how many *other* UAVs hover over or head for each
+    user."""
+    M, D = obs.shape[-2:]
+    feats = uav_features(obs, torch.arange(M).expand(obs.shape[:-1]), M)
+    if not see_others:
+        return feats
+    pos = obs[..., ObservationLayout.from_size(D, "memory").position]  # [..., M, N]
+    return torch.cat([feats, pos.sum(dim=-2, keepdim=True) - pos], dim=-1)
 
 
 # -------------------------------------------------------------------------------------------- network

@@ -51,6 +51,7 @@ from cw_marl.learners.fleet_dqn import (
     td_loss,
     training_batch,
     training_world,
+    uav_features,
 )
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_choice
@@ -145,6 +146,64 @@ def load_fleet_policy(path: str | Path, world: WorldConfig | None = None) -> Fle
     """A fleet checkpoint as a batched policy for :func:`cw_marl.evaluate.evaluate` (``cw-marl evaluate``)."""
     world, _, learner = load_fleet(path, world)
     return FleetBatchedPolicy(world, learner.net)
+
+
+class LoadedFleetPolicy:
+    """A fleet checkpoint ready to drive ``ChaseOrWaitEnv(**env_config)`` (the fleet analogue of
+    ``cw_marl.load_policy``): ``act(observations)`` maps the UAVs' PettingZoo observations (memory mode,
+    target actions) to ``{uav_m: target}`` and keeps each UAV's GRU state between calls; ``reset()``
+    starts a new episode. Every UAV's state moves every slot, in flight too, as in training.
+
+    :meth:`uav_step` is one UAV acting on its own observation (decentralised execution): what the policy
+    service runs for a session per UAV. It equals :meth:`act` (and the evaluators' :class:`FleetBatchedPolicy`)
+    for networks without ``see_others``, which read nothing of the other UAVs.
+    """
+
+    def __init__(self, path: str | Path, world: WorldConfig | None = None):
+        self.path = Path(path)
+        self.world, self.config, learner = load_fleet(path, world)
+        self.net = learner.net
+        self.n_uavs = self.world.n_uavs
+        self.agents = [f"uav_{m}" for m in range(self.n_uavs)]
+        self.env_config = {**self.world.env_kwargs(), "obs_mode": "memory", "action_space": "target"}
+        self.uav_world = replace(self.world, obs_mode="memory")  # what one UAV's observation is checked against
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode (``seed`` for symmetry with env.reset; the policy is greedy)."""
+        self.state = self.net.initial_state(1)
+        self.last_q_values: np.ndarray | None = None
+
+    @torch.no_grad()
+    def act(self, observations: dict) -> dict:
+        from cw_marl.learners.dqn_policy import check_uav_observation
+
+        obs, masks = [], []
+        for agent in self.agents:
+            if agent not in observations:
+                raise ValueError(f"observations must hold every UAV ({', '.join(self.agents)}); {agent} is missing")
+            o, k, _, _ = check_uav_observation(self.uav_world, observations[agent]["observation"],
+                                               observations[agent]["action_mask"])
+            obs.append(o)
+            masks.append(k)
+        feats = fleet_features(torch.from_numpy(np.stack(obs))[None], self.net.see_others)
+        q, self.state = self.net.step(feats, self.state)
+        action = greedy(q, torch.from_numpy(np.stack(masks).astype(bool))[None])[0]
+        self.last_q_values = q[0].numpy()
+        return {agent: int(action[m]) for m, agent in enumerate(self.agents)}
+
+    @torch.no_grad()
+    def uav_step(self, uav: np.ndarray, obs: np.ndarray, mask: np.ndarray, state: torch.Tensor
+                 ) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+        """Rows of single UAVs: indices ``uav [B]``, checked observations ``obs [B, D]`` and masks ``[B, N]``,
+        GRU states ``[B, H]`` -> ``(target [B], q [B, N] unmasked, next state [B, H])``."""
+        if self.net.see_others:
+            raise ValueError("see_others: this fleet network reads the other UAVs' positions, so one UAV cannot "
+                             "act alone on its own observation")
+        feats = uav_features(torch.from_numpy(obs), torch.from_numpy(np.asarray(uav, dtype=np.int64)), self.n_uavs)
+        q, state = self.net.step(feats[:, None], state[:, None])
+        action = greedy(q[:, 0], torch.from_numpy(np.asarray(mask).astype(bool)))
+        return action.numpy(), q[:, 0].numpy(), state[:, 0]
 
 
 # ------------------------------------------------------------------------------------------- training

@@ -50,6 +50,9 @@ class _Body(BaseModel):
 
 class CreateSession(_Body):
     model: Annotated[str, Field(min_length=1, max_length=64, description="a served model's name")]
+    uav: Annotated[int | None, Field(ge=0, le=1023, description=(
+        "which UAV of a fleet model this session flies (required for a fleet: one session per UAV); a "
+        "single-UAV model takes none or 0"))] = None
 
 
 class ActRequest(_Body):
@@ -79,11 +82,14 @@ class BatchActResponse(BaseModel):
 class SessionCreated(BaseModel):
     session_id: str
     model: str
+    uav: int
     env_config: dict
 
 
 class ModelInfo(BaseModel):
     name: str
+    kind: str = Field(description="'dqn' (one UAV) or 'fleet_dqn' (a fleet: one session per UAV)")
+    n_uavs: int
     env_config: dict
     format_version: int
     observation_size: int
@@ -249,8 +255,9 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
     @app.post(f"/{API_VERSION}/sessions", response_model=SessionCreated, status_code=201,
               responses={404: {"description": "unknown model"}, 429: {"description": "session limit reached"}})
     async def create_session(body: CreateSession):
-        sess = store.create(body.model)
-        return {"session_id": sess.id, "model": sess.model, "env_config": store.models[sess.model].env_config}
+        sess = store.create(body.model, body.uav)
+        return {"session_id": sess.id, "model": sess.model, "uav": sess.uav,
+                "env_config": store.models[sess.model].env_config}
 
     @app.delete(f"/{API_VERSION}/sessions/{{session_id}}", response_model=Deleted,
                 responses={404: {"description": "session expired or unknown"}})

@@ -56,7 +56,93 @@ def check_model_name(name: str) -> str:
     return name
 
 
-def discover_models(models_dir: Path) -> dict[str, LoadedPolicy]:
+class ServedDQN:
+    """A single-UAV DQN checkpoint as the service runs it: a session is one UAV's episode, holding a
+    :class:`RecurrentMemory` that moves at decisions only (in flight it stands, as ``load_policy`` does)."""
+
+    kind = "dqn"
+    n_uavs = 1
+    format_version = FORMAT_VERSION
+
+    def __init__(self, policy: LoadedPolicy):
+        self.policy = policy
+        self.world = policy.world
+        self.env_config = policy.env_config
+        self.gamma = policy.config.gamma
+        self.observation_size = ObservationLayout.of(policy.world).size
+
+    def new_memory(self) -> RecurrentMemory:
+        pol = self.policy.batched
+        return RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users, pol.state_shape)
+
+    def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        return check_uav_observation(self.world, observation, action_mask)
+
+    def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
+        pol = self.policy.batched
+        memory = RecurrentMemory.cat([p.session.memory for p in batch])
+        action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel,
+                                        np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
+                                        np.array([p.position for p in batch]),
+                                        np.array([p.deciding for p in batch]), memory)
+        return [memory.row(i) for i in range(len(batch))], _answers(batch, action, q)
+
+
+class ServedFleet:
+    """A fleet checkpoint (:mod:`cw_marl.learners.fleet_train`) as the service runs it: **one session per
+    UAV** (``uav`` = its index in the fleet), each with its own GRU state, acting on that UAV's own
+    memory-mode observation (decentralised execution; on a shared-observation world the observation already
+    holds the team memory). The state moves every slot, in flight too, as in training: a controller acts for
+    every UAV every slot (``POST /v1/act`` with one item per UAV)."""
+
+    kind = "fleet_dqn"
+
+    def __init__(self, policy):
+        from cw_marl.learners.fleet_train import FORMAT_VERSION as FLEET_FORMAT_VERSION
+
+        self.format_version = FLEET_FORMAT_VERSION
+        if policy.net.see_others:
+            raise ValueError(f"{policy.path}: see_others: this fleet network reads the other UAVs' positions at "
+                             "every slot, which a session of one UAV does not have; the service serves fleets "
+                             "without it")
+        self.policy = policy
+        self.world = policy.uav_world
+        self.n_uavs = policy.n_uavs
+        self.env_config = policy.env_config
+        self.gamma = policy.config.gamma
+        self.observation_size = ObservationLayout.of(self.world).size
+
+    def new_memory(self):
+        return self.policy.net.initial_state(1)[:, 0]  # [1, H]
+
+    def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        return check_uav_observation(self.world, observation, action_mask)
+
+    def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
+        import torch
+
+        action, q, state = self.policy.uav_step(np.array([p.session.uav for p in batch]),
+                                                np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
+                                                torch.cat([p.session.memory for p in batch]))
+        return [state[i:i + 1] for i in range(len(batch))], _answers(batch, action, q)
+
+
+def _answers(batch: list[_Pending], action: np.ndarray, q: np.ndarray) -> list[dict]:
+    return [{"action": int(action[i]),
+             "q_values": [float(v) if legal else None for v, legal in zip(q[i], p.mask, strict=True)]}
+            for i, p in enumerate(batch)]
+
+
+def load_served(path: Path) -> ServedDQN | ServedFleet:
+    """A checkpoint as a served model: a fleet checkpoint (format ``cw-marl-fleet-dqn``) or a DQN one."""
+    from cw_marl.learners.fleet_train import LoadedFleetPolicy, is_fleet_checkpoint
+
+    if is_fleet_checkpoint(path):
+        return ServedFleet(LoadedFleetPolicy(path))
+    return ServedDQN(LoadedPolicy(path))
+
+
+def discover_models(models_dir: Path) -> dict[str, ServedDQN | ServedFleet]:
     """Every loadable ``*.pt`` directly in ``models_dir`` (``weights_only=True``). A file that fails to load
     for any reason (unreadable, foreign, a ``world`` that is not a keyword dict, weights of another shape)
     is skipped with its name and the reason on stderr, so one bad file does not take the service down."""
@@ -70,7 +156,7 @@ def discover_models(models_dir: Path) -> dict[str, LoadedPolicy]:
         if not MODEL_NAME.match(path.stem) or path.resolve().parent != root:
             continue
         try:
-            models[path.stem] = LoadedPolicy(path)
+            models[path.stem] = load_served(path)
         except ValueError as exc:  # our own one-line refusal already names the file
             print(f"cw-marl serve: skipping {path.name}: {exc}", file=sys.stderr)
         except Exception as exc:  # noqa: BLE001 - any failure of one file skips that file, never the service
@@ -91,7 +177,8 @@ class _Answer:
 class Session:
     id: str
     model: str
-    memory: RecurrentMemory
+    memory: object  # RecurrentMemory (a DQN) or a GRU state [1, H] (a fleet's UAV)
+    uav: int = 0  # the UAV's index in its fleet (0 for a single-UAV model)
     slot: int = 0  # acts answered: the memory moved (or, in flight, stood) this many times
     last_used: float = field(default_factory=time.monotonic)
     last: _Answer | None = None  # the latest answer, for a repeated request of its slot
@@ -151,7 +238,7 @@ class ModelBatcher:
     """Micro-batches the act requests of one model; the forward pass runs on the executor that ``executor()``
     returns (a worker thread) or, with ``executor=None``, on the event loop."""
 
-    def __init__(self, policy: LoadedPolicy, max_batch: int, max_wait_s: float,
+    def __init__(self, policy: ServedDQN | ServedFleet, max_batch: int, max_wait_s: float,
                  executor: Callable[[], concurrent.futures.Executor] | None = None):
         self.policy = policy
         self.max_batch = max_batch
@@ -204,18 +291,9 @@ class ModelBatcher:
             self.queue = rest
             await self._run(batch)
 
-    def _forward(self, batch: list[_Pending]) -> tuple[list[RecurrentMemory], list[dict]]:
+    def _forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
         """The batched greedy step and the answers; reads the sessions, writes nothing (worker thread)."""
-        pol = self.policy.batched
-        memory = RecurrentMemory.cat([p.session.memory for p in batch])
-        action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel,
-                                        np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
-                                        np.array([p.position for p in batch]),
-                                        np.array([p.deciding for p in batch]), memory)
-        answers = [{"action": int(action[i]),
-                    "q_values": [float(v) if legal else None for v, legal in zip(q[i], p.mask, strict=True)]}
-                   for i, p in enumerate(batch)]
-        return [memory.row(i) for i in range(len(batch))], answers
+        return self.policy.forward(batch)
 
     async def _run(self, batch: list[_Pending]) -> None:
         try:
@@ -250,7 +328,7 @@ class ModelBatcher:
 class SessionStore:
     """Sessions with a maximum count and idle expiry."""
 
-    def __init__(self, models: dict[str, LoadedPolicy], max_sessions: int, idle_seconds: float,
+    def __init__(self, models: dict[str, ServedDQN | ServedFleet], max_sessions: int, idle_seconds: float,
                  max_batch: int = 256, max_wait_s: float = 0.002, forward_thread: bool = True):
         self.models = models
         self.max_sessions = max_sessions
@@ -262,9 +340,9 @@ class SessionStore:
         self.batchers = {name: ModelBatcher(p, max_batch, max_wait_s, run_on) for name, p in models.items()}
 
     def describe_models(self) -> list[dict]:
-        return [{"name": name, "env_config": p.env_config, "format_version": FORMAT_VERSION,
-                 "observation_size": ObservationLayout.of(p.world).size,
-                 "n_actions": p.world.n_users, "gamma": p.config.gamma} for name, p in self.models.items()]
+        return [{"name": name, "kind": p.kind, "n_uavs": p.n_uavs, "env_config": p.env_config,
+                 "format_version": p.format_version, "observation_size": p.observation_size,
+                 "n_actions": p.world.n_users, "gamma": p.gamma} for name, p in self.models.items()]
 
     def expire(self) -> int:
         now = time.monotonic()
@@ -273,17 +351,24 @@ class SessionStore:
             del self.sessions[sid]
         return len(old)
 
-    def create(self, model: str) -> Session:
+    def create(self, model: str, uav: int | None = None) -> Session:
+        """A new session of ``model``; ``uav``: which UAV of a fleet model it flies (required there, one
+        session per UAV; a single-UAV model takes none or 0)."""
         check_model_name(model)
         if model not in self.models:
             raise ServiceError(404, f"model: unknown model {model!r}; GET /v1/models lists the served ones")
+        served = self.models[model]
+        if served.kind == "fleet_dqn" and (uav is None or not 0 <= uav < served.n_uavs):
+            raise ServiceError(422, f"uav: model {model!r} is a fleet of {served.n_uavs} UAVs, one session per UAV: "
+                                    f"give uav in [0, {served.n_uavs - 1}], got {uav!r}")
+        if served.kind == "dqn" and uav not in (None, 0):
+            raise ServiceError(422, f"uav: model {model!r} flies one UAV (n_uavs = 1): omit uav or give 0, got {uav!r}")
         self.expire()
         if len(self.sessions) >= self.max_sessions:
             raise ServiceError(429, f"session limit of {self.max_sessions} reached; DELETE finished sessions "
                                     f"(idle ones expire after {self.idle_seconds:g} s)")
         sid = secrets.token_urlsafe(16)
-        pol = self.models[model].batched
-        s = Session(sid, model, RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users, pol.state_shape))
+        s = Session(sid, model, served.new_memory(), uav=uav or 0)
         self.sessions[sid] = s
         return s
 
@@ -305,9 +390,8 @@ class SessionStore:
         """Look up the session, validate its observation and decide what ``slot`` gets (``ServiceError``
         naming the field: 422 bad input, 404 no session, 409 a slot out of turn). Changes nothing."""
         s = self.get(sid)
-        policy = self.models[s.model]
         try:
-            obs, mask, position, deciding = check_uav_observation(policy.world, observation, action_mask)
+            obs, mask, position, deciding = self.models[s.model].check(observation, action_mask)
         except ValueError as exc:
             raise ServiceError(422, f"{where}{exc}") from None
         p = _Pending(s, obs, mask, position, deciding, slot, obs.tobytes() + mask.tobytes())
