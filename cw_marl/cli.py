@@ -344,7 +344,7 @@ def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
     if world.n_uavs < 2:
         raise CliError(f"n_uavs: --mixer and --share-observations train a fleet, give --n-uavs >= 2 (got "
                        f"{world.n_uavs})")
-    for flag, given in (("--resume", args.resume), ("--out", args.out), ("--network", args.network)):
+    for flag, given in (("--resume", args.resume), ("--network", args.network)):
         if given:
             raise CliError(f"{flag}: not available for a fleet (--n-uavs {world.n_uavs}) yet; train it into "
                            f"logs/runs/ and evaluate it with cw-marl evaluate --model RUN/best.pt")
@@ -352,13 +352,23 @@ def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
         world = replace(world, share_observations=True)
     from cw_marl.learners.dqn_train import TrainingError
 
+    if args.out:  # before the training: a target that cannot be written fails now, not after it
+        from cw_marl.learners.dqn_train import check_publish_target
+
+        check_publish_target(args.out, args.force)
     fleet_cfg = FleetDQNConfig(gamma=cfg.gamma, seed=cfg.seed, mixer=args.mixer or "vdn").validated()
     try:
         res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, progress=not args.json,
                           reference=not args.no_optimum)
     except TrainingError as exc:
         raise CliError(str(exc)) from None
-    emit({"run": res.run, "run_dir": str(res.run_dir), "model": str(res.model_path), "n_uavs": world.n_uavs,
+    published = None
+    if args.out:
+        from cw_marl.learners.dqn_train import publish
+
+        published = publish(res.model_path, args.out, force=args.force)
+    emit({"run": res.run, "run_dir": str(res.run_dir), "model": str(published or res.model_path),
+          "published": None if published is None else str(published), "n_uavs": world.n_uavs,
           "share_observations": world.share_observations, "mixer": fleet_cfg.mixer, "frames": res.frames,
           "updates": res.updates, "best_eval_return": res.best_eval, "reference": res.reference,
           "learning_curve": None if res.learning_curve is None else str(res.learning_curve),

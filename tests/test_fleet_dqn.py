@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -250,10 +252,14 @@ def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path
 
     monkeypatch.chdir(tmp_path)
     assert main(["train", "--topology", "ring", "--n-users", "4", "--n-uavs", "2", "--minutes", "0.03",
-                 "--no-optimum", "--run", "f", "--json"]) == 0
+                 "--no-optimum", "--run", "f", "--out", "pub/f.pt", "--json"]) == 0
     trained = json.loads(capsys.readouterr().out)
     assert trained["n_uavs"] == 2 and trained["mixer"] == "vdn" and trained["stopped_by"] == "minutes"
     model = trained["model"]
+    assert Path(model) == Path("pub/f.pt") and trained["published"] == model  # --out publishes best.pt there
+    assert (Path(trained["run_dir"]) / "best.pt").read_bytes() == Path(model).read_bytes()
+    assert main(["promote", trained["run_dir"], "--out", "pub/g.pt", "--json"]) == 0  # promote: fleets too
+    assert json.loads(capsys.readouterr().out)["published"].endswith("g.pt") and Path("pub/g.pt").is_file()
     assert main(["evaluate", "--model", model, "--episodes", "300", "--seed", "3", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
     world = load_fleet_policy(model).world
@@ -261,7 +267,8 @@ def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path
     assert got["mean_return"] == pytest.approx(want, rel=1e-12)
     for argv, field in ((["evaluate", "--model", model, "--n-uavs", "3"], "n_uavs"),
                         (["train", "--n-users", "4", "--mixer", "vdn"], "n_uavs"),
-                        (["train", "--n-users", "4", "--n-uavs", "2", "--out", "x.pt"], "--out")):
+                        (["train", "--n-users", "4", "--n-uavs", "2", "--resume", "f"], "--resume"),
+                        (["train", "--n-users", "4", "--n-uavs", "2", "--out", model], "--out")):  # exists
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and f"error: {field}" in err[0]

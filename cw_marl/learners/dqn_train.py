@@ -215,7 +215,13 @@ def publish(src: str | Path, out: str | Path, force: bool = False) -> Path:
     The copy goes to a unique temporary file in ``out``'s folder first, then ``os.link`` (fails where ``out``
     exists, even if it appeared a moment ago) or, with ``force``, ``os.replace``.
     """
-    read_checkpoint(src)  # a checkpoint, not any file
+    try:
+        read_checkpoint(src)  # a checkpoint, not any file
+    except ConfigError:
+        from cw_marl.learners.fleet_train import is_fleet_checkpoint
+
+        if not is_fleet_checkpoint(src):  # a fleet checkpoint publishes the same way
+            raise
     out = check_publish_target(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
