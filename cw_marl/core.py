@@ -252,8 +252,9 @@ def _compiled_entry(dispatcher, args: tuple):
     dtypes, replaced only through ``__setattr__``, which drops this entry) and actions it made int64 and
     C-contiguous. Falls back to the dispatcher where the overload is not found.
     """
-    compiled = dispatcher.overloads.get(tuple(numba.typeof(a) for a in args))
-    return dispatcher if compiled is None else compiled.entry_point
+    compiled = getattr(dispatcher, "overloads", {}).get(tuple(numba.typeof(a) for a in args))
+    entry = getattr(compiled, "entry_point", None)  # numba internals: absent in another version -> dispatcher
+    return dispatcher if entry is None else entry
 
 
 @dataclass
