@@ -495,11 +495,22 @@ def cmd_inspect(args: argparse.Namespace) -> None:
         raise CliError("give exactly one of --model PATH or --policy NAME")
     if args.model:
         from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
+        from cw_marl.learners.fleet_train import is_fleet_checkpoint, load_fleet
         from cw_marl.model.worlds import refuse_fleet_checkpoint
 
-        refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
-        loaded = load_policy(args.model)
-        world, gamma, policy = loaded.world, loaded.config.gamma, loaded.batched
+        if is_fleet_checkpoint(args.model):  # a learned fleet: every UAV, its route and its memory
+            from dataclasses import replace
+
+            from cw_marl.learners.fleet_train import FleetBatchedPolicy, check_fleet_world
+
+            world, cfg, learner = load_fleet(args.model)
+            if args.n_uavs is not None:
+                check_fleet_world(replace(world, n_uavs=args.n_uavs), world.n_users, world.n_uavs, args.model)
+            gamma, policy = cfg.gamma, FleetBatchedPolicy(world, learner.net)
+        else:
+            refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
+            loaded = load_policy(args.model)
+            world, gamma, policy = loaded.world, loaded.config.gamma, loaded.batched
         name = Path(args.model).stem
     else:
         from cw_marl.policies import registry

@@ -260,6 +260,9 @@ def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path
     assert (Path(trained["run_dir"]) / "best.pt").read_bytes() == Path(model).read_bytes()
     assert main(["promote", trained["run_dir"], "--out", "pub/g.pt", "--json"]) == 0  # promote: fleets too
     assert json.loads(capsys.readouterr().out)["published"].endswith("g.pt") and Path("pub/g.pt").is_file()
+    assert main(["inspect", "--model", model, "--out", "f.rrd", "--episodes", "1", "--slots", "30", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)["files"][0]  # inspect flies the learned fleet (every UAV)
+    assert Path(rec["path"]).is_file() and rec["slots"] == 30
     assert main(["evaluate", "--model", model, "--episodes", "300", "--seed", "3", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
     world = load_fleet_policy(model).world
@@ -268,6 +271,7 @@ def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path
     for argv, field in ((["evaluate", "--model", model, "--n-uavs", "3"], "n_uavs"),
                         (["train", "--n-users", "4", "--mixer", "vdn"], "n_uavs"),
                         (["train", "--n-users", "4", "--n-uavs", "2", "--resume", "f"], "--resume"),
+                        (["inspect", "--model", model, "--n-uavs", "3"], "n_uavs"),
                         (["train", "--n-users", "4", "--n-uavs", "2", "--out", model], "--out")):  # exists
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
