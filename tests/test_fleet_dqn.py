@@ -283,3 +283,45 @@ def test_settings_torchrl_would_crash_on_are_refused_naming_the_field():
         FleetDQNConfig(max_slots=10, slice_len=20).validated()
     with pytest.raises(ConfigError, match="^replay_frames"):  # not one episode per env copy
         FleetDQNConfig(replay_frames=100, batch_envs=64).validated()
+
+
+def test_previous_position_is_where_each_uav_came_from_in_training_and_in_evaluation():
+    """With ``previous_position`` the collector's stored features end with each UAV's previous user, one-hot:
+    zeros until it first moves, then the user it left (checked against the core's own flights: the origin
+    the core reports in flight), and the evaluators' policy builds the same features on the same episode."""
+    from cw_marl.learners.dqn import copy_network
+    from cw_marl.learners.fleet_dqn import network_features
+
+    world = _world(n_users=5)
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "previous_position": True})
+    torch.manual_seed(1)
+    net = FleetLearner(5, 2, cfg).net
+    core = BatchedCore(world, 6, np.random.default_rng(2))
+    policy = FleetBatchedPolicy(world, net)
+    policy.reset(core)
+    expected = np.zeros((6, 2, 5))
+    moved = 0
+    for _ in range(40):
+        obs = torch.from_numpy(core.observations("memory"))
+        tracker_before = policy.previous.prev.clone()
+        flying = core.remaining > 0
+        origin = core.origin.copy()
+        # the core says where a UAV in flight came from (origin); a hovering UAV keeps its last one
+        for bb, mm in zip(*np.nonzero(flying), strict=True):
+            expected[bb, mm] = np.eye(5)[origin[bb, mm]]
+        actions = policy.act(core)
+        assert np.array_equal(policy.previous.prev.numpy(), expected), "previous position"
+        feats = network_features(net, obs, policy.previous)
+        assert feats.shape[-1] == feature_size(5, 2, False, True)
+        assert torch.equal(feats[..., -5:], policy.previous.prev)
+        moved += int((policy.previous.prev != tracker_before).any())
+        core.step(actions)
+    assert moved > 0
+    # the collector stores the same kind of features, and a short run trains with them
+    learner, batch, _ = _batch(cfg=cfg, world=world)
+    prev = batch["features"][..., -5:]
+    assert set(prev.unique().tolist()) <= {0.0, 1.0} and (prev.sum(-1) <= 1).all() and prev.sum() > 0
+    starts = batch["episode_start"][:, 0]
+    assert (prev[starts, 0] == 0).all()  # an episode's first slot: no previous position yet
+    loss, _ = td_loss(learner, copy_network(learner), batch, cfg)
+    assert torch.isfinite(loss)

@@ -591,7 +591,8 @@ def test_fuzz_totals_and_still_healthy():
 
 
 # ---------------------------------------------------------------------------------------------- fleets
-def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_path):
+@pytest.mark.parametrize("previous_position", [False, True])
+def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_path, previous_position):
     """A fleet checkpoint (M = 2, random weights: arbitrary but fixed actions) served by a real uvicorn
     server: RemoteFleet (a session per UAV, one POST /v1/act per slot) drives the PettingZoo fleet env
     exactly as LoadedFleetPolicy.act does (actions and Q-values), whose actions equal FleetBatchedPolicy's
@@ -604,7 +605,7 @@ def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_
 
     world = make_world("ring", 4, 2, [0.1, 0.3, 0.2, 0.5], [0.9, 0.7, 0.8, 0.6], n_uavs=2, share_observations=True,
                        max_slots=40)
-    cfg = FleetDQNConfig(encoder=16, hidden=16, head=16)
+    cfg = FleetDQNConfig(encoder=16, hidden=16, head=16, previous_position=previous_position)
     torch.manual_seed(3)
     learner = FleetLearner(4, 2, cfg)
     save_fleet_checkpoint(tmp_path / "fleet2.pt", world, cfg, learner)

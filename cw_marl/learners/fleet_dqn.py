@@ -86,6 +86,7 @@ class FleetDQNConfig:
     scale_values: bool = False            # Q in units of R / (1 - gamma) (fleet_train.value_scale); measured
                                           # no better in 3-minute runs (docs/dqn.md, "Fleets")
     see_others: bool = False              # other UAVs' positions / flight targets as an input
+    previous_position: bool = False       # the user each UAV was at before its current one, one-hot
     total_frames: int = 5_000_000         # --minutes stops earlier
     eval_every_frames: int = 100_000
     eval_episodes: int = 1_000
@@ -108,7 +109,7 @@ class FleetDQNConfig:
         # a slice lies inside one episode, and the replay holds at least one episode of every env copy
         check_int("max_slots", self.max_slots, self.slice_len)
         check_int("replay_frames", self.replay_frames, self.batch_envs * self.max_slots)
-        for name in ("see_others", "dueling", "scale_values"):
+        for name in ("see_others", "previous_position", "dueling", "scale_values"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_optimiser(self)
@@ -133,8 +134,41 @@ def training_world(world: WorldConfig, max_slots: int) -> WorldConfig:
     return replace(world, obs_mode="memory", max_slots=max_slots)
 
 
-def feature_size(n_users: int, n_uavs: int, see_others: bool = False) -> int:
-    return ObservationLayout(n_users, "memory").size + n_uavs + (n_users if see_others else 0)
+def feature_size(n_users: int, n_uavs: int, see_others: bool = False, previous_position: bool = False) -> int:
+    return (ObservationLayout(n_users, "memory").size + n_uavs + (n_users if see_others else 0)
+            + (n_users if previous_position else 0))
+
+
+class PreviousPosition:
+    """The user each UAV was at (or flying to) before its current one, one-hot ``[..., M, N]`` (zeros until
+    it first moves), tracked from the observations alone: when a UAV's one-hot position changes, the old one
+    becomes its previous position. After a flight that is where the UAV came from, so "keep going the same
+    way round" is a lookup (the single-UAV learner's ``previous_position``, docs/dqn.md).
+
+    ``update(obs)`` every slot with the new observations (idempotent for the same ones), ``clear(rows)``
+    where episodes restart (after ``update`` with their first observations)."""
+
+    def __init__(self, obs: torch.Tensor):
+        self._position = ObservationLayout.from_size(obs.shape[-1], "memory").position
+        self.last = obs[..., self._position].clone()
+        self.prev = torch.zeros_like(self.last)
+
+    def update(self, obs: torch.Tensor) -> torch.Tensor:
+        pos = obs[..., self._position]
+        changed = (pos != self.last).any(dim=-1, keepdim=True)
+        self.prev = torch.where(changed, self.last, self.prev)
+        self.last = pos.clone()
+        return self.prev
+
+    def clear(self, rows: torch.Tensor) -> None:
+        self.prev = torch.where(rows.reshape(-1, *([1] * (self.prev.dim() - 1))), 0.0, self.prev)
+
+
+def network_features(net: FleetQNetwork, obs: torch.Tensor, previous: PreviousPosition | None) -> torch.Tensor:
+    """What ``net`` reads: :func:`fleet_features` and, if it was built with ``previous_position``, the
+    tracker's previous positions (``previous`` already updated with ``obs``)."""
+    feats = fleet_features(obs, net.see_others)
+    return torch.cat([feats, previous.prev], dim=-1) if net.previous_position else feats
 
 
 def uav_features(obs: torch.Tensor, uav: torch.Tensor, n_uavs: int) -> torch.Tensor:
@@ -173,7 +207,9 @@ class FleetQNetwork(nn.Module):
         # the checkpoint carries it)
         self.register_buffer("value_scale", torch.tensor(float(value_scale)))
         self.see_others = cfg.see_others
-        self.encoder = MLP(in_features=feature_size(n_users, n_uavs, cfg.see_others), out_features=cfg.encoder,
+        self.previous_position = cfg.previous_position
+        self.encoder = MLP(in_features=feature_size(n_users, n_uavs, cfg.see_others, cfg.previous_position),
+                           out_features=cfg.encoder,
                            num_cells=[], activate_last_layer=True, activation_class=nn.ReLU)
         self.gru = nn.GRU(cfg.encoder, cfg.hidden, batch_first=True)
         self.dueling = cfg.dueling
@@ -232,7 +268,7 @@ class FleetLearner(nn.Module):
         super().__init__()
         self.net = FleetQNetwork(n_users, n_uavs, cfg, value_scale)
         self.kind = cfg.mixer
-        F = feature_size(n_users, n_uavs, cfg.see_others)
+        F = feature_size(n_users, n_uavs, cfg.see_others, cfg.previous_position)
         if cfg.mixer == "vdn":
             self.mixer = VDNMixer(n_agents=n_uavs, device="cpu")
         elif cfg.mixer == "qmix":
@@ -279,6 +315,7 @@ class FleetCollector:
         self.obs = td["uav", "observation"]                   # [B, M, D]
         self.mask = td["uav", "action_mask"]                  # [B, M, N]
         self.state = self.net.initial_state(B)
+        self.previous = PreviousPosition(self.obs)
         self.start = torch.ones(B, dtype=torch.bool)
         self.episode = torch.arange(B, dtype=torch.int64)
         self.next_episode = B
@@ -289,7 +326,7 @@ class FleetCollector:
         B = self.env.batch_size[0]
         rows = []
         for _ in range(steps):
-            feats = fleet_features(self.obs, self.net.see_others)
+            feats = network_features(self.net, self.obs, self.previous)
             q, next_state = self.net.step(feats, self.state)
             action = explore(q, self.mask, eps)
             out = self.env.step(TensorDict({("uav", "action"): action}, batch_size=[B]))["next"]
@@ -302,12 +339,15 @@ class FleetCollector:
                                     ("next", "truncated"): done.unsqueeze(-1)}, batch_size=[B]))
             self.state = next_state
             self.obs, self.mask = out["uav", "observation"], out["uav", "action_mask"]
+            self.previous.update(self.obs)
             self.start = torch.zeros(B, dtype=torch.bool)
             if done.any():  # truncation: new episodes in those copies
                 reset = self.env.reset(TensorDict({"_reset": done.unsqueeze(-1)}, batch_size=[B]))
                 self.obs = torch.where(done[:, None, None], reset["uav", "observation"], self.obs)
                 self.mask = torch.where(done[:, None, None], reset["uav", "action_mask"], self.mask)
                 self.state = torch.where(done[:, None, None], 0.0, self.state)
+                self.previous.update(self.obs)
+                self.previous.clear(done)
                 self.start = done.clone()
                 n_new = int(done.sum())
                 self.episode[done] = torch.arange(self.next_episode, self.next_episode + n_new)

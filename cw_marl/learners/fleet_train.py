@@ -45,9 +45,10 @@ from cw_marl.learners.fleet_dqn import (
     FleetDQNConfig,
     FleetLearner,
     FleetQNetwork,
-    fleet_features,
+    PreviousPosition,
     greedy,
     make_replay,
+    network_features,
     td_loss,
     training_batch,
     training_world,
@@ -75,11 +76,13 @@ class FleetBatchedPolicy:
     def reset(self, core: BatchedCore) -> None:
         check_fleet_world(core.world, self.net.n_users, self.net.n_uavs, "the fleet network")
         self.state = self.net.initial_state(core.batch_size)
+        self.previous = PreviousPosition(torch.from_numpy(core.observations("memory")))
 
     @torch.no_grad()
     def act(self, core: BatchedCore) -> np.ndarray:
-        feats = fleet_features(torch.from_numpy(core.observations("memory")), self.net.see_others)
-        q, self.state = self.net.step(feats, self.state)
+        obs = torch.from_numpy(core.observations("memory"))
+        self.previous.update(obs)
+        q, self.state = self.net.step(network_features(self.net, obs, self.previous), self.state)
         mask = torch.from_numpy(core.action_mask().astype(bool))
         return greedy(q, mask).numpy()
 
@@ -172,6 +175,7 @@ class LoadedFleetPolicy:
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode (``seed`` for symmetry with env.reset; the policy is greedy)."""
         self.state = self.net.initial_state(1)
+        self.previous: PreviousPosition | None = None  # from the episode's first observations
         self.last_q_values: np.ndarray | None = None
 
     @torch.no_grad()
@@ -186,24 +190,43 @@ class LoadedFleetPolicy:
                                                observations[agent]["action_mask"])
             obs.append(o)
             masks.append(k)
-        feats = fleet_features(torch.from_numpy(np.stack(obs))[None], self.net.see_others)
-        q, self.state = self.net.step(feats, self.state)
+        obs = torch.from_numpy(np.stack(obs))[None]
+        if self.previous is None:
+            self.previous = PreviousPosition(obs)
+        self.previous.update(obs)
+        q, self.state = self.net.step(network_features(self.net, obs, self.previous), self.state)
         action = greedy(q, torch.from_numpy(np.stack(masks).astype(bool))[None])[0]
         self.last_q_values = q[0].numpy()
         return {agent: int(action[m]) for m, agent in enumerate(self.agents)}
 
+    def uav_memory(self) -> dict:
+        """A fresh memory of one UAV for :meth:`uav_step`: its GRU state ``[1, H]`` and, for networks with
+        ``previous_position``, its last and previous one-hot positions ``[1, N]`` (None before its first slot)."""
+        return {"state": self.net.initial_state(1)[:, 0], "last": None, "prev": None}
+
     @torch.no_grad()
-    def uav_step(self, uav: np.ndarray, obs: np.ndarray, mask: np.ndarray, state: torch.Tensor
-                 ) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
-        """Rows of single UAVs: indices ``uav [B]``, checked observations ``obs [B, D]`` and masks ``[B, N]``,
-        GRU states ``[B, H]`` -> ``(target [B], q [B, N] unmasked, next state [B, H])``."""
+    def uav_step(self, uav: np.ndarray, obs: np.ndarray, mask: np.ndarray, memories: list[dict]
+                 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+        """Rows of single UAVs: indices ``uav [B]``, checked observations ``obs [B, D]``, masks ``[B, N]`` and
+        memories (:meth:`uav_memory`) -> ``(target [B], q [B, N] unmasked, next memories)``; the memories
+        given are not changed."""
         if self.net.see_others:
             raise ValueError("see_others: this fleet network reads the other UAVs' positions, so one UAV cannot "
                              "act alone on its own observation")
-        feats = uav_features(torch.from_numpy(obs), torch.from_numpy(np.asarray(uav, dtype=np.int64)), self.n_uavs)
-        q, state = self.net.step(feats[:, None], state[:, None])
+        obs_t = torch.from_numpy(obs)
+        feats = uav_features(obs_t, torch.from_numpy(np.asarray(uav, dtype=np.int64)), self.n_uavs)
+        previous = PreviousPosition(obs_t)  # rows without a past: their first slot
+        for i, m in enumerate(memories):
+            if m["last"] is not None:
+                previous.last[i], previous.prev[i] = m["last"], m["prev"]
+        previous.update(obs_t)
+        if self.net.previous_position:
+            feats = torch.cat([feats, previous.prev], dim=-1)
+        q, state = self.net.step(feats[:, None], torch.cat([m["state"] for m in memories])[:, None])
         action = greedy(q[:, 0], torch.from_numpy(np.asarray(mask).astype(bool)))
-        return action.numpy(), q[:, 0].numpy(), state[:, 0]
+        out = [{"state": state[i:i + 1, 0], "last": previous.last[i].clone(), "prev": previous.prev[i].clone()}
+               for i in range(len(memories))]
+        return action.numpy(), q[:, 0].numpy(), out
 
 
 # ------------------------------------------------------------------------------------------- training

@@ -112,19 +112,17 @@ class ServedFleet:
         self.gamma = policy.config.gamma
         self.observation_size = ObservationLayout.of(self.world).size
 
-    def new_memory(self):
-        return self.policy.net.initial_state(1)[:, 0]  # [1, H]
+    def new_memory(self) -> dict:
+        return self.policy.uav_memory()
 
     def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
         return check_uav_observation(self.world, observation, action_mask)
 
     def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
-        import torch
-
-        action, q, state = self.policy.uav_step(np.array([p.session.uav for p in batch]),
-                                                np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
-                                                torch.cat([p.session.memory for p in batch]))
-        return [state[i:i + 1] for i in range(len(batch))], _answers(batch, action, q)
+        action, q, memories = self.policy.uav_step(np.array([p.session.uav for p in batch]),
+                                                   np.stack([p.obs for p in batch]),
+                                                   np.stack([p.mask for p in batch]), [p.session.memory for p in batch])
+        return memories, _answers(batch, action, q)
 
 
 def _answers(batch: list[_Pending], action: np.ndarray, q: np.ndarray) -> list[dict]:
@@ -177,7 +175,7 @@ class _Answer:
 class Session:
     id: str
     model: str
-    memory: object  # RecurrentMemory (a DQN) or a GRU state [1, H] (a fleet's UAV)
+    memory: object  # RecurrentMemory (a DQN) or LoadedFleetPolicy.uav_memory() (a fleet's UAV)
     uav: int = 0  # the UAV's index in its fleet (0 for a single-UAV model)
     slot: int = 0  # acts answered: the memory moved (or, in flight, stood) this many times
     last_used: float = field(default_factory=time.monotonic)
