@@ -85,8 +85,28 @@ def world_of(spec: dict):
 
 
 def settings_key(args: argparse.Namespace) -> dict:
-    return {"minutes": args.minutes, "clock": TRAIN_CLOCK, "episodes": args.episodes, "eval_seed": args.eval_seed,
-            "search_episodes": args.search_episodes, "train_seed": args.train_seed}
+    key = {"minutes": args.minutes, "clock": TRAIN_CLOCK, "episodes": args.episodes, "eval_seed": args.eval_seed,
+           "search_episodes": args.search_episodes, "train_seed": args.train_seed}
+    if args.set:
+        key["learner"] = learner_changes(args.set)
+    return key
+
+
+def learner_changes(pairs: list[str]) -> dict:
+    """``--set KEY=VALUE`` pairs as ``FleetDQNConfig`` changes (VALUE read as JSON: true, 0.5, 64)."""
+    from cw_marl.learners.fleet_dqn import FleetDQNConfig
+
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--set: expected KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    FleetDQNConfig.from_dict({**FleetDQNConfig().to_dict(), **out})  # unknown keys and bad values: one line
+    return out
 
 
 def train_world(name: str, world, args: argparse.Namespace, out: Path) -> dict:
@@ -104,7 +124,7 @@ def train_world(name: str, world, args: argparse.Namespace, out: Path) -> dict:
             return {"run_dir": str(run_dir), "model": str(run_dir / "best.pt"), "frames": info["frames"],
                     "updates": info["updates"], "seconds": info["seconds"], "cpu_seconds": info.get("cpu_seconds"),
                     "reused": True}
-    cfg = FleetDQNConfig(gamma=GAMMA, seed=args.train_seed)
+    cfg = FleetDQNConfig(**{**learner_changes(args.set or []), "gamma": GAMMA, "seed": args.train_seed})
     res = train_fleet(world, cfg, name, logs_dir=out, minutes=args.minutes, clock=TRAIN_CLOCK)
     info_path = res.run_dir / "run.json"
     info = json.loads(info_path.read_text())
@@ -212,6 +232,8 @@ def main() -> None:
     ap.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes")
     ap.add_argument("--train-seed", type=int, default=0, help="seed of the training runs")
     ap.add_argument("--out", default="logs/fleet_study", help="results and training runs (OUT/runs/)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a learner setting changed from FleetDQNConfig() (repeatable), e.g. previous_position=true")
     ap.add_argument("--workers", type=int, default=1, help="worlds run side by side (one process and core each)")
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md")
     ap.add_argument("--report-only", action="store_true", help="re-render the report from finished worlds in --out")
@@ -220,6 +242,10 @@ def main() -> None:
         ap.error(f"--workers must be >= 1, got {args.workers}")
     if not args.minutes > 0:
         ap.error(f"--minutes must be > 0, got {args.minutes}")
+    try:
+        learner_changes(args.set)
+    except ValueError as exc:  # ConfigError is a ValueError: it names the key
+        ap.error(str(exc))
     names = list(DEFAULT_WORLDS)
     if args.only:
         names = [v.strip() for v in args.only.split(",") if v.strip()]
@@ -262,7 +288,8 @@ def main() -> None:
     (out / "results.json").write_text(json.dumps(results, indent=2))
     cmd = "python train/fleet_study.py " + " ".join(a for a in sys.argv[1:] if a != "--report-only")
     head = (f"Made by `{cmd}` (rings, travel slots {TRAVEL_SLOTS}, gamma {GAMMA}; {args.minutes:g} CPU-minutes of "
-            f"training per world with the default fleet learner, `FleetDQNConfig()`, seed {args.train_seed}; "
+            f"training per world with the fleet learner `FleetDQNConfig("
+            + ", ".join(f"{k}={v!r}" for k, v in learner_changes(args.set).items()) + f")`, seed {args.train_seed}; "
             f"{args.episodes:,} evaluation episodes per policy from seed {args.eval_seed}, common random numbers, "
             "paired 95% CIs).\n\n")
     md = head + report(results)
