@@ -12,8 +12,10 @@ baselines above it beyond the CI.
 Worlds (:data:`WORLDS`), rings with travel slots 2 and gamma 0.9, the UAVs starting evenly spaced:
 
 - ``ring{4,5}_homogeneous`` (p = 0.2, q = 0.8), ``ring{4,5}_hotcold`` (p = 0.3, 0.05, q = 0.9, 0.6
-  repeated), ``ring{4,5}_hetero`` (the users of ``draw_users(N, default_rng(15))``, the many-users
-  mixture), M = 2 with shared observations: against the team optimum;
+  repeated), ``ring{4,5}_mixed`` (a heterogeneous draw the team solver holds, :func:`_mixed`), M = 2 with
+  shared observations: against the team optimum; ``ring{4,5}_hetero`` (the users of
+  ``draw_users(N, default_rng(15))``, the many-users mixture with sticky users: no optimum fits the solver
+  there, so against the baselines);
 - ``ring{4,5}_homogeneous_decentralised``: each UAV its own memory, against the shared-observation
   optimum (the reference for decentralised fleets, docs/RESULTS.md "Fleet");
 - ``ring8_m2``, ``ring16_m3``, ``ring32_m4`` (homogeneous, shared): beyond the optimum, against the
@@ -49,6 +51,7 @@ from cw_marl.policies import registry  # noqa: E402
 GAMMA = 0.9
 TRAVEL_SLOTS = 2
 HETERO_SEED = 15  # the users of the fleet-size study's heterogeneous draw come from the same recipe
+MIXED_SEED = 15
 #: the baselines: every fleet policy of ``cw-marl compare`` but ``optimal`` (the reference) and ``random``
 BASELINES = tuple(n for n in registry.FLEET_POLICIES if n not in ("optimal", "random"))
 TRAIN_CLOCK = "cpu"  # what --minutes counts: one core's CPU minutes (train_fleet(clock="cpu"))
@@ -57,6 +60,16 @@ TRAIN_CLOCK = "cpu"  # what --minutes counts: one core's CPU minutes (train_flee
 def _hetero(n: int) -> tuple[list[float], list[float]]:
     _, p, q = draw_users(n, np.random.default_rng(HETERO_SEED))
     return [round(v, 3) for v in p], [round(v, 3) for v in q]
+
+
+def _mixed(n: int) -> tuple[list[float], list[float]]:
+    """A heterogeneous draw the team solver holds at N = 5: ``p ~ U(0.05, 0.35)``, ``q = min(p + U(0.2, 0.55),
+    0.9)``, two decimals (``q - p <= 0.55``, so the memory cap stays near 10; the many-users mixture's sticky
+    users, q >= 0.95, need caps near 100, over the solver's memory at N = 4 and 5)."""
+    rng = np.random.default_rng(MIXED_SEED)
+    p = rng.uniform(0.05, 0.35, n)
+    q = np.minimum(p + rng.uniform(0.2, 0.55, n), 0.9)
+    return [round(float(v), 2) for v in p], [round(float(v), 2) for v in q]
 
 
 def _world_specs() -> dict[str, dict]:
@@ -68,6 +81,8 @@ def _world_specs() -> dict[str, dict]:
         specs[f"ring{n}_homogeneous"] = dict(n_users=n, n_uavs=2, p=0.2, q=0.8, share=True)
         specs[f"ring{n}_hotcold"] = dict(n_users=n, n_uavs=2, p=hot_p, q=hot_q, share=True)
         specs[f"ring{n}_hetero"] = dict(n_users=n, n_uavs=2, p=hp, q=hq, share=True)
+        mp, mq = _mixed(n)
+        specs[f"ring{n}_mixed"] = dict(n_users=n, n_uavs=2, p=mp, q=mq, share=True)
     for n in (4, 5):
         specs[f"ring{n}_homogeneous_decentralised"] = dict(n_users=n, n_uavs=2, p=0.2, q=0.8, share=False)
     for n, m in ((8, 2), (16, 3), (32, 4)):
