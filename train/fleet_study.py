@@ -232,6 +232,19 @@ def report(results: list[dict]) -> str:
     return "\n".join(lines + detail) + "\n"
 
 
+def _command_args(argv: list[str]) -> list[str]:
+    """The command line to show beside the table: without the flags that only place the report."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in ("--section", "--title"):
+            skip = True
+        elif not a.startswith(("--section=", "--title=")):
+            out.append(a)
+    return out
+
+
 def _one_thread() -> None:
     import torch
 
@@ -251,6 +264,9 @@ def main() -> None:
                     help="a learner setting changed from FleetDQNConfig() (repeatable), e.g. previous_position=true")
     ap.add_argument("--workers", type=int, default=1, help="worlds run side by side (one process and core each)")
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md")
+    ap.add_argument("--section", default="fleet_learned", help="the RESULTS.md section --write-docs writes")
+    ap.add_argument("--title", default="The learned fleet against the team optimum and the fleet baselines (issue 15)",
+                    help="the section's heading")
     ap.add_argument("--report-only", action="store_true", help="re-render the report from finished worlds in --out")
     args = ap.parse_args()
     if args.workers < 1:
@@ -301,7 +317,7 @@ def main() -> None:
                     bar.update(1)
     results = [done[n] for n in names]
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    cmd = "python train/fleet_study.py " + " ".join(a for a in sys.argv[1:] if a != "--report-only")
+    cmd = "python train/fleet_study.py " + " ".join(a for a in _command_args(sys.argv[1:]) if a != "--report-only")
     head = (f"Made by `{cmd}` (rings, travel slots {TRAVEL_SLOTS}, gamma {GAMMA}; {args.minutes:g} CPU-minutes of "
             f"training per world with the fleet learner `FleetDQNConfig("
             + ", ".join(f"{k}={v!r}" for k, v in learner_changes(args.set).items()) + f")`, seed {args.train_seed}; "
@@ -312,8 +328,7 @@ def main() -> None:
     if args.write_docs:
         from cw_marl.viz.results_doc import write_section
 
-        write_section(ROOT / "docs" / "RESULTS.md", "fleet_learned",
-                      "## The learned fleet against the team optimum and the fleet baselines (issue 15)\n\n" + md)
+        write_section(ROOT / "docs" / "RESULTS.md", args.section, f"## {args.title}\n\n" + md)
     print(md)
     print(f"{len(results)} world(s) in {time.perf_counter() - t0:.0f} s; files in {out}/")
 
