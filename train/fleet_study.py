@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -232,19 +233,6 @@ def report(results: list[dict]) -> str:
     return "\n".join(lines + detail) + "\n"
 
 
-def _command_args(argv: list[str]) -> list[str]:
-    """The command line to show beside the table: without the flags that only place the report."""
-    out, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-        elif a in ("--section", "--title"):
-            skip = True
-        elif not a.startswith(("--section=", "--title=")):
-            out.append(a)
-    return out
-
-
 def _one_thread() -> None:
     import torch
 
@@ -317,7 +305,7 @@ def main() -> None:
                     bar.update(1)
     results = [done[n] for n in names]
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    cmd = "python train/fleet_study.py " + " ".join(a for a in _command_args(sys.argv[1:]) if a != "--report-only")
+    cmd = shlex.join(["python", "train/fleet_study.py", *(a for a in sys.argv[1:] if a != "--report-only")])
     head = (f"Made by `{cmd}` (rings, travel slots {TRAVEL_SLOTS}, gamma {GAMMA}; {args.minutes:g} CPU-minutes of "
             f"training per world with the fleet learner `FleetDQNConfig("
             + ", ".join(f"{k}={v!r}" for k, v in learner_changes(args.set).items()) + f")`, seed {args.train_seed}; "
