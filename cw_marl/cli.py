@@ -401,12 +401,12 @@ def cmd_plot(args: argparse.Namespace) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from cw_marl.evaluate import evaluate
     from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
-    from cw_marl.learners.fleet_train import is_fleet_checkpoint, load_fleet, load_fleet_policy, read_fleet_checkpoint
+    from cw_marl.learners.fleet_train import FleetBatchedPolicy, is_fleet_checkpoint, load_fleet, read_fleet_checkpoint
     from cw_marl.model.worlds import refuse_fleet_checkpoint
 
     if is_fleet_checkpoint(args.model):  # a learned fleet: flags override its world like a DQN checkpoint's
-        fleet = load_fleet_policy(args.model, world_override(args, read_fleet_checkpoint(args.model)["world"]))
-        world, batched, trained_gamma = fleet.world, fleet, load_fleet(args.model)[1].gamma
+        world, cfg, learner = load_fleet(args.model, world_override(args, read_fleet_checkpoint(args.model)["world"]))
+        batched, trained_gamma = FleetBatchedPolicy(world, learner.net), cfg.gamma
     else:
         refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
         policy = load_policy(args.model, world_override(args))

@@ -239,9 +239,10 @@ def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memor
                     out[b, m, o_k + j] = k if seen else 0.0
 
 
-_KERNEL_ARRAYS = frozenset({"user_state", "position", "origin", "remaining", "edge_slots", "last_seen", "k_since_seen",
-                            "covered", "slot", "stream", "_p", "_q", "_travel", "_legal", "_reward32", "_uav_reward",
-                            "_user_service"})
+#: the core's attributes the step and decision kernels take after ``(actions, stream)``, in their order
+_STATE_ARGS = ("user_state", "position", "origin", "remaining", "edge_slots", "last_seen", "k_since_seen", "covered",
+               "slot", "_p", "_q", "_travel", "_legal", "_reward32", "_uav_reward", "_user_service")
+_KERNEL_ARRAYS = frozenset((*_STATE_ARGS, "stream"))
 
 
 def _compiled_entry(dispatcher, args: tuple):
@@ -387,9 +388,7 @@ class BatchedCore:
             actions = np.asarray(actions)
             if actions.dtype != np.int64 or actions.shape != self._action_shape or not actions.flags.c_contiguous:
                 actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(self._action_shape)
-        args = self._args
-        if args is None:
-            args = self._args = self._state_args()
+        args = self._state_args()
         step = self._step_entry
         if step is None:  # first slot on these arrays: the dispatcher picks (compiles or loads) the overload
             bad = self._kernels.step(actions, self.stream, *args)
@@ -436,9 +435,10 @@ class BatchedCore:
         return self._uav_reward[:, 0].copy(), self._slots.copy()
 
     def _state_args(self) -> tuple:
-        return (self.user_state, self.position, self.origin, self.remaining, self.edge_slots, self.last_seen,
-                self.k_since_seen, self.covered, self.slot, self._p, self._q, self._travel, self._legal,
-                self._reward32, self._uav_reward, self._user_service)
+        """The kernels' :data:`_STATE_ARGS`, cached until one of them (or ``stream``) is assigned anew."""
+        if self._args is None:
+            self._args = tuple(getattr(self, name) for name in _STATE_ARGS)
+        return self._args
 
     def _raise_if_illegal(self, bad: int, actions: np.ndarray) -> None:
         if bad >= 0:

@@ -164,10 +164,14 @@ class PreviousPosition:
         self.prev = torch.where(rows.reshape(-1, *([1] * (self.prev.dim() - 1))), 0.0, self.prev)
 
 
-def network_features(net: FleetQNetwork, obs: torch.Tensor, previous: PreviousPosition | None) -> torch.Tensor:
-    """What ``net`` reads: :func:`fleet_features` and, if it was built with ``previous_position``, the
-    tracker's previous positions (``previous`` already updated with ``obs``)."""
-    feats = fleet_features(obs, net.see_others)
+def network_features(net: FleetQNetwork, obs: torch.Tensor, previous: PreviousPosition) -> torch.Tensor:
+    """What ``net`` reads: :func:`fleet_features` then :func:`with_previous`."""
+    return with_previous(net, fleet_features(obs, net.see_others), previous)
+
+
+def with_previous(net: FleetQNetwork, feats: torch.Tensor, previous: PreviousPosition) -> torch.Tensor:
+    """``feats`` and, if ``net`` was built with ``previous_position``, the tracker's previous positions
+    (``previous`` already updated with the slot's observations)."""
     return torch.cat([feats, previous.prev], dim=-1) if net.previous_position else feats
 
 

@@ -53,6 +53,7 @@ from cw_marl.learners.fleet_dqn import (
     training_batch,
     training_world,
     uav_features,
+    with_previous,
 )
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_choice
@@ -220,8 +221,7 @@ class LoadedFleetPolicy:
             if m["last"] is not None:
                 previous.last[i], previous.prev[i] = m["last"], m["prev"]
         previous.update(obs_t)
-        if self.net.previous_position:
-            feats = torch.cat([feats, previous.prev], dim=-1)
+        feats = with_previous(self.net, feats, previous)
         q, state = self.net.step(feats[:, None], torch.cat([m["state"] for m in memories])[:, None])
         action = greedy(q[:, 0], torch.from_numpy(np.asarray(mask).astype(bool)))
         out = [{"state": state[i:i + 1, 0], "last": previous.last[i].clone(), "prev": previous.prev[i].clone()}

@@ -56,7 +56,25 @@ def check_model_name(name: str) -> str:
     return name
 
 
-class ServedDQN:
+class _Served:
+    """What the store, the batcher and ``/v1/models`` read of a served checkpoint (the two kinds below)."""
+
+    kind: str
+    n_uavs: int
+    format_version: int
+
+    def __init__(self, policy, world, gamma: float):
+        self.policy = policy
+        self.world = world  # what one UAV's observation is checked against
+        self.env_config = policy.env_config
+        self.gamma = gamma
+        self.observation_size = ObservationLayout.of(world).size
+
+    def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        return check_uav_observation(self.world, observation, action_mask)
+
+
+class ServedDQN(_Served):
     """A single-UAV DQN checkpoint as the service runs it: a session is one UAV's episode, holding a
     :class:`RecurrentMemory` that moves at decisions only (in flight it stands, as ``load_policy`` does)."""
 
@@ -65,18 +83,11 @@ class ServedDQN:
     format_version = FORMAT_VERSION
 
     def __init__(self, policy: LoadedPolicy):
-        self.policy = policy
-        self.world = policy.world
-        self.env_config = policy.env_config
-        self.gamma = policy.config.gamma
-        self.observation_size = ObservationLayout.of(policy.world).size
+        super().__init__(policy, policy.world, policy.config.gamma)
 
     def new_memory(self) -> RecurrentMemory:
         pol = self.policy.batched
         return RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users, pol.state_shape)
-
-    def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
-        return check_uav_observation(self.world, observation, action_mask)
 
     def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
         pol = self.policy.batched
@@ -88,7 +99,7 @@ class ServedDQN:
         return [memory.row(i) for i in range(len(batch))], _answers(batch, action, q)
 
 
-class ServedFleet:
+class ServedFleet(_Served):
     """A fleet checkpoint (:mod:`cw_marl.learners.fleet_train`) as the service runs it: **one session per
     UAV** (``uav`` = its index in the fleet), each with its own GRU state, acting on that UAV's own
     memory-mode observation (decentralised execution; on a shared-observation world the observation already
@@ -105,18 +116,11 @@ class ServedFleet:
             raise ValueError(f"{policy.path}: see_others: this fleet network reads the other UAVs' positions at "
                              "every slot, which a session of one UAV does not have; the service serves fleets "
                              "without it")
-        self.policy = policy
-        self.world = policy.uav_world
+        super().__init__(policy, policy.uav_world, policy.config.gamma)
         self.n_uavs = policy.n_uavs
-        self.env_config = policy.env_config
-        self.gamma = policy.config.gamma
-        self.observation_size = ObservationLayout.of(self.world).size
 
     def new_memory(self) -> dict:
         return self.policy.uav_memory()
-
-    def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
-        return check_uav_observation(self.world, observation, action_mask)
 
     def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
         action, q, memories = self.policy.uav_step(np.array([p.session.uav for p in batch]),
