@@ -52,7 +52,7 @@ def _batch(cfg=TINY, world=None, mixer="vdn"):
     torch.manual_seed(0)
     world = world or _world()
     cfg = FleetDQNConfig(**{**cfg.to_dict(), "mixer": mixer})
-    learner = FleetLearner(world.n_users, world.n_uavs, cfg)
+    learner = FleetLearner(world.n_users, world.n_uavs, cfg, 1.0, world.topology.travel)
     env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=0, world=training_world(world, cfg.max_slots))
     collector = FleetCollector(env, learner.net)
     replay = make_replay(cfg)
@@ -325,3 +325,91 @@ def test_previous_position_is_where_each_uav_came_from_in_training_and_in_evalua
     assert (prev[starts, 0] == 0).all()  # an episode's first slot: no previous position yet
     loss, _ = td_loss(learner, copy_network(learner), batch, cfg)
     assert torch.isfinite(loss)
+
+
+def test_the_per_target_head_reads_each_targets_own_entries_and_round_trips():
+    """``q_head = "per_target"``: target ``j``'s inputs are the UAV's own memory entries of ``j`` and the
+    travel slots to ``j`` (checked against the core's observation and the topology's edges, not the
+    network's slicing), its Q-values agree step by step and over a sequence, one weight set serves every
+    target, and a checkpoint rebuilds it (the travel slots come from the world, not the weights)."""
+    from cw_marl.learners.fleet_dqn import PreviousPosition, network_features, target_inputs
+    from cw_marl.learners.networks import TRAVEL_SCALE
+
+    world = make_world(topology="line", n_users=5, travel_slots=[1, 2, 3, 4], p=0.3, q=0.7, n_uavs=2,
+                       share_observations=True)
+    core = BatchedCore(world, 16, np.random.default_rng(4))
+    rng = np.random.default_rng(5)
+    for _ in range(25):  # somewhere in an episode: memories and flights under way
+        core.step(np.where(core.remaining > 0, core.position,
+                           [[rng.choice(np.flatnonzero(row)) for row in b] for b in core.action_mask()]))
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "q_head": "per_target", "see_others": True, "previous_position": True})
+    torch.manual_seed(0)
+    learner = FleetLearner(5, 2, cfg, 1.0, world.topology.travel)
+    obs = torch.from_numpy(core.observations("memory"))
+    feats = network_features(learner.net, obs, PreviousPosition(obs))
+    x = target_inputs(feats, 5, 2, learner.net.travel, True, True)
+    assert x.shape == (16, 2, 5, 8)
+    raw = core.observations("memory")
+    lay = ObservationLayout(5, "memory")
+    for b in range(16):
+        for m in range(2):
+            here = int(np.argmax(raw[b, m, lay.position]))
+            for j in range(5):
+                want = [float(j == here), float(j == here) * raw[b, m, lay.covered_active],
+                        raw[b, m, lay.seen][j], raw[b, m, lay.last_seen][j],
+                        min(raw[b, m, lay.k_since_seen][j] / 50.0, 1.0),
+                        world.topology.travel[here, j] / TRAVEL_SCALE,
+                        float(sum(core.position[b, o] == j for o in range(2) if o != m)), 0.0]
+                assert x[b, m, j].tolist() == pytest.approx(want, abs=1e-6), (b, m, j)
+    q, state = learner.net.step(feats, learner.net.initial_state(16))
+    q_seq = learner.net.sequence(feats[:, None].expand(16, 3, 2, -1), learner.net.initial_state(16))
+    assert q.shape == (16, 2, 5) and torch.allclose(q_seq[:, 0], q, atol=1e-6)
+    # one MLP for every target: its weights do not depend on N
+    head = sum(p.numel() for p in learner.net.head.parameters())
+    bigger = FleetLearner(9, 2, cfg, 1.0, make_world(topology="ring", n_users=9, n_uavs=2).topology.travel)
+    assert sum(p.numel() for p in bigger.net.head.parameters()) == head
+    # a checkpoint: same weights, same evaluation, travel rebuilt from the world
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_fleet_checkpoint(Path(tmp) / "pt.pt", world, cfg, learner)
+        assert "net.travel" not in torch.load(path, weights_only=True)["model"]
+        w2, cfg2, l2 = load_fleet(path)
+        assert cfg2.q_head == "per_target" and torch.equal(l2.net.travel, learner.net.travel)
+        ev = [evaluate(world, FleetBatchedPolicy(world, n), 0.9, episodes=64, seed=0, batch_size=64).mean_return
+              for n in (learner.net, l2.net)]
+        assert ev[0] == ev[1]
+    # and it trains: every weight gets a gradient from the loss
+    learner, batch, cfg = _batch(cfg=FleetDQNConfig(**{**TINY.to_dict(), "q_head": "per_target"}))
+    loss, _ = td_loss(learner, learner, batch, cfg)
+    loss.backward()
+    assert all(p.grad is not None for p in learner.parameters())
+    with pytest.raises(ConfigError, match="^dueling applies to q_head = 'flat' only"):
+        FleetDQNConfig(q_head="per_target", dueling=True).validated()
+    with pytest.raises(ConfigError, match="^q_head must be one of"):
+        FleetDQNConfig(q_head="pointer").validated()
+
+
+def test_the_per_target_head_values_exactly_the_targets_a_uav_may_choose():
+    """Its candidates are the topology's action targets (stay, then the neighbours), every legal target is a
+    candidate, and a non-candidate's Q-value is 0 (masked wherever used)."""
+    from cw_marl.learners.fleet_dqn import PreviousPosition, candidate_targets, network_features
+
+    world = make_world(topology="grid", n_users=6, grid="2x3", n_uavs=2, share_observations=True)
+    assert np.array_equal(candidate_targets(world.topology.travel), world.topology.action_targets)
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "q_head": "per_target"})
+    net = FleetLearner(6, 2, cfg, 1.0, world.topology.travel).net
+    core = BatchedCore(world, 32, np.random.default_rng(0))
+    policy = FleetBatchedPolicy(world, net)
+    policy.reset(core)
+    for _ in range(30):
+        obs = torch.from_numpy(core.observations("memory"))
+        q, _ = net.step(network_features(net, obs, PreviousPosition(obs)), net.initial_state(32))
+        legal = core.action_mask().astype(bool)
+        cand = np.zeros_like(legal)
+        for b in range(32):
+            for m in range(2):
+                cand[b, m, world.topology.action_targets[obs[b, m, :6].argmax()]] = True
+        assert (cand | ~legal).all()
+        assert (q.detach().numpy()[~cand] == 0).all()
+        core.step(policy.act(core))

@@ -22,7 +22,15 @@ announced targets the coordinated fleet baselines read; off by default).
 **Network** (weights shared by the ``M`` UAVs, one GRU state per UAV): features -> torchrl ``MLP``
 encoder -> ``nn.GRU`` (the UAV axis folded into the batch) -> ``MLP`` head -> Q-values ``[..., M, N]``
 (``dueling``: a state value plus mean-centred advantages; ``scale_values``: in units of
-``R / (1 - gamma)``), masked to the legal targets.
+``R / (1 - gamma)``), masked to the legal targets. ``q_head = "per_target"`` replaces the head's one
+output per user by one MLP shared by all targets, run on the UAV's candidates only (its user and that
+user's neighbours, the targets it may choose; the others' Q-values are 0 and always masked): target
+``j``'s Q-value comes from the UAV's GRU output and ``j``'s own inputs (is it the UAV's user, is it
+active now, seen, ``u``, ``k``, the travel slots to it, and the optional others-count and
+previous-position entries of ``j``). The flat head must learn, for every position, which of its ``3N``
+memory inputs belong to the neighbours; on a ring of 32 users it waits over idle users where spaced round
+robin flies on (docs/dqn.md, "Fleets"). The per-target head reads a neighbour's ``k`` directly, and its
+weights do not grow with ``N``.
 
 **Learners on the team reward** (``mixer``): ``"vdn"`` (torchrl's ``VDNMixer``: ``Q_tot = sum_m Q_m``,
 target ``r + gamma sum_m Q'_m(next, a*_m)``), ``"qmix"`` (torchrl's ``QMixer`` over the concatenated
@@ -42,6 +50,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -50,10 +59,15 @@ from torchrl.modules import MLP, QMixer, VDNMixer
 
 from cw_marl.core import ObservationLayout
 from cw_marl.learners.dqn import K_SCALE, check_optimiser
+from cw_marl.learners.networks import TRAVEL_SCALE
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
 MIXERS = ("vdn", "qmix", "independent")
+#: how the Q-values come out of a UAV's GRU output (module docstring, "Network")
+Q_HEADS = ("flat", "per_target")
+#: per-target inputs of the ``per_target`` head before the optional ones (order in :func:`target_inputs`)
+TARGET_INPUTS = 6
 
 
 @dataclass(frozen=True)
@@ -83,6 +97,8 @@ class FleetDQNConfig:
     head: int = 64
     qmix_embed: int = 32
     dueling: bool = False                 # head = state value + advantages (mean-centred), Wang et al. 2016
+    q_head: str = "flat"                  # "flat" (one output per user) or "per_target" (one shared MLP per
+                                          # target on the GRU output and that target's own inputs)
     scale_values: bool = False            # Q in units of R / (1 - gamma) (fleet_train.value_scale); measured
                                           # no better in 3-minute runs (docs/dqn.md, "Fleets")
     see_others: bool = False              # other UAVs' positions / flight targets as an input
@@ -97,6 +113,10 @@ class FleetDQNConfig:
     def validated(self) -> FleetDQNConfig:
         check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
         check_choice("mixer", self.mixer, MIXERS)
+        check_choice("q_head", self.q_head, Q_HEADS)
+        if self.q_head == "per_target" and self.dueling is True:
+            raise ConfigError("dueling applies to q_head = 'flat' only (the per_target head has no state value "
+                              "output); set dueling = false or q_head = 'flat'")
         for name in ("batch_envs", "steps_per_collect", "updates_per_collect", "replay_frames", "slice_len",
                      "slices_per_batch", "eps_frames", "encoder", "hidden", "head", "qmix_embed", "total_frames",
                      "eval_every_frames", "eval_episodes", "max_slots", "torch_threads"):
@@ -202,7 +222,8 @@ class FleetQNetwork(nn.Module):
     """One recurrent Q-network for every UAV of the fleet: per-UAV inputs ``[..., M, F]`` and GRU states
     ``[..., M, H]``; the weights are shared, the states are not."""
 
-    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0):
+    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0,
+                 travel: np.ndarray | None = None):
         super().__init__()
         self.n_users, self.n_uavs, self.hidden = n_users, n_uavs, cfg.hidden
         # Q = value_scale x the head's output. Adam moves each weight by about lr per step whatever the
@@ -217,8 +238,25 @@ class FleetQNetwork(nn.Module):
                            num_cells=[], activate_last_layer=True, activation_class=nn.ReLU)
         self.gru = nn.GRU(cfg.encoder, cfg.hidden, batch_first=True)
         self.dueling = cfg.dueling
-        self.head = MLP(in_features=cfg.hidden, out_features=n_users + (1 if cfg.dueling else 0), num_cells=[cfg.head],
-                        activation_class=nn.ReLU)
+        self.q_head = cfg.q_head
+        if cfg.q_head == "per_target":
+            if travel is None or np.shape(travel) != (n_users, n_users):
+                raise ConfigError(f"q_head = 'per_target' needs the world's [{n_users}, {n_users}] travel slots")
+            # the world's edges, not a weight (non-persistent: the checkpoint's world rebuilds it)
+            self.register_buffer("travel", torch.tensor(np.asarray(travel, dtype=np.float32)), persistent=False)
+            # [N, 1 + max degree]: each user itself, then its neighbours (padded with itself): the only
+            # targets a UAV there can choose (Topology.action_targets' rule), the only ones the head values
+            self.register_buffer("candidates", torch.from_numpy(candidate_targets(np.asarray(travel))),
+                                 persistent=False)
+            n_in = TARGET_INPUTS + (1 if cfg.see_others else 0) + (1 if cfg.previous_position else 0)
+            # an MLP on [h, x_j] with one hidden layer, its first layer split as W_h h + W_x x_j: the GRU
+            # output's part is computed once per UAV, not once per target
+            self.head = nn.ModuleDict({"state": nn.Linear(cfg.hidden, cfg.head),
+                                       "target": nn.Linear(n_in, cfg.head, bias=False),
+                                       "out": nn.Linear(cfg.head, 1)})
+        else:
+            self.head = MLP(in_features=cfg.hidden, out_features=n_users + (1 if cfg.dueling else 0),
+                            num_cells=[cfg.head], activation_class=nn.ReLU)
 
     def initial_state(self, batch: int) -> torch.Tensor:
         return torch.zeros(batch, self.n_uavs, self.hidden)
@@ -228,21 +266,63 @@ class FleetQNetwork(nn.Module):
         B, M, _ = feats.shape
         x = self.encoder(feats).reshape(B * M, 1, -1)
         out, h = self.gru(x, state.reshape(1, B * M, self.hidden).contiguous())
-        return self._q(self.head(out[:, 0])).reshape(B, M, -1), h[0].reshape(B, M, self.hidden)
+        return self._q(out[:, 0].reshape(B, M, self.hidden), feats), h[0].reshape(B, M, self.hidden)
 
     def sequence(self, feats: torch.Tensor, state0: torch.Tensor) -> torch.Tensor:
         """Slices: ``feats [S, L, M, F]`` from the states ``state0 [S, M, H]`` -> Q-values ``[S, L, M, N]``."""
         S, L, M, _ = feats.shape
         x = self.encoder(feats).permute(0, 2, 1, 3).reshape(S * M, L, -1)
         out, _ = self.gru(x, state0.reshape(1, S * M, self.hidden).contiguous())
-        return self._q(self.head(out)).reshape(S, M, L, -1).permute(0, 2, 1, 3)
+        return self._q(out.reshape(S, M, L, self.hidden).permute(0, 2, 1, 3), feats)
 
-    def _q(self, out: torch.Tensor) -> torch.Tensor:
-        """The head's output as Q-values (dueling: ``V + A - mean(A)``; the mask is applied afterwards)."""
+    def _q(self, h: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        """GRU outputs ``h [..., M, H]`` and the inputs ``feats [..., M, F]`` of the same slots -> Q-values
+        ``[..., M, N]`` (dueling: ``V + A - mean(A)``; the mask is applied afterwards)."""
+        if self.q_head == "per_target":
+            x = target_inputs(feats, self.n_users, self.n_uavs, self.travel, self.see_others, self.previous_position)
+            cand = self.candidates[feats[..., :self.n_users].argmax(dim=-1)]           # [..., M, C]
+            xc = x.gather(-2, cand[..., None].expand(*cand.shape, x.shape[-1]))          # [..., M, C, n_in]
+            z = torch.relu(self.head["state"](h)[..., None, :] + self.head["target"](xc))  # [..., M, C, head]
+            qc = self.head["out"](z).squeeze(-1) * self.value_scale
+            # a target no UAV there may choose gets 0: masked wherever a Q-value is used
+            return torch.zeros(*cand.shape[:-1], self.n_users, dtype=qc.dtype).scatter(-1, cand, qc)
+        out = self.head(h)
         if self.dueling:
             value, adv = out[..., :1], out[..., 1:]
             out = value + adv - adv.mean(dim=-1, keepdim=True)
         return out * self.value_scale
+
+
+def candidate_targets(travel: np.ndarray) -> np.ndarray:
+    """``[N, 1 + max degree]`` int64: row ``z`` is ``z`` then its neighbours in increasing order, padded
+    with ``z`` (the rule of :attr:`cw_marl.model.topology.Topology.action_targets`)."""
+    edge = np.asarray(travel) > 0
+    degree = edge.sum(axis=1)
+    out = np.repeat(np.arange(len(edge))[:, None], 1 + int(degree.max()), axis=1)
+    for z in range(len(edge)):
+        out[z, 1:1 + degree[z]] = np.flatnonzero(edge[z])
+    return out
+
+
+def target_inputs(feats: torch.Tensor, n_users: int, n_uavs: int, travel: torch.Tensor, see_others: bool,
+                  previous_position: bool) -> torch.Tensor:
+    """The ``per_target`` head's inputs of every target, ``[..., M, N, TARGET_INPUTS (+ 1 + 1)]``, sliced
+    from the network's inputs ``feats [..., M, F]`` (:func:`network_features`): target ``j`` is the UAV's
+    user (or flight target), ``j`` is that and active now, ``j`` seen, its ``u``, its ``k`` (in
+    ``K_SCALE`` units, capped at 1), the travel slots from the UAV's user to ``j`` (``/ TRAVEL_SCALE``; 0 for
+    itself and non-neighbours); then, if built with them, how many other UAVs hover over or head for ``j``
+    (``see_others``) and whether ``j`` was the UAV's previous user (``previous_position``)."""
+    lay = ObservationLayout(n_users, "memory")
+    pos = feats[..., lay.position]
+    parts = [pos, pos * feats[..., lay.covered_active, None], feats[..., lay.seen], feats[..., lay.last_seen],
+             feats[..., lay.k_since_seen], (pos @ travel) / TRAVEL_SCALE]
+    rest = lay.size + n_uavs
+    if see_others:
+        parts.append(feats[..., rest:rest + n_users])
+        rest += n_users
+    if previous_position:
+        parts.append(feats[..., rest:rest + n_users])
+    return torch.stack(parts, dim=-1)
 
 
 def masked(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -268,9 +348,10 @@ class FleetLearner(nn.Module):
     network is a copy of it). ``mix(q [..., M, 1], feats [..., M, F]) -> [..., 1]`` (``independent``: the
     per-UAV values unchanged, ``[..., M, 1]``)."""
 
-    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0):
+    def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0,
+                 travel: np.ndarray | None = None):
         super().__init__()
-        self.net = FleetQNetwork(n_users, n_uavs, cfg, value_scale)
+        self.net = FleetQNetwork(n_users, n_uavs, cfg, value_scale, travel)
         self.kind = cfg.mixer
         F = feature_size(n_users, n_uavs, cfg.see_others, cfg.previous_position)
         if cfg.mixer == "vdn":

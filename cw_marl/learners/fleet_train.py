@@ -136,7 +136,7 @@ def load_fleet(path: str | Path, world: WorldConfig | None = None
     if world is None:
         world = trained
     check_fleet_world(world, trained.n_users, int(blob["n_uavs"]), path)
-    learner = FleetLearner(trained.n_users, trained.n_uavs, cfg, value_scale(trained, cfg))
+    learner = FleetLearner(trained.n_users, trained.n_uavs, cfg, value_scale(trained, cfg), world.topology.travel)
     try:
         learner.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -267,7 +267,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     torch.set_num_threads(cfg.torch_threads)
     M, N = world.n_uavs, world.n_users
     cpu0 = time.process_time()
-    learner = FleetLearner(N, M, cfg, value_scale(world, cfg))
+    learner = FleetLearner(N, M, cfg, value_scale(world, cfg), world.topology.travel)
     target = copy_network(learner)
     optim = torch.optim.Adam(learner.parameters(), lr=cfg.lr)
     run_dir = new_run_dir(logs_dir, name)
