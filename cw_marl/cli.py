@@ -333,6 +333,26 @@ def cmd_train(args: argparse.Namespace) -> None:
         print(f"publish it with: cw-marl promote {res.run_dir}   (to models/{res.run}.pt; --out PATH elsewhere)")
 
 
+def fleet_settings(args: argparse.Namespace, cfg, n_uavs: int) -> dict:
+    """The fleet learner's settings: its defaults < ``gamma`` and ``seed`` of the one-UAV resolution
+    (defaults < ``[learner]`` < flags) < the config file's ``[fleet_learner]`` table < the explicit
+    ``--gamma``, ``--seed`` and ``--mixer`` flags. Other ``[learner]`` keys are the one-UAV learner's and
+    are refused here rather than ignored."""
+    from cw_marl.learners.dqn_train import read_config, read_fleet_learner
+
+    out: dict = {"gamma": cfg.gamma, "seed": cfg.seed}
+    if args.config is not None:
+        one_uav = sorted(set(read_config(args.config)[2]) - {"gamma", "seed"})
+        if one_uav:
+            raise CliError(f"learner: {args.config} sets [learner] key(s) {one_uav}, the one-UAV learner's; a "
+                           f"fleet (--n-uavs {n_uavs}) reads its settings from a [fleet_learner] table")
+        out.update(read_fleet_learner(args.config))
+    for key in ("gamma", "seed", "mixer"):
+        if getattr(args, key, None) is not None:
+            out[key] = getattr(args, key)
+    return out
+
+
 def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
     """``cw-marl train --n-uavs M`` (M > 1): the learned fleet (cw_marl/learners/fleet_train.py), one shared
     recurrent Q-network with VDN by default (docs/dqn.md, "Fleets")."""
@@ -356,7 +376,7 @@ def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
         from cw_marl.learners.dqn_train import check_publish_target
 
         check_publish_target(args.out, args.force)
-    fleet_cfg = FleetDQNConfig(gamma=cfg.gamma, seed=cfg.seed, mixer=args.mixer or "vdn").validated()
+    fleet_cfg = FleetDQNConfig.from_dict(fleet_settings(args, cfg, world.n_uavs))
     try:
         res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, progress=not args.json,
                           reference=not args.no_optimum)

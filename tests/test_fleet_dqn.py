@@ -413,3 +413,32 @@ def test_the_per_target_head_values_exactly_the_targets_a_uav_may_choose():
         assert (cand | ~legal).all()
         assert (q.detach().numpy()[~cand] == 0).all()
         core.step(policy.act(core))
+
+
+def test_cli_fleet_settings_come_from_a_fleet_learner_table_and_one_uav_keys_are_refused(tmp_path, monkeypatch,
+                                                                                         capsys):
+    """``cw-marl train --config F --n-uavs M`` reads the fleet learner's settings from ``[fleet_learner]``
+    (flags win over it); a ``[learner]`` key of the one-UAV learner is refused in one line, not ignored."""
+    import json
+
+    from cw_marl.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    Path("f.toml").write_text('name = "pt"\n[env]\ntopology = "ring"\nn_users = 4\nn_uavs = 2\n'
+                              '[learner]\ngamma = 0.85\n[fleet_learner]\nq_head = "per_target"\n'
+                              'previous_position = true\nseed = 3\n')
+    assert main(["train", "--config", "f.toml", "--minutes", "0.03", "--no-optimum", "--seed", "4", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    info = json.loads((Path(res["run_dir"]) / "run.json").read_text())
+    learner = info["learner"]
+    assert learner["q_head"] == "per_target" and learner["previous_position"] is True
+    assert learner["gamma"] == 0.85 and learner["seed"] == 4  # [learner] gamma; --seed over [fleet_learner]
+    _, cfg, l2 = load_fleet(res["model"])
+    assert cfg.q_head == "per_target" and l2.net.q_head == "per_target"
+    for text, field in (('[env]\nn_users = 4\nn_uavs = 2\n[learner]\nlr = 0.01\n', "learner"),
+                        ('[env]\nn_users = 4\nn_uavs = 2\n[fleet_learner]\nq_head = "pointer"\n', "q_head"),
+                        ('[env]\nn_users = 4\nn_uavs = 2\n[fleet_learner]\nwidth = 3\n', "unknown fleet learner")):
+        Path("bad.toml").write_text(text)
+        assert main(["train", "--config", "bad.toml", "--minutes", "0.03", "--no-optimum"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"error: {field}" in err[0], err

@@ -57,7 +57,8 @@ from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_choice
 
 #: ``edges`` / ``graph_seed`` / ``grid`` name a general graph (docs/model.md, "Topologies")
-ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode", "edges", "graph_seed", "grid")
+ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode", "edges", "graph_seed", "grid",
+            "n_uavs")
 #: run folders live under ``<logs>/runs/``; a folder's name is ``<name>-<UTC yyyymmdd-hhmmss>[-k]``
 RUNS = "runs"
 _STAMP = r"\d{8}-\d{6}(?:-\d+)?"
@@ -105,9 +106,9 @@ def read_config(path: str | Path) -> tuple[str | None, dict, dict]:
         raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    unknown = sorted(set(raw) - {"name", "env", "learner"})
+    unknown = sorted(set(raw) - {"name", "env", "learner", "fleet_learner"})
     if unknown:
-        raise ConfigError(f"{path}: unknown top-level key(s) {unknown}; allowed: name, env, learner")
+        raise ConfigError(f"{path}: unknown top-level key(s) {unknown}; allowed: name, env, learner, fleet_learner")
     env = dict(raw.get("env", {}))
     bad_env = sorted(set(env) - set(ENV_KEYS))
     if bad_env:
@@ -116,6 +117,17 @@ def read_config(path: str | Path) -> tuple[str | None, dict, dict]:
     if name is not None and not (isinstance(name, str) and re.fullmatch(_NAME, name)):
         raise ConfigError(f"{path}: name must be letters, digits, '_', '-' or '.', got {name!r}")
     return name, env, dict(raw.get("learner", {}))
+
+
+def read_fleet_learner(path: str | Path) -> dict:
+    """The ``[fleet_learner]`` table of a TOML experiment (``FleetDQNConfig`` keys, checked by its
+    ``from_dict``; empty if there is none): the fleet learner's settings, as ``[learner]`` is the one-UAV
+    learner's."""
+    read_config(path)  # the file's own checks first
+    table = tomllib.loads(Path(path).read_text()).get("fleet_learner", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: fleet_learner must be a table ([fleet_learner]), got {table!r}")
+    return dict(table)
 
 
 def load_config(path: str | Path) -> tuple[str, WorldConfig, DQNConfig]:
