@@ -80,20 +80,37 @@ def train_draw(d: dict, world, args: argparse.Namespace, out: Path) -> dict:
     from cw_marl.learners.dqn_train import train
 
     marker = out / f"draw{d['id']}.train.json"
+    cfg = DQNConfig(gamma=d["gamma"])  # the default learner settings; only the world's discount
     if marker.is_file():
         done = json.loads(marker.read_text())
+        # a run of other learner defaults is not reused (markers from before the learner was recorded: the
+        # settings read from the checkpoint)
         if (done.get("draw") == d and done.get("minutes") == args.minutes and done.get("clock") == TRAIN_CLOCK
-                and Path(done["model"]).is_file()):
+                and Path(done["model"]).is_file() and trained_learner(done, out) == cfg.to_dict()):
             return done
-    cfg = DQNConfig(gamma=d["gamma"])  # the default learner settings; only the world's discount
     res = train(world, cfg, f"draw{d['id']}", logs_dir=out, minutes=args.minutes, progress=not args.quiet,
                 reference=False, clock=TRAIN_CLOCK)
     done = {"draw": d, "minutes": args.minutes, "clock": TRAIN_CLOCK, "model": str(res.model_path),
             "run_dir": str(res.run_dir),
             "frames": res.frames, "slots": res.slots, "updates": res.updates, "seconds": res.seconds,
-            "best_eval_return": res.best_eval, "stopped_by": res.stopped_by}
+            "best_eval_return": res.best_eval, "stopped_by": res.stopped_by, "learner": cfg.to_dict()}
     marker.write_text(json.dumps(done, indent=2))
     return done
+
+
+def trained_learner(train: dict, out: Path) -> dict | None:
+    """The learner settings of a draw's training run: as recorded, else (a run from before they were
+    recorded) read from its checkpoint; None if neither is there."""
+    if train.get("learner") is not None:
+        return train["learner"]
+    from cw_marl.learners.dqn_policy import read_checkpoint
+    from cw_marl.model.validation import ConfigError
+
+    model, _ = _checkpoint({"train": train}, out)
+    try:
+        return None if model is None else dict(read_checkpoint(model)["learner"])
+    except ConfigError:
+        return None
 
 
 def upper_bound(world, gamma: float, full_max_users: int) -> dict | None:
@@ -197,7 +214,12 @@ def finished(d: dict, args: argparse.Namespace, out: Path) -> dict | None:
     if not path.is_file():
         return None
     r = json.loads(path.read_text())
-    return r if r.get("draw") == d and r.get("settings") == settings_key(args) else None
+    if r.get("draw") != d or r.get("settings") != settings_key(args):
+        return None
+    from cw_marl.learners.dqn import DQNConfig
+
+    # trained with other learner defaults than today's (e.g. before updates_for_gamma): not finished
+    return r if trained_learner(r["train"], out) == DQNConfig(gamma=d["gamma"]).to_dict() else None
 
 
 def _pct(v: float | None, ci: float | None = None) -> str:

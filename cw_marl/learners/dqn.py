@@ -56,6 +56,20 @@ def check_optimiser(cfg) -> None:
     check_real("eps_end", cfg.eps_end, 0.0, cfg.eps_start)
 
 
+#: the discounts from which on a run takes UPDATES_LONG_HORIZON gradient steps per collection, not 2
+LONG_HORIZON_GAMMA = 0.98
+UPDATES_LONG_HORIZON = 8
+
+
+def updates_for_gamma(gamma: float) -> int:
+    """The default gradient steps per collection: 2, or 8 where ``gamma >= 0.98`` (a horizon
+    ``1 / (1 - gamma)`` of 50 decisions or more). A TD update moves value one decision back, so a run needs
+    more of them the longer the horizon: with 2 per collection a 10-minute run of the many-users study at
+    gamma 0.99 makes under 5k updates (docs/dqn.md, "Settings that are not obvious", has the runs with 2
+    and with 8). Below 0.98 the measured worlds keep 2, so their results stand."""
+    return UPDATES_LONG_HORIZON if gamma >= LONG_HORIZON_GAMMA else 2
+
+
 @dataclass(frozen=True)
 class DQNConfig:
     """Every hyper-parameter of the learner (a ``[learner]`` table in the TOML configs)."""
@@ -63,7 +77,7 @@ class DQNConfig:
     gamma: float = 0.9
     batch_envs: int = 256                 # parallel env copies (B)
     steps_per_collect: int = 8            # decisions per copy between updates (8 x 256 = 2,048 frames)
-    updates_per_collect: int = 2
+    updates_per_collect: int | None = None  # gradient steps per collection; None: updates_for_gamma(gamma)
     learning_starts: int = 20_000         # frames (decisions) before the first update
     replay_frames: int = 400_000
     slice_len: int = 32
@@ -91,6 +105,12 @@ class DQNConfig:
                                           # (one shared-weight cell per user: any N, any graph; networks.py)
     previous_position: bool = True        # the previous decision's user (one-hot) as an input
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
+        # DQNConfig(**{**cfg.to_dict(), "gamma": g}) keeps cfg's resolved value, pass None to re-resolve
+        if self.updates_per_collect is None and isinstance(self.gamma, (int, float)):
+            object.__setattr__(self, "updates_per_collect", updates_for_gamma(self.gamma))
 
     def validated(self) -> DQNConfig:
         check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
