@@ -853,6 +853,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:  # bad input: one line naming the field, exit 2
         print(f"cw-marl {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`cw-marl ... | head`): not a bug; quiet, like cat
+        # Python flushes stdout again at exit; point it at devnull so that flush cannot raise once more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by it
     except Exception:  # anything else is a bug: the traceback, and exit 1
         import traceback
 

@@ -104,3 +104,18 @@ def test_an_internal_value_error_is_a_bug_exit_1_with_the_traceback(capsys, monk
     assert rc == 1
     assert "Traceback (most recent call last)" in err and "an internal invariant broke" in err
     assert "internal error" in err and "please report it" in err
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly():
+    """``cw-marl ... | head``: when the reader closes the pipe, the command exits with 141 (128 + SIGPIPE)
+    and prints no traceback."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "cw_marl.cli", "solve", "--topology", "ring", "--n-users", "3",
+                             "--travel-slots", "2", "--p", "0.2", "--q", "0.8", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the command writes
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 141
+    assert "Traceback" not in err and "internal error" not in err
