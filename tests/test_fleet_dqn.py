@@ -393,11 +393,16 @@ def test_the_per_target_head_reads_each_targets_own_entries_and_round_trips():
 def test_the_per_target_head_values_exactly_the_targets_a_uav_may_choose():
     """Its candidates are the topology's action targets (stay, then the neighbours), every legal target is a
     candidate, and a non-candidate's Q-value is 0 (masked wherever used)."""
-    from cw_marl.learners.fleet_dqn import PreviousPosition, candidate_targets, network_features
+    from cw_marl.learners.fleet_dqn import PreviousPosition, network_features
+    from cw_marl.model.topology import action_targets_of
 
     world = make_world(topology="grid", n_users=6, grid="2x3", n_uavs=2, share_observations=True)
-    assert np.array_equal(candidate_targets(world.topology.travel), world.topology.action_targets)
     cfg = FleetDQNConfig(**{**TINY.to_dict(), "q_head": "per_target"})
+    table = FleetLearner(6, 2, cfg, 1.0, world.topology.travel).net.candidates.numpy()
+    assert np.array_equal(table, action_targets_of(world.topology.travel))
+    assert np.array_equal(table, world.topology.action_targets)
+    # the table by hand: on the 2x3 grid user 0 has neighbours 1 and 3, user 4 has 1, 3 and 5
+    assert table[0].tolist() == [0, 1, 3, 0] and table[4].tolist() == [4, 1, 3, 5]
     net = FleetLearner(6, 2, cfg, 1.0, world.topology.travel).net
     core = BatchedCore(world, 32, np.random.default_rng(0))
     policy = FleetBatchedPolicy(world, net)

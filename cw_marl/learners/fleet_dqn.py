@@ -61,6 +61,7 @@ from cw_marl.core import ObservationLayout
 from cw_marl.learners.dqn import K_SCALE, check_optimiser
 from cw_marl.learners.networks import TRAVEL_SCALE
 from cw_marl.model.config import WorldConfig
+from cw_marl.model.topology import action_targets_of
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
 MIXERS = ("vdn", "qmix", "independent")
@@ -246,7 +247,7 @@ class FleetQNetwork(nn.Module):
             self.register_buffer("travel", torch.tensor(np.asarray(travel, dtype=np.float32)), persistent=False)
             # [N, 1 + max degree]: each user itself, then its neighbours (padded with itself): the only
             # targets a UAV there can choose (Topology.action_targets' rule), the only ones the head values
-            self.register_buffer("candidates", torch.from_numpy(candidate_targets(np.asarray(travel))),
+            self.register_buffer("candidates", torch.from_numpy(action_targets_of(np.asarray(travel))),
                                  persistent=False)
             n_in = TARGET_INPUTS + (1 if cfg.see_others else 0) + (1 if cfg.previous_position else 0)
             # an MLP on [h, x_j] with one hidden layer, its first layer split as W_h h + W_x x_j: the GRU
@@ -291,17 +292,6 @@ class FleetQNetwork(nn.Module):
             value, adv = out[..., :1], out[..., 1:]
             out = value + adv - adv.mean(dim=-1, keepdim=True)
         return out * self.value_scale
-
-
-def candidate_targets(travel: np.ndarray) -> np.ndarray:
-    """``[N, 1 + max degree]`` int64: row ``z`` is ``z`` then its neighbours in increasing order, padded
-    with ``z`` (the rule of :attr:`cw_marl.model.topology.Topology.action_targets`)."""
-    edge = np.asarray(travel) > 0
-    degree = edge.sum(axis=1)
-    out = np.repeat(np.arange(len(edge))[:, None], 1 + int(degree.max()), axis=1)
-    for z in range(len(edge)):
-        out[z, 1:1 + degree[z]] = np.flatnonzero(edge[z])
-    return out
 
 
 def target_inputs(feats: torch.Tensor, n_users: int, n_uavs: int, travel: torch.Tensor, see_others: bool,

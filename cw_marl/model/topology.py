@@ -55,10 +55,7 @@ class Topology:
         mask = mask.astype(np.int8)
         mask.setflags(write=False)
         object.__setattr__(self, "stay_or_neighbour", mask)
-        degree = (travel > 0).sum(axis=1)
-        targets = np.repeat(np.arange(self.n_users)[:, None], 1 + int(degree.max()), axis=1)
-        for z in range(self.n_users):
-            targets[z, 1:1 + degree[z]] = np.flatnonzero(travel[z] > 0)
+        targets = action_targets_of(travel)
         targets.setflags(write=False)
         object.__setattr__(self, "action_targets", targets)
 
@@ -88,6 +85,17 @@ class Topology:
         if self.name not in _DRAWN_BY_NAME:
             out["positions"] = np.round(np.asarray(self.positions, dtype=float), 6).tolist()
         return out
+
+
+def action_targets_of(travel: np.ndarray) -> np.ndarray:
+    """``[N, 1 + max_degree]`` int64 from the ``[N, N]`` travel slots: row ``z`` is ``z`` (stay), then its
+    neighbours in increasing order, padded with ``z`` (:attr:`Topology.action_targets`)."""
+    edge = np.asarray(travel) > 0
+    degree = edge.sum(axis=1)
+    targets = np.repeat(np.arange(len(edge))[:, None], 1 + int(degree.max()), axis=1)
+    for z in range(len(edge)):
+        targets[z, 1:1 + degree[z]] = np.flatnonzero(edge[z])
+    return targets
 
 
 def _circle(n: int) -> np.ndarray:
