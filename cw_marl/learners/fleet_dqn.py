@@ -155,9 +155,24 @@ def training_world(world: WorldConfig, max_slots: int) -> WorldConfig:
     return replace(world, obs_mode="memory", max_slots=max_slots)
 
 
+def feature_blocks(n_users: int, n_uavs: int, see_others: bool = False, previous_position: bool = False
+                   ) -> dict[str, slice]:
+    """Where each part of a UAV's network input lies, in the order :func:`network_features` builds it: the
+    memory-mode ``observation``, the UAV's ``index`` one-hot, then, if on, ``others`` and ``previous``."""
+    sizes = {"observation": ObservationLayout(n_users, "memory").size, "index": n_uavs}
+    if see_others:
+        sizes["others"] = n_users
+    if previous_position:
+        sizes["previous"] = n_users
+    out, start = {}, 0
+    for name, n in sizes.items():
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
 def feature_size(n_users: int, n_uavs: int, see_others: bool = False, previous_position: bool = False) -> int:
-    return (ObservationLayout(n_users, "memory").size + n_uavs + (n_users if see_others else 0)
-            + (n_users if previous_position else 0))
+    return list(feature_blocks(n_users, n_uavs, see_others, previous_position).values())[-1].stop
 
 
 class PreviousPosition:
@@ -306,12 +321,8 @@ def target_inputs(feats: torch.Tensor, n_users: int, n_uavs: int, travel: torch.
     pos = feats[..., lay.position]
     parts = [pos, pos * feats[..., lay.covered_active, None], feats[..., lay.seen], feats[..., lay.last_seen],
              feats[..., lay.k_since_seen], (pos @ travel) / TRAVEL_SCALE]
-    rest = lay.size + n_uavs
-    if see_others:
-        parts.append(feats[..., rest:rest + n_users])
-        rest += n_users
-    if previous_position:
-        parts.append(feats[..., rest:rest + n_users])
+    blocks = feature_blocks(n_users, n_uavs, see_others, previous_position)
+    parts += [feats[..., blocks[name]] for name in ("others", "previous") if name in blocks]
     return torch.stack(parts, dim=-1)
 
 
