@@ -377,3 +377,40 @@ def test_the_default_gradient_steps_per_collection_follow_the_horizon():
                      ).updates_per_collect == updates_for_gamma(0.99) == 8
     with pytest.raises(ConfigError, match="^updates_per_collect"):
         DQNConfig(updates_per_collect=0).validated()
+
+
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
+    """``n_step`` decision-level targets (eq. 12 per decision): decision t's target is
+    ``sum_i gamma^(slots of decisions t..t+i-1) r_{t+i}`` over ``i < n`` plus the slots of all ``n`` decisions
+    discounting the double-DQN value at ``t + n``, recomputed here element by element from the batch."""
+    from cw_marl.learners.dqn import sequence_q_values, td_loss
+    from cw_marl.model.validation import ConfigError
+
+    cfg = DQNConfig(**{**TINY.to_dict(), "n_step": n_step, "gamma": 0.8})
+    net, rb = _filled_replay(cfg)
+    torch.manual_seed(1)
+    batch = training_batch(rb, None, cfg)
+    assert (batch["slots"] > 1).any()  # flights are in it, so the per-decision discount matters
+    loss, _ = td_loss(net, net, batch, cfg)
+    with torch.no_grad():
+        q = sequence_q_values(net, batch)
+    S, L = batch["reward"].shape
+    errors = []
+    for s in range(S):
+        for t in range(L - n_step):
+            if t < cfg.burn_in and not bool(batch["episode_start"][s, 0]):
+                continue
+            y, elapsed = 0.0, 0
+            for i in range(n_step):
+                y += cfg.gamma ** elapsed * float(batch["reward"][s, t + i])
+                elapsed += int(batch["slots"][s, t + i])
+            legal = batch["action_mask"][s, t + n_step]
+            a = int(q[s, t + n_step].masked_fill(~legal, -math.inf).argmax())
+            y += cfg.gamma ** elapsed * float(q[s, t + n_step, a])
+            errors.append((float(q[s, t, int(batch["action"][s, t])]) - y) ** 2)
+    assert loss.item() == pytest.approx(sum(errors) / len(errors), rel=1e-4)
+    with pytest.raises(ConfigError, match="^n_step"):
+        DQNConfig(n_step=0).validated()
+    with pytest.raises(ConfigError, match="^burn_in"):
+        DQNConfig(slice_len=16, burn_in=12, n_step=4).validated()

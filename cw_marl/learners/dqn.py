@@ -78,6 +78,7 @@ class DQNConfig:
     batch_envs: int = 256                 # parallel env copies (B)
     steps_per_collect: int = 8            # decisions per copy between updates (8 x 256 = 2,048 frames)
     updates_per_collect: int | None = None  # gradient steps per collection; None: updates_for_gamma(gamma)
+    n_step: int = 1                       # TD target n decisions ahead (1: one-step; td_loss)
     learning_starts: int = 20_000         # frames (decisions) before the first update
     replay_frames: int = 400_000
     slice_len: int = 32
@@ -121,7 +122,8 @@ class DQNConfig:
         check_int("learning_starts", self.learning_starts, 0)
         check_int("opening_slices", self.opening_slices, 0)
         check_int("opening_replay", self.opening_replay, 1)
-        check_int("burn_in", self.burn_in, 0, self.slice_len - 2)
+        check_int("n_step", self.n_step, 1, self.slice_len - 1)
+        check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)
         check_choice("network", self.network, ("gru", "mlp", "per_user"))
         check_choice("loss", self.loss, ("mse", "huber"))
@@ -250,21 +252,34 @@ def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
 
 
 def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) -> tuple[torch.Tensor, dict]:
-    """Double-DQN loss over slices ``[S, L]``: steps ``burn_in .. L-2`` (each needs its next step)."""
+    """Double-DQN loss over slices ``[S, L]``, ``n = n_step`` decisions ahead: steps ``burn_in .. L-1-n``
+    (each needs the decision ``n`` later inside the slice).
+
+    Target of decision ``t`` (eq. 12, a decision discounted by its slots ``tau``):
+    ``r_t + g^tau_t r_{t+1} + ... + g^(tau_t + .. + tau_{t+n-2}) r_{t+n-1} + g^(tau_t + .. + tau_{t+n-1}) V'(t+n)``,
+    ``V'`` the target net's value of the online net's greedy legal action at ``t + n``. With ``n = 1`` this
+    is the one-step target ``r_t + g^tau_t V'(t+1)``."""
+    n = cfg.n_step
     q = sequence_q_values(net, batch)
+    L = q.shape[1]
     with torch.no_grad():
-        q_next_online = q.detach()[:, 1:]
-        q_next_target = sequence_q_values(target, batch)[:, 1:]
-        next_mask = batch["action_mask"][:, 1:]
-        a_star = q_next_online.masked_fill(~next_mask, -torch.inf).argmax(dim=-1, keepdim=True)
-        v_next = q_next_target.gather(-1, a_star).squeeze(-1)
-        disc = cfg.gamma ** batch["slots"][:, :-1].float()
-        y = batch["reward"][:, :-1] + disc * v_next
-    q_taken = q[:, :-1].gather(-1, batch["action"][:, :-1].unsqueeze(-1)).squeeze(-1)
+        q_boot_online = q.detach()[:, n:]
+        q_boot_target = sequence_q_values(target, batch)[:, n:]
+        boot_mask = batch["action_mask"][:, n:]
+        a_star = q_boot_online.masked_fill(~boot_mask, -torch.inf).argmax(dim=-1, keepdim=True)
+        v_boot = q_boot_target.gather(-1, a_star).squeeze(-1)
+        log_g = float(np.log(cfg.gamma))
+        slots = batch["slots"].float()
+        y = torch.zeros_like(v_boot)
+        elapsed = torch.zeros_like(v_boot)  # slots from decision t to decision t + i
+        for i in range(n):
+            y = y + torch.exp(log_g * elapsed) * batch["reward"][:, i:L - n + i]
+            elapsed = elapsed + slots[:, i:L - n + i]
+        y = y + torch.exp(log_g * elapsed) * v_boot
+    q_taken = q[:, :L - n].gather(-1, batch["action"][:, :L - n].unsqueeze(-1)).squeeze(-1)
     # burn-in only where the state is a stored one: a slice that starts an episode starts from the exact
     # (zero) state, and its first decisions, the route out of the standard start, must be trained on
-    L = q_taken.shape[1]
-    steps = torch.arange(L).expand_as(q_taken)
+    steps = torch.arange(L - n).expand_as(q_taken)
     trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
     # squared error: its minimiser is the mean target, i.e. Q. The targets here are very noisy (the next
     # observation decides between two values several R apart), and smooth L1 then learns something between
