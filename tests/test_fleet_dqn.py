@@ -447,3 +447,51 @@ def test_cli_fleet_settings_come_from_a_fleet_learner_table_and_one_uav_keys_are
         assert main(["train", "--config", "bad.toml", "--minutes", "0.03", "--no-optimum"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and f"error: {field}" in err[0], err
+
+
+def test_others_distance_is_each_candidates_travel_to_the_nearest_other_uav():
+    """``others_distance``: per candidate target, the travel from it to the nearest user another UAV hovers
+    over or heads for, in diameter units: on a line with edges of 1, 2, 3 and 4 slots the users sit at
+    0, 1, 3, 6 and 10 slots, so the travel between two of them is the difference (an independent source,
+    not the network's Floyd-Warshall). It adds one target input, checkpoints rebuild it from the world, and
+    it is refused without the per-target head or without see_others."""
+    from cw_marl.learners.fleet_dqn import PreviousPosition, network_features
+
+    world = make_world(topology="line", n_users=5, travel_slots=[1, 2, 3, 4], p=0.3, q=0.7, n_uavs=3,
+                       share_observations=True)
+    at = np.array([0.0, 1.0, 3.0, 6.0, 10.0])
+    core = BatchedCore(world, 16, np.random.default_rng(7))
+    rng = np.random.default_rng(8)
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "q_head": "per_target", "see_others": True, "others_distance": True})
+    torch.manual_seed(0)
+    learner = FleetLearner(5, 3, cfg, 1.0, world.topology.travel)
+    checked = 0
+    for _ in range(20):
+        core.step(np.where(core.remaining > 0, core.position,
+                           [[rng.choice(np.flatnonzero(row)) for row in b] for b in core.action_mask()]))
+        obs = torch.from_numpy(core.observations("memory"))
+        feats = network_features(learner.net, obs, PreviousPosition(obs))
+        cand = learner.net.candidates[feats[..., :5].argmax(dim=-1)]
+        near = learner.net.nearest_other(cand, feats[..., learner.net.others_block]).numpy()
+        for b in range(16):
+            for m in range(3):
+                others = [core.position[b, o] for o in range(3) if o != m]
+                for c, j in enumerate(cand[b, m].tolist()):
+                    assert near[b, m, c] == pytest.approx(min(abs(at[j] - at[i]) for i in others) / 10.0)
+                    checked += 1
+    assert checked == 20 * 16 * 3 * 3
+    plain = FleetLearner(5, 3, FleetDQNConfig(**{**cfg.to_dict(), "others_distance": False}), 1.0,
+                         world.topology.travel)
+    assert learner.net.head["target"].in_features == plain.net.head["target"].in_features + 1
+    q, _ = learner.net.step(feats, learner.net.initial_state(16))
+    assert q.shape == (16, 3, 5)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_fleet_checkpoint(Path(tmp) / "od.pt", world, cfg, learner)
+        assert "net.distance" not in torch.load(path, weights_only=True)["model"]
+        _, cfg2, l2 = load_fleet(path)
+        assert cfg2.others_distance and torch.equal(l2.net.distance, learner.net.distance)
+    for bad in ({"q_head": "flat", "see_others": True}, {"q_head": "per_target", "see_others": False}):
+        with pytest.raises(ConfigError, match="^others_distance needs q_head = 'per_target' and see_others"):
+            FleetDQNConfig(others_distance=True, **bad).validated()

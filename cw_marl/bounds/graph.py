@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cw_marl.model.topology import Topology
+from cw_marl.model.topology import Topology, shortest_travel
 
 
 def cheapest_edge(topology: Topology) -> np.ndarray:
@@ -15,11 +15,6 @@ def cheapest_edge(topology: Topology) -> np.ndarray:
 
 
 def distance_from(topology: Topology, sources) -> np.ndarray:
-    """``[N]`` shortest travel slots from the nearest of ``sources`` to each user (Floyd-Warshall on the
-    travel matrix; 0 at the sources). A UAV that starts at a source cannot hover over user ``j`` before."""
-    t = topology.travel.astype(np.float64)
-    d = np.where(t > 0, t, np.inf)
-    np.fill_diagonal(d, 0.0)
-    for k in range(topology.n_users):
-        d = np.minimum(d, d[:, k:k + 1] + d[k:k + 1, :])
-    return d[np.asarray(sources)].min(axis=0)
+    """``[N]`` shortest travel slots from the nearest of ``sources`` to each user (:func:`shortest_travel`; 0 at the
+    sources). A UAV that starts at a source cannot hover over user ``j`` before."""
+    return shortest_travel(topology.travel)[np.asarray(sources)].min(axis=0)

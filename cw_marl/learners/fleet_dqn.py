@@ -27,7 +27,9 @@ output per user by one MLP shared by all targets, run on the UAV's candidates on
 user's neighbours, the targets it may choose; the others' Q-values are 0 and always masked): target
 ``j``'s Q-value comes from the UAV's GRU output and ``j``'s own inputs (is it the UAV's user, is it
 active now, seen, ``u``, ``k``, the travel slots to it, and the optional others-count and
-previous-position entries of ``j``). The flat head must learn, for every position, which of its ``3N``
+previous-position entries of ``j``; with ``others_distance``, the shortest travel from ``j`` to the
+nearest other UAV, so "which way keeps me away from the others" is an input, not something the GRU must
+work out from the others' positions). The flat head must learn, for every position, which of its ``3N``
 memory inputs belong to the neighbours; on a ring of 32 users it waits over idle users where spaced round
 robin flies on (docs/dqn.md, "Fleets"). The per-target head reads a neighbour's ``k`` directly, and its
 weights do not grow with ``N``.
@@ -61,7 +63,7 @@ from cw_marl.core import ObservationLayout
 from cw_marl.learners.dqn import K_SCALE, check_optimiser
 from cw_marl.learners.networks import TRAVEL_SCALE
 from cw_marl.model.config import WorldConfig
-from cw_marl.model.topology import action_targets_of
+from cw_marl.model.topology import action_targets_of, shortest_travel
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 
 MIXERS = ("vdn", "qmix", "independent")
@@ -103,6 +105,8 @@ class FleetDQNConfig:
     scale_values: bool = False            # Q in units of R / (1 - gamma) (fleet_train.value_scale); measured
                                           # no better in 3-minute runs (docs/dqn.md, "Fleets")
     see_others: bool = False              # other UAVs' positions / flight targets as an input
+    others_distance: bool = False         # per_target + see_others: each target's travel to the nearest
+                                          # other UAV (its user or flight target) as one more target input
     previous_position: bool = False       # the user each UAV was at before its current one, one-hot
     total_frames: int = 5_000_000         # --minutes stops earlier
     eval_every_frames: int = 100_000
@@ -130,9 +134,13 @@ class FleetDQNConfig:
         # a slice lies inside one episode, and the replay holds at least one episode of every env copy
         check_int("max_slots", self.max_slots, self.slice_len)
         check_int("replay_frames", self.replay_frames, self.batch_envs * self.max_slots)
-        for name in ("see_others", "previous_position", "dueling", "scale_values"):
+        for name in ("see_others", "others_distance", "previous_position", "dueling", "scale_values"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.others_distance and (self.q_head != "per_target" or not self.see_others):
+            raise ConfigError("others_distance needs q_head = 'per_target' and see_others = true (it is a target "
+                              f"input of that head, from the others' positions); got q_head = {self.q_head!r}, "
+                              f"see_others = {self.see_others}")
         check_optimiser(self)
         return self
 
@@ -255,6 +263,7 @@ class FleetQNetwork(nn.Module):
         self.gru = nn.GRU(cfg.encoder, cfg.hidden, batch_first=True)
         self.dueling = cfg.dueling
         self.q_head = cfg.q_head
+        self.others_distance = cfg.others_distance
         if cfg.q_head == "per_target":
             if travel is None or np.shape(travel) != (n_users, n_users):
                 raise ConfigError(f"q_head = 'per_target' needs the world's [{n_users}, {n_users}] travel slots")
@@ -265,6 +274,12 @@ class FleetQNetwork(nn.Module):
             self.register_buffer("candidates", torch.from_numpy(action_targets_of(np.asarray(travel))),
                                  persistent=False)
             n_in = TARGET_INPUTS + (1 if cfg.see_others else 0) + (1 if cfg.previous_position else 0)
+            if cfg.others_distance:
+                # [N, N] shortest travel slots over the diameter (in [0, 1]): a world's fact, not a weight
+                d = shortest_travel(np.asarray(travel))
+                self.register_buffer("distance", torch.tensor(d / d.max(), dtype=torch.float32), persistent=False)
+                self.others_block = feature_blocks(n_users, n_uavs, True, cfg.previous_position)["others"]
+                n_in += 1
             # an MLP on [h, x_j] with one hidden layer, its first layer split as W_h h + W_x x_j: the GRU
             # output's part is computed once per UAV, not once per target
             self.head = nn.ModuleDict({"state": nn.Linear(cfg.hidden, cfg.head),
@@ -276,6 +291,9 @@ class FleetQNetwork(nn.Module):
 
     def initial_state(self, batch: int) -> torch.Tensor:
         return torch.zeros(batch, self.n_uavs, self.hidden)
+
+    def nearest_other(self, cand: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
+        return nearest_other_distance(self.distance, cand, others)
 
     def step(self, feats: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One slot: ``feats [B, M, F]``, ``state [B, M, H]`` -> Q-values ``[B, M, N]`` (unmasked), next state."""
@@ -298,6 +316,8 @@ class FleetQNetwork(nn.Module):
             x = target_inputs(feats, self.n_users, self.n_uavs, self.travel, self.see_others, self.previous_position)
             cand = self.candidates[feats[..., :self.n_users].argmax(dim=-1)]           # [..., M, C]
             xc = x.gather(-2, cand[..., None].expand(*cand.shape, x.shape[-1]))          # [..., M, C, n_in]
+            if self.others_distance:
+                xc = torch.cat([xc, self.nearest_other(cand, feats[..., self.others_block])[..., None]], dim=-1)
             z = torch.relu(self.head["state"](h)[..., None, :] + self.head["target"](xc))  # [..., M, C, head]
             qc = self.head["out"](z).squeeze(-1) * self.value_scale
             # a target no UAV there may choose gets 0: masked wherever a Q-value is used
@@ -307,6 +327,14 @@ class FleetQNetwork(nn.Module):
             value, adv = out[..., :1], out[..., 1:]
             out = value + adv - adv.mean(dim=-1, keepdim=True)
         return out * self.value_scale
+
+
+def nearest_other_distance(distance: torch.Tensor, cand: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
+    """``[..., M, C]``: for each candidate target, the shortest travel (``distance [N, N]``, in diameter
+    units) from it to the nearest user another UAV hovers over or heads for (``others [..., M, N]`` > 0);
+    1 (a diameter) where no other UAV is there."""
+    d = distance[cand]                                                            # [..., M, C, N]
+    return torch.where(others[..., None, :] > 0, d, torch.ones_like(d)).amin(dim=-1)
 
 
 def target_inputs(feats: torch.Tensor, n_users: int, n_uavs: int, travel: torch.Tensor, see_others: bool,

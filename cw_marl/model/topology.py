@@ -98,6 +98,17 @@ def action_targets_of(travel: np.ndarray) -> np.ndarray:
     return targets
 
 
+def shortest_travel(travel: np.ndarray) -> np.ndarray:
+    """``[N, N]`` float64 shortest travel slots between every two users (Floyd-Warshall on the ``[N, N]``
+    travel slots of the edges; 0 on the diagonal, ``inf`` between users of different components)."""
+    t = np.asarray(travel, dtype=np.float64)
+    d = np.where(t > 0, t, np.inf)
+    np.fill_diagonal(d, 0.0)
+    for k in range(len(d)):
+        d = np.minimum(d, d[:, k:k + 1] + d[k:k + 1, :])
+    return d
+
+
 def _circle(n: int) -> np.ndarray:
     angle = np.pi / 2 - 2 * np.pi * np.arange(n) / n
     return np.stack([np.cos(angle), np.sin(angle)], axis=1)
