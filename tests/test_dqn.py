@@ -109,13 +109,15 @@ def test_previous_position_input_is_the_last_decisions_user_in_training_and_in_d
             torch.from_numpy(deciding)]
 
 
-def test_checkpoints_from_before_the_previous_position_load_without_it(tmp_path):
+def test_checkpoints_from_before_the_previous_position_and_n_step_load_as_they_trained(tmp_path):
     cfg = DQNConfig(**{**TINY.to_dict(), "previous_position": False})
     path = save_checkpoint(tmp_path / "old.pt", WORLD, cfg, QNetwork(4, cfg))
     blob = read_checkpoint(path)
     del blob["learner"]["previous_position"]
+    del blob["learner"]["n_step"]
     _, loaded, net = network_from_checkpoint(blob)
     assert loaded.previous_position is False and not net.previous_position
+    assert loaded.n_step == 1  # runs from before n_step trained on one-step targets
     with pytest.raises(ValueError, match="previous_position"):
         DQNConfig(previous_position="yes").validated()
 

@@ -101,14 +101,15 @@ def train_draw(d: dict, world, args: argparse.Namespace, out: Path) -> dict:
 def trained_learner(train: dict, out: Path) -> dict | None:
     """The learner settings of a draw's training run: as recorded, else (a run from before they were
     recorded) read from its checkpoint; None if neither is there."""
+    from cw_marl.learners.dqn_policy import learner_as_trained, read_checkpoint
+
     if train.get("learner") is not None:
-        return train["learner"]
-    from cw_marl.learners.dqn_policy import read_checkpoint
+        return learner_as_trained(train["learner"])
     from cw_marl.model.validation import ConfigError
 
     model, _ = _checkpoint({"train": train}, out)
     try:
-        return None if model is None else dict(read_checkpoint(model)["learner"])
+        return None if model is None else learner_as_trained(read_checkpoint(model)["learner"])
     except ConfigError:
         return None
 

@@ -77,18 +77,25 @@ def read_checkpoint(path: str | Path) -> dict:
     return blob
 
 
+def learner_as_trained(learner: dict) -> dict:
+    """A recorded learner config (a checkpoint's, a study's marker) with the keys added since filled in with
+    what runs from before them did, so it says what the run trained with."""
+    learner = dict(learner)
+    learner.setdefault("lr_end", learner.get("lr"))  # checkpoints from before lr_end trained at a constant rate
+    learner.setdefault("loss", "huber")  # and with smooth L1
+    learner.setdefault("opening_slices", 0)  # and without episode-opening slices
+    learner.setdefault("previous_position", False)  # and without the previous position as an input
+    learner.setdefault("n_step", 1)  # and with one-step targets
+    return learner
+
+
 def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: WorldConfig | None = None
                             ) -> tuple[WorldConfig, DQNConfig, QNetwork]:
     """The checkpoint's world, learner config and network; with ``world``, the network built for that world
     instead (refused in one line where the checkpoint's network cannot run there:
     :func:`cw_marl.learners.networks.check_world_override`)."""
     trained = make_world(**blob["world"])
-    learner = dict(blob["learner"])
-    learner.setdefault("lr_end", learner.get("lr"))  # checkpoints from before lr_end trained at a constant rate
-    learner.setdefault("loss", "huber")  # and with smooth L1
-    learner.setdefault("opening_slices", 0)  # and without episode-opening slices
-    learner.setdefault("previous_position", False)  # and without the previous position as an input
-    cfg = DQNConfig.from_dict(learner)
+    cfg = DQNConfig.from_dict(learner_as_trained(blob["learner"]))
     if world is None:
         world = trained
     else:
