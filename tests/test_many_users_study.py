@@ -34,3 +34,31 @@ def test_the_planner_set_is_paired_and_sized_by_the_budget(seconds, episodes):
     assert paired_ratio(small["planner"], small["round_robin"]) == (1.0, 0.0)
     assert (small["planner"].returns == small["round_robin"].returns).all()
     assert not (small["always_stay"].returns == small["round_robin"].returns).all()
+
+
+
+def test_the_draw_pilot_trains_a_draw_with_changed_settings_and_pairs_it_with_the_baselines(tmp_path, capsys):
+    """train/draw_pilot.py: the --set changes reach the run's config, the baselines are on the DQN's
+    episodes (a baseline identical to another gives a ratio of exactly 1 to the DQN's of both), and a bad
+    key or value is refused in one line, exit 2, before any training."""
+    import json
+
+    import draw_pilot
+
+    for argv, field in ((["--set", "n_stepp=3"], "n_stepp"), (["--set", "n_step=0"], "n_step"),
+                        (["--minutes", "0"], "--minutes"), (["--set", "n_step"], "KEY=VALUE")):
+        assert draw_pilot.main(["--draw", "0", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and field in err[0], err
+    rc = draw_pilot.main(["--draw", "0", "--minutes", "0.05", "--episodes", "16", "--search-episodes", "8",
+                          "--set", "n_step=2", "--set", "learning_starts=512", "--out", str(tmp_path), "--quiet",
+                          "--json"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    out = json.loads(text[text.index("{\n"):])  # (torchrl, imported by other tests first, may log above it)
+    assert out["changes"] == {"n_step": 2, "learning_starts": 512}
+    assert out["learner"]["n_step"] == 2 and out["draw"]["id"] == 0 and Path(out["model"]).is_file()
+    assert set(out["dqn_over"]) == set(draw_pilot.BASELINES)
+    # always_move and round_robin are the same rule on a ring: the same episodes give the same ratio
+    assert out["dqn_over"]["always_move"] == out["dqn_over"]["round_robin"]
+    assert all(r["mean"] > 0 for r in out["returns"].values())
