@@ -62,3 +62,15 @@ def test_the_draw_pilot_trains_a_draw_with_changed_settings_and_pairs_it_with_th
     # always_move and round_robin are the same rule on a ring: the same episodes give the same ratio
     assert out["dqn_over"]["always_move"] == out["dqn_over"]["round_robin"]
     assert all(r["mean"] > 0 for r in out["returns"].values())
+    assert out["value_check"]["copies"] == 256 and out["value_check"]["greedy_return_one_episode"] > 0
+    # --model: the same checkpoint evaluated again, nothing trained: the same numbers
+    assert draw_pilot.main(["--draw", "0", "--model", out["model"], "--episodes", "16", "--search-episodes", "8",
+                            "--quiet", "--json"]) == 0
+    text = capsys.readouterr().out
+    again = json.loads(text[text.index("{\n"):])
+    assert again["returns"] == out["returns"] and again["frames"] is None
+    assert again["learner"] == out["learner"] and again["value_check"] == out["value_check"]
+    for argv, field in ((["--draw", "3"], "not trained on draw 3"), (["--draw", "0", "--set", "tau=0.1"], "--set")):
+        assert draw_pilot.main([*argv, "--model", out["model"]]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and field in err[0], err
