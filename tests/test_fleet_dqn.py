@@ -495,3 +495,23 @@ def test_others_distance_is_each_candidates_travel_to_the_nearest_other_uav():
     for bad in ({"q_head": "flat", "see_others": True}, {"q_head": "per_target", "see_others": False}):
         with pytest.raises(ConfigError, match="^others_distance needs q_head = 'per_target' and see_others"):
             FleetDQNConfig(others_distance=True, **bad).validated()
+
+
+def test_the_shipped_fleet_config_is_its_checkpoints_and_the_checkpoint_flies_like_spaced_round_robin():
+    """train/fleet_ring32_m4.toml ([env] with n_uavs and share_observations, [fleet_learner]) says exactly
+    what models/fleet_ring32_m4.pt was trained with, and the checkpoint runs through the evaluator: on the
+    same 400 episodes it is within 3% of spaced round robin (RESULTS: 99.9% +- 0.3 on 10,000)."""
+    from cw_marl.evaluate import paired_ratio
+    from cw_marl.learners.dqn_train import load_config, read_fleet_learner
+
+    run, world, cfg = load_config("train/fleet_ring32_m4.toml")
+    fleet_cfg = FleetDQNConfig.from_dict({"gamma": cfg.gamma, "seed": cfg.seed,
+                                          **read_fleet_learner("train/fleet_ring32_m4.toml")})
+    ck_world, ck_cfg, _ = load_fleet("models/fleet_ring32_m4.pt")
+    assert run == "fleet_ring32_m4" and world.n_uavs == 4 and world.share_observations
+    assert ck_cfg == fleet_cfg and ck_world.env_kwargs() == world.env_kwargs()
+    assert ck_cfg.q_head == "per_target" and ck_cfg.others_distance
+    learned = evaluate(world, load_fleet_policy("models/fleet_ring32_m4.pt"), 0.9, episodes=400, seed=1)
+    rule = evaluate(world, make_policy("spaced_round_robin", world, 0.9)[0], 0.9, episodes=400, seed=1)
+    ratio, _ = paired_ratio(learned, rule)
+    assert ratio > 0.97, ratio

@@ -58,7 +58,7 @@ from cw_marl.model.validation import ConfigError, check_choice
 
 #: ``edges`` / ``graph_seed`` / ``grid`` name a general graph (docs/model.md, "Topologies")
 ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode", "edges", "graph_seed", "grid",
-            "n_uavs")
+            "n_uavs", "share_observations")
 #: run folders live under ``<logs>/runs/``; a folder's name is ``<name>-<UTC yyyymmdd-hhmmss>[-k]``
 RUNS = "runs"
 _STAMP = r"\d{8}-\d{6}(?:-\d+)?"
@@ -81,6 +81,7 @@ class TrainDefaults:
     q: float | list[float] = 0.8
     reward: float = 1.0
     n_uavs: int = 1
+    share_observations: bool = False     # a fleet with one team memory (--share-observations)
     obs_mode: str = "local"
     edges: list | str | None = None      # topology "graph": an edge list, or a file of one
     graph_seed: int | None = None        # topology "geometric"
