@@ -21,6 +21,7 @@ from cw_marl.learners.dqn import (
     DQNConfig,
     QNetwork,
     check_target_recompute,
+    copy_network,
     make_opening_replay,
     make_replay,
     n_max_of,
@@ -385,7 +386,8 @@ def test_the_default_gradient_steps_per_collection_follow_the_horizon():
 def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
     """``n_step`` decision-level targets (eq. 12 per decision): decision t's target is
     ``sum_i gamma^(slots of decisions t..t+i-1) r_{t+i}`` over ``i < n`` plus the slots of all ``n`` decisions
-    discounting the double-DQN value at ``t + n``, recomputed here element by element from the batch."""
+    discounting the double-DQN value at ``t + n`` (the online net's greedy legal action, valued by the target
+    net), recomputed here element by element from the batch."""
     from cw_marl.learners.dqn import sequence_q_values, td_loss
     from cw_marl.model.validation import ConfigError
 
@@ -394,9 +396,15 @@ def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
     torch.manual_seed(1)
     batch = training_batch(rb, None, cfg)
     assert (batch["slots"] > 1).any()  # flights are in it, so the per-decision discount matters
-    loss, _ = td_loss(net, net, batch, cfg)
+    target = copy_network(net)  # a different target network: the online one picks, the target values
+    with torch.no_grad():
+        for w in target.parameters():
+            w.add_(0.05 * torch.randn_like(w))
+    loss, _ = td_loss(net, target, batch, cfg)
     with torch.no_grad():
         q = sequence_q_values(net, batch)
+        q_target = sequence_q_values(target, batch)
+        assert not torch.allclose(q, q_target)
     S, L = batch["reward"].shape
     errors = []
     for s in range(S):
@@ -409,7 +417,7 @@ def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
                 elapsed += int(batch["slots"][s, t + i])
             legal = batch["action_mask"][s, t + n_step]
             a = int(q[s, t + n_step].masked_fill(~legal, -math.inf).argmax())
-            y += cfg.gamma ** elapsed * float(q[s, t + n_step, a])
+            y += cfg.gamma ** elapsed * float(q_target[s, t + n_step, a])
             errors.append((float(q[s, t, int(batch["action"][s, t])]) - y) ** 2)
     assert loss.item() == pytest.approx(sum(errors) / len(errors), rel=1e-4)
     with pytest.raises(ConfigError, match="^n_step"):

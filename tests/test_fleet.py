@@ -290,6 +290,13 @@ def test_partition_keeps_each_uav_in_its_part():
             visited[m, core.position[:, m]] = True
     for m in range(3):
         assert set(np.flatnonzero(visited[m])) == set(np.flatnonzero(fleet.partition(world) == m))
+    # other graphs: the nearest start by travel; on a street grid with equal edges that is the Manhattan
+    # distance (ties to the lower UAV index)
+    grid = make_world(topology="grid", n_users=12, grid="3x4", n_uavs=3)
+    cell = np.array([divmod(u, 4) for u in range(12)])
+    starts = grid.start_positions()
+    manhattan = np.abs(cell[:, None, :] - cell[None, starts, :]).sum(axis=-1)  # [user, uav]
+    assert fleet.partition(grid).tolist() == manhattan.argmin(axis=1).tolist()
 
 
 def test_spaced_round_robin_flies_one_way_and_never_bunches():

@@ -442,7 +442,8 @@ def test_cli_fleet_settings_come_from_a_fleet_learner_table_and_one_uav_keys_are
     assert cfg.q_head == "per_target" and l2.net.q_head == "per_target"
     for text, field in (('[env]\nn_users = 4\nn_uavs = 2\n[learner]\nlr = 0.01\n', "learner"),
                         ('[env]\nn_users = 4\nn_uavs = 2\n[fleet_learner]\nq_head = "pointer"\n', "q_head"),
-                        ('[env]\nn_users = 4\nn_uavs = 2\n[fleet_learner]\nwidth = 3\n', "unknown fleet learner")):
+                        ('[env]\nn_users = 4\nn_uavs = 2\n[fleet_learner]\nwidth = 3\n', "unknown fleet learner"),
+                        ('[env]\nn_users = 4\nshare_observations = true\n', "share_observations")):
         Path("bad.toml").write_text(text)
         assert main(["train", "--config", "bad.toml", "--minutes", "0.03", "--no-optimum"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
@@ -483,8 +484,13 @@ def test_others_distance_is_each_candidates_travel_to_the_nearest_other_uav():
     plain = FleetLearner(5, 3, FleetDQNConfig(**{**cfg.to_dict(), "others_distance": False}), 1.0,
                          world.topology.travel)
     assert learner.net.head["target"].in_features == plain.net.head["target"].in_features + 1
+    # the head is fed exactly that as its last target input, for the candidates in their order
+    seen = []
+    hook = learner.net.head["target"].register_forward_hook(lambda mod, args, out: seen.append(args[0]))
     q, _ = learner.net.step(feats, learner.net.initial_state(16))
-    assert q.shape == (16, 3, 5)
+    hook.remove()
+    assert q.shape == (16, 3, 5) and seen[0].shape == (16, 3, 3, plain.net.head["target"].in_features + 1)
+    assert torch.equal(seen[0][..., -1], torch.from_numpy(near))
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -46,7 +46,8 @@ def test_the_draw_pilot_trains_a_draw_with_changed_settings_and_pairs_it_with_th
     import draw_pilot
 
     for argv, field in ((["--set", "n_stepp=3"], "n_stepp"), (["--set", "n_step=0"], "n_step"),
-                        (["--minutes", "0"], "--minutes"), (["--set", "n_step"], "KEY=VALUE")):
+                        (["--minutes", "0"], "--minutes"), (["--set", "n_step"], "KEY=VALUE"),
+                        (["--set", "gamma=0.95"], "gamma"), (["--search-episodes", "1"], "search_episodes")):
         assert draw_pilot.main(["--draw", "0", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and field in err[0], err

@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
 from cw_marl.model import draws as world_draws  # noqa: E402
-from cw_marl.model.validation import ConfigError  # noqa: E402
+from cw_marl.model.validation import ConfigError, parse_settings  # noqa: E402
 from cw_marl.policies import registry  # noqa: E402
 
 #: the baselines the pilot compares with (the planner takes minutes per world: the study has it)
@@ -45,19 +45,11 @@ TRAIN_CLOCK = "cpu"
 
 
 def learner_changes(pairs: list[str]) -> dict:
-    """``--set KEY=VALUE`` pairs as ``DQNConfig`` changes (VALUE read as JSON: true, 0.05, 3)."""
-    from cw_marl.learners.dqn import DQNConfig
-
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise ConfigError(f"--set: expected KEY=VALUE, got {pair!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    DQNConfig.from_dict({"gamma": 0.9, **out})  # unknown keys and bad values: one line naming the field
+    """``--set KEY=VALUE`` pairs as ``DQNConfig`` changes (VALUE read as JSON: true, 0.05, 3); ``gamma`` is
+    the draw's and cannot be changed."""
+    out = parse_settings(pairs)
+    if "gamma" in out:
+        raise ConfigError("--set: gamma is the draw's discount (the world's), not a learner setting to change")
     return out
 
 
@@ -107,6 +99,12 @@ def main(argv: list[str] | None = None) -> int:
         changes = learner_changes(args.set)
         d = world_draws.draw(args.draw, seed=args.seed)
         world = world_draws.world(d)
+        from cw_marl.learners.dqn import DQNConfig
+
+        # every check before the training: a bad value must not cost the --minutes first
+        cfg = DQNConfig.from_dict({"gamma": d["gamma"], **changes})
+        registry.PolicySettings(episodes=args.episodes, seed=args.eval_seed,
+                                search_episodes=args.search_episodes).validated()
         if args.model is not None:
             if args.set:
                 raise ConfigError("--set trains a new network; with --model nothing is trained")
@@ -121,12 +119,10 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from cw_marl.learners.dqn import DQNConfig
     from cw_marl.learners.dqn_train import train
 
     torch.set_num_threads(1)
     if args.model is None:
-        cfg = DQNConfig(gamma=d["gamma"], **changes).validated()
         name = f"draw{d['id']}_" + "_".join(f"{k}{v}" for k, v in changes.items()) if changes else f"draw{d['id']}"
         res = train(world, cfg, name, logs_dir=args.out, minutes=args.minutes, progress=not args.quiet,
                     reference=False, clock=TRAIN_CLOCK)

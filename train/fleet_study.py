@@ -111,16 +111,9 @@ def settings_key(args: argparse.Namespace) -> dict:
 def learner_changes(pairs: list[str]) -> dict:
     """``--set KEY=VALUE`` pairs as ``FleetDQNConfig`` changes (VALUE read as JSON: true, 0.5, 64)."""
     from cw_marl.learners.fleet_dqn import FleetDQNConfig
+    from cw_marl.model.validation import parse_settings
 
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise ValueError(f"--set: expected KEY=VALUE, got {pair!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
+    out = parse_settings(pairs)
     FleetDQNConfig.from_dict({**FleetDQNConfig().to_dict(), **out})  # unknown keys and bad values: one line
     return out
 

@@ -18,13 +18,14 @@ Replay: ``LazyTensorStorage(ndim=2)`` of ``[time, env]`` with ``SliceSampler`` o
 a sampled slice starts from that stored state and its first ``burn_in`` steps refresh the state without
 entering the loss (R2D2), except in slices that start an episode, whose state is exactly known.
 A uniform slice start under-trains the first decisions of every episode (decision ``e < slice_len`` lies
-in ``e - burn_in + 1`` windows or fewer, one for ``e <= burn_in``, against ``slice_len - burn_in - 1``
+in ``e - burn_in + 1`` windows or fewer, one for ``e <= burn_in``, against ``slice_len - burn_in - n_step``
 later on), and those decisions carry most of the discounted return from the standard start. So the
 collector also keeps each episode's first ``slice_len`` decisions as one slice (``opening_replay``), and
 every batch adds ``opening_slices`` of them, trained in full from the exact zero state.
 Double DQN: the online net picks the next action, the target net (soft-updated copy) values it, both
-masked with the *next* state's action mask. The last step of a slice has no next
-step inside the slice and is not trained on; episodes only end by truncation, so every target bootstraps.
+masked with the *bootstrap* state's action mask. Targets look ``n_step`` decisions ahead (1 by default:
+one-step); the last ``n_step`` steps of a slice have no bootstrap step inside the slice and are not trained
+on; episodes only end by truncation, so every target bootstraps.
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ from cw_marl.learners.dqn import (
     td_loss,
     training_batch,
 )
-from cw_marl.learners.dqn_policy import DQNBatchedPolicy, read_checkpoint, save_checkpoint
+from cw_marl.learners.dqn_policy import DQNBatchedPolicy, learner_as_trained, read_checkpoint, save_checkpoint
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_choice
 
@@ -150,6 +150,9 @@ def resolve_options(config: str | Path | None, flags: dict) -> tuple[str, WorldC
     for k, v in given.items():  # world keywords of make_world, or learner fields
         (learner if k in LEARNER_FLAGS else env)[k] = v
     cfg = DQNConfig.from_dict(learner)
+    if env.get("share_observations") and (env.get("n_uavs") or 1) < 2:
+        raise ConfigError(f"share_observations: one team memory needs a fleet, n_uavs >= 2 (got n_uavs = "
+                          f"{env.get('n_uavs') or 1})")
     world = make_world(**env, max_slots=cfg.max_slots)
     if name is None:
         name = Path(config).stem if config is not None else f"{world.topology.name}{world.n_users}_cli_seed{cfg.seed}"
@@ -384,7 +387,7 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
         if not last_path.exists():
             raise ConfigError(f"--resume: no checkpoint at {last_path} to resume from")
         blob = read_checkpoint(last_path)
-        if blob["world"] != world.env_kwargs() or blob["learner"] != cfg.to_dict():
+        if blob["world"] != world.env_kwargs() or learner_as_trained(blob["learner"]) != cfg.to_dict():
             raise ConfigError(f"--resume: {last_path} was trained with another env or learner config")
         net.load_state_dict(blob["model"])
         target.load_state_dict(blob["target"])

@@ -332,7 +332,9 @@ class FleetQNetwork(nn.Module):
 def nearest_other_distance(distance: torch.Tensor, cand: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
     """``[..., M, C]``: for each candidate target, the shortest travel (``distance [N, N]``, in diameter
     units) from it to the nearest user another UAV hovers over or heads for (``others [..., M, N]`` > 0);
-    1 (a diameter) where no other UAV is there."""
+    1 (a diameter) where no other UAV is there. The world's diameter, not ``TRAVEL_SCALE`` as for the
+    other travel inputs: the input is "how far, of the most there is" (a fleet checkpoint runs only on
+    worlds of its own ``N`` and ``M``: :func:`cw_marl.learners.fleet_train.load_fleet`)."""
     d = distance[cand]                                                            # [..., M, C, N]
     return torch.where(others[..., None, :] > 0, d, torch.ones_like(d)).amin(dim=-1)
 

@@ -6,6 +6,7 @@ prints it as one line and exits with code 2. Any other exception is a bug (exit 
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from numbers import Integral, Real
@@ -70,3 +71,19 @@ def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
     if value not in choices:
         raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
     return str(value)
+
+
+def parse_settings(pairs: list[str], flag: str = "--set") -> dict:
+    """``KEY=VALUE`` pairs (a script's repeatable ``--set``) as a dict, VALUE read as JSON where it is
+    (``true``, ``0.5``, ``64``), else kept as the string; a pair without ``=`` is a ConfigError naming the
+    flag. The caller checks the keys against its config class (``from_dict``)."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"{flag}: expected KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out

@@ -31,6 +31,7 @@ import math
 import numpy as np
 
 from cw_marl.core import BatchedCore
+from cw_marl.model.topology import shortest_travel
 from cw_marl.policies.base import covered_idle, memory_age
 
 RULES = ("round_robin", "myopic", "whittle")
@@ -173,12 +174,7 @@ def partition(world) -> np.ndarray:
     start = world.start_positions()
     if world.topology.name in ("ring", "line", "two_user"):
         return np.searchsorted(start, np.arange(N), side="right") - 1
-    travel = world.topology.travel.astype(float)
-    dist = np.where(travel > 0, travel, np.inf)
-    np.fill_diagonal(dist, 0.0)
-    for k in range(N):  # Floyd-Warshall on a small graph
-        dist = np.minimum(dist, dist[:, [k]] + dist[[k], :])
-    return np.argmin(dist[start], axis=0)
+    return np.argmin(shortest_travel(world.topology.travel)[start], axis=0)
 
 
 class Partition:
