@@ -24,7 +24,10 @@ from cw_marl.serve.loadgen import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = ROOT / "models"
-SHIPPED = sorted(p.stem for p in MODELS.glob("*.pt"))
+# the shipped checkpoints the service serves: every one-UAV DQN; the shipped fleet (fleet_ring32_m4) reads the
+# other UAVs' positions (see_others), which a one-UAV session does not have, so the service skips it
+# (docs/serve.md; test_the_shipped_see_others_fleet_is_skipped_with_its_reason)
+SHIPPED = sorted(p.stem for p in MODELS.glob("*.pt") if not p.stem.startswith("fleet_"))
 TOKEN = "s3cret-token-for-tests-0123456789"
 
 
@@ -664,3 +667,12 @@ def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_
         want = batched.act(core)[0]
         assert [local.act(obs)[f"uav_{m}"] for m in range(2)] == want.tolist()
         core.step(want[None])
+
+
+def test_the_shipped_see_others_fleet_is_skipped_with_its_reason(capsys):
+    """models/fleet_ring32_m4.pt is a see_others fleet: the service starts without it and says why in one
+    line naming see_others, and the models it lists are exactly the others."""
+    app = create_app(ServeSettings(models_dir=MODELS))
+    err = capsys.readouterr().err
+    assert any("fleet_ring32_m4.pt" in line and "see_others" in line for line in err.splitlines()), err
+    assert {m["name"] for m in call(app, "GET", "/v1/models").json()} == set(SHIPPED)
