@@ -324,16 +324,19 @@ class BatchedCore:
         self._raw = rng.bit_generator.random_raw
 
     # ------------------------------------------------------------------ reset
-    def reset(self, mask: np.ndarray | None = None, user_state: np.ndarray | None = None) -> None:
+    def reset(self, mask: np.ndarray | None = None, user_state: np.ndarray | None = None,
+              position: np.ndarray | None = None) -> None:
         """Standard start for the copies in ``mask`` (all if None).
 
         Slot 0, UAV ``m`` over user ``floor(m N / M)``, users drawn from ``b_H`` (eq. 5), no memory but the
         covered users (each UAV's own; with ``share_observations`` every UAV knows every covered user).
         Each reset copy gets a fresh 64-bit seed from :attr:`rng` for its own SplitMix64 stream, from which
         its users' first states and all later transitions are drawn. ``user_state`` (``[B, N]`` of 0/1)
-        overrides the first states, e.g. for evaluators that start from a given belief.
+        overrides the first states, e.g. for evaluators that start from a given belief. ``position``
+        (``[B, M]`` users) overrides where the UAVs start, e.g. exploring starts in training
+        (``DQNConfig.random_start``); the users' draws do not depend on it.
         """
-        B, N = self.batch_size, self.world.n_users
+        B, N, M = self.batch_size, self.world.n_users, self.world.n_uavs
         sel = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(B)
         seeds = self._raw(B)  # B draws whatever the mask: the Generator's stream does not depend on it
         self.stream[sel] = seeds[sel]
@@ -341,25 +344,34 @@ class BatchedCore:
         self._kernels.initial(self.stream, sel, self.world.activity.b_H, drawn)
         if user_state is not None:
             drawn = np.asarray(user_state, dtype=np.int8).reshape(B, N)
-        start = self.world.start_positions()
+        if position is None:
+            start = np.broadcast_to(self.world.start_positions(), (B, M))
+        else:
+            start = np.asarray(position).reshape(B, M)
+            if not np.issubdtype(start.dtype, np.integer) or start.min() < 0 or start.max() >= N:
+                raise ValueError(f"position must be users 0..{N - 1}, got {position!r}")
+        st = start[sel]                                   # [S, M]
+        rows = np.arange(st.shape[0])[:, None]
+        seen_states = drawn[sel][rows, st]                # [S, M] the covered users' first states
         self.user_state[sel] = drawn[sel]
-        self.position[sel] = start
-        self.origin[sel] = start
+        self.position[sel] = st
+        self.origin[sel] = st
         self.remaining[sel] = 0
         self.edge_slots[sel] = 0
         self.slot[sel] = 0
-        last = np.full((int(sel.sum()), self.world.n_uavs, N), NEVER, dtype=np.int8)
+        last = np.full((st.shape[0], M, N), NEVER, dtype=np.int8)
         k = np.full(last.shape, NEVER, dtype=np.int32)
         if self.world.share_observations:  # one team memory: every UAV knows every covered user
-            last[:, :, start] = drawn[sel][:, None, start]
-            k[:, :, start] = 0
+            r3, m3 = rows[:, :, None], np.arange(M)[None, :, None]
+            last[r3, m3, st[:, None, :]] = seen_states[:, None, :]
+            k[r3, m3, st[:, None, :]] = 0
         else:
-            m_idx = np.arange(self.world.n_uavs)
-            last[:, m_idx, start] = drawn[sel][:, start]
-            k[:, m_idx, start] = 0
+            m_idx = np.arange(M)[None, :]
+            last[rows, m_idx, st] = seen_states
+            k[rows, m_idx, st] = 0
         self.last_seen[sel] = last
         self.k_since_seen[sel] = k
-        self.covered[sel] = drawn[sel][:, start]
+        self.covered[sel] = seen_states
 
     # ------------------------------------------------------------------- step
     def action_mask(self) -> np.ndarray:

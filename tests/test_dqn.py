@@ -116,11 +116,16 @@ def test_checkpoints_from_before_the_previous_position_and_n_step_load_as_they_t
     blob = read_checkpoint(path)
     del blob["learner"]["previous_position"]
     del blob["learner"]["n_step"]
+    del blob["learner"]["random_start"]
     _, loaded, net = network_from_checkpoint(blob)
     assert loaded.previous_position is False and not net.previous_position
     assert loaded.n_step == 1  # runs from before n_step trained on one-step targets
+    assert loaded.random_start == 0.0  # and from the standard start only
     with pytest.raises(ValueError, match="previous_position"):
         DQNConfig(previous_position="yes").validated()
+    for bad in (-0.5, 2.0, "half"):
+        with pytest.raises(ValueError, match="^random_start"):
+            DQNConfig(random_start=bad).validated()
 
 
 def test_sequence_q_values_equal_a_step_by_step_recompute():

@@ -401,3 +401,53 @@ def test_local_observation_table_and_the_kernel_fallback_agree(name, monkeypatch
                     assert va.keys() == vb.keys() and all(np.array_equal(va[f], vb[f]) for f in va)
                 else:
                     assert np.array_equal(va, vb)
+
+
+# ------------------------------------------------------------------------------ exploring starts
+@pytest.mark.parametrize("share", [False, True])
+def test_reset_at_given_positions_knows_only_the_covered_users(share):
+    """core.reset(position=...) puts each copy's UAVs over the given users; each UAV (every UAV, with a
+    shared memory) knows exactly the covered users' first states, and the users' draws are those of the
+    standard start (the same generator, whatever the positions)."""
+    from cw_marl.core import NEVER, BatchedCore
+    from cw_marl.model.config import make_world
+
+    world = make_world("ring", 7, 2, n_uavs=2, share_observations=share)
+    standard = BatchedCore(world, 5, np.random.default_rng(4))
+    moved = BatchedCore(world, 5, np.random.default_rng(4))
+    position = np.array([[3, 6], [0, 0], [1, 5], [6, 2], [4, 4]])
+    standard.reset()
+    moved.reset(position=position)
+    np.testing.assert_array_equal(moved.user_state, standard.user_state)
+    np.testing.assert_array_equal(moved.position, position)
+    np.testing.assert_array_equal(moved.origin, position)
+    for b in range(5):
+        covered = set(position[b].tolist())
+        for m in range(2):
+            known = {u for u in range(7) if moved.k_since_seen[b, m, u] != NEVER}
+            assert known == (covered if share else {int(position[b, m])})
+            for u in known:
+                assert moved.k_since_seen[b, m, u] == 0
+                assert moved.last_seen[b, m, u] == moved.user_state[b, u]
+        assert moved.covered[b].tolist() == moved.user_state[b, position[b]].tolist()
+    with pytest.raises(ValueError, match="position must be users 0..6"):
+        moved.reset(position=np.full((5, 2), 7))
+
+
+def test_torchrl_random_start_draws_every_user_and_leaves_the_chains_alone():
+    kw = dict(topology="line", n_users=6, travel_slots=1, decision_level=True)
+    never = ChaseOrWaitTorchEnv(batch_size=400, seed=2, random_start=0.0, **kw)
+    always = ChaseOrWaitTorchEnv(batch_size=400, seed=2, random_start=1.0, **kw)
+    half = ChaseOrWaitTorchEnv(batch_size=400, seed=2, random_start=0.5, **kw)
+    for env in (never, always, half):
+        env.reset()
+    assert (never.core.position == 0).all()
+    counts = np.bincount(always.core.position.ravel(), minlength=6)
+    assert counts.min() > 400 / 6 / 2  # uniform over the 6 users: about 67 each
+    off_start = (half.core.position != 0).mean()
+    assert 0.3 < off_start < 0.55  # P(moved) x P(drawn user != 0) = 0.5 x 5/6 ~ 0.42
+    np.testing.assert_array_equal(always.core.user_state, never.core.user_state)
+    check_env_specs(always)
+    for bad in (-0.1, 1.5, True, "0.5"):
+        with pytest.raises(ValueError, match="random_start must be a probability in"):
+            ChaseOrWaitTorchEnv(batch_size=4, random_start=bad, **kw)

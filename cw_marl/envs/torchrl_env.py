@@ -13,10 +13,16 @@ and ``check_env_specs`` only draw legal actions. Stepping an illegal action rais
 slots, eq. 12); ``"slots"`` (int64 ``[B, 1]``) says how many slots it took, so returns are discounted by
 ``gamma ** slots``. Slot level (the default) steps one slot, with "continue" forced in flight. Both views
 run the same core and give the same returns (``tests/test_envs.py``).
+
+``random_start`` (a probability, default 0): each reset copy starts with its UAVs over uniformly drawn
+users with this probability, else at the standard start (exploring starts, for training:
+``DQNConfig.random_start``). The draws come from a generator of their own, so the users' chains are the
+same as with ``random_start = 0``.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from gymnasium.utils import seeding
 from tensordict import TensorDict, TensorDictBase
@@ -26,14 +32,21 @@ from torchrl.envs import EnvBase
 from cw_marl.core import BatchedCore, observation_bounds
 from cw_marl.model.config import WorldConfig, make_world
 
+#: the exploring starts' generator is ``default_rng([seed, START_STREAM])``
+START_STREAM = 1
+
 
 class ChaseOrWaitTorchEnv(EnvBase):
     """``B`` copies of one world (keywords of :func:`cw_marl.make_world`) as a batched torchrl env."""
 
     def __init__(self, batch_size: int = 256, seed: int | None = None, world: WorldConfig | None = None,
-                 decision_level: bool = False, **world_kwargs):
+                 decision_level: bool = False, random_start: float = 0.0, **world_kwargs):
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        if isinstance(random_start, bool) or not isinstance(random_start, (int, float)) \
+                or not 0.0 <= random_start <= 1.0:
+            raise ValueError(f"random_start must be a probability in [0, 1], got {random_start!r}")
+        self.random_start = float(random_start)
         self.world = world if world is not None else make_world(**world_kwargs)
         if decision_level and self.world.n_uavs != 1:
             raise ValueError(f"decision_level needs n_uavs = 1 (got {self.world.n_uavs})")
@@ -66,6 +79,18 @@ class ChaseOrWaitTorchEnv(EnvBase):
     # ------------------------------------------------------------------ torchrl API
     def _set_seed(self, seed: int | None) -> None:
         self.core.rng, _ = seeding.np_random(seed)
+        # exploring starts draw from a stream of their own (a seed sequence of another length)
+        self._start_rng = np.random.default_rng(None if seed is None else [int(seed), START_STREAM])
+
+    def _start_positions(self) -> np.ndarray | None:
+        """``[B, M]`` start users for a reset: None (the standard start) unless ``random_start > 0``."""
+        if self.random_start == 0.0:
+            return None
+        B, M, N = self.batch_size[0], self.world.n_uavs, self.world.n_users
+        position = np.broadcast_to(self.world.start_positions(), (B, M)).copy()
+        moved = self._start_rng.random(B) < self.random_start
+        position[moved] = self._start_rng.integers(0, N, size=(int(moved.sum()), M))
+        return position
 
     def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
         mask = torch.from_numpy(self.core.action_mask().astype(bool))
@@ -76,7 +101,7 @@ class ChaseOrWaitTorchEnv(EnvBase):
         reset_mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             reset_mask = tensordict.get("_reset").reshape(self.batch_size).cpu().numpy()
-        self.core.reset(reset_mask)
+        self.core.reset(reset_mask, position=self._start_positions())
         obs, mask = self._observe()
         B = self.batch_size[0]
         false = torch.zeros(B, 1, dtype=torch.bool)

@@ -102,6 +102,8 @@ class DQNConfig:
     eval_every_frames: int = 200_000
     eval_episodes: int = 2_000
     max_slots: int = 200                  # training episode length in slots
+    random_start: float = 0.5             # probability that a training episode starts over a uniformly drawn
+                                          # user (exploring starts; evaluation always starts at the standard one)
     torch_threads: int = 1                # 1 measured fastest here: the 2 cores also run the env
     network: str = "gru"                  # "gru" (recurrent), "mlp" (no memory: the ablation) or "per_user"
                                           # (one shared-weight cell per user: any N, any graph; networks.py)
@@ -126,6 +128,7 @@ class DQNConfig:
         check_int("n_step", self.n_step, 1, self.slice_len - 1)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)
+        check_real("random_start", self.random_start, 0.0, 1.0)
         check_choice("network", self.network, ("gru", "mlp", "per_user"))
         check_choice("loss", self.loss, ("mse", "huber"))
         if not isinstance(self.previous_position, bool):

@@ -86,6 +86,7 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("opening_slices", 0)  # and without episode-opening slices
     learner.setdefault("previous_position", False)  # and without the previous position as an input
     learner.setdefault("n_step", 1)  # and with one-step targets
+    learner.setdefault("random_start", 0.0)  # and from the standard start only
     return learner
 
 

@@ -405,7 +405,8 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
     model_path = run_dir / "best.pt"
     info.update(status="running", run_dir=str(run_dir))
     _write_json(run_dir / "run.json", info)
-    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed + frames, world=world, decision_level=True)
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed + frames, world=world, decision_level=True,
+                              random_start=cfg.random_start)
     policy, egreedy = net.exploring(cfg)
     egreedy.eps.fill_(epsilon_at(cfg, frames))
     collector = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode,
