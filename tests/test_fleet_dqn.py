@@ -521,3 +521,32 @@ def test_the_shipped_fleet_config_is_its_checkpoints_and_the_checkpoint_flies_li
     rule = evaluate(world, make_policy("spaced_round_robin", world, 0.9)[0], 0.9, episodes=400, seed=1)
     ratio, _ = paired_ratio(learned, rule)
     assert ratio > 0.97, ratio
+
+
+def test_random_start_reaches_the_training_env_and_is_checked(tmp_path, monkeypatch):
+    """``random_start`` is handed to the training env (exploring starts; evaluation keeps the standard
+    start) by the fleet learner and the one-UAV learner alike, and a value outside [0, 1] is refused."""
+    from cw_marl.learners import dqn_train, fleet_train
+    from cw_marl.learners.dqn import DQNConfig
+
+    seen = {}
+
+    class StopError(Exception):
+        pass
+
+    def capture(*args, **kwargs):
+        seen.update(kwargs)
+        raise StopError
+
+    for module, run, world, cfg in (
+            (fleet_train, lambda c, w: fleet_train.train_fleet(w, c, "rs", logs_dir=tmp_path), _world(),
+             FleetDQNConfig(**{**TINY.to_dict(), "random_start": 0.25})),
+            (dqn_train, lambda c, w: dqn_train.train(w, c, "rs", logs_dir=tmp_path, progress=False),
+             _world(n_uavs=1, share=False), DQNConfig(random_start=0.25, batch_envs=8, learning_starts=0))):
+        seen.clear()
+        monkeypatch.setattr(module, "ChaseOrWaitTorchEnv", capture)
+        with pytest.raises(StopError):
+            run(cfg, world)
+        assert seen["random_start"] == 0.25
+    with pytest.raises(ConfigError, match="^random_start"):
+        FleetDQNConfig(random_start=1.5).validated()

@@ -112,6 +112,8 @@ class FleetDQNConfig:
     eval_every_frames: int = 100_000
     eval_episodes: int = 1_000
     max_slots: int = 100                  # training episode length (gamma^100 = 3e-5 at 0.9)
+    random_start: float = 0.0             # probability that a training episode starts with every UAV over a
+                                          # uniformly drawn user (exploring starts; evaluation: standard start)
     torch_threads: int = 1
     seed: int = 0
 
@@ -131,6 +133,7 @@ class FleetDQNConfig:
         check_int("n_step", self.n_step, 1, self.slice_len - 1)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)
+        check_real("random_start", self.random_start, 0.0, 1.0)
         # a slice lies inside one episode, and the replay holds at least one episode of every env copy
         check_int("max_slots", self.max_slots, self.slice_len)
         check_int("replay_frames", self.replay_frames, self.batch_envs * self.max_slots)

@@ -275,7 +275,8 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
             "world": world.env_kwargs(), "learner": cfg.to_dict(), "gamma": cfg.gamma, "n_uavs": M,
             "status": "running", "run_dir": str(run_dir)}
     _write_json(run_dir / "run.json", info)
-    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed, world=training_world(world, cfg.max_slots))
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed, world=training_world(world, cfg.max_slots),
+                              random_start=cfg.random_start)
     collector = FleetCollector(env, learner.net)
     replay = make_replay(cfg)
     best_path, last_path = run_dir / "best.pt", run_dir / "last.pt"
