@@ -57,3 +57,29 @@ def test_only_parses_family_and_size():
     for bad in ("ring:32", "torus", ","):
         with pytest.raises(SystemExit):
             transfer.parse_only(bad, ap)
+
+
+def test_a_training_marker_is_reused_only_for_the_same_learner_settings(tmp_path):
+    """A run trained with other learner settings than today's defaults (here: from before exploring starts,
+    random_start 0.0) is not reused as a per_user run or a reference; the same settings are, also where the
+    marker does not record them (read from its checkpoint)."""
+    import json
+
+    from cw_marl.learners.dqn import DQNConfig, QNetwork
+    from cw_marl.learners.dqn_train import save_checkpoint
+    from cw_marl.model import make_world
+
+    world = make_world(topology="ring", n_users=4, travel_slots=1, p=0.2, q=0.8)
+    d = {"id": 99, "n_users": 4}
+    for random_start, reused in ((0.0, False), (DQNConfig().random_start, True)):
+        cfg = DQNConfig(gamma=0.9, random_start=random_start)
+        run_dir = tmp_path / f"runs/r{random_start}"
+        run_dir.mkdir(parents=True)
+        model = save_checkpoint(run_dir / "best.pt", world, cfg, QNetwork(4, cfg))
+        marker = tmp_path / f"m{random_start}.train.json"
+        marker.write_text(json.dumps({"draw": d, "minutes": 10.0, "clock": "cpu", "model": str(model),
+                                      "run_dir": str(run_dir)}))
+        got = transfer._marker_ok(marker, d, 10.0, DQNConfig(gamma=0.9).to_dict())
+        assert (got is not None) == reused
+        assert transfer._marker_ok(marker, d, 10.0, cfg.to_dict()) is not None  # its own settings: reused
+        assert transfer._marker_ok(marker, d, 5.0, cfg.to_dict()) is None  # other minutes: not

@@ -108,8 +108,10 @@ def settings_key(args: argparse.Namespace) -> dict:
             "clock": many_users.TRAIN_CLOCK}
 
 
-def _marker_ok(path: Path, d: dict, minutes: float) -> dict | None:
-    """A training marker (``*.train.json``) of draw ``d`` for ``minutes`` whose checkpoint exists, else None.
+def _marker_ok(path: Path, d: dict, minutes: float, learner: dict) -> dict | None:
+    """A training marker (``*.train.json``) of draw ``d`` for ``minutes`` with the learner settings
+    ``learner`` (as trained: :func:`many_users.trained_learner`, the checkpoint's where the marker has none)
+    whose checkpoint exists, else None: a run of other learner defaults is not reused.
 
     The checkpoint is the recorded path, else the same run folder and file name under the marker's folder's
     ``runs/`` (an output folder moved or copied elsewhere); ``model`` is set to the one found."""
@@ -122,12 +124,18 @@ def _marker_ok(path: Path, d: dict, minutes: float) -> dict | None:
     model = Path(done["model"])
     moved = path.parent / "runs" / Path(done.get("run_dir", "")).name / model.name
     found = next((m for m in (model, moved) if m.is_file()), None)
-    return None if found is None else {**done, "model": str(found)}
+    if found is None:
+        return None
+    done = {**done, "model": str(found)}
+    return done if many_users.trained_learner(done, path.parent) == learner else None
 
 
 def study_reference(target: dict, args: argparse.Namespace) -> dict | None:
     """The study's trained network of the target draw (``STUDY/draw<id>.train.json``), where it fits."""
-    return _marker_ok(Path(args.study_dir) / f"draw{target['id']}.train.json", target, args.minutes)
+    from cw_marl.learners.dqn import DQNConfig
+
+    return _marker_ok(Path(args.study_dir) / f"draw{target['id']}.train.json", target, args.minutes,
+                      DQNConfig(gamma=target["gamma"]).to_dict())
 
 
 def reference(target: dict, world, args: argparse.Namespace, out: Path) -> dict:
@@ -149,16 +157,17 @@ def train_per_user(d: dict, args: argparse.Namespace, out: Path) -> dict:
         raise ValueError(f"per_user trains on N = {TRAIN_USERS} only, got n_users = {d['n_users']}")
     name = f"per_user-{d['topology']}{d['n_users']}-g{d['gamma']}"
     marker = out / f"{name}.train.json"
-    done = _marker_ok(marker, d, args.minutes)
+    cfg = DQNConfig(gamma=d["gamma"], network="per_user")
+    done = _marker_ok(marker, d, args.minutes, cfg.to_dict())
     if done is not None:
         return done
-    cfg = DQNConfig(gamma=d["gamma"], network="per_user")
     res = train(world_draws.world(d), cfg, name, logs_dir=out, minutes=args.minutes, clock=many_users.TRAIN_CLOCK,
                 progress=not args.quiet, reference=False)
     done = {"draw": d, "minutes": args.minutes, "clock": many_users.TRAIN_CLOCK, "network": "per_user",
             "model": str(res.model_path),
             "run_dir": str(res.run_dir), "frames": res.frames, "slots": res.slots, "updates": res.updates,
-            "seconds": res.seconds, "best_eval_return": res.best_eval, "stopped_by": res.stopped_by}
+            "seconds": res.seconds, "best_eval_return": res.best_eval, "stopped_by": res.stopped_by,
+            "learner": cfg.to_dict()}
     marker.write_text(json.dumps(done, indent=2))
     return done
 
