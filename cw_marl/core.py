@@ -350,10 +350,10 @@ class BatchedCore:
             start = np.asarray(position).reshape(B, M)
             if not np.issubdtype(start.dtype, np.integer) or start.min() < 0 or start.max() >= N:
                 raise ValueError(f"position must be users 0..{N - 1}, got {position!r}")
-        st = start[sel]                                   # [S, M]
+        st, first = start[sel], drawn[sel]                # [S, M] start users, [S, N] first states
         rows = np.arange(st.shape[0])[:, None]
-        seen_states = drawn[sel][rows, st]                # [S, M] the covered users' first states
-        self.user_state[sel] = drawn[sel]
+        seen_states = first[rows, st]                     # [S, M] the covered users' first states
+        self.user_state[sel] = first
         self.position[sel] = st
         self.origin[sel] = st
         self.remaining[sel] = 0

@@ -64,6 +64,9 @@ def test_the_draw_pilot_trains_a_draw_with_changed_settings_and_pairs_it_with_th
     assert out["dqn_over"]["always_move"] == out["dqn_over"]["round_robin"]
     assert all(r["mean"] > 0 for r in out["returns"].values())
     assert out["value_check"]["copies"] == 256 and out["value_check"]["greedy_return_one_episode"] > 0
+    # the users decided over: the standard start (user 0) first, every one a user of the world (N = 8)
+    visited = out["value_check"]["users_visited"]
+    assert visited == sorted(set(visited)) and visited[0] == 0 and visited[-1] <= 7
     # --model: the same checkpoint evaluated again, nothing trained: the same numbers
     assert draw_pilot.main(["--draw", "0", "--model", out["model"], "--episodes", "16", "--search-episodes", "8",
                             "--quiet", "--json"]) == 0

@@ -11,7 +11,8 @@ study's, ``logs/many_users/runs/draw<id>-*/best.pt``), nothing trained.
 It also reports ``value_check``: the network's greedy Q-value at the first decision (the value it believes
 the standard start has) beside the discounted return its greedy policy then collects in one training-length
 episode (a lower bound on the true value: the episode is cut at ``max_slots``), over 256 copies. A Q-value
-far below that return means the run stopped long before its values converged.
+far below that return means the run stopped long before its values converged. ``users_visited``: the users
+the UAV decides over in that episode, in any copy (a policy that camps near the start shows few).
 
     python train/draw_pilot.py --draw 6 --minutes 10 --set n_step=3
     python train/draw_pilot.py --draw 6 --minutes 10 --set n_step=3 --set tau=0.05 --json
@@ -58,6 +59,7 @@ def value_check(model: Path, copies: int = 256, seed: int = 0) -> dict:
     episode (decision level, eq. 12 discounts), mean over ``copies`` env copies (module docstring)."""
     import torch
 
+    from cw_marl.core import ObservationLayout
     from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
     from cw_marl.learners.dqn import Collector, n_max_of
     from cw_marl.learners.dqn_policy import network_from_checkpoint, read_checkpoint
@@ -73,7 +75,9 @@ def value_check(model: Path, copies: int = 256, seed: int = 0) -> dict:
     first = torch.cumsum(rows["episode_start"].long(), dim=1) <= 1  # the first episode's decisions only
     elapsed = torch.cumsum(rows["slots"].float(), dim=1) - rows["slots"].float()
     ret = (first * cfg.gamma ** elapsed * rows["reward"]).sum(dim=1)
+    position = rows["features"][..., ObservationLayout(world.n_users, world.obs_mode).position].argmax(dim=-1)
     return {"q_start": float(q.max(dim=-1).values.mean()), "greedy_return_one_episode": float(ret.mean()),
+            "users_visited": sorted(set(position[first].tolist())),
             "max_slots": world.max_slots, "copies": copies}
 
 
@@ -153,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
               + (f"{frames:,} decisions, {updates:,} updates" if frames is not None else f"checkpoint {model}"))
         vc = out["value_check"]
         print(f"  Q at the first decision {vc['q_start']:.2f}; greedy return of one {vc['max_slots']}-slot "
-              f"episode {vc['greedy_return_one_episode']:.2f}")
+              f"episode {vc['greedy_return_one_episode']:.2f}, over users {vc['users_visited']}")
         for k in BASELINES:
             r = out["dqn_over"][k]
             print(f"  dqn {ev['dqn'].mean_return:.3f} / {k} {ev[k].mean_return:.3f} = "
