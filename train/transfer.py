@@ -15,8 +15,9 @@ trained on that world for the same minutes.
   (a Q-network is trained for one ``gamma``). The study's N = 16 draw of a family (draw ``3 + b``) has the
   discount of its N = 128 draw (``12 + b``), so it is the N = 128 targets' training world; for the N = 64
   targets a fresh N = 16 world is drawn the draws' way (:func:`training_draw`). One ``per_user`` network per
-  target (``DQNConfig(gamma=..., network="per_user")``, default settings otherwise), ``--minutes`` each,
-  into ``OUT/runs/``. The per_user network never trains at N = 64 or 128 (its replay at N = 128 would be
+  target (``DQNConfig(gamma=..., network="per_user")``, default settings otherwise; ``--set KEY=VALUE``
+  changes them, e.g. ``--set user_model=true``), ``--minutes`` each, into ``OUT/runs/``. The per_user
+  network never trains at N = 64 or 128 (its replay at N = 128 would be
   about 13.7 GB).
 - **Evaluation**: the per_user checkpoint on the target world, the reference on it, on the same episodes
   (common random numbers: seed ``--eval-seed``, ``--episodes``, the evaluator's default batch size, as the
@@ -104,8 +105,25 @@ def key(target: dict) -> str:
 
 def settings_key(args: argparse.Namespace) -> dict:
     """What a finished target's numbers depend on besides the target and its reference (a match: skip it)."""
-    return {"minutes": args.minutes, "episodes": args.episodes, "eval_seed": args.eval_seed, "seed": args.seed,
-            "clock": many_users.TRAIN_CLOCK}
+    key = {"minutes": args.minutes, "episodes": args.episodes, "eval_seed": args.eval_seed, "seed": args.seed,
+           "clock": many_users.TRAIN_CLOCK}
+    if args.per_user_changes:
+        key["per_user"] = args.per_user_changes
+    return key
+
+
+def per_user_changes(pairs: list[str]) -> dict:
+    """``--set KEY=VALUE`` pairs as changes to the per_user network's ``DQNConfig`` (VALUE read as JSON),
+    checked at once; ``gamma`` (the target's) and ``network`` (per_user) are not settings here."""
+    from cw_marl.learners.dqn import DQNConfig
+    from cw_marl.model.validation import ConfigError, parse_settings
+
+    out = parse_settings(pairs)
+    for fixed in ("gamma", "network"):
+        if fixed in out:
+            raise ConfigError(f"--set: {fixed} is fixed here (the target's discount; the per_user network)")
+    DQNConfig.from_dict({"gamma": 0.9, "network": "per_user", **out})  # unknown keys, bad values: one line
+    return out
 
 
 def _marker_ok(path: Path, d: dict, minutes: float, learner: dict) -> dict | None:
@@ -155,9 +173,11 @@ def train_per_user(d: dict, args: argparse.Namespace, out: Path) -> dict:
 
     if d["n_users"] != TRAIN_USERS:  # its replay grows with N: about 13.7 GB at N = 128
         raise ValueError(f"per_user trains on N = {TRAIN_USERS} only, got n_users = {d['n_users']}")
-    name = f"per_user-{d['topology']}{d['n_users']}-g{d['gamma']}"
+    changes = args.per_user_changes
+    name = f"per_user-{d['topology']}{d['n_users']}-g{d['gamma']}" + "".join(
+        f"-{k}{str(v).lower()}" for k, v in sorted(changes.items()))  # another setting: another marker
     marker = out / f"{name}.train.json"
-    cfg = DQNConfig(gamma=d["gamma"], network="per_user")
+    cfg = DQNConfig.from_dict({"gamma": d["gamma"], "network": "per_user", **changes})
     done = _marker_ok(marker, d, args.minutes, cfg.to_dict())
     if done is not None:
         return done
@@ -289,6 +309,9 @@ def main() -> None:
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md (the full study)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--workers", type=int, default=1, help="targets run side by side (one process and core each)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a per_user learner setting changed from DQNConfig() (repeatable), e.g. user_model=true; "
+                         "the references keep the study's")
     ap.add_argument("--train-only", action="store_true",
                     help="only train the per_user networks (e.g. while the study still trains the references); "
                          "a later run without it reuses them")
@@ -303,6 +326,12 @@ def main() -> None:
         ap.error(f"--episodes must be >= 2 (a CI needs two), got {args.episodes}")
     if args.eval_seed < 0 or args.seed < 0:
         ap.error(f"--eval-seed and --seed must be >= 0, got {args.eval_seed} and {args.seed}")
+    from cw_marl.model.validation import ConfigError
+
+    try:
+        args.per_user_changes = per_user_changes(args.set)
+    except ConfigError as exc:
+        ap.error(str(exc))
     many_users._one_thread()
     out = ROOT / args.out
     if out.resolve().is_relative_to((ROOT / "models").resolve()):
@@ -341,9 +370,11 @@ def main() -> None:
     results = [done[key(t)] for t in ts]
     (out / "results.json").write_text(json.dumps(results, indent=2))
     cmd = "python train/transfer.py " + " ".join(sys.argv[1:])
+    changed = "".join(f", per_user {k} = {json.dumps(v)}" for k, v in args.per_user_changes.items())
     md = (f"Made by `{cmd}` (draw seed {args.seed}, evaluation seed {args.eval_seed}, {args.episodes:,} episodes "
           f"per network on common random numbers, {args.minutes:g} minutes of training per network, default "
-          f"learner settings; per_user trained on N = {TRAIN_USERS} only, the reference on the target itself).\n\n"
+          f"learner settings{changed}; per_user trained on N = {TRAIN_USERS} only, the reference on the target itself)."
+          "\n\n"
           + table(results))
     (out / "results.md").write_text(md)
     if args.write_docs:

@@ -108,6 +108,8 @@ class DQNConfig:
     network: str = "gru"                  # "gru" (recurrent), "mlp" (no memory: the ablation) or "per_user"
                                           # (one shared-weight cell per user: any N, any graph; networks.py)
     previous_position: bool = True        # the previous decision's user (one-hot) as an input
+    user_model: bool = False              # per_user only: each user's belief now and on arrival, b_H and
+                                          # lambda = q - p as inputs (the model the planner knows; networks.py)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -133,6 +135,11 @@ class DQNConfig:
         check_choice("loss", self.loss, ("mse", "huber"))
         if not isinstance(self.previous_position, bool):
             raise ConfigError(f"previous_position must be true or false, got {self.previous_position!r}")
+        if not isinstance(self.user_model, bool):
+            raise ConfigError(f"user_model must be true or false, got {self.user_model!r}")
+        if self.user_model and self.network != "per_user":
+            raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
+                              f"{self.network!r}")
         check_optimiser(self)
         return self
 
@@ -176,15 +183,17 @@ def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str
 class QNetwork(nn.Module):
     """The recurrent Q-network as torchrl modules; :meth:`policy` adds the Q-value and exploration heads."""
 
-    def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None):
+    def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None,
+                 activity: tuple[np.ndarray, np.ndarray] | None = None):
         super().__init__()
         self.n_users = n_users
         self.network = cfg.network
         self.recurrent = cfg.network in ("gru", "per_user")
         self.previous_position = cfg.previous_position
+        self.user_model = cfg.user_model  # per_user: the world's users' p and q are buffers of the network
         self.state_shape: tuple[int, ...] = (1, cfg.hidden)  # recurrent_state per copy (per_user: [N, H + 3])
         if cfg.network == "per_user":  # cw_marl/learners/networks.py; ``travel``: the world's [N, N] slots
-            self._build_per_user(n_users, cfg, obs_mode, travel)
+            self._build_per_user(n_users, cfg, obs_mode, travel, activity)
             return
         self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode, cfg.previous_position),
                                             out_features=cfg.encoder,
@@ -204,12 +213,16 @@ class QNetwork(nn.Module):
         self.hidden_size = cfg.hidden
         self.greedy = TensorDictSequential(self.values, self.qvalue)
 
-    def _build_per_user(self, n_users: int, cfg: DQNConfig, obs_mode: str, travel: np.ndarray | None) -> None:
+    def _build_per_user(self, n_users: int, cfg: DQNConfig, obs_mode: str, travel: np.ndarray | None,
+                        activity: tuple[np.ndarray, np.ndarray] | None) -> None:
         from cw_marl.learners.networks import PerUserQ
 
         if travel is None:
             raise ConfigError("network 'per_user' needs the world's travel slots (QNetwork(..., travel=...))")
-        self.per_user = PerUserQ(n_users, obs_mode, travel, cfg.encoder, cfg.hidden, cfg.head, cfg.previous_position)
+        if cfg.user_model and activity is None:
+            raise ConfigError("user_model = true needs the users' p and q (QNetwork(..., activity=(p, q)))")
+        self.per_user = PerUserQ(n_users, obs_mode, travel, cfg.encoder, cfg.hidden, cfg.head, cfg.previous_position,
+                                 activity if cfg.user_model else None)
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(

@@ -87,6 +87,7 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("previous_position", False)  # and without the previous position as an input
     learner.setdefault("n_step", 1)  # and with one-step targets
     learner.setdefault("random_start", 0.0)  # and from the standard start only
+    learner.setdefault("user_model", False)  # and without the users' model as inputs
     return learner
 
 
@@ -103,7 +104,8 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: 
         from cw_marl.learners.networks import check_world_override
 
         check_world_override(path, cfg.network, trained, world)
-    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel)
+    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
+                   activity=(world.activity.p, world.activity.q))
     try:
         net.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -185,6 +187,11 @@ class DQNBatchedPolicy:
         if world.n_users != self.world.n_users or not np.array_equal(world.topology.travel, self.travel):
             raise ValueError(f"the checkpoint was trained on a {self.world.topology.name} of {self.world.n_users} "
                              f"users; this world is a {world.topology.name} of {world.n_users}")
+        if self.net.user_model and not (
+                np.array_equal(world.activity.p, self.world.activity.p)
+                and np.array_equal(world.activity.q, self.world.activity.q)):
+            raise ValueError("this policy's network holds its world's users' p and q (user_model); build it for "
+                             "this world (load_policy(path, world))")
 
     def reset(self, core: BatchedCore) -> None:
         self.check_world(core.world)

@@ -376,7 +376,8 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
         check_publish_target(out, force)
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
-    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel)
+    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
+                   activity=(world.activity.p, world.activity.q))
     target = copy_network(net)
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     frames = slots = updates = 0

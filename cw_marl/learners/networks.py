@@ -9,13 +9,18 @@ that user:
   state, Section 5.1), kept exactly by the network itself from the local observation;
 - the travel slots from the current position to it (0 where it is not a neighbour), whether it is a legal
   target, whether it was the previous decision's position (the way the UAV came), and the slots the
-  previous decision took.
+  previous decision took;
+- with ``user_model = true`` (``DQNConfig.user_model``) also what the model says of the user, as the planner
+  and the index baselines know it: its belief now (eqs. 2-3 from ``u`` and ``k``; ``b_H`` where never
+  seen), its belief on arrival (the belief ``travel`` slots later), its stationary belief ``b_H`` (eq. 5)
+  and its correlation ``lambda = q - p``. Then a cell knows a hot or a sticky user on sight, on any world,
+  instead of inferring its kind from the few observations a large world allows.
 
 The Q-value of target ``i`` comes from cell ``i``'s output, those inputs (the travel to ``i`` among them)
 and a pooled summary of all cells (mean and max over users); "stay" is the current position's target.
 Nothing sized by ``N`` is a parameter, so one checkpoint runs on any topology and any ``N``
 (:func:`check_world_override`). The world enters only as a non-persistent buffer (the travel slots), which
-is not in the checkpoint's weights.
+is not in the checkpoint's weights; with ``user_model`` so are the users' ``p`` and ``q``.
 
 The recurrent state is ``[B, N, H + 3]`` per copy: each user's GRU state ``H`` followed by its ``seen``,
 ``u`` and ``k`` (raw slots). The GRU network's is ``[B, 1, H]``; :attr:`PerUserQ.state_shape` and
@@ -42,8 +47,10 @@ K_LOG = 1000.0
 #: travel slots (to a target, of the previous decision) are divided by this: a fixed unit, not the world's
 #: longest edge, so that a feature means the same number of slots on every world
 TRAVEL_SCALE = 10.0
-#: per-user inputs of a cell (see the module docstring; order in :meth:`PerUserQ.user_inputs`)
+#: per-user inputs of a cell (see the module docstring; order in :meth:`PerUserQ._memory_step`)
 N_INPUTS = 10
+#: the inputs ``user_model`` adds: belief now, belief on arrival, ``b_H``, ``lambda``
+N_MODEL_INPUTS = 4
 #: memory channels after the GRU state: seen, u, k
 MEMORY = 3
 
@@ -63,11 +70,20 @@ class PerUserQ(nn.Module):
     """
 
     def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
-                 previous_position: bool = True):
+                 previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
             raise ConfigError(f"travel must be [{n_users}, {n_users}] for N = {n_users}, got {travel.shape}")
+        self.user_model = activity is not None
+        if self.user_model:  # the users' p and q (``user_model``): the world, like travel, not a weight
+            p, q = (np.asarray(a, dtype=np.float64).reshape(-1) for a in activity)
+            if p.shape != (n_users,) or q.shape != (n_users,):
+                raise ConfigError(f"activity must hold p and q of {n_users} users, got {p.shape} and {q.shape}")
+            lam = q - p
+            self.register_buffer("lam", torch.tensor(lam, dtype=torch.float32), persistent=False)
+            self.register_buffer("b_h", torch.tensor(p / (1.0 - lam), dtype=torch.float32), persistent=False)
+        n_inputs = N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
         self.n_users = n_users
         self.layout = ObservationLayout(n_users, obs_mode)
         self.n_max = max(1, int(travel.max()))  # features() divides the previous decision's slots by it
@@ -76,16 +92,16 @@ class PerUserQ(nn.Module):
         self.state_shape = (n_users, hidden + MEMORY)
         # [N, N] travel slots of each edge, 0 where there is none: the world, not a weight
         self.register_buffer("travel", torch.tensor(np.array(travel, dtype=np.float32)), persistent=False)
-        self.encoder = nn.Sequential(nn.Linear(N_INPUTS, encoder), nn.ReLU())
+        self.encoder = nn.Sequential(nn.Linear(n_inputs, encoder), nn.ReLU())
         self.cell = nn.GRUCell(encoder, hidden)
-        self.head = MLP(in_features=3 * hidden + N_INPUTS, out_features=1, num_cells=[head],
+        self.head = MLP(in_features=3 * hidden + n_inputs, out_features=1, num_cells=[head],
                         activation_class=nn.ReLU)
 
     # ---------------------------------------------------------------------------------------- inputs
     def _memory_step(self, feats: torch.Tensor, mask: torch.Tensor, memory: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """One decision: ``feats [B, D]``, ``mask [B, N]``, ``memory [B, N, 3]`` (seen, u, k before it) ->
-        per-user inputs ``[B, N, N_INPUTS]`` and the memory after this observation."""
+        per-user inputs ``[B, N, N_INPUTS (+ N_MODEL_INPUTS)]`` and the memory after this observation."""
         lay = self.layout
         N = self.n_users
         pos = feats[:, lay.position]                                   # [B, N] one-hot current position
@@ -101,8 +117,9 @@ class PerUserQ(nn.Module):
         seen = torch.where(here, 1.0, seen)
         u = torch.where(here, covered[:, None], u)
         k = torch.where(here, 0.0, k)
-        travel = (pos @ self.travel) / TRAVEL_SCALE                     # [B, N] from the current position
-        x = torch.stack([
+        slots_to = pos @ self.travel                                   # [B, N] from the current position
+        travel = slots_to / TRAVEL_SCALE
+        inputs = [
             pos,
             pos * covered[:, None],
             seen,
@@ -113,8 +130,19 @@ class PerUserQ(nn.Module):
             mask.float(),
             previous,
             (elapsed / TRAVEL_SCALE)[:, None].expand(-1, N),
-        ], dim=-1)
-        return x, torch.stack([seen, u, k], dim=-1)
+        ]
+        if self.user_model:
+            belief = torch.where(seen > 0.5, self._forward_belief(u, k), self.b_h)   # eqs. (2)-(3), (5)
+            inputs += [belief, self._forward_belief(belief, slots_to), self.b_h.expand_as(belief),
+                       self.lam.expand_as(belief)]
+        return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
+
+    def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """``T^k(b) = lambda^k (b - b_H) + b_H`` (eqs. 2-3) per user; ``k >= 0`` whole slots (a negative
+        ``lambda`` raised to a whole power: its sign from ``k``'s parity, as :func:`torch.pow` gives NaN for a
+        negative base and a float exponent only where the exponent is not whole)."""
+        lam = self.lam.abs().pow(k) * torch.where((self.lam < 0) & (torch.remainder(k, 2) > 0.5), -1.0, 1.0)
+        return lam * (b - self.b_h) + self.b_h
 
     # --------------------------------------------------------------------------------------- forward
     def forward(self, features: torch.Tensor, action_mask: torch.Tensor, recurrent_state: torch.Tensor,
