@@ -201,3 +201,72 @@ def test_the_policy_service_runs_a_per_user_checkpoint_like_load_policy(tmp_path
                 obs, *_ = env.step(a)
 
     asyncio.run(go())
+
+
+# ------------------------------------------------------------------ user_model: the users' model as inputs
+def test_user_model_inputs_are_the_beliefs_of_eqs_2_to_5():
+    from cw_marl.learners.networks import N_INPUTS
+    from cw_marl.model.activity import forward, stationary_belief
+
+    # a fast-mixing user (0), a sticky one (1), lambda = 0.01 (2) and a line with uneven travel
+    world = make_world("line", 4, [1, 3, 2], [0.3, 0.02, 0.4, 0.1], [0.4, 0.97, 0.41, 0.8])
+    cfg = DQNConfig(network="per_user", user_model=True, encoder=8, hidden=8, head=8)
+    net = QNetwork(4, cfg, world.obs_mode, travel=world.topology.travel,
+                   activity=(world.activity.p, world.activity.q)).per_user
+    rng = np.random.default_rng(3)
+    B, N = 32, 4
+    pos = rng.integers(0, N, B)
+    covered = rng.integers(0, 2, B)
+    elapsed = rng.integers(1, 4, B)
+    seen = rng.integers(0, 2, (B, N)).astype(float)
+    u = rng.integers(0, 2, (B, N)) * seen
+    k = rng.integers(0, 30, (B, N)) * seen
+    feats = torch.zeros(B, feature_size(N, "local", previous_position=True))
+    feats[torch.arange(B), torch.from_numpy(pos)] = 1.0
+    feats[:, N + 2] = torch.from_numpy(covered).float()
+    feats[:, N + 3] = torch.from_numpy(elapsed).float() / n_max_of(world)
+    memory = torch.from_numpy(np.stack([seen, u, k], -1)).float()
+    x, after = net._memory_step(feats, torch.ones(B, N, dtype=torch.bool), memory)
+    assert x.shape == (B, N, N_INPUTS + 4)
+    # the expected memory after the observation, then the beliefs from cw_marl.model.activity
+    here = np.eye(N)[pos] > 0
+    seen2 = np.where(here, 1, seen)
+    u2 = np.where(here, covered[:, None], u)
+    k2 = np.where(here, 0, (k + elapsed[:, None]) * seen)
+    p, q = world.activity.p, world.activity.q
+    b_h = stationary_belief(p, q)
+    belief = np.where(seen2 > 0, forward(u2, p, q, k2.astype(int)), b_h)
+    on_arrival = forward(belief, p, q, world.topology.travel[pos].astype(int))
+    np.testing.assert_allclose(after.numpy(), np.stack([seen2, u2, k2], -1), atol=1e-6)
+    np.testing.assert_allclose(x[..., N_INPUTS].numpy(), belief, atol=1e-5)
+    np.testing.assert_allclose(x[..., N_INPUTS + 1].numpy(), on_arrival, atol=1e-5)
+    np.testing.assert_allclose(x[..., N_INPUTS + 2].numpy(), np.broadcast_to(b_h, (B, N)), atol=1e-6)
+    np.testing.assert_allclose(x[..., N_INPUTS + 3].numpy(), np.broadcast_to(q - p, (B, N)), atol=1e-6)
+
+
+def test_user_model_needs_per_user_and_a_checkpoint_takes_the_new_worlds_users(tmp_path):
+    with pytest.raises(ConfigError, match="user_model = true needs network = 'per_user'"):
+        DQNConfig(user_model=True).validated()
+    with pytest.raises(ConfigError, match="user_model must be true or false"):
+        DQNConfig(network="per_user", user_model=1).validated()
+    cfg = DQNConfig(network="per_user", user_model=True, max_slots=40)
+    with pytest.raises(ConfigError, match="needs the users' p and q"):
+        QNetwork(4, cfg, travel=WORLD4.topology.travel)
+    net = QNetwork(4, cfg, travel=WORLD4.topology.travel, activity=(WORLD4.activity.p, WORLD4.activity.q))
+    # p and q are the world's, not weights: the state dict is the same as without them, less nothing
+    assert not any("lam" in k or "b_h" in k for k in net.state_dict())
+    path = save_checkpoint(tmp_path / "um.pt", WORLD4, cfg, net)
+    other = make_world("ring", 9, 2, [0.05] * 3 + [0.3] * 6, [0.97] * 3 + [0.5] * 6)
+    pol = cw_marl.load_policy(path, world=other)
+    np.testing.assert_allclose(pol.net.per_user.b_h.numpy(), other.activity.b_H, rtol=1e-6)
+    # the batched form built for one world refuses a world with other users (its buffers are the old ones)
+    from cw_marl.core import BatchedCore
+
+    same_graph = make_world("ring", 9, 2, 0.2, 0.8)
+    with pytest.raises(ValueError, match="user_model"):
+        pol.batched.reset(BatchedCore(same_graph, 4))
+    # a checkpoint from before the key trained without it
+    from cw_marl.learners.dqn_policy import learner_as_trained
+
+    old = {k: v for k, v in DQNConfig().to_dict().items() if k != "user_model"}
+    assert learner_as_trained(old)["user_model"] is False

@@ -83,3 +83,19 @@ def test_a_training_marker_is_reused_only_for_the_same_learner_settings(tmp_path
         assert (got is not None) == reused
         assert transfer._marker_ok(marker, d, 10.0, cfg.to_dict()) is not None  # its own settings: reused
         assert transfer._marker_ok(marker, d, 5.0, cfg.to_dict()) is None  # other minutes: not
+
+
+def test_set_changes_the_per_user_settings_only_and_checks_them_at_once():
+    from cw_marl.model.validation import ConfigError
+
+    assert transfer.per_user_changes(["user_model=true", "random_start=0.25"]) == {"user_model": True,
+                                                                                  "random_start": 0.25}
+    for bad, field in ((["gamma=0.9"], "gamma"), (["network=gru"], "network"), (["random_start=2"], "random_start"),
+                       (["no_such_key=1"], "no_such_key")):
+        with pytest.raises(ConfigError, match=field):
+            transfer.per_user_changes(bad)
+    base = argparse.Namespace(minutes=10.0, episodes=4000, eval_seed=0, seed=2026, per_user_changes={})
+    changed = argparse.Namespace(**{**vars(base), "per_user_changes": {"user_model": True}})
+    # a finished target of other per_user settings is not taken for this run's
+    assert transfer.settings_key(base) != transfer.settings_key(changed)
+    assert "per_user" not in transfer.settings_key(base)  # results of runs before --set still match

@@ -138,10 +138,9 @@ class PerUserQ(nn.Module):
         return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
 
     def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """``T^k(b) = lambda^k (b - b_H) + b_H`` (eqs. 2-3) per user; ``k >= 0`` whole slots (a negative
-        ``lambda`` raised to a whole power: its sign from ``k``'s parity, as :func:`torch.pow` gives NaN for a
-        negative base and a float exponent only where the exponent is not whole)."""
-        lam = self.lam.abs().pow(k) * torch.where((self.lam < 0) & (torch.remainder(k, 2) > 0.5), -1.0, 1.0)
+        """``T^k(b) = lambda^k (b - b_H) + b_H`` (eqs. 2-3) per user, ``k >= 0`` slots (``0 < lambda < 1``:
+        the model has ``q > p``)."""
+        lam = self.lam.pow(k)
         return lam * (b - self.b_h) + self.b_h
 
     # --------------------------------------------------------------------------------------- forward
