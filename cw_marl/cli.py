@@ -302,7 +302,7 @@ def cmd_tabular(args: argparse.Namespace) -> None:
 
 
 TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "seed", "network",
-               *GRAPH_FLAGS)
+               "user_model", *GRAPH_FLAGS)
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -364,7 +364,7 @@ def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
     if world.n_uavs < 2:
         raise CliError(f"n_uavs: --mixer and --share-observations train a fleet, give --n-uavs >= 2 (got "
                        f"{world.n_uavs})")
-    for flag, given in (("--resume", args.resume), ("--network", args.network)):
+    for flag, given in (("--resume", args.resume), ("--network", args.network), ("--user-model", args.user_model)):
         if given:
             raise CliError(f"{flag}: not available for a fleet (--n-uavs {world.n_uavs}) yet; train it into "
                            f"logs/runs/ and evaluate it with cw-marl evaluate --model RUN/best.pt")
@@ -720,6 +720,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="learner seed (default 0)")
     p.add_argument("--network", default=None,
                    help="gru (default) | mlp | per_user (one shared-weight cell per user: runs on any N and graph)")
+    p.add_argument("--user-model", action="store_const", const=True, default=None,
+                   help="per_user only: feed each cell its user's belief, b_H and lambda from p and q "
+                        "([learner] user_model; docs/dqn.md)")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
     p.add_argument("--out", default=None, help="also publish the best checkpoint here at the end (refused if the "
                    "file exists, unless --force); without it the run writes only to logs/runs/<run>-<time>/")

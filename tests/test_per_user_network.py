@@ -270,3 +270,15 @@ def test_user_model_needs_per_user_and_a_checkpoint_takes_the_new_worlds_users(t
 
     old = {k: v for k, v in DQNConfig().to_dict().items() if k != "user_model"}
     assert learner_as_trained(old)["user_model"] is False
+
+
+def test_train_user_model_flag_reaches_the_config_and_needs_per_user(capsys):
+    from cw_marl.learners.dqn_train import resolve_options
+
+    _, _, cfg = resolve_options(None, {"n_users": 3, "network": "per_user", "user_model": True})
+    assert cfg.user_model is True and cfg.network == "per_user"
+    _, _, cfg = resolve_options(None, {"n_users": 3, "network": "per_user", "user_model": None})
+    assert cfg.user_model is False  # not given: the default
+    rc = main(["train", "--user-model", "--n-users", "3", "--no-optimum"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "user_model" in err and "per_user" in err

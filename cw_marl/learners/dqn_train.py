@@ -92,7 +92,7 @@ class TrainDefaults:
 
 
 #: flags of ``cw-marl train`` that set a learner field (the others set world fields)
-LEARNER_FLAGS = ("gamma", "seed", "network")
+LEARNER_FLAGS = ("gamma", "seed", "network", "user_model")
 _NAME = r"[A-Za-z0-9_.-]+"
 
 
