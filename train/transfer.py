@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -307,6 +308,9 @@ def main() -> None:
                     help="the many-users study's output folder, whose draw<id>.train.json name the references")
     ap.add_argument("--out", default="logs/transfer", help="results and training runs (OUT/runs/)")
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md (the full study)")
+    ap.add_argument("--section", default="many_users_transfer", help="the RESULTS.md section --write-docs writes")
+    ap.add_argument("--title", default="Many users: one network for any N (issue 14, transfer)",
+                    help="the section's heading")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--workers", type=int, default=1, help="targets run side by side (one process and core each)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -369,7 +373,7 @@ def main() -> None:
         return
     results = [done[key(t)] for t in ts]
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    cmd = "python train/transfer.py " + " ".join(sys.argv[1:])
+    cmd = "python train/transfer.py " + shlex.join(sys.argv[1:])
     changed = "".join(f", per_user {k} = {json.dumps(v)}" for k, v in args.per_user_changes.items())
     md = (f"Made by `{cmd}` (draw seed {args.seed}, evaluation seed {args.eval_seed}, {args.episodes:,} episodes "
           f"per network on common random numbers, {args.minutes:g} minutes of training per network, default "
@@ -380,8 +384,7 @@ def main() -> None:
     if args.write_docs:
         from cw_marl.viz.results_doc import write_section
 
-        write_section(ROOT / "docs" / "RESULTS.md", "many_users_transfer",
-                      "## Many users: one network for any N (issue 14, transfer)\n\n" + md)
+        write_section(ROOT / "docs" / "RESULTS.md", args.section, f"## {args.title}\n\n" + md)
     print(md)
     print(f"{len(results)} target(s) in {time.perf_counter() - t0:.0f} s; files in {out}/")
 
