@@ -88,14 +88,17 @@ def test_a_training_marker_is_reused_only_for_the_same_learner_settings(tmp_path
 def test_set_changes_the_per_user_settings_only_and_checks_them_at_once():
     from cw_marl.model.validation import ConfigError
 
-    assert transfer.per_user_changes(["user_model=true", "random_start=0.25"]) == {"user_model": True,
-                                                                                  "random_start": 0.25}
+    # the script's per_user settings, then --set on top; a key set back to DQNConfig's default drops out
+    assert transfer.per_user_changes([]) == transfer.PER_USER
+    assert transfer.per_user_changes(["random_start=0.25"]) == {**transfer.PER_USER, "random_start": 0.25}
+    assert "user_model" not in transfer.per_user_changes(["user_model=false"])
+    assert transfer.per_user_changes(["user_model=false", "encoder=64", "hidden=64", "head=64"]) == {}
     for bad, field in ((["gamma=0.9"], "gamma"), (["network=gru"], "network"), (["random_start=2"], "random_start"),
                        (["no_such_key=1"], "no_such_key")):
         with pytest.raises(ConfigError, match=field):
             transfer.per_user_changes(bad)
     base = argparse.Namespace(minutes=10.0, episodes=4000, eval_seed=0, seed=2026, per_user_changes={})
-    changed = argparse.Namespace(**{**vars(base), "per_user_changes": {"user_model": True}})
+    changed = argparse.Namespace(**{**vars(base), "per_user_changes": transfer.per_user_changes([])})
     # a finished target of other per_user settings is not taken for this run's
     assert transfer.settings_key(base) != transfer.settings_key(changed)
-    assert "per_user" not in transfer.settings_key(base)  # results of runs before --set still match
+    assert "per_user" not in transfer.settings_key(base)  # DQNConfig's defaults: as runs before these settings

@@ -15,8 +15,9 @@ trained on that world for the same minutes.
   (a Q-network is trained for one ``gamma``). The study's N = 16 draw of a family (draw ``3 + b``) has the
   discount of its N = 128 draw (``12 + b``), so it is the N = 128 targets' training world; for the N = 64
   targets a fresh N = 16 world is drawn the draws' way (:func:`training_draw`). One ``per_user`` network per
-  target (``DQNConfig(gamma=..., network="per_user")``, default settings otherwise; ``--set KEY=VALUE``
-  changes them, e.g. ``--set user_model=true``), ``--minutes`` each, into ``OUT/runs/``. The per_user
+  target (``DQNConfig(gamma=..., network="per_user", **PER_USER)``: the users' model as inputs and cells of
+  32, default settings otherwise; ``--set KEY=VALUE`` changes them, e.g. ``--set user_model=false``),
+  ``--minutes`` each, into ``OUT/runs/``. The per_user
   network never trains at N = 64 or 128 (its replay at N = 128 would be
   about 13.7 GB).
 - **Evaluation**: the per_user checkpoint on the target world, the reference on it, on the same episodes
@@ -27,9 +28,9 @@ trained on that world for the same minutes.
 Writes ``OUT/transfer-<family>-<N>.json`` per finished target (a rerun skips it when the settings and the
 reference match: resumable; finished trainings are reused through their ``*.train.json`` markers), and
 ``OUT/results.json`` and ``OUT/results.md``. ``--write-docs`` puts the table into docs/RESULTS.md (section
-``many_users_transfer``); only the full study should do that.
+``--section``, default ``many_users_transfer``); only the full study should do that.
 
-    python train/transfer.py --study /tmp/study/logs/many_users --minutes 10 --workers 2 --write-docs
+    python train/transfer.py --minutes 10 --episodes 1000 --workers 2 --out logs/transfer_user_model --write-docs
     python train/transfer.py --minutes 0.2 --episodes 200 --only ring:64 --study logs/x --out logs/transfer_smoke
 """
 
@@ -59,6 +60,10 @@ TRAIN_USERS = 16
 TARGET_USERS = (64, 128)
 #: a per_user run must reach this fraction of the reference
 PASS_RATIO = 0.95
+#: the per_user network's settings here (``--set`` changes them): each cell fed its user's belief, b_H and
+#: lambda (``user_model``, docs/dqn.md), and cells of 32 (about 2x the decisions of 64 in the same minutes);
+#: measured in docs/RESULTS.md, "Many users: one network for any N"
+PER_USER = {"user_model": True, "encoder": 32, "hidden": 32, "head": 32}
 #: fresh N = 16 training worlds use ``numpy.random.default_rng([seed, TRANSFER_STREAM, b, gamma index])``
 #: (a seed sequence of another length than the study's ``[seed, i]``: a stream of its own)
 TRANSFER_STREAM = 14
@@ -108,14 +113,15 @@ def settings_key(args: argparse.Namespace) -> dict:
     """What a finished target's numbers depend on besides the target and its reference (a match: skip it)."""
     key = {"minutes": args.minutes, "episodes": args.episodes, "eval_seed": args.eval_seed, "seed": args.seed,
            "clock": many_users.TRAIN_CLOCK}
-    if args.per_user_changes:
+    if args.per_user_changes:  # the per_user settings other than DQNConfig's defaults (absent: none, as before)
         key["per_user"] = args.per_user_changes
     return key
 
 
 def per_user_changes(pairs: list[str]) -> dict:
-    """``--set KEY=VALUE`` pairs as changes to the per_user network's ``DQNConfig`` (VALUE read as JSON),
-    checked at once; ``gamma`` (the target's) and ``network`` (per_user) are not settings here."""
+    """The per_user network's changes from ``DQNConfig()``: :data:`PER_USER`, then the ``--set KEY=VALUE``
+    pairs (VALUE read as JSON), checked at once; a key set back to ``DQNConfig``'s default drops out.
+    ``gamma`` (the target's) and ``network`` (per_user) are not settings here."""
     from cw_marl.learners.dqn import DQNConfig
     from cw_marl.model.validation import ConfigError, parse_settings
 
@@ -123,8 +129,9 @@ def per_user_changes(pairs: list[str]) -> dict:
     for fixed in ("gamma", "network"):
         if fixed in out:
             raise ConfigError(f"--set: {fixed} is fixed here (the target's discount; the per_user network)")
-    DQNConfig.from_dict({"gamma": 0.9, "network": "per_user", **out})  # unknown keys, bad values: one line
-    return out
+    cfg = DQNConfig.from_dict({"gamma": 0.9, "network": "per_user", **PER_USER, **out})  # bad: one line
+    default = DQNConfig().to_dict()
+    return {k: v for k, v in sorted({**PER_USER, **out}.items()) if cfg.to_dict()[k] != default[k]}
 
 
 def _marker_ok(path: Path, d: dict, minutes: float, learner: dict) -> dict | None:
@@ -374,11 +381,11 @@ def main() -> None:
     results = [done[key(t)] for t in ts]
     (out / "results.json").write_text(json.dumps(results, indent=2))
     cmd = "python train/transfer.py " + shlex.join(sys.argv[1:])
-    changed = "".join(f", per_user {k} = {json.dumps(v)}" for k, v in args.per_user_changes.items())
+    per_user = ", ".join(f"{k} = {json.dumps(v)}" for k, v in args.per_user_changes.items()) or "default settings"
     md = (f"Made by `{cmd}` (draw seed {args.seed}, evaluation seed {args.eval_seed}, {args.episodes:,} episodes "
-          f"per network on common random numbers, {args.minutes:g} minutes of training per network, default "
-          f"learner settings{changed}; per_user trained on N = {TRAIN_USERS} only, the reference on the target itself)."
-          "\n\n"
+          f"per network on common random numbers, {args.minutes:g} minutes of training per network; the "
+          f"references: the default learner settings, trained on the target itself; per_user: {per_user}, "
+          f"trained on N = {TRAIN_USERS} only).\n\n"
           + table(results))
     (out / "results.md").write_text(md)
     if args.write_docs:
