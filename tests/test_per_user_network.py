@@ -253,7 +253,7 @@ def test_user_model_needs_per_user_and_a_checkpoint_takes_the_new_worlds_users(t
     with pytest.raises(ConfigError, match="needs the users' p and q"):
         QNetwork(4, cfg, travel=WORLD4.topology.travel)
     net = QNetwork(4, cfg, travel=WORLD4.topology.travel, activity=(WORLD4.activity.p, WORLD4.activity.q))
-    # p and q are the world's, not weights: the state dict is the same as without them, less nothing
+    # p and q are the world's, not weights: nothing of them is in the state dict
     assert not any("lam" in k or "b_h" in k for k in net.state_dict())
     path = save_checkpoint(tmp_path / "um.pt", WORLD4, cfg, net)
     other = make_world("ring", 9, 2, [0.05] * 3 + [0.3] * 6, [0.97] * 3 + [0.5] * 6)

@@ -93,6 +93,8 @@ def test_set_changes_the_per_user_settings_only_and_checks_them_at_once():
     assert transfer.per_user_changes(["random_start=0.25"]) == {**transfer.PER_USER, "random_start": 0.25}
     assert "user_model" not in transfer.per_user_changes(["user_model=false"])
     assert transfer.per_user_changes(["user_model=false", "encoder=64", "hidden=64", "head=64"]) == {}
+    # an explicit update count stays: DQNConfig resolves its default (None) by gamma, 8 at gamma 0.99
+    assert transfer.per_user_changes(["updates_per_collect=2"])["updates_per_collect"] == 2
     for bad, field in ((["gamma=0.9"], "gamma"), (["network=gru"], "network"), (["random_start=2"], "random_start"),
                        (["no_such_key=1"], "no_such_key")):
         with pytest.raises(ConfigError, match=field):

@@ -17,9 +17,8 @@ trained on that world for the same minutes.
   targets a fresh N = 16 world is drawn the draws' way (:func:`training_draw`). One ``per_user`` network per
   target (``DQNConfig(gamma=..., network="per_user", **PER_USER)``: the users' model as inputs and cells of
   32, default settings otherwise; ``--set KEY=VALUE`` changes them, e.g. ``--set user_model=false``),
-  ``--minutes`` each, into ``OUT/runs/``. The per_user
-  network never trains at N = 64 or 128 (its replay at N = 128 would be
-  about 13.7 GB).
+  ``--minutes`` each, into ``OUT/runs/``. The per_user network never trains at N = 64 or 128 (its replay
+  at N = 128 would be about 13.7 GB).
 - **Evaluation**: the per_user checkpoint on the target world, the reference on it, on the same episodes
   (common random numbers: seed ``--eval-seed``, ``--episodes``, the evaluator's default batch size, as the
   study), the paired ratio per_user / reference with its 95% CI (delta method, ``paired_ratio``); pass =
@@ -122,6 +121,8 @@ def per_user_changes(pairs: list[str]) -> dict:
     """The per_user network's changes from ``DQNConfig()``: :data:`PER_USER`, then the ``--set KEY=VALUE``
     pairs (VALUE read as JSON), checked at once; a key set back to ``DQNConfig``'s default drops out.
     ``gamma`` (the target's) and ``network`` (per_user) are not settings here."""
+    from dataclasses import fields
+
     from cw_marl.learners.dqn import DQNConfig
     from cw_marl.model.validation import ConfigError, parse_settings
 
@@ -129,9 +130,11 @@ def per_user_changes(pairs: list[str]) -> dict:
     for fixed in ("gamma", "network"):
         if fixed in out:
             raise ConfigError(f"--set: {fixed} is fixed here (the target's discount; the per_user network)")
-    cfg = DQNConfig.from_dict({"gamma": 0.9, "network": "per_user", **PER_USER, **out})  # bad: one line
-    default = DQNConfig().to_dict()
-    return {k: v for k, v in sorted({**PER_USER, **out}.items()) if cfg.to_dict()[k] != default[k]}
+    DQNConfig.from_dict({"gamma": 0.9, "network": "per_user", **PER_USER, **out})  # bad: one line
+    # the fields' declared defaults, not a built config's: updates_per_collect = None resolves by gamma, so
+    # an explicit value must stay even where it equals what gamma 0.9 would resolve to
+    default = {f.name: f.default for f in fields(DQNConfig)}
+    return {k: v for k, v in sorted({**PER_USER, **out}.items()) if v != default[k]}
 
 
 def _marker_ok(path: Path, d: dict, minutes: float, learner: dict) -> dict | None:

@@ -38,6 +38,7 @@ from torch import nn
 from torchrl.modules import MLP
 
 from cw_marl.core import ObservationLayout
+from cw_marl.model.activity import correlation, stationary_belief
 from cw_marl.model.validation import ConfigError
 
 #: slots since seen ``k``: one feature ``min(k / K_SCALE, 1)`` and one ``log1p(k) / log1p(K_LOG)``, which does
@@ -80,9 +81,9 @@ class PerUserQ(nn.Module):
             p, q = (np.asarray(a, dtype=np.float64).reshape(-1) for a in activity)
             if p.shape != (n_users,) or q.shape != (n_users,):
                 raise ConfigError(f"activity must hold p and q of {n_users} users, got {p.shape} and {q.shape}")
-            lam = q - p
-            self.register_buffer("lam", torch.tensor(lam, dtype=torch.float32), persistent=False)
-            self.register_buffer("b_h", torch.tensor(p / (1.0 - lam), dtype=torch.float32), persistent=False)
+            self.register_buffer("lam", torch.tensor(correlation(p, q), dtype=torch.float32), persistent=False)
+            self.register_buffer("b_h", torch.tensor(stationary_belief(p, q), dtype=torch.float32),
+                                 persistent=False)
         n_inputs = N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
         self.n_users = n_users
         self.layout = ObservationLayout(n_users, obs_mode)
@@ -139,9 +140,8 @@ class PerUserQ(nn.Module):
 
     def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """``T^k(b) = lambda^k (b - b_H) + b_H`` (eqs. 2-3) per user, ``k >= 0`` slots (``0 < lambda < 1``:
-        the model has ``q > p``)."""
-        lam = self.lam.pow(k)
-        return lam * (b - self.b_h) + self.b_h
+        the model has ``q > p``): :func:`cw_marl.model.activity.forward` on tensors, inside the network."""
+        return self.lam.pow(k) * (b - self.b_h) + self.b_h
 
     # --------------------------------------------------------------------------------------- forward
     def forward(self, features: torch.Tensor, action_mask: torch.Tensor, recurrent_state: torch.Tensor,
