@@ -550,3 +550,47 @@ def test_random_start_reaches_the_training_env_and_is_checked(tmp_path, monkeypa
         assert seen["random_start"] == 0.25
     with pytest.raises(ConfigError, match="^random_start"):
         FleetDQNConfig(random_start=1.5).validated()
+
+
+def test_demonstrator_copies_fly_the_rule_exactly_and_the_rest_explore():
+    """The copies a demonstrator flies take the rule's actions, slot for slot: a twin env with the same
+    seed, stepped by the rule itself (cw_marl.policies.fleet, through the registry), gives the same actions
+    and team rewards; the other copies stay the network's (here: uniform exploration)."""
+    from cw_marl.learners.fleet_train import demonstration
+
+    world = make_world(topology="ring", n_users=8, travel_slots=2, p=0.2, q=0.8, n_uavs=2, share_observations=True)
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "demonstrator": "spaced_round_robin", "demo_share": 0.5}).validated()
+    env = ChaseOrWaitTorchEnv(batch_size=8, seed=5, world=training_world(world, 30))
+    twin = ChaseOrWaitTorchEnv(batch_size=8, seed=5, world=training_world(world, 30))
+    twin.reset()
+    rule, copies = demonstration(env.core.world, cfg)
+    assert copies == 4
+    own, _ = make_policy("spaced_round_robin", world, 0.9)
+    torch.manual_seed(0)
+    rows = FleetCollector(env, FleetQNetwork(8, 2, TINY), rule, copies).collect(24, eps=1.0)
+    for t in range(24):
+        act = rows["action"][:, t]
+        want = torch.from_numpy(own.act(twin.core)).to(act.dtype)
+        assert torch.equal(act[:copies], want[:copies])
+        out = twin.step(_action_td(act))["next"]
+        assert torch.equal(rows["reward"][:, t], out["uav", "reward"][..., 0].sum(-1))
+    # 4 x 24 x 2 random choices among 2-3 legal targets never all agree with the rule by chance
+    assert not torch.equal(rows["action"][copies:], rows["action"][:copies])
+
+
+def test_demonstrator_settings_are_checked_naming_the_field():
+    with pytest.raises(ConfigError, match="^demonstrator"):
+        FleetDQNConfig(demonstrator="optimal", demo_share=0.25).validated()
+    with pytest.raises(ConfigError, match="^demonstrator and demo_share"):
+        FleetDQNConfig(demo_share=0.25).validated()
+    with pytest.raises(ConfigError, match="^demonstrator and demo_share"):
+        FleetDQNConfig(demonstrator="partition").validated()
+    with pytest.raises(ConfigError, match="^demo_share"):
+        FleetDQNConfig(demonstrator="partition", demo_share=1.0).validated()
+    with pytest.raises(ConfigError, match="^demo_share = 0.001"):
+        FleetDQNConfig(demonstrator="partition", demo_share=0.001).validated()
+    line = make_world(topology="line", n_users=6, travel_slots=1, p=0.2, q=0.8, n_uavs=2, share_observations=True)
+    from cw_marl.learners.fleet_train import demonstration
+
+    with pytest.raises(ConfigError, match="^demonstrator 'spaced_round_robin' cannot fly this world"):
+        demonstration(line, FleetDQNConfig(demonstrator="spaced_round_robin", demo_share=0.25).validated())

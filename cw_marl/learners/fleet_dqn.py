@@ -71,6 +71,9 @@ MIXERS = ("vdn", "qmix", "independent")
 Q_HEADS = ("flat", "per_target")
 #: per-target inputs of the ``per_target`` head before the optional ones (order in :func:`target_inputs`)
 TARGET_INPUTS = 6
+#: fleet rules (cw_marl/policies/fleet.py, by their registry names) that may fly some of the training copies
+DEMONSTRATORS = ("none", "partition", "spaced_round_robin", "round_robin_coordinated", "myopic_coordinated",
+                 "whittle_coordinated")
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,9 @@ class FleetDQNConfig:
     max_slots: int = 100                  # training episode length (gamma^100 = 3e-5 at 0.9)
     random_start: float = 0.0             # probability that a training episode starts with every UAV over a
                                           # uniformly drawn user (exploring starts; evaluation: standard start)
+    demonstrator: str = "none"            # a fleet rule (DEMONSTRATORS) that flies demo_share of the env copies
+    demo_share: float = 0.0               # fraction of the copies it flies (their slots fill the replay like
+                                          # the others: off-policy data, no imitation loss; docs/dqn.md "Fleets")
     torch_threads: int = 1
     seed: int = 0
 
@@ -134,6 +140,15 @@ class FleetDQNConfig:
         check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)
         check_real("random_start", self.random_start, 0.0, 1.0)
+        check_choice("demonstrator", self.demonstrator, DEMONSTRATORS)
+        check_real("demo_share", self.demo_share, 0.0, 1.0, high_open=True)
+        if (self.demonstrator == "none") != (self.demo_share == 0.0):
+            raise ConfigError("demonstrator and demo_share go together: a demonstrator other than 'none' needs "
+                              f"demo_share in (0, 1), and demo_share > 0 needs one; got demonstrator = "
+                              f"{self.demonstrator!r}, demo_share = {self.demo_share}")
+        if self.demo_share > 0.0 and round(self.demo_share * self.batch_envs) < 1:
+            raise ConfigError(f"demo_share = {self.demo_share} of batch_envs = {self.batch_envs} copies is no copy; "
+                              f"use demo_share >= {0.5 / self.batch_envs:.3g}")
         # a slice lies inside one episode, and the replay holds at least one episode of every env copy
         check_int("max_slots", self.max_slots, self.slice_len)
         check_int("replay_frames", self.replay_frames, self.batch_envs * self.max_slots)
@@ -427,9 +442,16 @@ class FleetCollector:
 
     env: object  # ChaseOrWaitTorchEnv on training_world(world)
     net: FleetQNetwork
+    demonstrator: object | None = None    # a fleet rule's batched policy (act(core) -> [B, M]) ...
+    demo_copies: int = 0                  # ... that flies copies 0 .. demo_copies - 1 instead of the network
 
     def __post_init__(self) -> None:
         B = self.env.batch_size[0]
+        if not 0 <= self.demo_copies <= B or (self.demo_copies > 0) != (self.demonstrator is not None):
+            raise ValueError(f"demo_copies must be in 0..{B} (the env copies), > 0 exactly when a demonstrator "
+                             f"is given; got {self.demo_copies}")
+        if self.demonstrator is not None:
+            self.demonstrator.reset(self.env.core)
         td = self.env.reset()
         self.obs = td["uav", "observation"]                   # [B, M, D]
         self.mask = td["uav", "action_mask"]                  # [B, M, N]
@@ -448,6 +470,9 @@ class FleetCollector:
             feats = network_features(self.net, self.obs, self.previous)
             q, next_state = self.net.step(feats, self.state)
             action = explore(q, self.mask, eps)
+            if self.demo_copies:  # the rule reads the same core state the observations came from
+                demo = torch.from_numpy(np.asarray(self.demonstrator.act(self.env.core), dtype=np.int64))
+                action[:self.demo_copies] = demo[:self.demo_copies].to(action.dtype)
             out = self.env.step(TensorDict({("uav", "action"): action}, batch_size=[B]))["next"]
             reward = out["uav", "reward"][..., 0].sum(-1)     # the team reward: the sum over UAVs
             done = out["done"][:, 0]

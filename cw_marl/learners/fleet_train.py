@@ -62,6 +62,21 @@ FORMAT = "cw-marl-fleet-dqn"
 FORMAT_VERSION = 1
 
 
+def demonstration(world: WorldConfig, cfg: FleetDQNConfig) -> tuple[object | None, int]:
+    """``(rule, copies)``: the fleet rule ``cfg.demonstrator`` built by the registry on the training world
+    and how many env copies it flies (``round(demo_share * batch_envs)``); ``(None, 0)`` without one. A rule
+    that cannot fly this world (spaced round robin off a ring) is refused in one line."""
+    if cfg.demonstrator == "none":
+        return None, 0
+    from cw_marl.policies.registry import PolicyUnavailableError, make_policy
+
+    try:
+        rule, _ = make_policy(cfg.demonstrator, world, cfg.gamma)
+    except PolicyUnavailableError as exc:
+        raise ConfigError(f"demonstrator {cfg.demonstrator!r} cannot fly this world: {exc}") from None
+    return rule, round(cfg.demo_share * cfg.batch_envs)
+
+
 # ------------------------------------------------------------------------------------------ the policy
 class FleetBatchedPolicy:
     """The greedy learned fleet on the batched core: every UAV, every slot, reads its own memory-mode
@@ -277,7 +292,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     _write_json(run_dir / "run.json", info)
     env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed, world=training_world(world, cfg.max_slots),
                               random_start=cfg.random_start)
-    collector = FleetCollector(env, learner.net)
+    collector = FleetCollector(env, learner.net, *demonstration(env.core.world, cfg))
     replay = make_replay(cfg)
     best_path, last_path = run_dir / "best.pt", run_dir / "last.pt"
     metrics = (run_dir / "metrics.csv").open("w", newline="")
