@@ -248,14 +248,15 @@ def bench_tabular(updates: int = 100_000_000) -> dict:
     return out
 
 
-def bench_train(frames: int = 300_000, draw: int | None = None) -> dict:
+def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | None = None) -> dict:
     """Recurrent DQN training throughput on the ring4_hetero config (B = 256 copies): decisions/s and env
     slots/s of the whole loop (collection, replay, updates), gradient steps/s, and one gradient step's time
     with 1 and with 2 PyTorch threads.
 
     ``draw``: a world of the many-users study instead (:mod:`cw_marl.model.draws`, e.g. 12 = a ring of 128
     users) with the default learner settings at that draw's discount (issue 14: >= 10,000 env slots/s at
-    N = 128 on one core)."""
+    N = 128 on one core). ``changes``: ``DQNConfig`` keys on top of the setup's settings (``--set``; unknown
+    keys and bad values are refused naming the key, as in a ``[learner]`` table)."""
     import tempfile
     from dataclasses import replace
 
@@ -280,6 +281,13 @@ def bench_train(frames: int = 300_000, draw: int | None = None) -> dict:
         _, world, cfg = load_config(config)
         setup = "train/ring4_hetero.toml"
     check_int("frames", frames, 1)
+    if changes:
+        from cw_marl.learners.dqn import DQNConfig
+
+        setup += ", " + ", ".join(f"{k} = {v}" for k, v in changes.items())
+        if "updates_per_collect" not in changes and "gamma" in changes:
+            changes = {**changes, "updates_per_collect": None}  # re-resolve the gamma-dependent default
+        cfg = DQNConfig.from_dict({**cfg.to_dict(), **changes})
     cfg = replace(cfg, total_frames=frames, eval_every_frames=frames, eval_episodes=256)
     with tempfile.TemporaryDirectory() as tmp:
         res = train(world, cfg, "bench", models_dir=tmp, logs_dir=tmp, progress=False)

@@ -116,8 +116,8 @@ def _jsonable(o):
 def cmd_bench(args: argparse.Namespace) -> None:
     from cw_marl import bench
 
-    if args.target != "train" and (args.draw is not None or args.frames is not None):
-        raise CliError(f"--draw and --frames are options of bench train, not of bench {args.target}")
+    if args.target != "train" and (args.draw is not None or args.frames is not None or args.set):
+        raise CliError(f"--draw, --frames and --set are options of bench train, not of bench {args.target}")
     if args.target == "env":
         slots = args.slots or 20_000
         views = {"pettingzoo_slots_per_s": {},  # the default env: neighbour actions, users listed
@@ -139,7 +139,10 @@ def cmd_bench(args: argparse.Namespace) -> None:
     elif args.target == "ppo":
         out = bench.bench_ppo(timesteps=args.timesteps)
     elif args.target == "train":
-        out = bench.bench_train(**({} if args.frames is None else {"frames": args.frames}), draw=args.draw)
+        from cw_marl.model.validation import parse_settings
+
+        out = bench.bench_train(**({} if args.frames is None else {"frames": args.frames}), draw=args.draw,
+                                changes=parse_settings(args.set))
     elif args.target == "tabular":
         out = bench.bench_tabular()
     elif args.target == "solve":
@@ -669,6 +672,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train: a world of the many-users study (cw_marl/model/draws.py; 12 = ring of 128 users) "
                         "instead of train/ring4_hetero.toml")
     p.add_argument("--frames", type=int, default=None, help="train: decisions to train (default 300,000)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="train: a [learner] key on top of the setup's settings (repeatable; VALUE read as JSON)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 

@@ -74,6 +74,9 @@ def test_demo_runs_and_writes_what_it_names(capsys, tmp_path):
     (["promote", "no_such_run_anywhere"], "no such run"),
     (["plot", "no_such_run_anywhere"], "no such run"),
     (["evaluate", "--model", "no/such.pt"], "no such checkpoint"),
+    (["bench", "train", "--set", "no_such_key=1"], "unknown learner key(s) ['no_such_key']"),
+    (["bench", "train", "--set", "updates_per_collect=0"], "updates_per_collect"),
+    (["bench", "env", "--set", "updates_per_collect=4"], "options of bench train"),
 ])
 def test_bad_flags_are_one_line_exit_2(capsys, argv, field):
     rc, out, err = run(capsys, *argv)
@@ -119,3 +122,26 @@ def test_a_reader_that_goes_away_ends_the_command_quietly():
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=300) == 141
     assert "Traceback" not in err and "internal error" not in err
+
+
+def test_bench_train_set_reaches_the_learner_and_regamma_re_resolves_the_update_count(monkeypatch):
+    """``cw-marl bench train --set K=V`` trains with the changed settings (here captured, not run)."""
+    from cw_marl import bench
+    from cw_marl.learners import dqn_train
+
+    seen = []
+
+    class CapturedError(Exception):
+        pass
+
+    def capture(world, cfg, *args, **kwargs):
+        seen.append(cfg)
+        raise CapturedError
+
+    monkeypatch.setattr(dqn_train, "train", capture)
+    with pytest.raises(CapturedError):
+        bench.bench_train(frames=1000, draw=13, changes={"updates_per_collect": 4, "hidden": 32})
+    assert (seen[-1].updates_per_collect, seen[-1].hidden, seen[-1].gamma) == (4, 32, 0.99)
+    with pytest.raises(CapturedError):
+        bench.bench_train(frames=1000, draw=12, changes={"gamma": 0.99})  # draw 12 is gamma 0.95: 2 updates
+    assert seen[-1].updates_per_collect == 8
