@@ -136,6 +136,24 @@ def test_sequence_q_values_equal_a_step_by_step_recompute():
         assert check_target_recompute(net, batch) < 1e-5
 
 
+@pytest.mark.parametrize("network", ["gru", "mlp"])
+def test_sequence_q_values_plain_path_equals_the_tensordict_modules(network):
+    """The plain-module path of sequence_q_values (slices without a reset inside, which is every replay
+    slice) gives exactly GRUModule's recurrent mode; a slice with an ``is_init`` inside falls back to it."""
+    from cw_marl.learners.dqn import _sequence_q_values_td, sequence_q_values
+
+    cfg = DQNConfig(**{**TINY.to_dict(), "network": network})
+    net, rb = _filled_replay(cfg)
+    torch.manual_seed(1)
+    batch = reshape_slices(rb.sample(), cfg)
+    batch["is_init"][1, 0] = True  # a slice that starts an episode: both start from its stored state
+    assert torch.equal(sequence_q_values(net, batch), _sequence_q_values_td(net, batch))
+    cut = batch.clone()
+    cut["is_init"][0, 3] = True  # a reset inside a slice: the TensorDict path splits it there
+    assert torch.equal(sequence_q_values(net, cut), _sequence_q_values_td(net, cut))
+    assert not torch.equal(sequence_q_values(net, cut)[0], sequence_q_values(net, batch)[0]) or network == "mlp"
+
+
 def test_slices_stay_inside_one_trajectory_and_follow_time():
     _, rb = _filled_replay()
     batch = reshape_slices(rb.sample(), TINY)

@@ -261,7 +261,25 @@ class QNetwork(nn.Module):
 
 
 def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
-    """Q-values ``[S, L, N]`` of a batch of slices, in recurrent mode from each slice's stored state."""
+    """Q-values ``[S, L, N]`` of a batch of slices, in recurrent mode from each slice's stored state.
+
+    The replay's slices lie inside one episode (``SliceSampler`` on ``traj``), so ``is_init`` can only mark
+    a slice's first step, where the stored state is the collector's zero. There ``GRUModule``'s recurrent
+    mode runs ``nn.GRU`` once from the first step's stored state; so does this, on the plain modules,
+    without the TensorDict plumbing (about a tenth of a gradient step at N = 128; docs/PERFORMANCE.md). A
+    slice with a reset inside takes the TensorDict path, which splits it; tests/test_dqn.py checks that
+    the two agree exactly."""
+    if net.network in ("gru", "mlp") and not bool(batch["is_init"][:, 1:].any()):
+        embed = net.encoder.module(batch["features"])                    # [S, L, E]
+        if net.recurrent:
+            h0 = batch["recurrent_state"][:, 0].transpose(0, 1).contiguous()  # [1, S, H]
+            embed, _ = net.gru.gru(embed, h0)
+        return net.head.module(embed)
+    return _sequence_q_values_td(net, batch)
+
+
+def _sequence_q_values_td(net: QNetwork, batch: TensorDict) -> torch.Tensor:
+    """:func:`sequence_q_values` through ``net.values`` (``GRUModule`` in recurrent mode)."""
     td = batch.select("features", "action_mask", "recurrent_state", "is_init").clone(False)
     with set_recurrent_mode(True):
         td = net.values(td)
