@@ -447,3 +447,25 @@ def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
         DQNConfig(n_step=0).validated()
     with pytest.raises(ConfigError, match="^burn_in"):
         DQNConfig(slice_len=16, burn_in=12, n_step=4).validated()
+
+
+def test_exploration_draws_uniformly_among_the_legal_targets_and_keeps_greedy_at_eps_zero():
+    """LegalEGreedy: at eps = 1 every legal target of a mask is drawn about equally often and an illegal one
+    never; at eps = 0 the action is the greedy one; eps anneals as torchrl's EGreedyModule does."""
+    from tensordict import TensorDict
+
+    cfg = DQNConfig(**{**TINY.to_dict(), "eps_start": 1.0, "eps_end": 0.0, "eps_frames": 10})
+    net = QNetwork(4, cfg)
+    policy, egreedy = net.exploring(cfg)
+    B = 20_000
+    mask = torch.tensor([[True, False, True, True]]).expand(B, 4).clone()
+    td = TensorDict({"features": torch.randn(B, net.encoder.module[0].in_features), "action_mask": mask,
+                     "recurrent_state": torch.zeros(B, 1, cfg.hidden), "is_init": torch.ones(B, 1, dtype=torch.bool)},
+                    batch_size=[B])
+    torch.manual_seed(0)
+    counts = torch.bincount(policy(td.clone())["action"], minlength=4).float() / B
+    assert counts[1] == 0 and torch.allclose(counts[[0, 2, 3]], torch.full((3,), 1 / 3), atol=0.015)
+    egreedy.step(10)  # annealed to eps_end = 0
+    assert float(egreedy.eps) == 0.0
+    greedy = net.greedy(td.clone())["action"]
+    assert torch.equal(policy(td.clone())["action"], greedy) and not greedy.eq(1).any()

@@ -39,6 +39,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Categorical, LazyTensorStorage, ReplayBuffer, SliceSampler
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP, EGreedyModule, GRUModule, QValueModule, set_recurrent_mode
 
 from cw_marl.core import ObservationLayout
@@ -254,10 +255,26 @@ class QNetwork(nn.Module):
         return q.argmax(dim=-1), q, state
 
     def exploring(self, cfg: DQNConfig) -> tuple[TensorDictSequential, EGreedyModule]:
-        egreedy = EGreedyModule(Categorical(self.n_users), eps_init=cfg.eps_start, eps_end=cfg.eps_end,
+        egreedy = LegalEGreedy(Categorical(self.n_users), eps_init=cfg.eps_start, eps_end=cfg.eps_end,
                                 annealing_num_steps=cfg.eps_frames, action_mask_key="action_mask")
         return TensorDictSequential(self.greedy, egreedy), egreedy
 
+
+
+class LegalEGreedy(EGreedyModule):
+    """torchrl's ``EGreedyModule`` (the same annealing, ``eps``, ``step``), its random action drawn
+    uniformly among the legal ones as the argmax of uniform noise over them instead of the masked spec's
+    ``torch.multinomial``, which took a fifth of a collection step at N = 128 (256 copies x 128 targets)."""
+
+    def forward(self, tensordict: TensorDict) -> TensorDict:
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return tensordict
+        action = tensordict.get(self.action_key)                       # [B] greedy targets
+        mask = tensordict.get(self.action_mask_key)                    # [B, N]
+        explore = torch.rand(action.shape, device=action.device) < self.eps
+        noise = torch.rand(mask.shape, device=mask.device).masked_fill_(~mask, -1.0)
+        tensordict.set(self.action_key, torch.where(explore, noise.argmax(dim=-1), action))
+        return tensordict
 
 
 def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
