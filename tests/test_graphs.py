@@ -205,6 +205,23 @@ def test_train_toml_names_a_graph(tmp_path):
     assert w.topology.edges == geometric(9, 4).edges
 
 
+def test_an_edge_file_named_in_a_toml_is_read_beside_the_toml_not_from_the_working_directory(tmp_path,
+                                                                                           monkeypatch):
+    from cw_marl.learners.dqn_train import resolve_options
+    from cw_marl.model.validation import ConfigError
+
+    (tmp_path / "exp").mkdir()
+    (tmp_path / "exp" / "street.csv").write_text("i,j,travel_slots\n0,1,2\n1,2,1\n2,3,4\n")
+    cfg = tmp_path / "exp" / "g.toml"
+    cfg.write_text('[env]\ntopology = "graph"\nedges = "street.csv"\n')
+    monkeypatch.chdir(tmp_path)  # not the config's folder
+    _, w, _ = resolve_options(cfg, {})
+    assert (w.n_users, w.topology.edges) == (4, ((0, 1, 2), (1, 2, 1), (2, 3, 4)))
+    cfg.write_text('[env]\ntopology = "graph"\nedges = "missing.csv"\n')
+    with pytest.raises(ConfigError, match="^edges: .*exp/missing.csv: no such file"):
+        resolve_options(cfg, {})
+
+
 # ----------------------------------------------------------------------------------- the study draws
 def test_draws_cover_the_design_and_give_the_stated_mixture():
     ds = draws()

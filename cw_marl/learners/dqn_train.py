@@ -117,6 +117,9 @@ def read_config(path: str | Path) -> tuple[str | None, dict, dict]:
     name = raw.get("name")
     if name is not None and not (isinstance(name, str) and re.fullmatch(_NAME, name)):
         raise ConfigError(f"{path}: name must be letters, digits, '_', '-' or '.', got {name!r}")
+    if isinstance(env.get("edges"), str) and not Path(env["edges"]).is_absolute():
+        # an edge file named in the config is found beside it, from whatever folder the run starts
+        env["edges"] = str(path.parent / env["edges"])
     return name, env, dict(raw.get("learner", {}))
 
 
