@@ -277,9 +277,9 @@ def cmd_figures(args: argparse.Namespace) -> None:
 
 
 def cmd_tabular(args: argparse.Namespace) -> None:
-    from pathlib import Path
 
     from cw_marl.evaluate import evaluate
+    from cw_marl.learners.dqn_train import check_publish_target, new_run_dir, publish_file
     from cw_marl.learners.tabular import TabularConfig, TabularQLearner
     from cw_marl.learners.tabular_policy import TabularPolicy, exact_return_if_small
     from cw_marl.learners.thresholds import threshold_readout
@@ -288,12 +288,16 @@ def cmd_tabular(args: argparse.Namespace) -> None:
     world = world_from_args(args)
     cfg = TabularConfig(gamma=gamma, memory_cap=args.memory_cap, epsilon=args.epsilon, lr_schedule=args.lr_schedule,
                         streams=args.streams, seed=args.seed)
+    if args.out:
+        check_publish_target(args.out, args.force)  # before the training, not after it
     learner = TabularQLearner(world, cfg)
     learner.train(args.iterations, progress=not args.json)
     greedy = learner.greedy()
-    out_path = Path(args.out) if args.out else Path("models") / (
-        f"tabular_{world.topology.name}{world.n_users}_K{cfg.memory_cap}_{cfg.lr_schedule}_seed{cfg.seed}.npz")
-    learner.save(out_path)
+    # the table goes to a folder of its own run (never over another run's file); --out publishes a copy
+    name = f"tabular_{world.topology.name}{world.n_users}_K{cfg.memory_cap}_{cfg.lr_schedule}_seed{cfg.seed}"
+    out_path = learner.save(new_run_dir(args.logs, name) / "table.npz")
+    if args.out:
+        out_path = publish_file(out_path, args.out, force=args.force)
     ev = evaluate(world, TabularPolicy(world, greedy, cfg.memory_cap), gamma, episodes=args.episodes, seed=args.seed)
     out = threshold_readout(world, greedy, cfg.memory_cap)
     out.update(eval_return=ev.mean_return, eval_ci95=ev.ci95, eval_episodes=ev.episodes, updates=learner.updates,
@@ -715,7 +719,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--streams", type=int, default=4096, help="parallel environment copies feeding the table")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=4096, help="Monte Carlo episodes for eval_return")
-    p.add_argument("--out", default=None, help="where to save the table (default models/tabular_*.npz)")
+    p.add_argument("--out", default=None,
+                   help="also publish the table here (refused where the file exists, unless --force); the run "
+                        "always writes LOGS/runs/tabular_<world>-<time>/table.npz")
+    p.add_argument("--force", action="store_true", help="let --out replace an existing file")
+    p.add_argument("--logs", default="logs", help="folder of the run folders (LOGS/runs/)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tabular)
 

@@ -147,3 +147,27 @@ def test_cli_tabular_json(capsys, tmp_path):
     assert rc == 0
     assert set(out) >= {"k_th", "eval_return", "eval_ci95", "updates", "updates_per_s", "table_size", "exact_return"}
     assert out["table_size"] == 192 and out["updates"] >= 2_000_000 and (tmp_path / "t.npz").exists()
+
+
+def test_cli_tabular_writes_its_own_run_folder_and_never_over_a_file_without_force(capsys, tmp_path, monkeypatch):
+    """Without --out the table goes to logs/runs/<name>-<time>/ (not models/, where shipped files live); an
+    --out that exists is refused before any training, one line, exit 2, and the file is left as it was."""
+    from pathlib import Path
+
+    monkeypatch.chdir(tmp_path)
+    argv = ["tabular", "--travel-slots", "3", "--p", "0.1", "--q", "0.9", "--iterations", "20000",
+            "--streams", "64", "--episodes", "64", "--json"]
+    assert main(argv) == 0
+    first = Path(json.loads(capsys.readouterr().out)["model"])
+    assert first.parent.parent == Path("logs/runs") and first.name == "table.npz" and first.is_file()
+    assert not Path("models").exists()
+    assert main(argv) == 0  # a second run: a second folder, the first table untouched
+    second = Path(json.loads(capsys.readouterr().out)["model"])
+    assert second != first and first.is_file()
+    (tmp_path / "mine.npz").write_bytes(b"not yours")
+    assert main([*argv, "--out", "mine.npz"]) == 2
+    err = capsys.readouterr().err
+    assert "--out mine.npz: exists; pass --force" in err and len(err.strip().splitlines()) == 1
+    assert (tmp_path / "mine.npz").read_bytes() == b"not yours"
+    assert main([*argv, "--out", "mine.npz", "--force"]) == 0
+    assert (tmp_path / "mine.npz").read_bytes() != b"not yours"

@@ -241,6 +241,12 @@ def publish(src: str | Path, out: str | Path, force: bool = False) -> Path:
 
         if not is_fleet_checkpoint(src):  # a fleet checkpoint publishes the same way
             raise
+    return publish_file(src, out, force)
+
+
+def publish_file(src: str | Path, out: str | Path, force: bool = False) -> Path:
+    """:func:`publish` without the checkpoint check (a Q-table of ``cw-marl tabular``): the same atomic copy,
+    never over an existing file without ``force``."""
     out = check_publish_target(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
