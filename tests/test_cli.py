@@ -128,6 +128,7 @@ def test_bench_train_set_reaches_the_learner_and_regamma_re_resolves_the_update_
     """``cw-marl bench train --set K=V`` trains with the changed settings (here captured, not run)."""
     from cw_marl import bench
     from cw_marl.learners import dqn_train
+    from cw_marl.learners.dqn import updates_for_gamma
 
     seen = []
 
@@ -140,8 +141,8 @@ def test_bench_train_set_reaches_the_learner_and_regamma_re_resolves_the_update_
 
     monkeypatch.setattr(dqn_train, "train", capture)
     with pytest.raises(CapturedError):
-        bench.bench_train(frames=1000, draw=13, changes={"updates_per_collect": 4, "hidden": 32})
-    assert (seen[-1].updates_per_collect, seen[-1].hidden, seen[-1].gamma) == (4, 32, 0.99)
+        bench.bench_train(frames=1000, draw=13, changes={"updates_per_collect": 3, "hidden": 32})
+    assert (seen[-1].updates_per_collect, seen[-1].hidden, seen[-1].gamma) == (3, 32, 0.99)
     with pytest.raises(CapturedError):
         bench.bench_train(frames=1000, draw=12, changes={"gamma": 0.99})  # draw 12 is gamma 0.95: 2 updates
-    assert seen[-1].updates_per_collect == 8
+    assert seen[-1].updates_per_collect == updates_for_gamma(0.99)
