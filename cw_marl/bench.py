@@ -248,10 +248,32 @@ def bench_tabular(updates: int = 100_000_000) -> dict:
     return out
 
 
+def steady_training_rate(metrics_csv: Path) -> dict:
+    """The training loop's rate once it runs as it will for the rest of a run: from the first collection
+    with gradient steps to the last one (``metrics.csv``, one row per collection), so without the start
+    (numba compiling the world's kernels, ~5 s, and the ``learning_starts`` collections without updates)
+    and without the evaluation at the end. ``{}`` where fewer than two such rows exist."""
+    import csv
+
+    with open(metrics_csv, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["updates"]) > 0]
+    if len(rows) < 2:
+        return {}
+    first, last = rows[0], rows[-1]
+    dt = float(last["seconds"]) - float(first["seconds"])
+    if dt <= 0:
+        return {}
+    return {"steady_frames_per_s": round((int(last["frames"]) - int(first["frames"])) / dt),
+            "steady_env_slots_per_s": round((int(last["slots"]) - int(first["slots"])) / dt),
+            "steady_updates_per_s": round((int(last["updates"]) - int(first["updates"])) / dt, 1),
+            "steady_seconds": round(dt, 1)}
+
+
 def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | None = None) -> dict:
     """Recurrent DQN training throughput on the ring4_hetero config (B = 256 copies): decisions/s and env
-    slots/s of the whole loop (collection, replay, updates), gradient steps/s, and one gradient step's time
-    with 1 and with 2 PyTorch threads.
+    slots/s of the whole run (start, collection, replay, updates, the final evaluation), the same for the
+    steady loop alone (``steady_*``: :func:`steady_training_rate`), gradient steps/s, and one gradient
+    step's time with 1 and with 2 PyTorch threads.
 
     ``draw``: a world of the many-users study instead (:mod:`cw_marl.model.draws`, e.g. 12 = a ring of 128
     users) with the default learner settings at that draw's discount (issue 14: >= 10,000 env slots/s at
@@ -291,8 +313,9 @@ def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | 
     cfg = replace(cfg, total_frames=frames, eval_every_frames=frames, eval_episodes=256)
     with tempfile.TemporaryDirectory() as tmp:
         res = train(world, cfg, "bench", models_dir=tmp, logs_dir=tmp, progress=False)
+        steady = steady_training_rate(Path(res.run_dir) / "metrics.csv")
     out = {"frames_per_s": round(res.frames / res.seconds), "env_slots_per_s": round(res.slots / res.seconds),
-           "updates_per_s": round(res.updates / res.seconds, 1), "batch_envs": cfg.batch_envs}
+           "updates_per_s": round(res.updates / res.seconds, 1), "batch_envs": cfg.batch_envs, **steady}
     net = QNetwork(world.n_users, cfg)
     target = copy_network(net)
     policy, _ = net.exploring(cfg)

@@ -146,3 +146,21 @@ def test_bench_train_set_reaches_the_learner_and_regamma_re_resolves_the_update_
     with pytest.raises(CapturedError):
         bench.bench_train(frames=1000, draw=12, changes={"gamma": 0.99})  # draw 12 is gamma 0.95: 2 updates
     assert seen[-1].updates_per_collect == updates_for_gamma(0.99)
+
+
+def test_steady_training_rate_counts_only_collections_with_gradient_steps(tmp_path):
+    """The steady rate spans the first to the last row with updates: the warm-up rows (no updates yet,
+    numba compiling) are left out, so the rate is the loop's as it runs for the rest of a run."""
+    from cw_marl.bench import steady_training_rate
+
+    path = tmp_path / "metrics.csv"
+    path.write_text("frames,slots,updates,seconds\n"
+                    "2048,3000,0,9.0\n"       # the first collection: 9 s of compiling
+                    "4096,6000,8,10.0\n"      # first row with updates
+                    "6144,9000,16,10.5\n"
+                    "8192,12000,24,11.0\n")
+    out = steady_training_rate(path)
+    assert out == {"steady_frames_per_s": 4096, "steady_env_slots_per_s": 6000, "steady_updates_per_s": 16.0,
+                   "steady_seconds": 1.0}
+    path.write_text("frames,slots,updates,seconds\n2048,3000,0,9.0\n4096,6000,8,10.0\n")
+    assert steady_training_rate(path) == {}

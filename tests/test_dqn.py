@@ -465,7 +465,13 @@ def test_exploration_draws_uniformly_among_the_legal_targets_and_keeps_greedy_at
     torch.manual_seed(0)
     counts = torch.bincount(policy(td.clone())["action"], minlength=4).float() / B
     assert counts[1] == 0 and torch.allclose(counts[[0, 2, 3]], torch.full((3,), 1 / 3), atol=0.015)
-    egreedy.step(10)  # annealed to eps_end = 0
+    from torchrl.modules import EGreedyModule
+
+    reference = EGreedyModule(egreedy.spec, eps_init=1.0, eps_end=0.0, annealing_num_steps=10,
+                              action_mask_key="action_mask")
+    egreedy.step(3), reference.step(3)  # torchrl's step loops over the frames; ours steps them at once
+    assert abs(float(egreedy.eps) - float(reference.eps)) < 1e-6 and abs(float(egreedy.eps) - 0.7) < 1e-6
+    egreedy.step(7)  # annealed to eps_end = 0
     assert float(egreedy.eps) == 0.0
     greedy = net.greedy(td.clone())["action"]
     assert torch.equal(policy(td.clone())["action"], greedy) and not greedy.eq(1).any()

@@ -264,7 +264,13 @@ class QNetwork(nn.Module):
 class LegalEGreedy(EGreedyModule):
     """torchrl's ``EGreedyModule`` (the same annealing, ``eps``, ``step``), its random action drawn
     uniformly among the legal ones as the argmax of uniform noise over them instead of the masked spec's
-    ``torch.multinomial``, which took a fifth of a collection step at N = 128 (256 copies x 128 targets)."""
+    ``torch.multinomial``, which took a fifth of a collection step at N = 128 (256 copies x 128 targets).
+    :meth:`step` anneals by ``frames`` linear steps at once; torchrl's loops over the frames with a tensor
+    op each (2,048 a collection: 47 ms, a tenth of a training cycle at N = 128)."""
+
+    def step(self, frames: int = 1) -> None:
+        delta = (self.eps_init - self.eps_end) / self.annealing_num_steps
+        self.eps.data.copy_(torch.maximum(self.eps_end, self.eps - frames * delta))
 
     def forward(self, tensordict: TensorDict) -> TensorDict:
         if exploration_type() not in (ExplorationType.RANDOM, None):
