@@ -324,16 +324,27 @@ def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | 
     replay = make_replay(cfg)
     for _ in range(8):
         replay.extend(collector.collect(cfg.steps_per_collect))
+    optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        times = []
-        for _ in range(6):
-            batch = reshape_slices(replay.sample(), cfg)
+        times, parts = [], []
+        for _ in range(11):
             t0 = time.perf_counter()
+            batch = reshape_slices(replay.sample(), cfg)
+            t1 = time.perf_counter()
             loss, _ = td_loss(net, target, batch, cfg)
+            t2 = time.perf_counter()
+            optim.zero_grad()
             loss.backward()
-            times.append(time.perf_counter() - t0)
+            t3 = time.perf_counter()
+            optim.step()
+            parts.append((t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3))
+            times.append(t3 - t1)
         out[f"gradient_step_ms_{threads}_threads"] = round(1e3 * float(np.median(times[1:])), 1)
+        if threads == 1:  # where one update's time goes (medians of 10)
+            med = np.median(np.array(parts[1:]), axis=0)
+            out["update_parts_ms_1_thread"] = {k: round(1e3 * float(v), 1) for k, v in
+                                               zip(("sample", "loss", "backward", "optimizer"), med, strict=True)}
     torch.set_num_threads(1)
     out["setup"] = (f"{setup}, {frames:,} decisions from scratch (learning starts at "
                     f"{cfg.learning_starts:,}); gradient step: 64 slices x 32 decisions")

@@ -264,9 +264,9 @@ class QNetwork(nn.Module):
 class LegalEGreedy(EGreedyModule):
     """torchrl's ``EGreedyModule`` (the same annealing, ``eps``, ``step``), its random action drawn
     uniformly among the legal ones as the argmax of uniform noise over them instead of the masked spec's
-    ``torch.multinomial``, which took a fifth of a collection step at N = 128 (256 copies x 128 targets).
-    :meth:`step` anneals by ``frames`` linear steps at once; torchrl's loops over the frames with a tensor
-    op each (2,048 a collection: 47 ms, a tenth of a training cycle at N = 128)."""
+    ``torch.multinomial``, the largest single cost of a collection step at N = 128 (256 copies x 128
+    targets). :meth:`step` anneals by ``frames`` linear steps at once; torchrl's loops over the frames with
+    a tensor op each (2,048 a collection)."""
 
     def step(self, frames: int = 1) -> None:
         delta = (self.eps_init - self.eps_end) / self.annealing_num_steps
@@ -289,7 +289,7 @@ def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
     The replay's slices lie inside one episode (``SliceSampler`` on ``traj``), so ``is_init`` can only mark
     a slice's first step, where the stored state is the collector's zero. There ``GRUModule``'s recurrent
     mode runs ``nn.GRU`` once from the first step's stored state; so does this, on the plain modules,
-    without the TensorDict plumbing (about a tenth of a gradient step at N = 128; docs/PERFORMANCE.md). A
+    without the TensorDict plumbing (docs/PERFORMANCE.md, "three fixes"). A
     slice with a reset inside takes the TensorDict path, which splits it; tests/test_dqn.py checks that
     the two agree exactly."""
     if net.network in ("gru", "mlp") and not bool(batch["is_init"][:, 1:].any()):
