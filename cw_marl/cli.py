@@ -277,7 +277,6 @@ def cmd_figures(args: argparse.Namespace) -> None:
 
 
 def cmd_tabular(args: argparse.Namespace) -> None:
-
     from cw_marl.evaluate import evaluate
     from cw_marl.learners.dqn_train import check_publish_target, new_run_dir, publish_file
     from cw_marl.learners.tabular import TabularConfig, TabularQLearner

@@ -264,7 +264,7 @@ class QNetwork(nn.Module):
 class LegalEGreedy(EGreedyModule):
     """torchrl's ``EGreedyModule`` (the same annealing, ``eps``, ``step``), its random action drawn
     uniformly among the legal ones as the argmax of uniform noise over them instead of the masked spec's
-    ``torch.multinomial``, the largest single cost of a collection step at N = 128 (256 copies x 128
+    ``torch.multinomial``, a large share of a collection step at N = 128 in a profile (256 copies x 128
     targets). :meth:`step` anneals by ``frames`` linear steps at once; torchrl's loops over the frames with
     a tensor op each (2,048 a collection)."""
 
