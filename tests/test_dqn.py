@@ -1,5 +1,6 @@
 """The recurrent DQN: hidden-state handling, checkpoints, the policy API, configs and robustness."""
 
+import dataclasses
 import json
 import math
 import re
@@ -149,7 +150,8 @@ def test_sequence_q_values_plain_path_equals_the_tensordict_modules(network):
     batch["is_init"][1, 0] = True  # a slice that starts an episode: both start from its stored state
     assert torch.equal(sequence_q_values(net, batch), _sequence_q_values_td(net, batch))
     cut = batch.clone()
-    cut["is_init"][0, 3] = True  # a reset inside a slice: the TensorDict path splits it there
+    cut["is_init"][0, 3] = True  # a reset inside a slice: the TensorDict path splits it there, restarting
+    cut["recurrent_state"][0, 3] = 0.0  # from the stored state (zero at a real episode start)
     assert torch.equal(sequence_q_values(net, cut), _sequence_q_values_td(net, cut))
     assert not torch.equal(sequence_q_values(net, cut)[0], sequence_q_values(net, batch)[0]) or network == "mlp"
 
@@ -161,6 +163,36 @@ def test_slices_stay_inside_one_trajectory_and_follow_time():
     assert torch.all(traj == traj[:, :1])
     # an episode start can only be the first step of a slice (slices never cross trajectories)
     assert not batch["episode_start"][:, 1:].any()
+
+
+def test_episode_slice_sampler_draws_the_slices_torchrls_slice_sampler_draws():
+    """The cheaper sampler (cached bounds, no second gather) returns SliceSampler's indices from the same
+    random numbers: several samples between extends (the cache is reused) and after the circular storage
+    wraps (the cache is refreshed by every extend)."""
+    from torchrl.data import SliceSampler
+
+    cfg = dataclasses.replace(TINY, replay_frames=16 * 40)  # 40 rows of 16 copies: wraps after 5 collections
+    net = QNetwork(4, cfg)
+    policy, _ = net.exploring(cfg)
+    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=3, world=WORLD, decision_level=True)
+    col = Collector(env, net, policy, cfg.hidden, n_max_of(WORLD))
+    rb = make_replay(cfg)
+    reference = SliceSampler(slice_len=cfg.slice_len, traj_key="traj", strict_length=True)
+    checked = 0
+    for collection in range(9):
+        rb.extend(col.collect(8))
+        if collection < 2:  # no trajectory of slice_len yet
+            continue
+        for draw in range(3):
+            torch.manual_seed(100 * collection + draw)
+            want, _ = reference.sample(rb.storage, cfg.slice_len * cfg.slices_per_batch)
+            torch.manual_seed(100 * collection + draw)
+            got, info = rb.sampler.sample(rb.storage, cfg.slice_len * cfg.slices_per_batch)
+            assert info == {}
+            assert len(got) == len(want) == 2
+            assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
+            checked += 1
+    assert rb.storage._is_full and checked == 21
 
 
 def test_collector_stores_zero_states_at_episode_starts_and_real_ones_elsewhere():

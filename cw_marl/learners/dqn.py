@@ -13,10 +13,11 @@ the user the UAV hovered over at the previous decision, one-hot (zeros at the fi
 flight that is where it came from: "keep going the same way round the ring" becomes a lookup instead of
 something the GRU must carry for the whole episode (docs/dqn.md, "Previous position").
 
-Replay: ``LazyTensorStorage(ndim=2)`` of ``[time, env]`` with ``SliceSampler`` over whole trajectories
-(``traj`` = one episode of one env copy). Each stored step keeps the GRU state it was collected with;
-a sampled slice starts from that stored state and its first ``burn_in`` steps refresh the state without
-entering the loss (R2D2), except in slices that start an episode, whose state is exactly known.
+Replay: ``LazyTensorStorage(ndim=2)`` of ``[time, env]`` with ``EpisodeSliceSampler`` (torchrl's
+``SliceSampler``, cheaper) over whole trajectories (``traj`` = one episode of one env copy). Each stored step
+keeps the GRU state it was collected with; a sampled slice starts from that stored state and its first
+``burn_in`` steps refresh the state without entering the loss (R2D2), except in slices that start an episode,
+whose state is exactly known.
 A uniform slice start under-trains the first decisions of every episode (decision ``e < slice_len`` lies
 in ``e - burn_in + 1`` windows or fewer, one for ``e <= burn_in``, against ``slice_len - burn_in - n_step``
 later on), and those decisions carry most of the discounted return from the standard start. So the
@@ -353,10 +354,28 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
             pt.lerp_(po, tau)
 
 
+class EpisodeSliceSampler(SliceSampler):
+    """torchrl's ``SliceSampler`` over whole trajectories (``traj``, ``strict_length``): the same slices
+    from the same random numbers (tests/test_dqn.py checks the indices against ``SliceSampler``'s), at a
+    fraction of the cost (docs/PERFORMANCE.md, "sampler").
+
+    Two things ``SliceSampler`` does per sample that training does not need: it recomputes every
+    trajectory's bounds over the whole storage (here once per ``extend``: ``cache_values``, whose cache the
+    buffer's ``extend`` clears, and the storage changes only by ``extend``), and it gathers the sampled
+    rows a first time for truncation and ``is_init`` markers (``_finalize_index``), before the buffer
+    gathers them again. :func:`training_batch` reads neither (``is_init`` comes from ``episode_start``), so
+    this returns the index alone."""
+
+    def __init__(self, slice_len: int, traj_key: str = "traj"):
+        super().__init__(slice_len=slice_len, traj_key=traj_key, strict_length=True, cache_values=True)
+
+    def _finalize_index(self, *, index: torch.Tensor, **_: object) -> tuple[tuple[torch.Tensor, ...], dict]:
+        return index.to(torch.long).unbind(-1), {}
+
+
 def make_replay(cfg: DQNConfig) -> ReplayBuffer:
     return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_frames, ndim=2),
-                        sampler=SliceSampler(slice_len=cfg.slice_len, traj_key="traj", strict_length=True),
-                        batch_size=cfg.slice_len * cfg.slices_per_batch)
+                        sampler=EpisodeSliceSampler(cfg.slice_len), batch_size=cfg.slice_len * cfg.slices_per_batch)
 
 
 SLICE_KEYS = ("features", "action_mask", "action", "reward", "slots", "recurrent_state", "episode_start", "traj")

@@ -41,11 +41,11 @@ UAV's ``Q_m`` regressed on ``r + gamma Q'_m(next, a*_m)`` with the shared reward
 learners). Double DQN (the online net picks ``a*`` under the *next* mask, the soft-updated target values
 it), ``n_step``-slot targets (3 by default: a reward reaches the value of the slots before it three
 times faster than with one-step targets), squared error, R2D2 replay as in :mod:`cw_marl.learners.dqn`:
-``SliceSampler`` over whole episodes of one env copy, each stored step keeps the GRU states it was
-collected with, a slice starts from its first step's stored state and its first ``burn_in`` steps are
-not trained on, except where the slice starts an episode (its state is exactly zero). Episodes end only
-by truncation, so every target bootstraps; the last ``n_step`` slots of a slice have no bootstrap slot
-inside it and are not trained on.
+``EpisodeSliceSampler`` (torchrl's ``SliceSampler``, cheaper) over whole episodes of one env copy, each stored
+step keeps the GRU states it was collected with, a slice starts from its first step's stored state and its
+first ``burn_in`` steps are not trained on, except where the slice starts an episode (its state is exactly
+zero). Episodes end only by truncation, so every target bootstraps; the last ``n_step`` slots of a slice have
+no bootstrap slot inside it and are not trained on.
 """
 
 from __future__ import annotations
@@ -56,11 +56,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import nn
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import MLP, QMixer, VDNMixer
 
 from cw_marl.core import ObservationLayout
-from cw_marl.learners.dqn import K_SCALE, check_optimiser
+from cw_marl.learners.dqn import K_SCALE, EpisodeSliceSampler, check_optimiser
 from cw_marl.learners.networks import TRAVEL_SCALE
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.topology import action_targets_of, shortest_travel
@@ -426,12 +426,12 @@ SLICE_KEYS = ("features", "action_mask", "action", "reward", "recurrent_state", 
 def make_replay(cfg: FleetDQNConfig) -> ReplayBuffer:
     """``[env copy, time]`` rows, sliced along time within one episode of one copy (``traj``)."""
     return ReplayBuffer(storage=LazyTensorStorage(cfg.replay_frames // cfg.batch_envs * cfg.batch_envs, ndim=2),
-                        sampler=SliceSampler(slice_len=cfg.slice_len, traj_key="traj", strict_length=True),
+                        sampler=EpisodeSliceSampler(cfg.slice_len),
                         batch_size=cfg.slice_len * cfg.slices_per_batch)
 
 
 def training_batch(replay: ReplayBuffer, cfg: FleetDQNConfig) -> TensorDict:
-    """``[S, L]`` slices (SliceSampler hands them out flat)."""
+    """``[S, L]`` slices (the sampler hands them out flat)."""
     return replay.sample().reshape(cfg.slices_per_batch, cfg.slice_len).select(*SLICE_KEYS)
 
 
