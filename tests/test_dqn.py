@@ -396,6 +396,34 @@ def test_evaluate_command_json_and_versus_optimal(tmp_path, capsys):
     assert rc == 2
 
 
+@pytest.mark.parametrize("network", ["gru", "mlp", "per_user"])
+def test_collector_plain_tensor_path_collects_the_rows_of_the_torchrl_policy(network):
+    """The collector runs net.exploring's policy on plain tensors (greedy_step, LegalEGreedy.explore); with
+    the same random numbers its rows equal those of the same modules driven through TensorDicts."""
+    from tensordict.nn import TensorDictSequential
+
+    cfg = DQNConfig(**{**TINY.to_dict(), "network": network, "eps_frames": 2000})
+    torch.manual_seed(2)
+    net = QNetwork(4, cfg, travel=WORLD.topology.travel)
+    rows = []
+    for plain in (True, False):
+        policy, egreedy = net.exploring(cfg)
+        if not plain:  # the same modules, not recognised as net.exploring's: the TensorDict path
+            policy = TensorDictSequential(TensorDictSequential(net.greedy), egreedy)
+        env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=5, world=WORLD, decision_level=True)
+        col = Collector(env, net, policy, cfg.hidden, n_max_of(WORLD), opening_len=cfg.slice_len)
+        assert (col.plain_egreedy is not None) == plain
+        torch.manual_seed(9)
+        out = []
+        for _ in range(8):  # 64 decisions: truncations and episode openings included
+            out.append(col.collect(8))
+            egreedy.step(8 * cfg.batch_envs)
+        rows.append(torch.cat(out, dim=1))
+    assert 0.1 < float(egreedy.eps) < 0.9  # both greedy and random targets were taken
+    assert rows[0]["episode_start"][:, 1:].any()
+    assert (rows[0] == rows[1]).all()
+
+
 @pytest.mark.parametrize("network", ["gru", "mlp"])
 def test_plain_tensor_greedy_step_equals_the_torchrl_modules(network):
     """QNetwork.greedy_step (what evaluators and the service run) is net.greedy without TensorDicts."""

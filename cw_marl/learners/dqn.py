@@ -274,14 +274,19 @@ class LegalEGreedy(EGreedyModule):
         self.eps.data.copy_(torch.maximum(self.eps_end, self.eps - frames * delta))
 
     def forward(self, tensordict: TensorDict) -> TensorDict:
+        tensordict.set(self.action_key, self.explore(tensordict.get(self.action_key),
+                                                     tensordict.get(self.action_mask_key)))
+        return tensordict
+
+    def explore(self, action: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` on plain tensors: ``[B]`` greedy targets and ``[B, N]`` action mask -> ``[B]``
+        targets, each replaced with probability ``eps`` by a uniformly drawn legal one (greedy unless
+        exploring)."""
         if exploration_type() not in (ExplorationType.RANDOM, None):
-            return tensordict
-        action = tensordict.get(self.action_key)                       # [B] greedy targets
-        mask = tensordict.get(self.action_mask_key)                    # [B, N]
+            return action
         explore = torch.rand(action.shape, device=action.device) < self.eps
         noise = torch.rand(mask.shape, device=mask.device).masked_fill_(~mask, -1.0)
-        tensordict.set(self.action_key, torch.where(explore, noise.argmax(dim=-1), action))
-        return tensordict
+        return torch.where(explore, noise.argmax(dim=-1), action)
 
 
 def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
@@ -432,6 +437,22 @@ class Collector:
         self.episode_step = torch.zeros(B, dtype=torch.int64)  # decisions since the episode started
         self.opening: TensorDict | None = None  # [B, slice_len] the current episodes' first decisions
         self.openings: list[TensorDict] = []    # completed openings not yet handed out
+        # ``net.exploring``'s policy (greedy, then LegalEGreedy) runs on plain tensors: the same modules and
+        # random numbers without the TensorDict plumbing (1.9 -> 0.9 ms a step at B = 256, N = 128);
+        # tests/test_dqn.py checks the rows equal the TensorDict path's
+        parts = getattr(self.policy, "module", ())
+        self.plain_egreedy = (parts[1] if len(parts) == 2 and parts[0] is self.net.greedy
+                              and type(parts[1]) is LegalEGreedy else None)
+
+    def act(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The exploring policy at the current decision: ``(action [B], next recurrent state)``."""
+        if self.plain_egreedy is not None:
+            action, _, state = self.net.greedy_step(feats, self.mask, self.state, self.start)
+            return self.plain_egreedy.explore(action, self.mask), state
+        td = TensorDict({"features": feats, "action_mask": self.mask, "recurrent_state": self.state,
+                         "is_init": self.start}, batch_size=[self.env.batch_size[0]])
+        td = self.policy(td)
+        return td["action"], td.get(("next", "recurrent_state"), self.state)
 
     @torch.no_grad()
     def collect(self, steps: int) -> TensorDict:
@@ -441,10 +462,7 @@ class Collector:
         for _ in range(steps):
             feats = features(self.obs, self.elapsed, self.n_max, self.obs_mode,
                              self.previous if self.net.previous_position else None)
-            td = TensorDict({"features": feats, "action_mask": self.mask, "recurrent_state": self.state,
-                             "is_init": self.start}, batch_size=[B])
-            td = self.policy(td)
-            action = td["action"]
+            action, next_state = self.act(feats)
             step_in = TensorDict({("uav", "action"): action.unsqueeze(-1)}, batch_size=[B])
             out = self.env.step(step_in)["next"]
             reward = out["uav", "reward"][:, 0, 0]
@@ -457,7 +475,7 @@ class Collector:
                                     ("next", "truncated"): done.unsqueeze(-1)}, batch_size=[B]))
             if self.opening_len:
                 self._keep_opening(rows[-1])
-            self.state = td.get(("next", "recurrent_state"), self.state)
+            self.state = next_state
             self.previous = self.obs[:, ObservationLayout(self.net.n_users, self.obs_mode).position].float()
             self.obs = out["uav", "observation"][:, 0]
             self.mask = out["uav", "action_mask"][:, 0]
