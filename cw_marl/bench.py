@@ -285,7 +285,16 @@ def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | 
     import torch
 
     from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
-    from cw_marl.learners.dqn import Collector, QNetwork, copy_network, make_replay, n_max_of, reshape_slices, td_loss
+    from cw_marl.learners.dqn import (
+        Collector,
+        QNetwork,
+        copy_network,
+        make_opening_replay,
+        make_replay,
+        n_max_of,
+        td_loss,
+        training_batch,
+    )
     from cw_marl.learners.dqn_train import load_config, train
 
     if draw is not None:
@@ -316,21 +325,27 @@ def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | 
         steady = steady_training_rate(Path(res.run_dir) / "metrics.csv")
     out = {"frames_per_s": round(res.frames / res.seconds), "env_slots_per_s": round(res.slots / res.seconds),
            "updates_per_s": round(res.updates / res.seconds, 1), "batch_envs": cfg.batch_envs, **steady}
-    net = QNetwork(world.n_users, cfg)
+    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
+                   activity=(world.activity.p, world.activity.q))
     target = copy_network(net)
     policy, _ = net.exploring(cfg)
     env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=0, world=world, decision_level=True)
-    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world))
+    collector = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode,
+                          opening_len=cfg.slice_len if cfg.opening_slices else 0)
     replay = make_replay(cfg)
-    for _ in range(8):
+    openings = make_opening_replay(cfg) if cfg.opening_slices else None
+    for _ in range(8):  # 64 decisions a copy: every copy's first episode opening is complete
         replay.extend(collector.collect(cfg.steps_per_collect))
+        opening = collector.take_openings()
+        if openings is not None and opening is not None:
+            openings.extend(opening)
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     for threads in (1, 2):
         torch.set_num_threads(threads)
         times, parts = [], []
         for _ in range(11):
             t0 = time.perf_counter()
-            batch = reshape_slices(replay.sample(), cfg)
+            batch = training_batch(replay, openings, cfg)  # the batch training draws
             t1 = time.perf_counter()
             loss, _ = td_loss(net, target, batch, cfg)
             t2 = time.perf_counter()
@@ -347,7 +362,9 @@ def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | 
                                                zip(("sample", "loss", "backward", "optimizer"), med, strict=True)}
     torch.set_num_threads(1)
     out["setup"] = (f"{setup}, {frames:,} decisions from scratch (learning starts at "
-                    f"{cfg.learning_starts:,}); gradient step: 64 slices x 32 decisions")
+                    f"{cfg.learning_starts:,}); gradient step: the batch training draws, {cfg.slices_per_batch} "
+                    f"slices{f' + {cfg.opening_slices} episode openings' if cfg.opening_slices else ''} x "
+                    f"{cfg.slice_len} decisions")
     return out
 
 
