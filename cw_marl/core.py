@@ -72,7 +72,10 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
 
     ``N``, ``M`` and ``share_observations`` (one team memory, step 5) are compile-time constants of the
     returned kernels: numba then unrolls the tiny per-user and per-UAV loops, which measured 2.5x faster
-    than loops with run-time bounds. Each ``(N, M, share)`` compiles once and is cached on disk. Returns
+    than loops with run-time bounds. Each ``(N, M, share)`` compiles once per process (about a second a
+    kernel at N = 128), not on disk: numba keys a closure's disk cache on its pickled cells, and the cell
+    ``advance_copy`` (a dispatcher) pickles with a fresh random id in every process, so a disk cache never
+    hit and only piled up files in ``__pycache__``. Returns
     ``advance_copy`` (one copy, one slot: *the* rules, also called by the tabular learner's fused kernel),
     ``step`` (validate, then advance every active copy one slot), ``decision`` (one UAV: advance each copy
     through one whole decision) and ``initial`` (first states).
@@ -147,7 +150,7 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
         slot[b] += 1
         return state
 
-    @numba.njit(cache=True)
+    @numba.njit
     def step_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
                     k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward,
                     user_service):  # pragma: no cover
@@ -162,7 +165,7 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
                                      user_service)
         return -1
 
-    @numba.njit(cache=True)
+    @numba.njit
     def decision_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
                         k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward, user_service,
                         slots_out):  # pragma: no cover
@@ -188,7 +191,7 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
             slots_out[b] = n
         return -1
 
-    @numba.njit(cache=True)
+    @numba.njit
     def initial_kernel(stream, selected, b_h, user_state):  # pragma: no cover - compiled
         """Seeded streams of the selected copies draw their users' first states from ``b_H``."""
         for b in range(user_state.shape[0]):

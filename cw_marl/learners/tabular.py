@@ -120,7 +120,7 @@ def learning_kernel(n_users: int, n_actions: int, robust: bool, lr_exponent: flo
             flat += (2 * (k - 1) + u) * axis_stride[a]
         return flat
 
-    @numba.njit(cache=True, nogil=True)
+    @numba.njit(nogil=True)  # no disk cache: a closure over a dispatcher never hits it (core.transition_kernels)
     def _learn(n_updates, Q, Qbar, counts, rng, pending_z, pending_s, pending_x, pending_a, pending_r, pending_n,
                actions, user_state, position, origin, remaining, edge_slots, last_seen, k_since_seen, covered, slot,
                p, q, travel, reward, uav_reward, user_service, others, axis_stride, action_target, action_slots,
