@@ -66,16 +66,27 @@ def _splitmix64(state):  # pragma: no cover - compiled
     return state, np.int64(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
+def stable_id(dispatcher, name: str) -> None:
+    """Give a numba dispatcher a fixed id, so that the kernels that close over it pickle alike in every
+    process and their disk cache hits (numba keys a closure's cache on its pickled cells; a dispatcher
+    pickles with an id that is otherwise random per process)."""
+    try:
+        dispatcher._set_uuid(name)
+    except (AttributeError, AssertionError):  # another numba, or an id already drawn: compile per process
+        pass
+
+
+stable_id(_splitmix64, "cw_marl.core._splitmix64")
+
+
 @functools.cache
 def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = False) -> SimpleNamespace:
     """The transition rules compiled for ``n_users`` users and ``n_uavs`` UAVs.
 
     ``N``, ``M`` and ``share_observations`` (one team memory, step 5) are compile-time constants of the
     returned kernels: numba then unrolls the tiny per-user and per-UAV loops, which measured 2.5x faster
-    than loops with run-time bounds. Each ``(N, M, share)`` compiles once per process (about a second a
-    kernel at N = 128), not on disk: numba keys a closure's disk cache on its pickled cells, and the cell
-    ``advance_copy`` (a dispatcher) pickles with a fresh random id in every process, so a disk cache never
-    hit and only piled up files in ``__pycache__``. Returns
+    than loops with run-time bounds. Each ``(N, M, share)`` compiles once and is cached on disk (its
+    dispatchers get fixed ids: :func:`stable_id`). Returns
     ``advance_copy`` (one copy, one slot: *the* rules, also called by the tabular learner's fused kernel),
     ``step`` (validate, then advance every active copy one slot), ``decision`` (one UAV: advance each copy
     through one whole decision) and ``initial`` (first states).
@@ -150,7 +161,9 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
         slot[b] += 1
         return state
 
-    @numba.njit
+    stable_id(advance_copy, f"cw_marl.core.advance_copy[{N},{M},{SHARE}]")
+
+    @numba.njit(cache=True)
     def step_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
                     k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward,
                     user_service):  # pragma: no cover
@@ -165,7 +178,7 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
                                      user_service)
         return -1
 
-    @numba.njit
+    @numba.njit(cache=True)
     def decision_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
                         k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward, user_service,
                         slots_out):  # pragma: no cover
@@ -191,7 +204,7 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
             slots_out[b] = n
         return -1
 
-    @numba.njit
+    @numba.njit(cache=True)
     def initial_kernel(stream, selected, b_h, user_state):  # pragma: no cover - compiled
         """Seeded streams of the selected copies draw their users' first states from ``b_H``."""
         for b in range(user_state.shape[0]):

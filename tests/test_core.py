@@ -176,3 +176,27 @@ def test_advance_from_the_action_buffer_and_after_a_state_array_is_replaced():
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert np.array_equal(old, frozen)  # the replaced array was left alone after the replacement
     assert not np.array_equal(b.slot, 0)
+
+
+def test_transition_kernels_compiled_in_one_process_are_loaded_from_disk_in_the_next(tmp_path):
+    """The per-(N, M) kernels close over numba dispatchers; with their fixed ids (core.stable_id) a new
+    process loads them from the disk cache instead of compiling again (without: a miss and new cache files
+    in every process)."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import numpy as np\n"
+        "from cw_marl.core import BatchedCore\n"
+        "from cw_marl.model import make_world\n"
+        "core = BatchedCore(make_world('ring', 7, 2, [0.2] * 7, [0.8] * 7), 4, np.random.default_rng(0))\n"
+        "core.step_decision(core.position.copy())\n"
+        "k = core._kernels.decision\n"
+        "print(sum(k.stats.cache_hits.values()), sum(k.stats.cache_misses.values()))\n"
+    )
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+            .stdout.split() for _ in range(2)]
+    assert runs[0] == ["0", "1"]  # the first process compiles and writes the cache
+    assert runs[1] == ["1", "0"]  # the next one loads it

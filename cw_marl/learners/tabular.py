@@ -37,7 +37,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from cw_marl.core import BatchedCore, _splitmix64, transition_kernels
+from cw_marl.core import BatchedCore, _splitmix64, stable_id, transition_kernels
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
 from cw_marl.solvers.memory import memory_count, memory_strides, others, table_digits_per_user
@@ -120,7 +120,9 @@ def learning_kernel(n_users: int, n_actions: int, robust: bool, lr_exponent: flo
             flat += (2 * (k - 1) + u) * axis_stride[a]
         return flat
 
-    @numba.njit(nogil=True)  # no disk cache: a closure over a dispatcher never hits it (core.transition_kernels)
+    stable_id(_state_index, f"cw_marl.learners.tabular._state_index[{n_users},{A},{robust},{w}]")
+
+    @numba.njit(cache=True, nogil=True)
     def _learn(n_updates, Q, Qbar, counts, rng, pending_z, pending_s, pending_x, pending_a, pending_r, pending_n,
                actions, user_state, position, origin, remaining, edge_slots, last_seen, k_since_seen, covered, slot,
                p, q, travel, reward, uav_reward, user_service, others, axis_stride, action_target, action_slots,
