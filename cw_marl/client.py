@@ -123,37 +123,43 @@ class PolicyClient:
         """The slot this client will send with the session's next act (None: a session it has not seen)."""
         return self._next_slot.get(session_id)
 
-    def act(self, session_id: str, observation, action_mask, slot: int | None = None) -> dict:
+    def act(self, session_id: str, observation, action_mask, slot: int | None = None, others=None) -> dict:
         """``{"action", "q_values", "slot"}`` for one UAV observation (PettingZoo's two entries).
 
         ``slot`` defaults to the client's own count for the session (0 for a session it created, then one
         past the last answer's slot); with a slot the request is resent once if the connection drops, and
         the service answers a repeat without acting twice. For a session this client has neither created
-        nor acted for, pass ``slot`` (else the act is sent unprotected and not resent).
+        nor acted for, pass ``slot`` (else the act is sent unprotected and not resent). ``others``: for a
+        fleet model that reads the other UAVs (``reads_others``), the user each other UAV hovers over or
+        flies to this slot.
         """
         if slot is None:
             slot = self._next_slot.get(session_id)
         body = {"observation": _listify(observation), "action_mask": _listify(action_mask)}
         if slot is not None:
             body["slot"] = slot
+        if others is not None:
+            body["others"] = [int(u) for u in _listify(others)]
         out = self.request("POST", f"/v1/sessions/{session_id}/act", body, retry=slot is not None)
         self._next_slot[session_id] = out["slot"] + 1
         return out
 
-    def act_many(self, items: list[tuple[str, object, object]]) -> list[dict]:
-        """One request for many sessions: ``[(session_id, observation, action_mask), ...]``, each item with
-        the session's next slot as in :meth:`act` (resent once on a dropped connection when every item has
-        one)."""
+    def act_many(self, items: list[tuple]) -> list[dict]:
+        """One request for many sessions: ``[(session_id, observation, action_mask), ...]`` (or with a fourth
+        entry, ``others``, as in :meth:`act`), each item with the session's next slot as in :meth:`act`
+        (resent once on a dropped connection when every item has one)."""
         reqs = []
-        for sid, o, m in items:
+        for sid, o, m, *rest in items:
             item = {"session_id": sid, "observation": _listify(o), "action_mask": _listify(m)}
             if sid in self._next_slot:
                 item["slot"] = self._next_slot[sid]
+            if rest and rest[0] is not None:
+                item["others"] = [int(u) for u in _listify(rest[0])]
             reqs.append(item)
         results = self.request("POST", "/v1/act", {"requests": reqs},
                                retry=all("slot" in r for r in reqs))["results"]
-        for (sid, _, _), out in zip(items, results, strict=True):
-            self._next_slot[sid] = out["slot"] + 1
+        for item, out in zip(items, results, strict=True):
+            self._next_slot[item[0]] = out["slot"] + 1
         return results
 
     def delete_session(self, session_id: str) -> None:
@@ -208,6 +214,11 @@ class RemoteFleet:
         self.agents = [f"uav_{m}" for m in range(n_uavs)]
         self.session_ids: list[str] = []
         self.last_q_values: list[list] | None = None
+        info = next((m for m in client.models() if m["name"] == model), {})
+        # a see_others network also reads where the other UAVs are: each UAV's act carries the users the
+        # others hover over or fly to (the first N entries of an observation are its position, one-hot)
+        self.reads_others = bool(info.get("reads_others"))
+        self.n_users = int(info.get("n_actions", 0))
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -216,7 +227,13 @@ class RemoteFleet:
         self.session_ids = [self.client.create_session(self.model, uav=m) for m in range(len(self.agents))]
 
     def act(self, observations: dict) -> dict:
-        items = [(sid, observations[a]["observation"], observations[a]["action_mask"])
+        where = {}
+        if self.reads_others:
+            for a in self.agents:
+                block = list(_listify(observations[a]["observation"]))[:self.n_users]
+                where[a] = max(range(self.n_users), key=block.__getitem__)
+        items = [(sid, observations[a]["observation"], observations[a]["action_mask"],
+                  [where[b] for b in self.agents if b != a] if self.reads_others else None)
                  for sid, a in zip(self.session_ids, self.agents, strict=True)]
         results = self.client.act_many(items)
         self.last_q_values = [r["q_values"] for r in results]

@@ -24,10 +24,10 @@ from cw_marl.serve.loadgen import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = ROOT / "models"
-# the shipped checkpoints the service serves: every one-UAV DQN; the shipped fleet (fleet_ring32_m4) reads the
-# other UAVs' positions (see_others), which a one-UAV session does not have, so the service skips it
-# (docs/serve.md; test_the_shipped_see_others_fleet_is_skipped_with_its_reason)
+# the shipped checkpoints the service serves: every one-UAV DQN (compared with load_policy) and the fleets
+# (fleet_ring32_m4 reads the other UAVs' positions: test_the_shipped_see_others_fleet_is_served_with_others)
 SHIPPED = sorted(p.stem for p in MODELS.glob("*.pt") if not p.stem.startswith("fleet_"))
+SHIPPED_FLEETS = sorted(p.stem for p in MODELS.glob("fleet_*.pt"))
 TOKEN = "s3cret-token-for-tests-0123456789"
 
 
@@ -138,7 +138,8 @@ def app():
 def test_lifecycle_and_errors_name_the_field(app):
     assert call(app, "GET", "/v1/health").json()["status"] == "ok"
     models = call(app, "GET", "/v1/models").json()
-    assert {m["name"] for m in models} == set(SHIPPED) and all(m["format_version"] == 1 for m in models)
+    assert {m["name"] for m in models} == set(SHIPPED) | set(SHIPPED_FLEETS)
+    assert all(m["format_version"] == 1 for m in models if m["kind"] == "dqn")
     r = call(app, "POST", "/v1/sessions", json={"model": "ring4_hetero"})
     assert r.status_code == 201
     sid = r.json()["session_id"]
@@ -594,12 +595,14 @@ def test_fuzz_totals_and_still_healthy():
 
 
 # ---------------------------------------------------------------------------------------------- fleets
-@pytest.mark.parametrize("previous_position", [False, True])
-def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_path, previous_position):
+@pytest.mark.parametrize("previous_position,see_others", [(False, False), (True, False), (True, True)])
+def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_path, previous_position,
+                                                                            see_others):
     """A fleet checkpoint (M = 2, random weights: arbitrary but fixed actions) served by a real uvicorn
-    server: RemoteFleet (a session per UAV, one POST /v1/act per slot) drives the PettingZoo fleet env
-    exactly as LoadedFleetPolicy.act does (actions and Q-values), whose actions equal FleetBatchedPolicy's
-    (the evaluators' form) slot by slot on the batched core; bad uav fields are refused naming the field."""
+    server: RemoteFleet (a session per UAV, one POST /v1/act per slot; with see_others each act carries the
+    other UAV's user) drives the PettingZoo fleet env exactly as LoadedFleetPolicy.act does (actions and
+    Q-values), whose actions equal FleetBatchedPolicy's (the evaluators' form) slot by slot on the batched
+    core; bad uav fields are refused naming the field."""
     from cw_marl.client import RemoteFleet
     from cw_marl.core import BatchedCore
     from cw_marl.learners.fleet_dqn import FleetDQNConfig, FleetLearner
@@ -608,15 +611,18 @@ def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_
 
     world = make_world("ring", 4, 2, [0.1, 0.3, 0.2, 0.5], [0.9, 0.7, 0.8, 0.6], n_uavs=2, share_observations=True,
                        max_slots=40)
-    cfg = FleetDQNConfig(encoder=16, hidden=16, head=16, previous_position=previous_position)
+    cfg = FleetDQNConfig(encoder=16, hidden=16, head=16, previous_position=previous_position,
+                         see_others=see_others, q_head="per_target" if see_others else "flat",
+                         others_distance=see_others)
     torch.manual_seed(3)
-    learner = FleetLearner(4, 2, cfg)
+    learner = FleetLearner(4, 2, cfg, travel=world.topology.travel)
     save_fleet_checkpoint(tmp_path / "fleet2.pt", world, cfg, learner)
     local = LoadedFleetPolicy(tmp_path / "fleet2.pt")
     env = cw_marl.ChaseOrWaitEnv(**local.env_config)
     app = create_app(ServeSettings(models_dir=tmp_path))
     info = call(app, "GET", "/v1/models").json()
-    assert [(m["name"], m["kind"], m["n_uavs"]) for m in info] == [("fleet2", "fleet_dqn", 2)]
+    assert [(m["name"], m["kind"], m["n_uavs"], m["reads_others"]) for m in info] == [("fleet2", "fleet_dqn", 2,
+                                                                                         see_others)]
     for body, field in (({"model": "fleet2"}, "uav"), ({"model": "fleet2", "uav": 2}, "uav"),
                         ({"model": "fleet2", "uav": -1}, "uav")):
         r = call(app, "POST", "/v1/sessions", json=body)
@@ -669,10 +675,41 @@ def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_
         core.step(want[None])
 
 
-def test_the_shipped_see_others_fleet_is_skipped_with_its_reason(capsys):
-    """models/fleet_ring32_m4.pt is a see_others fleet: the service starts without it and says why in one
-    line naming see_others, and the models it lists are exactly the others."""
+def test_the_shipped_see_others_fleet_is_served_with_others():
+    """models/fleet_ring32_m4.pt reads the other UAVs' positions (see_others): its sessions act on their own
+    observation plus ``others`` (the users the other three UAVs hover over or fly to), exactly as the local
+    fleet policy acts on all four observations; a missing, short, out-of-range or foreign ``others`` is a
+    422 naming the field, and acting moves nothing then."""
+    from cw_marl.learners.fleet_train import LoadedFleetPolicy
+
     app = create_app(ServeSettings(models_dir=MODELS))
-    err = capsys.readouterr().err
-    assert any("fleet_ring32_m4.pt" in line and "see_others" in line for line in err.splitlines()), err
-    assert {m["name"] for m in call(app, "GET", "/v1/models").json()} == set(SHIPPED)
+    info = {m["name"]: m for m in call(app, "GET", "/v1/models").json()}
+    assert info["fleet_ring32_m4"]["reads_others"] and not info["ring4_hetero"]["reads_others"]
+    local = LoadedFleetPolicy(MODELS / "fleet_ring32_m4.pt")
+    env = cw_marl.ChaseOrWaitEnv(**local.env_config)
+    obs, _ = env.reset(seed=4)
+    sids = [call(app, "POST", "/v1/sessions", json={"model": "fleet_ring32_m4", "uav": m}).json()["session_id"]
+            for m in range(4)]
+    item = {"observation": obs["uav_0"]["observation"].tolist(),
+            "action_mask": obs["uav_0"]["action_mask"].astype(int).tolist()}
+    for others, why in ((None, "give others"), ([1, 2], "3 users in [0, 31]"), ([1, 2, 32], "3 users in [0, 31]"),
+                        ([1, 2, True], "others.2: Input should be a valid integer")):
+        body = item if others is None else {**item, "others": others}
+        r = call(app, "POST", f"/v1/sessions/{sids[0]}/act", json=body)
+        assert r.status_code == 422 and "others" in r.text and why in r.text, r.text
+    dqn = call(app, "POST", "/v1/sessions", json={"model": "ring4_hetero"}).json()["session_id"]
+    o, m = _first_obs("ring4_hetero")
+    r = call(app, "POST", f"/v1/sessions/{dqn}/act", json={"observation": o, "action_mask": m, "others": [0]})
+    assert r.status_code == 422 and "others: this model does not read" in r.text
+    moves = 0
+    for slot in range(60):
+        want = local.act(obs)
+        where = [int(np.argmax(obs[f"uav_{m}"]["observation"][:32])) for m in range(4)]
+        reqs = [{"session_id": sids[m], "observation": obs[f"uav_{m}"]["observation"].tolist(),
+                 "action_mask": obs[f"uav_{m}"]["action_mask"].astype(int).tolist(), "slot": slot,
+                 "others": [where[k] for k in range(4) if k != m]} for m in range(4)]
+        got = call(app, "POST", "/v1/act", json={"requests": reqs}).json()["results"]
+        assert [g["action"] for g in got] == [want[f"uav_{m}"] for m in range(4)], f"slot {slot}"
+        moves += sum(want[f"uav_{m}"] != where[m] for m in range(4))
+        obs, *_ = env.step(want)
+    assert moves > 0

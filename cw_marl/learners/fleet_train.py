@@ -174,8 +174,8 @@ class LoadedFleetPolicy:
     starts a new episode. Every UAV's state moves every slot, in flight too, as in training.
 
     :meth:`uav_step` is one UAV acting on its own observation (decentralised execution): what the policy
-    service runs for a session per UAV. It equals :meth:`act` (and the evaluators' :class:`FleetBatchedPolicy`)
-    for networks without ``see_others``, which read nothing of the other UAVs.
+    service runs for a session per UAV. It equals :meth:`act` (and the evaluators' :class:`FleetBatchedPolicy`);
+    a network with ``see_others`` also needs the users the other UAVs hover over or fly to.
     """
 
     def __init__(self, path: str | Path, world: WorldConfig | None = None):
@@ -221,16 +221,25 @@ class LoadedFleetPolicy:
         return {"state": self.net.initial_state(1)[:, 0], "last": None, "prev": None}
 
     @torch.no_grad()
-    def uav_step(self, uav: np.ndarray, obs: np.ndarray, mask: np.ndarray, memories: list[dict]
-                 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    def uav_step(self, uav: np.ndarray, obs: np.ndarray, mask: np.ndarray, memories: list[dict],
+                 others: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, list[dict]]:
         """Rows of single UAVs: indices ``uav [B]``, checked observations ``obs [B, D]``, masks ``[B, N]`` and
         memories (:meth:`uav_memory`) -> ``(target [B], q [B, N] unmasked, next memories)``; the memories
-        given are not changed."""
-        if self.net.see_others:
-            raise ValueError("see_others: this fleet network reads the other UAVs' positions, so one UAV cannot "
-                             "act alone on its own observation")
+        given are not changed.
+
+        A network with ``see_others`` also reads, per row, ``others``: the users the fleet's other
+        ``M - 1`` UAVs hover over or fly to this slot (the position block of their own observations), the
+        input :func:`fleet_features` builds from the whole fleet's observations."""
+        if self.net.see_others and others is None:
+            raise ValueError("others: this fleet network (see_others) reads the users the other UAVs hover over "
+                             "or fly to; give them per row")
         obs_t = torch.from_numpy(obs)
         feats = uav_features(obs_t, torch.from_numpy(np.asarray(uav, dtype=np.int64)), self.n_uavs)
+        if self.net.see_others:
+            counts = np.zeros((len(obs), self.world.n_users), dtype=np.float32)
+            for i, users in enumerate(others):
+                np.add.at(counts[i], np.asarray(users, dtype=np.int64), 1.0)
+            feats = torch.cat([feats, torch.from_numpy(counts)], dim=-1)
         previous = PreviousPosition(obs_t)  # rows without a past: their first slot
         for i, m in enumerate(memories):
             if m["last"] is not None:

@@ -59,6 +59,10 @@ class ActRequest(_Body):
     observation: Observation = Field(description="the UAV's PettingZoo observation (\"observation\" entry)")
     action_mask: Mask = Field(description="the UAV's action mask: 1 = legal target user")
     slot: Slot = None
+    others: Annotated[list[int] | None, Field(max_length=1023, description=(
+        "fleet models that read the other UAVs (reads_others in GET /v1/models, see_others): the user each "
+        "other UAV of the fleet hovers over or flies to this slot (the position block of its observation), "
+        "M - 1 of them; required there, refused elsewhere"))] = None
 
 
 class BatchItem(ActRequest):
@@ -95,6 +99,7 @@ class ModelInfo(BaseModel):
     observation_size: int
     n_actions: int
     gamma: float
+    reads_others: bool = Field(description="a fleet network with see_others: each act gives 'others'")
 
 
 class Health(BaseModel):
@@ -281,7 +286,7 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
         """The act hot path: pydantic's JSON parser validates the body, the answer is built by hand."""
         try:
             body = ActRequest.model_validate_json(raw)
-            out = await store.act(session_id, body.observation, body.action_mask, body.slot)
+            out = await store.act(session_id, body.observation, body.action_mask, body.slot, others=body.others)
         except ValidationError as exc:
             return 422, json.dumps(validation_payload(exc.errors())).encode()
         except ServiceError as exc:
@@ -298,8 +303,8 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
                                     "slot at a time)")
         # validate every item (input and slot) before any session's memory moves: all or nothing; then
         # start them all in the same step, so nothing can come in between
-        prepared = [store.prepare(r.session_id, r.observation, r.action_mask, r.slot, where=f"requests.{i}.")
-                    for i, r in enumerate(body.requests)]
+        prepared = [store.prepare(r.session_id, r.observation, r.action_mask, r.slot, where=f"requests.{i}.",
+                                  others=r.others) for i, r in enumerate(body.requests)]
         results = await asyncio.gather(*[store.submit(p) for p in prepared])
         return Response(json.dumps({"results": results}), media_type="application/json")
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import operator
 import re
 import secrets
 import time
@@ -70,8 +71,31 @@ class _Served:
         self.gamma = gamma
         self.observation_size = ObservationLayout.of(world).size
 
+    reads_others = False  # a fleet network with see_others: each act also gives the other UAVs' users
+
     def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
         return check_uav_observation(self.world, observation, action_mask)
+
+    def check_others(self, others) -> np.ndarray | None:
+        """``others`` of an act: required (``M - 1`` users in ``[0, N - 1]``) where the network reads them,
+        refused where it does not (never silently ignored)."""
+        if not self.reads_others:
+            if others is not None:
+                raise ValueError("others: this model does not read the other UAVs' positions (a single-UAV model "
+                                 "or a fleet without see_others); omit others")
+            return None
+        N, want = self.world.n_users, self.n_uavs - 1
+        if others is None:
+            raise ValueError(f"others: this fleet network (see_others) reads the users the other {want} UAVs "
+                             f"hover over or fly to this slot; give others, {want} users in [0, {N - 1}]")
+        try:
+            users = np.array([operator.index(u) for u in others if not isinstance(u, bool)], dtype=np.int64)
+        except TypeError:  # not a sequence of integers
+            users = None
+        if users is None or len(users) != len(others) or users.shape != (want,) or ((users < 0) | (users >= N)).any():
+            raise ValueError(f"others: {want} users in [0, {N - 1}] (the user each other UAV of the fleet hovers "
+                             f"over or flies to), got {others!r}")
+        return users
 
 
 class ServedDQN(_Served):
@@ -112,12 +136,9 @@ class ServedFleet(_Served):
         from cw_marl.learners.fleet_train import FORMAT_VERSION as FLEET_FORMAT_VERSION
 
         self.format_version = FLEET_FORMAT_VERSION
-        if policy.net.see_others:
-            raise ValueError(f"{policy.path}: see_others: this fleet network reads the other UAVs' positions at "
-                             "every slot, which a session of one UAV does not have; the service serves fleets "
-                             "without it")
         super().__init__(policy, policy.uav_world, policy.config.gamma)
         self.n_uavs = policy.n_uavs
+        self.reads_others = bool(policy.net.see_others)
 
     def new_memory(self) -> dict:
         return self.policy.uav_memory()
@@ -125,7 +146,8 @@ class ServedFleet(_Served):
     def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
         action, q, memories = self.policy.uav_step(np.array([p.session.uav for p in batch]),
                                                    np.stack([p.obs for p in batch]),
-                                                   np.stack([p.mask for p in batch]), [p.session.memory for p in batch])
+                                                   np.stack([p.mask for p in batch]), [p.session.memory for p in batch],
+                                                   [p.others for p in batch] if self.reads_others else None)
         return memories, _answers(batch, action, q)
 
 
@@ -198,6 +220,7 @@ class _Pending:
     slot: int | None = None  # the slot the client said it acts for (None: unchecked)
     key: bytes = b""
     index: int = 0  # the slot this act will answer if every act queued before it succeeds
+    others: np.ndarray | None = None  # see_others fleets: the users the other UAVs hover over or fly to
     arrived: float = 0.0
     future: asyncio.Future | None = None
     answer: dict | None = None  # set when a repeat is answered from the session's last answer
@@ -344,7 +367,8 @@ class SessionStore:
     def describe_models(self) -> list[dict]:
         return [{"name": name, "kind": p.kind, "n_uavs": p.n_uavs, "env_config": p.env_config,
                  "format_version": p.format_version, "observation_size": p.observation_size,
-                 "n_actions": p.world.n_users, "gamma": p.gamma} for name, p in self.models.items()]
+                 "n_actions": p.world.n_users, "gamma": p.gamma, "reads_others": p.reads_others}
+                for name, p in self.models.items()]
 
     def expire(self) -> int:
         now = time.monotonic()
@@ -388,15 +412,20 @@ class SessionStore:
         self.get(sid)
         del self.sessions[sid]
 
-    def prepare(self, sid: str, observation, action_mask, slot: int | None = None, where: str = "") -> _Pending:
-        """Look up the session, validate its observation and decide what ``slot`` gets (``ServiceError``
-        naming the field: 422 bad input, 404 no session, 409 a slot out of turn). Changes nothing."""
+    def prepare(self, sid: str, observation, action_mask, slot: int | None = None, where: str = "",
+                others=None) -> _Pending:
+        """Look up the session, validate its observation (and ``others``, :meth:`_Served.check_others`) and
+        decide what ``slot`` gets (``ServiceError`` naming the field: 422 bad input, 404 no session, 409 a
+        slot out of turn). Changes nothing."""
         s = self.get(sid)
+        served = self.models[s.model]
         try:
-            obs, mask, position, deciding = self.models[s.model].check(observation, action_mask)
+            obs, mask, position, deciding = served.check(observation, action_mask)
+            users = served.check_others(others)
         except ValueError as exc:
             raise ServiceError(422, f"{where}{exc}") from None
-        p = _Pending(s, obs, mask, position, deciding, slot, obs.tobytes() + mask.tobytes())
+        key = obs.tobytes() + mask.tobytes() + (b"" if users is None else users.tobytes())
+        p = _Pending(s, obs, mask, position, deciding, slot, key, others=users)
         try:
             return admit(p)
         except ServiceError as exc:
@@ -412,8 +441,9 @@ class SessionStore:
         fut = p.join.future if p.join is not None else self.batchers[p.session.model].enqueue(p)
         return asyncio.shield(fut)
 
-    async def act(self, sid: str, observation, action_mask, slot: int | None = None, where: str = "") -> dict:
-        return await self.submit(self.prepare(sid, observation, action_mask, slot, where))
+    async def act(self, sid: str, observation, action_mask, slot: int | None = None, where: str = "",
+                  others=None) -> dict:
+        return await self.submit(self.prepare(sid, observation, action_mask, slot, where, others))
 
     def executor(self) -> concurrent.futures.ThreadPoolExecutor:
         """The one worker thread for the forward passes of every model (started on first use), with the
