@@ -315,6 +315,22 @@ def _sequence_q_values_td(net: QNetwork, batch: TensorDict) -> torch.Tensor:
     return td["action_value"]
 
 
+def n_step_return(reward: torch.Tensor, slots: torch.Tensor | None, gamma: float, n: int
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``n``-step sums of ``[S, L]`` rewards along a slice, eq. 12 per step: step ``t``'s
+    ``r_t + g^tau_t r_{t+1} + ... + g^(tau_t + .. + tau_{t+n-2}) r_{t+n-1}`` and the discount of its
+    bootstrap value, ``g^(tau_t + .. + tau_{t+n-1})``, both ``[S, L - n]``; ``tau`` = the slots a step took
+    (``slots``; None: one slot a step, the fleet learner's slot-level steps)."""
+    L = reward.shape[1]
+    log_g = float(np.log(gamma))
+    ret = torch.zeros_like(reward[:, :L - n])
+    elapsed = torch.zeros_like(ret)  # slots from step t to step t + i
+    for i in range(n):
+        ret = ret + torch.exp(log_g * elapsed) * reward[:, i:L - n + i]
+        elapsed = elapsed + (1.0 if slots is None else slots[:, i:L - n + i].to(ret.dtype))
+    return ret, torch.exp(log_g * elapsed)
+
+
 def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) -> tuple[torch.Tensor, dict]:
     """Double-DQN loss over slices ``[S, L]``, ``n = n_step`` decisions ahead: steps ``burn_in .. L-1-n``
     (each needs the decision ``n`` later inside the slice).
@@ -332,14 +348,8 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
         boot_mask = batch["action_mask"][:, n:]
         a_star = q_boot_online.masked_fill(~boot_mask, -torch.inf).argmax(dim=-1, keepdim=True)
         v_boot = q_boot_target.gather(-1, a_star).squeeze(-1)
-        log_g = float(np.log(cfg.gamma))
-        slots = batch["slots"].float()
-        y = torch.zeros_like(v_boot)
-        elapsed = torch.zeros_like(v_boot)  # slots from decision t to decision t + i
-        for i in range(n):
-            y = y + torch.exp(log_g * elapsed) * batch["reward"][:, i:L - n + i]
-            elapsed = elapsed + slots[:, i:L - n + i]
-        y = y + torch.exp(log_g * elapsed) * v_boot
+        ret, boot_discount = n_step_return(batch["reward"], batch["slots"], cfg.gamma, n)
+        y = ret + boot_discount * v_boot
     q_taken = q[:, :L - n].gather(-1, batch["action"][:, :L - n].unsqueeze(-1)).squeeze(-1)
     # burn-in only where the state is a stored one: a slice that starts an episode starts from the exact
     # (zero) state, and its first decisions, the route out of the standard start, must be trained on

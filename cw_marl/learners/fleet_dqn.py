@@ -60,7 +60,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import MLP, QMixer, VDNMixer
 
 from cw_marl.core import ObservationLayout
-from cw_marl.learners.dqn import K_SCALE, EpisodeSliceSampler, check_optimiser
+from cw_marl.learners.dqn import K_SCALE, EpisodeSliceSampler, check_optimiser, n_step_return
 from cw_marl.learners.networks import TRAVEL_SCALE
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.topology import action_targets_of, shortest_travel
@@ -518,11 +518,11 @@ def td_loss(learner: FleetLearner, target: FleetLearner, batch: TensorDict, cfg:
         a_star = greedy(q.detach()[:, n:], mask[:, n:]).unsqueeze(-1)  # the online net's pick, that slot's mask
         v_boot = target.net.sequence(feats, state0)[:, n:].gather(-1, a_star)  # [S, L-n, M, 1]
         v_boot = target.mix(v_boot, feats[:, n:])
-        r = batch["reward"]
-        ret = sum(cfg.gamma ** i * r[:, i:L - n + i] for i in range(n))[..., None]  # [S, L-n, 1]
-        if learner.mixer is None:
-            ret = ret[..., None]                                      # [S, L-n, 1, 1]: every UAV's target
-        y = ret + cfg.gamma ** n * v_boot
+        ret, boot_discount = n_step_return(batch["reward"], None, cfg.gamma, n)  # [S, L-n]: slot steps
+        ret, boot_discount = ret[..., None], boot_discount[..., None]  # [S, L-n, 1]
+        if learner.mixer is None:                                     # [S, L-n, 1, 1]: every UAV's target
+            ret, boot_discount = ret[..., None], boot_discount[..., None]
+        y = ret + boot_discount * v_boot
     pred = learner.mix(q_taken, feats[:, :L - n])
     steps = torch.arange(L - n)[None, :].expand(pred.shape[0], L - n)
     trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
