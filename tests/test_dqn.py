@@ -449,18 +449,18 @@ def test_plain_tensor_greedy_step_equals_the_torchrl_modules(network):
 
 
 def test_the_default_gradient_steps_per_collection_follow_the_horizon():
-    """``updates_per_collect`` left out: 2, or 8 from gamma 0.98 on (``updates_for_gamma``); given: as given.
+    """``updates_per_collect`` left out: 2, or 6 from gamma 0.98 on (``updates_for_gamma``); given: as given.
     Configs and checkpoints hold the number, so a run's settings say what it did."""
     from cw_marl.learners.dqn import updates_for_gamma
     from cw_marl.model.validation import ConfigError
 
     assert [DQNConfig(gamma=g).updates_per_collect for g in (0.5, 0.9, 0.95, 0.979)] == [2, 2, 2, 2]
-    assert [DQNConfig(gamma=g).updates_per_collect for g in (0.98, 0.99, 0.999)] == [8, 8, 8]
+    assert [DQNConfig(gamma=g).updates_per_collect for g in (0.98, 0.99, 0.999)] == [6, 6, 6]
     assert DQNConfig(gamma=0.99, updates_per_collect=3).updates_per_collect == 3
-    assert DQNConfig.from_dict({"gamma": 0.99}).to_dict()["updates_per_collect"] == 8
+    assert DQNConfig.from_dict({"gamma": 0.99}).to_dict()["updates_per_collect"] == 6
     assert DQNConfig.from_dict(DQNConfig(gamma=0.9).to_dict()) == DQNConfig(gamma=0.9)
     assert DQNConfig(**{**DQNConfig(gamma=0.9).to_dict(), "gamma": 0.99, "updates_per_collect": None}
-                     ).updates_per_collect == updates_for_gamma(0.99) == 8
+                     ).updates_per_collect == updates_for_gamma(0.99) == 6
     with pytest.raises(ConfigError, match="^updates_per_collect"):
         DQNConfig(updates_per_collect=0).validated()
 

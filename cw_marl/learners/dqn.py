@@ -61,15 +61,17 @@ def check_optimiser(cfg) -> None:
 
 #: the discounts from which on a run takes UPDATES_LONG_HORIZON gradient steps per collection, not 2
 LONG_HORIZON_GAMMA = 0.98
-UPDATES_LONG_HORIZON = 8
+UPDATES_LONG_HORIZON = 6
 
 
 def updates_for_gamma(gamma: float) -> int:
-    """The default gradient steps per collection: 2, or 8 where ``gamma >= 0.98`` (a horizon
+    """The default gradient steps per collection: 2, or 6 where ``gamma >= 0.98`` (a horizon
     ``1 / (1 - gamma)`` of 50 decisions or more). A TD update moves value one decision back, so a run needs
     more of them the longer the horizon: with 2 per collection a 10-minute run of the many-users study at
-    gamma 0.99 makes under 5k updates (docs/dqn.md, "Settings that are not obvious", has the runs with 2
-    and with 8). Below 0.98 the measured worlds keep 2, so their results stand."""
+    gamma 0.99 makes under 5k updates (docs/dqn.md, "Settings that are not obvious", has the runs with 2,
+    4, 6 and 8; 6 is the fewest that kept every gamma-0.99 draw at the best policy, and the cheapest
+    that trains at N = 128 above 10,000 env slots/s). Below 0.98 the measured worlds keep 2, so their
+    results stand."""
     return UPDATES_LONG_HORIZON if gamma >= LONG_HORIZON_GAMMA else 2
 
 
