@@ -32,10 +32,11 @@ def test_lemma3_values_nondecreasing_convex_and_v1_above_v0(prm, bs):
     grid = [(sol.problem.beta(1, k), sol.value(0, 1, k)) for k in range(n, n + 31)]
     for (ba, va), (bb, vb) in zip(grid, grid[1:], strict=False):
         assert ba <= bb and va <= vb + 1e-9                       # non-decreasing along the reachable beliefs
-    (ba, va), (bb, vb), (bc, vc) = (grid[k - n] for k in ks) if len(ks) == 3 else ((0, 0),) * 3
-    if bc - ba > 1e-12:
-        w = (bc - bb) / (bc - ba)
-        assert vb <= w * va + (1 - w) * vc + 1e-9                 # convex
+    if len(ks) == 3:
+        (ba, va), (bb, vb), (bc, vc) = (grid[k - n] for k in ks)
+        if bc - ba > 1e-12:
+            w = (bc - bb) / (bc - ba)
+            assert vb <= w * va + (1 - w) * vc + 1e-9             # convex
     for b in (b1, b2, mid):
         assert sol.value_at_belief(0, 1, b) > sol.value_at_belief(0, 0, b)
 

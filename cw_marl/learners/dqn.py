@@ -294,7 +294,7 @@ class LegalEGreedy(EGreedyModule):
 def sequence_q_values(net: QNetwork, batch: TensorDict) -> torch.Tensor:
     """Q-values ``[S, L, N]`` of a batch of slices, in recurrent mode from each slice's stored state.
 
-    The replay's slices lie inside one episode (``SliceSampler`` on ``traj``), so ``is_init`` can only mark
+    The replay's slices lie inside one episode (``EpisodeSliceSampler`` on ``traj``), so ``is_init`` can only mark
     a slice's first step, where the stored state is the collector's zero. There ``GRUModule``'s recurrent
     mode runs ``nn.GRU`` once from the first step's stored state; so does this, on the plain modules,
     without the TensorDict plumbing (docs/PERFORMANCE.md, "three fixes"). A
@@ -450,7 +450,7 @@ class Collector:
         self.opening: TensorDict | None = None  # [B, slice_len] the current episodes' first decisions
         self.openings: list[TensorDict] = []    # completed openings not yet handed out
         # ``net.exploring``'s policy (greedy, then LegalEGreedy) runs on plain tensors: the same modules and
-        # random numbers without the TensorDict plumbing (1.9 -> 0.9 ms a step at B = 256, N = 128);
+        # random numbers without the TensorDict plumbing (docs/PERFORMANCE.md, "collector");
         # tests/test_dqn.py checks the rows equal the TensorDict path's
         parts = getattr(self.policy, "module", ())
         self.plain_egreedy = (parts[1] if len(parts) == 2 and parts[0] is self.net.greedy

@@ -235,11 +235,10 @@ class LoadedFleetPolicy:
                              "or fly to; give them per row")
         obs_t = torch.from_numpy(obs)
         feats = uav_features(obs_t, torch.from_numpy(np.asarray(uav, dtype=np.int64)), self.n_uavs)
-        if self.net.see_others:
-            counts = np.zeros((len(obs), self.world.n_users), dtype=np.float32)
-            for i, users in enumerate(others):
-                np.add.at(counts[i], np.asarray(users, dtype=np.int64), 1.0)
-            feats = torch.cat([feats, torch.from_numpy(counts)], dim=-1)
+        if self.net.see_others:  # how many other UAVs hover over or head for each user, as fleet_features
+            users = torch.from_numpy(np.stack([np.asarray(u, dtype=np.int64) for u in others]))  # [B, M - 1]
+            counts = torch.nn.functional.one_hot(users, self.world.n_users).sum(dim=-2).to(feats.dtype)
+            feats = torch.cat([feats, counts], dim=-1)
         previous = PreviousPosition(obs_t)  # rows without a past: their first slot
         for i, m in enumerate(memories):
             if m["last"] is not None:
