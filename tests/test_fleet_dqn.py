@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -224,6 +225,54 @@ def test_a_short_training_run_beats_random_and_writes_its_run_folder(tmp_path):
     assert ev_fleet > 2.5 * ev_random
 
 
+def test_remember_keeps_the_top_evaluations_best_first_and_the_earlier_of_a_tie():
+    from cw_marl.learners.fleet_train import remember
+
+    learner = FleetLearner(4, 2, TINY)
+    kept: list[dict] = []
+    for frames, ret in enumerate([1.0, 3.0, 2.0, 3.0, 0.5, 4.0]):
+        remember(kept, 3, learner, ret, frames, frames)
+    assert [(c["eval_return"], c["frames"]) for c in kept] == [(4.0, 5), (3.0, 1), (3.0, 3)]
+    name, live = next(iter(learner.named_parameters()))
+    with torch.no_grad():
+        live.add_(1.0)  # the kept weights are a copy, not a view of the live ones
+    assert not torch.equal(kept[0]["weights"][name], live)
+
+
+def test_the_final_selection_rescores_the_top_networks_and_the_last_on_new_episodes(tmp_path):
+    """``select_top = 2``: the two best training-time evaluations and the last network are evaluated again
+    on ``select_episodes`` episodes of SELECT_SEED; best.pt is the one best there, and evaluating it anew on
+    those episodes gives the return selection.csv records for it."""
+    import csv
+
+    from cw_marl.learners.fleet_train import SELECT_SEED
+
+    world = _world()
+    cfg = FleetDQNConfig(**{**TINY.to_dict(), "total_frames": 12_288, "learning_starts": 1024, "eps_frames": 8192,
+                            "eval_every_frames": 2048, "eval_episodes": 64, "select_top": 2,
+                            "select_episodes": 300})
+    result = train_fleet(world, cfg, "select_test", logs_dir=tmp_path)
+    with (result.run_dir / "evaluations.csv").open() as f:
+        evals = [(int(r["frames"]), float(r["eval_return"])) for r in csv.DictReader(f)]
+    with (result.run_dir / "selection.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    top = sorted(evals, key=lambda e: -e[1])[:2]
+    expected_frames = {e[0] for e in top} | {evals[-1][0]}
+    assert {int(r["frames"]) for r in rows} == expected_frames and len(rows) == len(expected_frames)
+    chosen = [r for r in rows if r["chosen"] == "1"]
+    assert len(chosen) == 1
+    assert float(chosen[0]["select_return"]) == max(float(r["select_return"]) for r in rows)
+    again = evaluate(world, load_fleet_policy(result.run_dir / "best.pt"), 0.9, episodes=300, seed=SELECT_SEED,
+                     batch_size=300).mean_return
+    assert again == pytest.approx(float(chosen[0]["select_return"]), abs=1e-12)
+    blob = torch.load(result.run_dir / "best.pt", weights_only=True)
+    assert blob["frames"] == int(chosen[0]["frames"]) and blob["select_episodes"] == 300
+    info = json.loads((result.run_dir / "run.json").read_text())
+    assert info["selection"]["frames"] == int(chosen[0]["frames"]) and info["selection"]["candidates"] == len(rows)
+    with pytest.raises(ConfigError, match="^select_top must be an integer in >= 0"):
+        FleetDQNConfig(select_top=-1).validated()
+
+
 def test_the_registry_builder_finds_a_checkpoint_of_this_world_or_says_why(tmp_path):
     from cw_marl.learners.fleet_train import build_fleet_policy, is_fleet_checkpoint
     from cw_marl.policies.registry import PolicySettings, PolicyUnavailableError
@@ -246,7 +295,6 @@ def test_the_registry_builder_finds_a_checkpoint_of_this_world_or_says_why(tmp_p
 def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path, monkeypatch, capsys):
     """``cw-marl train --n-uavs 2`` trains the learned fleet into logs/runs/; ``cw-marl evaluate`` runs it
     (same return as the evaluator on its policy) and refuses another fleet size in one line (exit 2)."""
-    import json
 
     from cw_marl.cli import main
 
@@ -424,7 +472,6 @@ def test_cli_fleet_settings_come_from_a_fleet_learner_table_and_one_uav_keys_are
                                                                                          capsys):
     """``cw-marl train --config F --n-uavs M`` reads the fleet learner's settings from ``[fleet_learner]``
     (flags win over it); a ``[learner]`` key of the one-UAV learner is refused in one line, not ignored."""
-    import json
 
     from cw_marl.cli import main
 

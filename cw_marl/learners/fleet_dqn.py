@@ -114,6 +114,11 @@ class FleetDQNConfig:
     total_frames: int = 5_000_000         # --minutes stops earlier
     eval_every_frames: int = 100_000
     eval_episodes: int = 1_000
+    select_top: int = 0                   # at the end, the select_top best-evaluated networks and the last one are
+                                          # evaluated again on select_episodes new episodes, and best.pt is the
+                                          # best of them there (0: the best training-time evaluation;
+                                          # fleet_train.select_best, docs/dqn.md "Fleets")
+    select_episodes: int = 4_000
     max_slots: int = 100                  # training episode length (gamma^100 = 3e-5 at 0.9)
     random_start: float = 0.0             # probability that a training episode starts with every UAV over a
                                           # uniformly drawn user (exploring starts; evaluation: standard start)
@@ -136,6 +141,8 @@ class FleetDQNConfig:
             check_int(name, getattr(self, name), 1)
         check_int("slice_len", self.slice_len, 3)
         check_int("learning_starts", self.learning_starts, 0)
+        check_int("select_top", self.select_top, 0)
+        check_int("select_episodes", self.select_episodes, 1)
         check_int("n_step", self.n_step, 1, self.slice_len - 1)
         check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
         check_int("seed", self.seed, 0)

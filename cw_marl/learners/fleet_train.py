@@ -60,6 +60,9 @@ from cw_marl.model.validation import ConfigError, check_choice
 
 FORMAT = "cw-marl-fleet-dqn"
 FORMAT_VERSION = 1
+#: episodes of the training-time evaluations (every ``eval_every_frames``) and of the final selection
+#: (``select_top``): two sets of their own, neither the studies' nor ``cw-marl evaluate``'s (seed 0)
+EVAL_SEED, SELECT_SEED = 12345, 2718
 
 
 def demonstration(world: WorldConfig, cfg: FleetDQNConfig) -> tuple[object | None, int]:
@@ -303,6 +306,8 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     collector = FleetCollector(env, learner.net, *demonstration(env.core.world, cfg))
     replay = make_replay(cfg)
     best_path, last_path = run_dir / "best.pt", run_dir / "last.pt"
+    candidates: list[dict] = []  # the select_top best-evaluated networks so far, best first (select_best)
+    seconds_per_episode = 0.0    # of the last evaluation, on the run's clock: what the selection will cost
     metrics = (run_dir / "metrics.csv").open("w", newline="")
     evals = (run_dir / "evaluations.csv").open("w", newline="")
     writer, eval_writer = csv.writer(metrics), csv.writer(evals)
@@ -320,12 +325,16 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     deadline = None if minutes is None else c0 + 60.0 * minutes
 
     def evaluation() -> None:
-        nonlocal eval_return, eval_ci, best
+        nonlocal eval_return, eval_ci, best, seconds_per_episode
         learner.eval()
+        c = now()
         ev = evaluate(world, FleetBatchedPolicy(world, learner.net), cfg.gamma, episodes=cfg.eval_episodes,
-                      seed=12345, batch_size=min(cfg.eval_episodes, 4096))
+                      seed=EVAL_SEED, batch_size=min(cfg.eval_episodes, 4096))
+        seconds_per_episode = (now() - c) / cfg.eval_episodes
         learner.train()
         eval_return, eval_ci = ev.mean_return, ev.ci95
+        if cfg.select_top:
+            remember(candidates, cfg.select_top, learner, eval_return, frames, updates)
         if eval_return > best:
             best = eval_return
             save_fleet_checkpoint(best_path, world, cfg, learner, frames=frames, updates=updates, best_eval=best,
@@ -336,7 +345,9 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
 
     try:
         while frames < cfg.total_frames:
-            if deadline is not None and now() > deadline:
+            # the selection at the end runs inside the budget: stop early by what it will cost
+            reserve = seconds_per_episode * cfg.select_episodes * (cfg.select_top + 1) if cfg.select_top else 0.0
+            if deadline is not None and now() > deadline - reserve:
                 stopped_by = "minutes"
                 break
             eps = epsilon_at(cfg, frames)
@@ -375,6 +386,11 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
         evaluation()
         save_fleet_checkpoint(last_path, world, cfg, learner, target=target.state_dict(),
                               optimizer=optim.state_dict(), frames=frames, updates=updates, best_eval=best)
+        if cfg.select_top:
+            last = {"frames": frames, "updates": updates, "eval_return": eval_return, "weights": weights_of(learner)}
+            if all(c["frames"] != frames for c in candidates):
+                candidates.append(last)
+            info["selection"] = select_best(world, cfg, learner, candidates, run_dir, name)
         info["status"] = "finished"
     except BaseException as exc:
         info["status"] = f"stopped: {type(exc).__name__}"
@@ -397,6 +413,56 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
 
     curve = write_learning_curve(run_dir)
     return TrainResult(name, run_dir, best_path, None, frames, frames, updates, best, seconds, stopped_by, curve, ref)
+
+
+# --------------------------------------------------------------------------------- the final selection
+def weights_of(learner: FleetLearner) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in learner.state_dict().items()}
+
+
+def remember(candidates: list[dict], top: int, learner: FleetLearner, eval_return: float, frames: int,
+             updates: int) -> None:
+    """Keep the network just evaluated if it is among the ``top`` best evaluations so far (ties: the earlier
+    one stays ahead); ``candidates`` stays sorted, best first."""
+    if len(candidates) >= top and eval_return <= candidates[-1]["eval_return"]:
+        return
+    candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
+                       "weights": weights_of(learner)})
+    candidates.sort(key=lambda c: -c["eval_return"])
+    del candidates[top:]
+
+
+def select_best(world: WorldConfig, cfg: FleetDQNConfig, learner: FleetLearner, candidates: list[dict],
+                run_dir: Path, name: str) -> dict:
+    """Evaluate every candidate (the ``select_top`` best training-time evaluations and the last network) on
+    ``cfg.select_episodes`` episodes of their own (:data:`SELECT_SEED`, common random numbers) and write the
+    best of them there as ``best.pt``; ``selection.csv`` has every candidate's two returns.
+
+    Why: a training-time evaluation of 1,000 episodes has a paired noise of about the gap between the
+    learned fleet and the best rule (0.2-0.5% on the rings of 8-32 users), so the maximum over some 60 of
+    them favours a lucky network (docs/dqn.md, "Fleets"). The candidates are re-scored on new episodes, so
+    the choice is not scored on the episodes that made it."""
+    scratch = copy_network(learner)
+    scratch.eval()
+    rows = []
+    for c in candidates:
+        scratch.load_state_dict(c["weights"])
+        ev = evaluate(world, FleetBatchedPolicy(world, scratch.net), cfg.gamma, episodes=cfg.select_episodes,
+                      seed=SELECT_SEED, batch_size=min(cfg.select_episodes, 4096))
+        rows.append({"frames": c["frames"], "updates": c["updates"], "eval_return": c["eval_return"],
+                     "select_return": ev.mean_return, "select_ci95": ev.ci95})
+    best = max(range(len(rows)), key=lambda i: rows[i]["select_return"])
+    scratch.load_state_dict(candidates[best]["weights"])
+    chosen = rows[best]
+    save_fleet_checkpoint(run_dir / "best.pt", world, cfg, scratch, frames=chosen["frames"], updates=chosen["updates"],
+                          best_eval=chosen["eval_return"], select_return=chosen["select_return"],
+                          select_ci95=chosen["select_ci95"], select_episodes=cfg.select_episodes, run=name)
+    with (run_dir / "selection.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, ["frames", "updates", "eval_return", "select_return", "select_ci95", "chosen"])
+        writer.writeheader()
+        for i, row in enumerate(rows):
+            writer.writerow({**row, "chosen": int(i == best)})
+    return {"episodes": cfg.select_episodes, "seed": SELECT_SEED, "candidates": len(rows), **chosen}
 
 
 # ------------------------------------------------------------------------------------- for the registry
