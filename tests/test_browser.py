@@ -289,12 +289,18 @@ def test_inspect_recording_opens_in_headless_chromium(tmp_path):
                                                                   "/world"]
             assert {cls for cls, _, _ in st.views} == {"2D", "TimeSeries", "TextLog"}
 
+            # The viewer streams the file in: its /belief timeline can be whole while other entities are still
+            # arriving (seen on loaded cores), so save until the copy holds every entity of the file or time runs out.
             viewer_copy = tmp_path / "from_viewer.rrd"
-            viewer_copy.write_bytes(handle_bytes(page, "save_recording"))
-            reader = RrdReader(str(viewer_copy))
+
+            def saved_whole() -> RrdReader | None:
+                viewer_copy.write_bytes(handle_bytes(page, "save_recording"))
+                reader = RrdReader(str(viewer_copy))
+                return reader if source_paths <= set(reader.store().schema().entity_paths()) else None
+
+            reader = wait_for(page, saved_whole, f"the viewer to hold every entity of {sorted(source_paths)}")
             assert [(r.application_id, r.recording_id) for r in reader.recordings() if r.kind == "recording"] == [
                 (source.application_id, source.recording_id)]
-            assert source_paths <= set(reader.store().schema().entity_paths())
             slots, belief = column(viewer_copy, "/belief", "Scalars:scalars")
             assert (slots, belief) == column(rrd, "/belief", "Scalars:scalars") and len(slots) == n_slots
 
