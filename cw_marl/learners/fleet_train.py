@@ -63,6 +63,8 @@ FORMAT_VERSION = 1
 #: episodes of the training-time evaluations (every ``eval_every_frames``) and of the final selection
 #: (``select_top``): two sets of their own, neither the studies' nor ``cw-marl evaluate``'s (seed 0)
 EVAL_SEED, SELECT_SEED = 12345, 2718
+#: what the time reserved for the final evaluation and the selection is multiplied by (see ``train_fleet``)
+SELECT_MARGIN = 1.25
 
 
 def demonstration(world: WorldConfig, cfg: FleetDQNConfig) -> tuple[object | None, int]:
@@ -345,8 +347,11 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
 
     try:
         while frames < cfg.total_frames:
-            # the selection at the end runs inside the budget: stop early by what it will cost
-            reserve = seconds_per_episode * cfg.select_episodes * (cfg.select_top + 1) if cfg.select_top else 0.0
+            # the selection at the end runs inside the budget: stop early by what it and the final evaluation
+            # will cost, estimated from the last evaluation, with a margin (reserving the selection alone,
+            # without a margin, ring16_m3 ran 15.3 CPU-minutes of 15: logs/fleet_study_select_seed0)
+            after = cfg.eval_episodes + cfg.select_episodes * (cfg.select_top + 1)
+            reserve = SELECT_MARGIN * seconds_per_episode * after if cfg.select_top else 0.0
             if deadline is not None and now() > deadline - reserve:
                 stopped_by = "minutes"
                 break
