@@ -233,6 +233,8 @@ def test_remember_keeps_the_top_evaluations_best_first_and_the_earlier_of_a_tie(
     for frames, ret in enumerate([1.0, 3.0, 2.0, 3.0, 0.5, 4.0]):
         remember(kept, 3, learner, ret, frames, frames)
     assert [(c["eval_return"], c["frames"]) for c in kept] == [(4.0, 5), (3.0, 1), (3.0, 3)]
+    remember(kept, 3, learner, 4.0, 5, 5)  # the final evaluation of a run that stopped right after one
+    assert [c["frames"] for c in kept] == [5, 1, 3]
     name, live = next(iter(learner.named_parameters()))
     with torch.no_grad():
         live.add_(1.0)  # the kept weights are a copy, not a view of the live ones
@@ -568,6 +570,27 @@ def test_the_shipped_fleet_config_is_its_checkpoints_and_the_checkpoint_flies_li
     rule = evaluate(world, make_policy("spaced_round_robin", world, 0.9)[0], 0.9, episodes=400, seed=1)
     ratio, _ = paired_ratio(learned, rule)
     assert ratio > 0.97, ratio
+
+
+def test_the_rings_config_is_the_setting_the_three_seed_study_ran():
+    """train/fleet_ring16_m3.toml holds the --set flags of the select_top study (docs/RESULTS.md "The learned
+    fleet with the final selection ..."), read into the fleet learner as the study reads its flags."""
+    import shlex
+
+    from cw_marl.learners.dqn_train import load_config, read_fleet_learner
+    from cw_marl.model.validation import parse_settings
+
+    header = Path("train/fleet_ring16_m3.toml").read_text().split("name =")[0]
+    command = " ".join(line.lstrip("# ").rstrip(" \\") for line in header.splitlines()
+                       if "fleet_study.py" in line or line.lstrip("# ").startswith("--set"))
+    words = shlex.split(command)
+    flags = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+    run, world, cfg = load_config("train/fleet_ring16_m3.toml")
+    table = read_fleet_learner("train/fleet_ring16_m3.toml")
+    studied = FleetDQNConfig.from_dict({**parse_settings(flags), "gamma": 0.9, "seed": cfg.seed})
+    assert FleetDQNConfig.from_dict({**table, "seed": cfg.seed}) == studied
+    assert len(flags) == 9 and studied.select_top == 5 and studied.demonstrator == "spaced_round_robin"
+    assert (run, world.n_users, world.n_uavs, world.share_observations) == ("fleet_ring16_m3", 16, 3, True)
 
 
 def test_random_start_reaches_the_training_env_and_is_checked(tmp_path, monkeypatch):

@@ -428,7 +428,10 @@ def weights_of(learner: FleetLearner) -> dict[str, torch.Tensor]:
 def remember(candidates: list[dict], top: int, learner: FleetLearner, eval_return: float, frames: int,
              updates: int) -> None:
     """Keep the network just evaluated if it is among the ``top`` best evaluations so far (ties: the earlier
-    one stays ahead); ``candidates`` stays sorted, best first."""
+    one stays ahead; a network already kept, evaluated again at the same frame, is not kept twice);
+    ``candidates`` stays sorted, best first."""
+    if any(c["frames"] == frames for c in candidates):
+        return
     if len(candidates) >= top and eval_return <= candidates[-1]["eval_return"]:
         return
     candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
