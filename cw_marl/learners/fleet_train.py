@@ -294,7 +294,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     M, N = world.n_uavs, world.n_users
-    cpu0 = time.process_time()
+    cpu0, c0 = time.process_time(), now()  # the budget counts the setup too (building the env, the kernels)
     learner = FleetLearner(N, M, cfg, value_scale(world, cfg), world.topology.travel)
     target = copy_network(learner)
     optim = torch.optim.Adam(learner.parameters(), lr=cfg.lr)
@@ -323,7 +323,7 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     stopped_by = "total_frames"
     frames_per_collect = cfg.batch_envs * cfg.steps_per_collect
     next_eval = cfg.eval_every_frames
-    t0, c0 = time.perf_counter(), now()
+    t0 = time.perf_counter()
     deadline = None if minutes is None else c0 + 60.0 * minutes
 
     def evaluation() -> None:
