@@ -446,10 +446,10 @@ def select_best(world: WorldConfig, cfg: FleetDQNConfig, learner: FleetLearner, 
     ``cfg.select_episodes`` episodes of their own (:data:`SELECT_SEED`, common random numbers) and write the
     best of them there as ``best.pt``; ``selection.csv`` has every candidate's two returns.
 
-    Why: a training-time evaluation of 1,000 episodes has a paired noise of about the gap between the
-    learned fleet and the best rule (0.2-0.5% on the rings of 8-32 users), so the maximum over some 60 of
-    them favours a lucky network (docs/dqn.md, "Fleets"). The candidates are re-scored on new episodes, so
-    the choice is not scored on the episodes that made it."""
+    Why: every training-time evaluation runs the same 1,000 episodes, so the maximum over some 30-60 of
+    them favours a network that was lucky on those, and on more episodes the order changes (docs/dqn.md,
+    "The final selection"). The candidates are re-scored on new episodes, so the choice is not scored on
+    the episodes that made it."""
     scratch = copy_network(learner)
     scratch.eval()
     rows = []
