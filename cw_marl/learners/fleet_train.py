@@ -348,9 +348,10 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     try:
         while frames < cfg.total_frames:
             # the selection at the end runs inside the budget: stop early by what it and the final evaluation
-            # will cost, estimated from the last evaluation, with a margin (reserving the selection alone,
-            # without a margin, ring16_m3 ran 15.3 CPU-minutes of 15: logs/fleet_study_select_seed0)
-            after = cfg.eval_episodes + cfg.select_episodes * (cfg.select_top + 1)
+            # would cost if the run stopped now (the networks kept so far and the last one), estimated from
+            # the last evaluation, with a margin (reserving the selection alone, without a margin, ring16_m3
+            # ran 15.3 CPU-minutes of 15: logs/fleet_study_select_seed0)
+            after = cfg.eval_episodes + cfg.select_episodes * (len(candidates) + 1)
             reserve = SELECT_MARGIN * seconds_per_episode * after if cfg.select_top else 0.0
             if deadline is not None and now() > deadline - reserve:
                 stopped_by = "minutes"
