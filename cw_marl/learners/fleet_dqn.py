@@ -117,7 +117,7 @@ class FleetDQNConfig:
     select_top: int = 0                   # at the end, the select_top best-evaluated networks and the last one are
                                           # evaluated again on select_episodes new episodes, and best.pt is the
                                           # best of them there (0: the best training-time evaluation;
-                                          # fleet_train.select_best, docs/dqn.md "Fleets")
+                                          # fleet_train.select_best, docs/dqn.md "The final selection")
     select_episodes: int = 4_000
     max_slots: int = 100                  # training episode length (gamma^100 = 3e-5 at 0.9)
     random_start: float = 0.0             # probability that a training episode starts with every UAV over a

@@ -393,9 +393,9 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
         save_fleet_checkpoint(last_path, world, cfg, learner, target=target.state_dict(),
                               optimizer=optim.state_dict(), frames=frames, updates=updates, best_eval=best)
         if cfg.select_top:
-            last = {"frames": frames, "updates": updates, "eval_return": eval_return, "weights": weights_of(learner)}
-            if all(c["frames"] != frames for c in candidates):
-                candidates.append(last)
+            if all(c["frames"] != frames for c in candidates):  # the last network, if not among the top
+                candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
+                                   "weights": weights_of(learner)})
             info["selection"] = select_best(world, cfg, learner, candidates, run_dir, name)
         info["status"] = "finished"
     except BaseException as exc:
