@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
-    from cw_marl.learners.dqn_policy import LoadedPolicy
+    from cw_marl.learners.loaded import LoadedPolicy
     from cw_marl.model import make_world
 
 __version__ = "0.1.0"
@@ -20,11 +20,12 @@ _LAZY = {"ChaseOrWaitEnv": "cw_marl.envs.pettingzoo_env", "make_world": "cw_marl
 
 
 def load_policy(path, world=None) -> LoadedPolicy:
-    """Load a trained recurrent DQN checkpoint (see :mod:`cw_marl.learners.dqn_policy`); ``world`` (a
-    ``make_world(...)``) runs a per_user checkpoint on another world than its own."""
-    from cw_marl.learners.dqn_policy import load_policy as _load
+    """Load any cw-marl checkpoint, one UAV or a fleet (:func:`cw_marl.checkpoints.load`); ``world`` (a
+    ``make_world(...)``) flies it on another world than its own where its network can (a per_user DQN on any
+    N and graph)."""
+    from cw_marl.checkpoints import load
 
-    return _load(path, world)
+    return load(path, world)
 
 
 def __getattr__(name: str) -> Any:

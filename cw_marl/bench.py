@@ -321,7 +321,7 @@ def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | 
         cfg = DQNConfig.from_dict({**cfg.to_dict(), **changes})
     cfg = replace(cfg, total_frames=frames, eval_every_frames=frames, eval_episodes=256)
     with tempfile.TemporaryDirectory() as tmp:
-        res = train(world, cfg, "bench", models_dir=tmp, logs_dir=tmp, progress=False)
+        res = train(world, cfg, "bench", logs_dir=tmp, progress=False)
         steady = steady_training_rate(Path(res.run_dir) / "metrics.csv")
     out = {"frames_per_s": round(res.frames / res.seconds), "env_slots_per_s": round(res.slots / res.seconds),
            "updates_per_s": round(res.updates / res.seconds, 1), "batch_envs": cfg.batch_envs, **steady}
@@ -454,7 +454,7 @@ def bench_compare(episodes: int = 20_000, seed: int = 0, gamma: float = 0.95, wo
     """Seconds of each baseline (build + evaluation, as ``cw-marl compare`` runs it) on the two worlds of the
     issue and on :func:`heterogeneous_ring`; the mean returns beside them (they must not move when only the
     arithmetic gets faster), and the Whittle set-up alone on the heterogeneous ring at gamma 0.99."""
-    from cw_marl.policies.registry import PolicySettings, run_policy
+    from cw_marl.registry import PolicySettings, run_policy
 
     worlds = {name: make_world("ring", n, 2, [p[i % len(p)] for i in range(n)], [q[i % len(q)] for i in range(n)])
               for name, (n, p, q) in COMPARE_PATTERNS.items()}

@@ -168,8 +168,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     import time
     from pathlib import Path
 
+    from cw_marl import checkpoints
     from cw_marl import compare as cmp
-    from cw_marl.learners.dqn_policy import load_policy
     from cw_marl.model.worlds import RING_PATTERNS, RING_USERS
     from cw_marl.viz.episode_recording import record
 
@@ -194,8 +194,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     model = models / cmp.DEMO_RECORDING
     episode = out / "episode.rrd"
     if model.is_file():
-        policy = load_policy(model)
-        rec = record(policy.world, policy.batched, policy.config.gamma, episode, episodes=1, seed=0, name="demo")
+        policy = checkpoints.load(model)
+        rec = record(policy.world, policy.batched, policy.gamma, episode, episodes=1, seed=0, name="demo")
         written.append(rec[0]["path"])
     missing = [p for p in written if not Path(p).exists()]
     if missing:
@@ -278,7 +278,7 @@ def cmd_figures(args: argparse.Namespace) -> None:
 
 def cmd_tabular(args: argparse.Namespace) -> None:
     from cw_marl.evaluate import evaluate
-    from cw_marl.learners.dqn_train import check_publish_target, new_run_dir, publish_file
+    from cw_marl.learners.runs import check_publish_target, new_run_dir, publish_file
     from cw_marl.learners.tabular import TabularConfig, TabularQLearner
     from cw_marl.learners.tabular_policy import TabularPolicy, exact_return_if_small
     from cw_marl.learners.thresholds import threshold_readout
@@ -312,7 +312,8 @@ TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uav
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    from cw_marl.learners.dqn_train import TrainingError, resolve_options, train
+    from cw_marl.learners.dqn_train import resolve_options, train
+    from cw_marl.learners.runs import TrainingError
 
     # defaults < --config file < explicit flags (the train parser's flags default to None: "not given")
     run, world, cfg = resolve_options(args.config, {k: getattr(args, k) for k in TRAIN_FLAGS})
@@ -370,29 +371,21 @@ def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
     if world.n_uavs < 2:
         raise CliError(f"n_uavs: --mixer and --share-observations train a fleet, give --n-uavs >= 2 (got "
                        f"{world.n_uavs})")
-    for flag, given in (("--resume", args.resume), ("--network", args.network), ("--user-model", args.user_model)):
+    for flag, given in (("--network", args.network), ("--user-model", args.user_model)):
         if given:
-            raise CliError(f"{flag}: not available for a fleet (--n-uavs {world.n_uavs}) yet; train it into "
-                           f"logs/runs/ and evaluate it with cw-marl evaluate --model RUN/best.pt")
+            raise CliError(f"{flag}: a one-UAV network setting; the fleet (--n-uavs {world.n_uavs}) has its own "
+                           f"network, set in a [fleet_learner] table")
     if args.share_observations:
         world = replace(world, share_observations=True)
-    from cw_marl.learners.dqn_train import TrainingError
+    from cw_marl.learners.runs import TrainingError
 
-    if args.out:  # before the training: a target that cannot be written fails now, not after it
-        from cw_marl.learners.dqn_train import check_publish_target
-
-        check_publish_target(args.out, args.force)
     fleet_cfg = FleetDQNConfig.from_dict(fleet_settings(args, cfg, world.n_uavs))
     try:
-        res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, progress=not args.json,
-                          reference=not args.no_optimum)
+        res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, resume=args.resume,
+                          progress=not args.json, out=args.out, force=args.force, reference=not args.no_optimum)
     except TrainingError as exc:
         raise CliError(str(exc)) from None
-    published = None
-    if args.out:
-        from cw_marl.learners.dqn_train import publish
-
-        published = publish(res.model_path, args.out, force=args.force)
+    published = res.published
     emit({"run": res.run, "run_dir": str(res.run_dir), "model": str(published or res.model_path),
           "published": None if published is None else str(published), "n_uavs": world.n_uavs,
           "share_observations": world.share_observations, "mixer": fleet_cfg.mixer, "frames": res.frames,
@@ -402,7 +395,8 @@ def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
 
 
 def cmd_promote(args: argparse.Namespace) -> None:
-    from cw_marl.learners.dqn_train import find_run, promote
+    from cw_marl.checkpoints import promote
+    from cw_marl.learners.runs import find_run
 
     run_dir = find_run(args.run)
     path = promote(run_dir, out=args.out, force=args.force)
@@ -412,7 +406,7 @@ def cmd_promote(args: argparse.Namespace) -> None:
 def cmd_plot(args: argparse.Namespace) -> None:
     from pathlib import Path
 
-    from cw_marl.learners.dqn_train import RUNS, find_run
+    from cw_marl.learners.runs import RUNS, find_run
     from cw_marl.viz.learning_curves import plot_curves, read_curve
 
     dirs = [find_run(r) for r in args.runs]
@@ -425,25 +419,21 @@ def cmd_plot(args: argparse.Namespace) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
+    from cw_marl import checkpoints
     from cw_marl.evaluate import evaluate
-    from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
-    from cw_marl.learners.fleet_train import FleetBatchedPolicy, is_fleet_checkpoint, load_fleet, read_fleet_checkpoint
     from cw_marl.model.worlds import refuse_fleet_checkpoint
 
-    if is_fleet_checkpoint(args.model):  # a learned fleet: flags override its world like a DQN checkpoint's
-        world, cfg, learner = load_fleet(args.model, world_override(args, read_fleet_checkpoint(args.model)["world"]))
-        batched, trained_gamma = FleetBatchedPolicy(world, learner.net), cfg.gamma
-    else:
-        refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
-        policy = load_policy(args.model, world_override(args))
-        world, batched, trained_gamma = policy.world, policy.batched, policy.config.gamma
-    gamma = trained_gamma if args.gamma is None else check_gamma(args.gamma)
+    blob = checkpoints.read(args.model)
+    refuse_fleet_checkpoint(args.model, blob["world"], args.n_uavs)
+    policy = checkpoints.load(args.model, world_override(args, blob["world"]))
+    world, batched = policy.world, policy.batched
+    gamma = policy.gamma if args.gamma is None else check_gamma(args.gamma)
     ev = evaluate(world, batched, gamma, episodes=args.episodes, seed=args.seed)
     out = {"model": args.model, "mean_return": ev.mean_return, "ci95": ev.ci95, "episodes": ev.episodes,
            "horizon_slots": ev.horizon, "gamma": gamma, "hit_rate": ev.hit_rate}
     if args.vs_optimal:
         from cw_marl.compare import versus_optimal
-        from cw_marl.policies.registry import PolicyUnavailableError
+        from cw_marl.registry import PolicyUnavailableError
 
         try:
             out.update(versus_optimal(world, gamma, ev, args.episodes, args.seed))
@@ -456,18 +446,17 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 EVALUATE_WORLD_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", *GRAPH_FLAGS)
 
 
-def world_override(args: argparse.Namespace, checkpoint_world: dict | None = None):
+def world_override(args: argparse.Namespace, checkpoint_world: dict):
     """``cw-marl evaluate --model M [env flags]``: the checkpoint's world with the given flags over it (None
     where none is given). A new ``--topology`` drops the checkpoint's graph; the world is checked by
-    ``make_world`` (errors name the field) and the network by ``load_policy`` (a gru/mlp one runs only on
+    ``make_world`` (errors name the field) and the network by its loader (a gru/mlp one runs only on
     its own N)."""
-    from cw_marl.learners.dqn_policy import read_checkpoint
     from cw_marl.model.config import make_world
 
     given = {k: getattr(args, k) for k in EVALUATE_WORLD_FLAGS if getattr(args, k, None) is not None}
     if not given:
         return None
-    base = dict(read_checkpoint(args.model)["world"] if checkpoint_world is None else checkpoint_world)
+    base = dict(checkpoint_world)
     if "topology" in given:  # another topology: its own default travel slots unless --travel-slots says
         base.pop("travel_slots", None)
     if "n_users" in given:  # per-user p and q of another N would not fit: scalars stay, lists must be given
@@ -488,16 +477,16 @@ def cmd_compare(args: argparse.Namespace) -> None:
     explicit.update(models_dir=args.models, out=args.out, progress=not args.json)
     loaded = None
     if args.model:
-        from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
+        from cw_marl import checkpoints
         from cw_marl.model.worlds import refuse_fleet_checkpoint
 
-        refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
-        loaded = load_policy(args.model)
+        refuse_fleet_checkpoint(args.model, checkpoints.read(args.model)["world"], args.n_uavs)
+        loaded = checkpoints.load(args.model)
         explicit["dqn_model"] = Path(args.model)
         explicit["n_uavs"] = None
     settings = cmp.resolve_settings(explicit, config)
     worlds = [loaded.world] if loaded else settings.worlds()
-    gamma = loaded.config.gamma if loaded else settings.gamma
+    gamma = loaded.gamma if loaded else settings.gamma
     result = cmp.compare(worlds, gamma, settings)
     w0 = worlds[0]
     fleets = sorted({w.n_uavs for w in worlds})
@@ -520,26 +509,15 @@ def cmd_inspect(args: argparse.Namespace) -> None:
     if (args.model is None) == (args.policy is None):
         raise CliError("give exactly one of --model PATH or --policy NAME")
     if args.model:
-        from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
-        from cw_marl.learners.fleet_train import is_fleet_checkpoint, load_fleet
+        from cw_marl import checkpoints
         from cw_marl.model.worlds import refuse_fleet_checkpoint
 
-        if is_fleet_checkpoint(args.model):  # a learned fleet: every UAV, its route and its memory
-            from dataclasses import replace
-
-            from cw_marl.learners.fleet_train import FleetBatchedPolicy, check_fleet_world
-
-            world, cfg, learner = load_fleet(args.model)
-            if args.n_uavs is not None:
-                check_fleet_world(replace(world, n_uavs=args.n_uavs), world.n_users, world.n_uavs, args.model)
-            gamma, policy = cfg.gamma, FleetBatchedPolicy(world, learner.net)
-        else:
-            refuse_fleet_checkpoint(args.model, read_checkpoint(args.model)["world"], args.n_uavs)
-            loaded = load_policy(args.model)
-            world, gamma, policy = loaded.world, loaded.config.gamma, loaded.batched
+        refuse_fleet_checkpoint(args.model, checkpoints.read(args.model)["world"], args.n_uavs)
+        loaded = checkpoints.load(args.model)  # a learned fleet: every UAV, its route and its memory
+        world, gamma, policy = loaded.world, loaded.gamma, loaded.batched
         name = Path(args.model).stem
     else:
-        from cw_marl.policies import registry
+        from cw_marl import registry
 
         allowed = registry.by_name()
         if args.policy not in allowed:

@@ -15,12 +15,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cw_marl import registry
 from cw_marl.evaluate import Evaluation, paired_ratio
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError
 from cw_marl.model.worlds import RING_PATTERNS, RING_USERS, ring_worlds, worlds_for
-from cw_marl.policies import registry
-from cw_marl.policies.registry import PolicySettings, PolicyUnavailableError
+from cw_marl.registry import PolicySettings, PolicyUnavailableError
 
 __all__ = ["CompareResult", "CompareSettings", "PolicyUnavailableError", "Row", "compare", "markdown_table",
            "versus_optimal", "wide_table", "worlds_for", "write_csv", "write_outputs"]
@@ -34,7 +34,7 @@ def _default_policies() -> tuple[str, ...]:
 class CompareSettings(PolicySettings):
     """The defaults of ``cw-marl compare``, in one place: the CLI's flags and a ``--config`` file fall back
     to these (an explicit flag beats the file, the file beats these). What
-    :class:`~cw_marl.policies.registry.PolicySettings` holds, the policies in table order, and the worlds
+    :class:`~cw_marl.registry.PolicySettings` holds, the policies in table order, and the worlds
     (:meth:`worlds`) with their discount factor."""
 
     policies: tuple[str, ...] = field(default_factory=_default_policies)
@@ -157,10 +157,10 @@ def resolve_settings(explicit: dict, config: dict | None = None) -> CompareSetti
 # ------------------------------------------------------------------------------------------------- run
 def compare(worlds: Sequence[WorldConfig], gamma: float, settings: CompareSettings | None = None,
             on_step: Callable[[str], None] | None = None) -> CompareResult:
-    """Every policy of ``settings.policies`` on every world (built by :mod:`cw_marl.policies.registry`),
+    """Every policy of ``settings.policies`` on every world (built by :mod:`cw_marl.registry`),
     one evaluation seed for all (common random numbers), the paired fraction of the optimum where solved.
 
-    On a one-UAV world a fleet policy is its single-UAV rule (:func:`~cw_marl.policies.registry.version_for`):
+    On a one-UAV world a fleet policy is its single-UAV rule (:func:`~cw_marl.registry.version_for`):
     that rule is evaluated once and its numbers fill both rows, so each rule is one curve over the fleet size."""
     s = (settings or CompareSettings()).validated()
     result = CompareResult(gamma, s, list(worlds))
@@ -283,7 +283,7 @@ def write_outputs(result: CompareResult, out_dir: Path, title: str = "policies v
 
 # ------------------------------------------------------------------------------------ one checkpoint
 def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: int, seed: int) -> dict:
-    """The exact optimum (:func:`~cw_marl.policies.registry.optimal_policy`, its one cap rule) beside a
+    """The exact optimum (:func:`~cw_marl.registry.optimal_policy`, its one cap rule) beside a
     Monte Carlo evaluation ``ev``, and the ratio of the two Monte Carlo means on common random numbers with
     a paired (delta-method) 95% CI. Raises :class:`PolicyUnavailableError` where the optimum is not solved."""
     from cw_marl.evaluate import evaluate
@@ -299,24 +299,24 @@ def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: i
 
 def evaluate_checkpoint(path: Path, episodes: int, seed: int = 0):
     """``(LoadedPolicy, Evaluation)``: a DQN checkpoint on its own world and gamma, from the standard start."""
+    from cw_marl.checkpoints import load
     from cw_marl.evaluate import evaluate
-    from cw_marl.learners.dqn_policy import load_policy
 
-    pol = load_policy(path)
-    return pol, evaluate(pol.world, pol.batched, pol.config.gamma, episodes=episodes, seed=seed)
+    pol = load(path)
+    return pol, evaluate(pol.world, pol.batched, pol.gamma, episodes=episodes, seed=seed)
 
 
 def checkpoint_comparison(path: Path, episodes: int, seed: int = 0, search_episodes: int = 8000) -> dict:
     """A DQN checkpoint beside the optimum (where solved), the best memoryless rule, the best threshold rule,
     round robin (both tie breaks) and always-stay on its own world, all on common random numbers from
     ``seed`` (the searches on ``seed + 1``). Rows are :class:`~cw_marl.evaluate.Evaluation`."""
+    from cw_marl.checkpoints import load
     from cw_marl.evaluate import evaluate
-    from cw_marl.learners.dqn_policy import load_policy
     from cw_marl.policies.baselines import RoundRobin
     from cw_marl.policies.search import MemorylessPolicy, best_memoryless
 
-    pol = load_policy(path)
-    world, gamma = pol.world, pol.config.gamma
+    pol = load(path)
+    world, gamma = pol.world, pol.gamma
     settings = PolicySettings(episodes=episodes, seed=seed, search_episodes=search_episodes, progress=False)
 
     def run(policy):

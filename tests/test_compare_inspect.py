@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from helpers import rerun_binary, run
 
+from cw_marl import checkpoints, registry
 from cw_marl import compare as cmp
 from cw_marl.model.config import make_world
-from cw_marl.policies import registry
 from cw_marl.solvers.closed_form import solve_two_user
 from cw_marl.viz.episode_recording import record
 
@@ -98,9 +98,9 @@ def test_compare_model_uses_that_checkpoint_even_beside_others_of_the_same_world
 
 def test_compare_finds_checkpoints_by_world():
     w = make_world("ring", 16, 2, [0.3, 0.05] * 8, [0.9, 0.6] * 8)
-    assert registry.find_checkpoint(w, ROOT / "models", 0.9).name == "ring16_hetero.pt"
-    assert registry.find_checkpoint(w, ROOT / "models", 0.8) is None
-    assert registry.find_checkpoint(make_world("ring", 7), ROOT / "models", 0.9) is None
+    assert checkpoints.find(w, 0.9, ROOT / "models").name == "ring16_hetero.pt"
+    assert checkpoints.find(w, 0.8, ROOT / "models") is None
+    assert checkpoints.find(make_world("ring", 7), 0.9, ROOT / "models") is None
 
 
 @pytest.mark.parametrize("argv, field", [

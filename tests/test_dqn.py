@@ -30,7 +30,8 @@ from cw_marl.learners.dqn import (
     training_batch,
 )
 from cw_marl.learners.dqn_policy import network_from_checkpoint, read_checkpoint, save_checkpoint
-from cw_marl.learners.dqn_train import TrainingError, load_config, train
+from cw_marl.learners.dqn_train import load_config, train
+from cw_marl.learners.runs import TrainingError
 from cw_marl.model import make_world
 
 WORLD = make_world("ring", 4, 2, [0.1, 0.2, 0.15, 0.3], [0.9, 0.8, 0.85, 0.75], max_slots=40)
@@ -236,15 +237,15 @@ def test_training_without_a_time_budget_is_repeatable(tmp_path):
     assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
 
 
-def test_pettingzoo_policy_matches_the_batched_form():
+def test_pettingzoo_policy_matches_the_batched_form(tmp_path):
     """The slot-level PettingZoo loop and the batched evaluator take the same actions."""
     from cw_marl.core import BatchedCore
-    from cw_marl.learners.dqn_policy import DQNBatchedPolicy, LoadedPolicy
+    from cw_marl.learners.dqn_policy import DQNBatchedPolicy
 
     net = QNetwork(4, TINY)
-    tmp = Path("/tmp/cw_marl_test_policy.pt")
+    tmp = tmp_path / "policy.pt"
     save_checkpoint(tmp, WORLD, TINY, net)
-    pol = LoadedPolicy(tmp)
+    pol = cw_marl.load_policy(tmp)
     env = cw_marl.ChaseOrWaitEnv(**pol.env_config)
     obs, _ = env.reset(seed=5)
     core = BatchedCore(WORLD, 1, np.random.default_rng(0))
@@ -264,7 +265,7 @@ def test_bad_checkpoints_are_refused(tmp_path):
     with pytest.raises(ValueError, match="not a readable cw-marl checkpoint"):
         cw_marl.load_policy(bad)
     torch.save({"format": "something-else"}, tmp_path / "other.pt")
-    with pytest.raises(ValueError, match="not a cw-marl-dqn checkpoint"):
+    with pytest.raises(ValueError, match="not a cw-marl checkpoint"):
         cw_marl.load_policy(tmp_path / "other.pt")
     net = QNetwork(4, TINY)
     path = save_checkpoint(tmp_path / "ok.pt", WORLD, TINY, net)

@@ -326,7 +326,7 @@ def test_team_memory_merges_decentralised_memories():
 
 
 def test_registry_builds_every_fleet_policy_and_the_team_optimum():
-    from cw_marl.policies import registry
+    from cw_marl import registry
 
     world = make_world("ring", 4, 2, 0.2, 0.8, n_uavs=2, share_observations=True)
     s = registry.PolicySettings(episodes=200, search_episodes=100)

@@ -10,9 +10,9 @@ import pytest
 from helpers import rerun_binary, run
 
 from cw_marl import compare as cmp
+from cw_marl import registry
 from cw_marl.evaluate import evaluate
 from cw_marl.model.config import make_world
-from cw_marl.policies import registry
 from cw_marl.policies.baselines import RoundRobin
 from cw_marl.policies.fleet import CoordinatedRule, Partition, SpacedRoundRobin
 from cw_marl.policies.index import Myopic, Whittle

@@ -38,7 +38,7 @@ from cw_marl.learners.fleet_train import (
 )
 from cw_marl.model import make_world
 from cw_marl.model.validation import ConfigError
-from cw_marl.policies.registry import make_policy
+from cw_marl.registry import make_policy
 
 TINY = FleetDQNConfig(batch_envs=8, replay_frames=4096, slice_len=8, slices_per_batch=16, burn_in=2, encoder=16,
                       hidden=16, head=16, qmix_embed=8, max_slots=30)
@@ -226,7 +226,7 @@ def test_a_short_training_run_beats_random_and_writes_its_run_folder(tmp_path):
 
 
 def test_remember_keeps_the_top_evaluations_best_first_and_the_earlier_of_a_tie():
-    from cw_marl.learners.fleet_train import remember
+    from cw_marl.learners.offpolicy import remember
 
     learner = FleetLearner(4, 2, TINY)
     kept: list[dict] = []
@@ -247,7 +247,7 @@ def test_the_final_selection_rescores_the_top_networks_and_the_last_on_new_episo
     those episodes gives the return selection.csv records for it."""
     import csv
 
-    from cw_marl.learners.fleet_train import SELECT_SEED
+    from cw_marl.learners.offpolicy import SELECT_SEED
 
     world = _world()
     cfg = FleetDQNConfig(**{**TINY.to_dict(), "total_frames": 12_288, "learning_starts": 1024, "eps_frames": 8192,
@@ -276,18 +276,23 @@ def test_the_final_selection_rescores_the_top_networks_and_the_last_on_new_episo
 
 
 def test_the_registry_builder_finds_a_checkpoint_of_this_world_or_says_why(tmp_path):
-    from cw_marl.learners.fleet_train import build_fleet_policy, is_fleet_checkpoint
-    from cw_marl.policies.registry import PolicySettings, PolicyUnavailableError
+    from cw_marl import checkpoints
+    from cw_marl.registry import PolicySettings, PolicyUnavailableError, make_policy
+
+    def build_fleet_policy(world, gamma, settings):
+        return make_policy("fleet_dqn", world, gamma, settings)
 
     world = _world()
     settings = PolicySettings(models_dir=tmp_path, progress=False)
-    with pytest.raises(PolicyUnavailableError, match="no fleet checkpoint"):
+    with pytest.raises(PolicyUnavailableError, match="no checkpoint"):
         build_fleet_policy(world, 0.9, settings)
     with pytest.raises(PolicyUnavailableError, match="n_uavs >= 2"):
         build_fleet_policy(_world(n_uavs=1), 0.9, settings)
     cfg = FleetDQNConfig(**TINY.to_dict())
     path = save_fleet_checkpoint(tmp_path / "mine.pt", world, cfg, FleetLearner(4, 2, cfg))
-    assert is_fleet_checkpoint(path) and not is_fleet_checkpoint(tmp_path / "absent.pt")
+    assert checkpoints.format_of(path).kind == "fleet_dqn"
+    with pytest.raises(ConfigError, match="no such checkpoint"):
+        checkpoints.format_of(tmp_path / "absent.pt")
     policy, detail = build_fleet_policy(world, 0.9, settings)
     assert detail == str(path) and isinstance(policy, FleetBatchedPolicy)
     with pytest.raises(PolicyUnavailableError):  # another world: not this checkpoint
@@ -320,7 +325,7 @@ def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path
     assert got["mean_return"] == pytest.approx(want, rel=1e-12)
     for argv, field in ((["evaluate", "--model", model, "--n-uavs", "3"], "n_uavs"),
                         (["train", "--n-users", "4", "--mixer", "vdn"], "n_uavs"),
-                        (["train", "--n-users", "4", "--n-uavs", "2", "--resume", "f"], "--resume"),
+                        (["train", "--n-users", "4", "--n-uavs", "2", "--network", "mlp"], "--network"),
                         (["inspect", "--model", model, "--n-uavs", "3"], "n_uavs"),
                         (["train", "--n-users", "4", "--n-uavs", "2", "--out", model], "--out")):  # exists
         assert main(argv) == 2

@@ -134,8 +134,9 @@ def test_general_graphs_round_trip_through_env_kwargs_and_a_checkpoint_dict(kw):
 
 
 def test_a_geometric_world_runs_in_the_env_and_through_a_saved_checkpoint(tmp_path):
+    from cw_marl import load_policy
     from cw_marl.learners.dqn import DQNConfig, QNetwork, n_max_of
-    from cw_marl.learners.dqn_policy import load_policy, save_checkpoint
+    from cw_marl.learners.dqn_policy import save_checkpoint
 
     w = make_world("geometric", 6, graph_seed=11)
     from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv

@@ -14,7 +14,7 @@ import many_users  # noqa: E402
 
 from cw_marl.evaluate import paired_ratio  # noqa: E402
 from cw_marl.model import make_world  # noqa: E402
-from cw_marl.policies.registry import make_policy  # noqa: E402
+from cw_marl.registry import make_policy  # noqa: E402
 
 
 def _args(seconds: float, chunk: int = 4, most: int = 16) -> argparse.Namespace:

@@ -12,7 +12,7 @@ from cw_marl.model import make_world
 from cw_marl.policies.base import belief
 from cw_marl.policies.index import Whittle
 from cw_marl.policies.planner import RolloutPlanner, base_candidate, decision_latency
-from cw_marl.policies.registry import PolicySettings, PolicyUnavailableError, make_policy
+from cw_marl.registry import PolicySettings, PolicyUnavailableError, make_policy
 from cw_marl.solvers.value_iteration import solve
 
 pytestmark = pytest.mark.usefixtures("one_numba_thread")  # tests/conftest.py

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from cw_marl import registry
 from cw_marl.core import BatchedCore
 from cw_marl.evaluate import evaluate, horizon_for
 from cw_marl.model import make_world
-from cw_marl.policies import registry
 from cw_marl.policies.baselines import AlwaysStay, RandomPolicy, RoundRobin
 from cw_marl.policies.search import MemorylessPolicy, best_memoryless, best_round_robin_threshold
 from cw_marl.solvers.closed_form import solve_two_user

@@ -9,11 +9,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from cw_marl.checkpoints import promote, publish
 from cw_marl.cli import main
-from cw_marl.learners import dqn_train
+from cw_marl.learners import dqn_train, offpolicy, runs
 from cw_marl.learners.dqn import DQNConfig, QNetwork
 from cw_marl.learners.dqn_policy import read_checkpoint, save_checkpoint
-from cw_marl.learners.dqn_train import find_run, promote, publish, resolve_options, train
+from cw_marl.learners.dqn_train import resolve_options, train
+from cw_marl.learners.runs import find_run
 from cw_marl.model import make_world
 from cw_marl.model.validation import ConfigError
 
@@ -98,17 +100,17 @@ def _text(tmp_path: Path) -> Path:
 
 # ------------------------------------------------------------------------------------- run folders
 def test_runs_get_their_own_folders_and_resume_finds_the_latest(tmp_path):
-    first = dqn_train.new_run_dir(tmp_path, "r")
-    second = dqn_train.new_run_dir(tmp_path, "r")  # same second: -2
+    first = runs.new_run_dir(tmp_path, "r")
+    second = runs.new_run_dir(tmp_path, "r")  # same second: -2
     assert first != second and first.parent == second.parent == tmp_path / "runs"
     for d in (first, second):
         (d / "run.json").write_text(json.dumps({"name": "r"}))
-    assert find_run("r", tmp_path) == max((first, second), key=lambda d: dqn_train._stamp_key(d.name[2:]))
+    assert find_run("r", tmp_path) == max((first, second), key=lambda d: runs._stamp_key(d.name[2:]))
     assert find_run(first, tmp_path) == first and find_run(first.name, tmp_path) == first
     with pytest.raises(ConfigError, match="no such run"):
         find_run("other", tmp_path)
     with pytest.raises(ConfigError, match="run name"):
-        dqn_train.new_run_dir(tmp_path, "a/b")
+        runs.new_run_dir(tmp_path, "a/b")
 
 
 @pytest.mark.slow
@@ -170,7 +172,7 @@ def test_the_readme_train_command_cannot_clobber_the_shipped_checkpoint(tmp_path
 
 
 def test_promote_refuses_a_run_without_a_checkpoint(tmp_path, capsys):
-    d = dqn_train.new_run_dir(tmp_path / "logs", "empty")
+    d = runs.new_run_dir(tmp_path / "logs", "empty")
     (d / "run.json").write_text(json.dumps({"name": "empty"}))
     with pytest.raises(ConfigError, match="no best.pt"):
         promote(d, logs_dir=tmp_path / "logs")
@@ -180,13 +182,15 @@ def test_promote_refuses_a_run_without_a_checkpoint(tmp_path, capsys):
 
 # -------------------------------------------------------------------------------- sweep job paths
 def test_sweep_dqn_jobs_train_into_runs_keyed_by_the_whole_job(monkeypatch, tmp_path):
-    from cw_marl.policies import registry
-    from cw_marl.policies.registry import PolicySettings
+    from cw_marl import registry
+    from cw_marl.registry import PolicySettings
     from cw_marl.sweep import jobs
     from cw_marl.sweep.grid import job_key
 
     names = []
-    monkeypatch.setattr(registry, "find_checkpoint", lambda *a, **k: None)
+    from cw_marl import checkpoints
+
+    monkeypatch.setattr(checkpoints, "find", lambda *a, **k: None)
     monkeypatch.setattr(registry, "train_dqn", lambda world, gamma, s, run=None: names.append(run) or Path(run))
     base = {"topology": "ring", "n_users": 3, "travel_slots": 2, "p": 0.2, "q": 0.8, "gamma": 0.9, "method": "dqn",
             "pattern": "homogeneous", "evaluate": {"train": True, "train_minutes": 1.0}}
@@ -260,7 +264,7 @@ def test_a_run_logs_through_torchrl_and_draws_its_curve_with_the_exact_optimum(t
 
 def test_tensorboard_logger_when_installed(tmp_path):
     pytest.importorskip("tensorboard", reason="tensorboard is not installed: training logs CSV only")
-    logger = dqn_train.RunLogger(tmp_path)
+    logger = runs.RunLogger(tmp_path)
     assert logger.kinds == ["CSVLogger", "TensorboardLogger"]
     logger.log({"eval_return": 1.5, "loss": float("nan")}, step=10)
     logger.close()
@@ -271,12 +275,11 @@ def test_tensorboard_logger_when_installed(tmp_path):
 @pytest.mark.slow
 def test_past_the_exact_solver_the_curve_reference_is_an_upper_bound():
     """N = 8: no exact optimum; the reference is cw_marl.bounds' smallest bound, which no policy beats."""
-    pytest.importorskip("cw_marl.bounds")
     from cw_marl.evaluate import evaluate
     from cw_marl.policies.baselines import RoundRobin
 
     world = make_world("ring", 8, 2, 0.2, 0.8)
-    ref = dqn_train.reference_line(world, 0.9)
+    ref = offpolicy.reference_line(world, 0.9)
     assert ref["kind"] == "bound"
     rr = evaluate(world, RoundRobin(k_th=0, tie_break="low"), 0.9, episodes=2000, seed=0)
     assert ref["value"] >= rr.mean_return - rr.ci95

@@ -494,7 +494,9 @@ def test_a_full_batch_runs_at_once_and_the_forward_pass_is_off_the_loop(monkeypa
     finally:
         torch.set_num_threads(before)
     seen, order = [], []
-    real = sessions.greedy_step
+    from cw_marl.learners import dqn_policy
+
+    real = dqn_policy.greedy_step  # the forward pass of a served DQN (LoadedDQNPolicy.forward_rows)
 
     def slow_step(*a, **kw):
         seen.append((threading.current_thread().name, torch.get_num_threads()))
@@ -502,7 +504,7 @@ def test_a_full_batch_runs_at_once_and_the_forward_pass_is_off_the_loop(monkeypa
         order.append("forward")
         return real(*a, **kw)
 
-    monkeypatch.setattr(sessions, "greedy_step", slow_step)
+    monkeypatch.setattr(dqn_policy, "greedy_step", slow_step)
     o, m = _first_obs("ring4_hetero")
 
     async def go():

@@ -66,7 +66,7 @@ def test_a_training_marker_is_reused_only_for_the_same_learner_settings(tmp_path
     import json
 
     from cw_marl.learners.dqn import DQNConfig, QNetwork
-    from cw_marl.learners.dqn_train import save_checkpoint
+    from cw_marl.learners.dqn_policy import save_checkpoint
     from cw_marl.model import make_world
 
     world = make_world(topology="ring", n_users=4, travel_slots=1, p=0.2, q=0.8)

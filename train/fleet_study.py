@@ -5,7 +5,7 @@ shared recurrent Q-network, VDN) on each world for ``--minutes`` of one core's C
 ``OUT/runs/<world>-<time>/`` (never into models/), then evaluates on the same episodes (common random
 numbers, ``--episodes`` from ``--eval-seed``) the learned fleet's ``best.pt``, the exact team optimum where
 it exists (M = 2, N <= 5: ``optimal``, team value iteration on the shared-memory belief MDP) and every
-fleet baseline of ``cw-marl compare`` (:data:`cw_marl.policies.registry.FLEET_POLICIES` but ``random``).
+fleet baseline of ``cw-marl compare`` (:data:`cw_marl.registry.FLEET_POLICIES` but ``random``).
 Per world: the learned fleet as a paired fraction of the optimum and of the best baseline, and the
 baselines above it beyond the CI.
 
@@ -47,7 +47,7 @@ import numpy as np  # noqa: E402
 from cw_marl.evaluate import Evaluation, evaluate, paired_ratio  # noqa: E402
 from cw_marl.model.config import make_world  # noqa: E402
 from cw_marl.model.draws import draw_users  # noqa: E402
-from cw_marl.policies import registry  # noqa: E402
+from cw_marl import registry  # noqa: E402
 
 GAMMA = 0.9
 TRAVEL_SLOTS = 2

@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 from cw_marl.evaluate import Evaluation, evaluate, paired_ratio  # noqa: E402
 from cw_marl.model import draws as world_draws  # noqa: E402
-from cw_marl.policies import registry  # noqa: E402
+from cw_marl import registry  # noqa: E402
 
 #: the baselines: every policy of ``cw-marl compare``'s default table that needs no solver, no Q-table and
 #: no checkpoint (the exact optimum stops at N <= 5; tabular_q's tables do not fit these worlds)
@@ -61,7 +61,7 @@ def reference_policies() -> tuple[tuple[str, ...], list[str]]:
     if "planner" in registry.REGISTRY:
         names.append("planner")
     else:
-        notes.append("no planner column: no policy 'planner' in cw_marl/policies/registry.py when this ran")
+        notes.append("no planner column: no policy 'planner' in cw_marl/registry.py when this ran")
     if importlib.util.find_spec("cw_marl.bounds") is None:
         notes.append("no bound column: cw_marl.bounds does not import")
     return tuple(names), notes

@@ -32,7 +32,7 @@ on; episodes only end by truncation, so every target bootstraps.
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -44,20 +44,9 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP, EGreedyModule, GRUModule, QValueModule, set_recurrent_mode
 
 from cw_marl.core import ObservationLayout
+from cw_marl.learners.config import OffPolicyConfig
 from cw_marl.model.config import WorldConfig
-from cw_marl.model.validation import ConfigError, check_choice, check_int, check_real
-
-
-def check_optimiser(cfg) -> None:
-    """The optimiser and exploration settings every learner config shares (``lr``, ``lr_end``,
-    ``grad_clip``, ``tau``, ``eps_start``, ``eps_end``): one-line ConfigErrors naming the field."""
-    check_real("lr", cfg.lr, 0.0, 1.0, low_open=True)
-    check_real("lr_end", cfg.lr_end, 0.0, cfg.lr, low_open=True)
-    check_real("grad_clip", cfg.grad_clip, 0.0, 1e9, low_open=True)
-    check_real("tau", cfg.tau, 0.0, 1.0, low_open=True)
-    check_real("eps_start", cfg.eps_start, 0.0, 1.0)
-    check_real("eps_end", cfg.eps_end, 0.0, cfg.eps_start)
-
+from cw_marl.model.validation import ConfigError, check_choice, check_int
 
 #: the discounts from which on a run takes UPDATES_LONG_HORIZON gradient steps per collection, not 2
 LONG_HORIZON_GAMMA = 0.98
@@ -76,45 +65,35 @@ def updates_for_gamma(gamma: float) -> int:
 
 
 @dataclass(frozen=True)
-class DQNConfig:
-    """Every hyper-parameter of the learner (a ``[learner]`` table in the TOML configs)."""
+class DQNConfig(OffPolicyConfig):
+    """Every hyper-parameter of the one-UAV learner (a ``[learner]`` table in the TOML configs). A frame is
+    one decision; the shared fields are :class:`~cw_marl.learners.config.OffPolicyConfig`'s, with the
+    defaults of the decision-level MDP here."""
 
-    gamma: float = 0.9
     batch_envs: int = 256                 # parallel env copies (B)
     steps_per_collect: int = 8            # decisions per copy between updates (8 x 256 = 2,048 frames)
     updates_per_collect: int | None = None  # gradient steps per collection; None: updates_for_gamma(gamma)
-    n_step: int = 1                       # TD target n decisions ahead (1: one-step; td_loss)
     learning_starts: int = 20_000         # frames (decisions) before the first update
     replay_frames: int = 400_000
     slice_len: int = 32
     slices_per_batch: int = 64
     burn_in: int = 8
-    opening_slices: int = 16              # extra slices per batch: whole episode openings (0 = none)
-    opening_replay: int = 8_192           # episode openings kept for them
-    lr: float = 1e-3
-    lr_end: float = 1e-4                  # linear decay to this over the run (frames or --minutes, first to end)
-    grad_clip: float = 10.0
-    loss: str = "mse"                     # "mse" (targets' mean) or "huber" (smooth L1, delta 1: biased here)
     tau: float = 0.01                     # soft target update per gradient step
-    eps_start: float = 1.0
-    eps_end: float = 0.05
     eps_frames: int = 500_000
-    encoder: int = 64
-    hidden: int = 64
-    head: int = 64
+    previous_position: bool = True        # the previous decision's user (one-hot) as an input
     total_frames: int = 10_000_000        # decisions; --minutes stops earlier
     eval_every_frames: int = 200_000
     eval_episodes: int = 2_000
     max_slots: int = 200                  # training episode length in slots
     random_start: float = 0.5             # probability that a training episode starts over a uniformly drawn
                                           # user (exploring starts; evaluation always starts at the standard one)
-    torch_threads: int = 1                # 1 measured fastest here: the 2 cores also run the env
+    opening_slices: int = 16              # extra slices per batch: whole episode openings (0 = none)
+    opening_replay: int = 8_192           # episode openings kept for them
+    loss: str = "mse"                     # "mse" (targets' mean) or "huber" (smooth L1, delta 1: biased here)
     network: str = "gru"                  # "gru" (recurrent), "mlp" (no memory: the ablation) or "per_user"
                                           # (one shared-weight cell per user: any N, any graph; networks.py)
-    previous_position: bool = True        # the previous decision's user (one-hot) as an input
     user_model: bool = False              # per_user only: each user's belief now and on arrival, b_H and
                                           # lambda = q - p as inputs (the model the planner knows; networks.py)
-    seed: int = 0
 
     def __post_init__(self) -> None:
         # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
@@ -123,40 +102,17 @@ class DQNConfig:
             object.__setattr__(self, "updates_per_collect", updates_for_gamma(self.gamma))
 
     def validated(self) -> DQNConfig:
-        check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
-        for name in ("batch_envs", "steps_per_collect", "updates_per_collect", "replay_frames", "slice_len",
-                     "slices_per_batch", "eps_frames", "encoder", "hidden", "head", "total_frames",
-                     "eval_every_frames", "eval_episodes", "max_slots", "torch_threads"):
-            check_int(name, getattr(self, name), 1)
-        check_int("learning_starts", self.learning_starts, 0)
+        super().validated()
         check_int("opening_slices", self.opening_slices, 0)
         check_int("opening_replay", self.opening_replay, 1)
-        check_int("n_step", self.n_step, 1, self.slice_len - 1)
-        check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
-        check_int("seed", self.seed, 0)
-        check_real("random_start", self.random_start, 0.0, 1.0)
         check_choice("network", self.network, ("gru", "mlp", "per_user"))
         check_choice("loss", self.loss, ("mse", "huber"))
-        if not isinstance(self.previous_position, bool):
-            raise ConfigError(f"previous_position must be true or false, got {self.previous_position!r}")
         if not isinstance(self.user_model, bool):
             raise ConfigError(f"user_model must be true or false, got {self.user_model!r}")
         if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
-        check_optimiser(self)
         return self
-
-    @classmethod
-    def from_dict(cls, d: dict) -> DQNConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"unknown learner key(s) {unknown}; known keys: {sorted(known)}")
-        return cls(**d).validated()
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 #: memory-mode ``k`` features are divided by this (and clipped at 1): slots since seen, in "long ago" units

@@ -1,4 +1,4 @@
-"""Trained recurrent DQN checkpoints as policies: the file format, ``load_policy`` and the batched form.
+"""Trained recurrent DQN checkpoints as policies: the file format, the loaded policy and the batched form.
 
 Both forms act slot by slot: at a decision (the UAV hovers) the GRU takes the local observation and the
 slots the previous decision took; in flight the only legal action is "continue" and the memory is left as
@@ -18,6 +18,7 @@ from torch import nn
 
 from cw_marl.core import BatchedCore, ObservationLayout
 from cw_marl.learners.dqn import DQNConfig, QNetwork, features, n_max_of
+from cw_marl.learners.loaded import LoadedPolicy
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError
 
@@ -88,6 +89,8 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("n_step", 1)  # and with one-step targets
     learner.setdefault("random_start", 0.0)  # and from the standard start only
     learner.setdefault("user_model", False)  # and without the users' model as inputs
+    learner.setdefault("select_top", 0)  # and without the final selection
+    learner.setdefault("select_episodes", 4_000)
     return learner
 
 
@@ -218,24 +221,25 @@ class DQNBatchedPolicy:
         return actions[:, None]
 
 
-class LoadedPolicy:
-    """``cw_marl.load_policy(path)``: a checkpoint ready to drive the PettingZoo env.
+class LoadedDQNPolicy(LoadedPolicy):
+    """A ``cw-marl-dqn`` checkpoint (one UAV) as a :class:`~cw_marl.learners.loaded.LoadedPolicy`.
 
-    ``env_config`` holds the keywords for :class:`cw_marl.ChaseOrWaitEnv`; ``reset(seed)`` clears the
-    recurrent memory; ``act(observations)`` maps PettingZoo observations to ``{agent: action}`` and keeps the
-    memory between calls. ``batched`` is the form for the batched core and the evaluators.
+    ``act`` emits target users (``env_config`` names ``action_space="target"``); the recurrent memory moves
+    at decisions only (in flight it stands), the decision-level MDP the network was trained on.
     """
+
+    kind = "dqn"
+    format_version = FORMAT_VERSION
 
     def __init__(self, path: str | Path, world: WorldConfig | None = None):
         blob = read_checkpoint(path)
         self.path = Path(path)
         # ``world``: run on another world than the checkpoint's own (per_user checkpoints: any N, any graph)
         self.world, self.config, self.net = network_from_checkpoint(blob, path, world)
-        # act() emits target users: the env view that takes them (the env's default is "neighbour")
+        self.uav_world = self.world
         self.env_config = {**self.world.env_kwargs(), "action_space": "target"}
-        self.metadata = {k: blob[k] for k in blob if k not in ("model", "target", "optimizer", "rng")}
+        self.metadata = {k: blob[k] for k in blob if k not in ("model", "target", "optimizer", "rng", "candidates")}
         self.batched = DQNBatchedPolicy(self.world, self.net)
-        self._n = self.world.n_users
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -251,6 +255,16 @@ class LoadedPolicy:
         actions, q = self.batched.act_arrays(obs[None], mask[None], np.array([position]), np.array([deciding]))
         self.last_q_values = q[0]
         return {"uav_0": int(actions[0])}
+
+    def new_memory(self) -> RecurrentMemory:
+        pol = self.batched
+        return RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users, pol.state_shape)
+
+    def forward_rows(self, uav, obs, mask, position, deciding, memories, others=None):
+        pol = self.batched
+        action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel, obs, mask, position, deciding,
+                                        RecurrentMemory.cat(memories))
+        return action, q, [memory.row(i) for i in range(len(memories))]
 
 
 def check_uav_observation(world: WorldConfig, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
@@ -288,9 +302,3 @@ def check_uav_observation(world: WorldConfig, observation, action_mask) -> tuple
         raise ValueError(f"action_mask allows a target user {position} cannot reach "
                          f"({'stay or a neighbour' if deciding else 'in flight only the target'})")
     return obs, mask, position, deciding
-
-
-def load_policy(path: str | Path, world: WorldConfig | None = None) -> LoadedPolicy:
-    """Load a trained recurrent DQN checkpoint (``models/<run>.pt``); ``world`` runs it on another world than
-    its own (a per_user checkpoint on any N and graph; a gru/mlp one only on the same N: ConfigError)."""
-    return LoadedPolicy(path, world)

@@ -50,7 +50,8 @@ no bootstrap slot inside it and are not trained on.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -60,7 +61,8 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import MLP, QMixer, VDNMixer
 
 from cw_marl.core import ObservationLayout
-from cw_marl.learners.dqn import K_SCALE, EpisodeSliceSampler, check_optimiser, n_step_return
+from cw_marl.learners.config import OffPolicyConfig
+from cw_marl.learners.dqn import K_SCALE, EpisodeSliceSampler, n_step_return
 from cw_marl.learners.networks import TRAVEL_SCALE
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.topology import action_targets_of, shortest_travel
@@ -77,30 +79,15 @@ DEMONSTRATORS = ("none", "partition", "spaced_round_robin", "round_robin_coordin
 
 
 @dataclass(frozen=True)
-class FleetDQNConfig:
-    """Every hyper-parameter of the fleet learner. A frame is one slot of one env copy (all UAVs act)."""
+class FleetDQNConfig(OffPolicyConfig):
+    """Every hyper-parameter of the fleet learner (a ``[fleet_learner]`` table). A frame is one slot of one
+    env copy (all UAVs act); the shared fields and their defaults are
+    :class:`~cw_marl.learners.config.OffPolicyConfig`'s."""
 
-    gamma: float = 0.9
-    mixer: str = "vdn"                    # "vdn", "qmix" or "independent" (module docstring)
-    batch_envs: int = 64                  # parallel env copies (B)
-    steps_per_collect: int = 8            # slots per copy between updates (8 x 64 = 512 frames)
-    updates_per_collect: int = 2
-    learning_starts: int = 5_000          # frames before the first update
-    replay_frames: int = 200_000
-    slice_len: int = 20
-    slices_per_batch: int = 32
-    burn_in: int = 4
+    WHAT: ClassVar[str] = "fleet learner"
+
     n_step: int = 3                       # TD target n slots ahead (1: one-step)
-    lr: float = 1e-3
-    lr_end: float = 1e-4                  # linear decay over the run (frames or minutes, whichever is further)
-    grad_clip: float = 10.0
-    tau: float = 0.02                     # soft target update per gradient step
-    eps_start: float = 1.0
-    eps_end: float = 0.05
-    eps_frames: int = 200_000
-    encoder: int = 64
-    hidden: int = 64
-    head: int = 64
+    mixer: str = "vdn"                    # "vdn", "qmix" or "independent" (module docstring)
     qmix_embed: int = 32
     dueling: bool = False                 # head = state value + advantages (mean-centred), Wang et al. 2016
     q_head: str = "flat"                  # "flat" (one output per user) or "per_target" (one shared MLP per
@@ -110,43 +97,19 @@ class FleetDQNConfig:
     see_others: bool = False              # other UAVs' positions / flight targets as an input
     others_distance: bool = False         # per_target + see_others: each target's travel to the nearest
                                           # other UAV (its user or flight target) as one more target input
-    previous_position: bool = False       # the user each UAV was at before its current one, one-hot
-    total_frames: int = 5_000_000         # --minutes stops earlier
-    eval_every_frames: int = 100_000
-    eval_episodes: int = 1_000
-    select_top: int = 0                   # at the end, the select_top best-evaluated networks and the last one are
-                                          # evaluated again on select_episodes new episodes, and best.pt is the
-                                          # best of them there (0: the best training-time evaluation;
-                                          # fleet_train.select_best, docs/dqn.md "The final selection")
-    select_episodes: int = 4_000
-    max_slots: int = 100                  # training episode length (gamma^100 = 3e-5 at 0.9)
-    random_start: float = 0.0             # probability that a training episode starts with every UAV over a
-                                          # uniformly drawn user (exploring starts; evaluation: standard start)
     demonstrator: str = "none"            # a fleet rule (DEMONSTRATORS) that flies demo_share of the env copies
     demo_share: float = 0.0               # fraction of the copies it flies (their slots fill the replay like
                                           # the others: off-policy data, no imitation loss; docs/dqn.md "Fleets")
-    torch_threads: int = 1
-    seed: int = 0
 
     def validated(self) -> FleetDQNConfig:
-        check_real("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=True)
+        super().validated()
         check_choice("mixer", self.mixer, MIXERS)
         check_choice("q_head", self.q_head, Q_HEADS)
         if self.q_head == "per_target" and self.dueling is True:
             raise ConfigError("dueling applies to q_head = 'flat' only (the per_target head has no state value "
                               "output); set dueling = false or q_head = 'flat'")
-        for name in ("batch_envs", "steps_per_collect", "updates_per_collect", "replay_frames", "slice_len",
-                     "slices_per_batch", "eps_frames", "encoder", "hidden", "head", "qmix_embed", "total_frames",
-                     "eval_every_frames", "eval_episodes", "max_slots", "torch_threads"):
-            check_int(name, getattr(self, name), 1)
+        check_int("qmix_embed", self.qmix_embed, 1)
         check_int("slice_len", self.slice_len, 3)
-        check_int("learning_starts", self.learning_starts, 0)
-        check_int("select_top", self.select_top, 0)
-        check_int("select_episodes", self.select_episodes, 1)
-        check_int("n_step", self.n_step, 1, self.slice_len - 1)
-        check_int("burn_in", self.burn_in, 0, self.slice_len - 1 - self.n_step)
-        check_int("seed", self.seed, 0)
-        check_real("random_start", self.random_start, 0.0, 1.0)
         check_choice("demonstrator", self.demonstrator, DEMONSTRATORS)
         check_real("demo_share", self.demo_share, 0.0, 1.0, high_open=True)
         if (self.demonstrator == "none") != (self.demo_share == 0.0):
@@ -159,26 +122,14 @@ class FleetDQNConfig:
         # a slice lies inside one episode, and the replay holds at least one episode of every env copy
         check_int("max_slots", self.max_slots, self.slice_len)
         check_int("replay_frames", self.replay_frames, self.batch_envs * self.max_slots)
-        for name in ("see_others", "others_distance", "previous_position", "dueling", "scale_values"):
+        for name in ("see_others", "others_distance", "dueling", "scale_values"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.others_distance and (self.q_head != "per_target" or not self.see_others):
             raise ConfigError("others_distance needs q_head = 'per_target' and see_others = true (it is a target "
                               f"input of that head, from the others' positions); got q_head = {self.q_head!r}, "
                               f"see_others = {self.see_others}")
-        check_optimiser(self)
         return self
-
-    @classmethod
-    def from_dict(cls, d: dict) -> FleetDQNConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"unknown fleet learner key(s) {unknown}; known keys: {sorted(known)}")
-        return cls(**d).validated()
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 # ------------------------------------------------------------------------------------------- features

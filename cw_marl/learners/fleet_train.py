@@ -1,9 +1,9 @@
-"""Training loop, checkpoints and the evaluator's policy of the learned fleet (:mod:`cw_marl.learners.fleet_dqn`).
+"""The learned fleet as an :class:`~cw_marl.learners.offpolicy.Algorithm`, its checkpoint format and its
+policies (:mod:`cw_marl.learners.fleet_dqn` has the network, collector and loss).
 
-A run writes to its own folder ``logs/runs/<name>-<UTC time>/`` (the helpers of
-:mod:`cw_marl.learners.dqn_train`): ``metrics.csv`` (one row per collect), ``evaluations.csv`` (the learning
-curve), ``csv/scalars/*.csv`` through torchrl's loggers, ``best.pt`` (best evaluation) and ``last.pt``
-(with the target network and optimizer), ``run.json`` and ``learning_curve.png``.
+:class:`FleetAlgorithm` is what the shared loop (:func:`cw_marl.learners.offpolicy.run`) needs of the fleet
+learner: the slot-level torchrl env copies (``M >= 1`` UAVs, all acting every slot), the collector (with an
+optional demonstrating fleet rule), the slice replay and the mixed TD loss. :func:`train_fleet` runs it.
 
 A checkpoint is ``{"format": "cw-marl-fleet-dqn", "format_version": 1, "world": ..., "learner": ...,
 "n_uavs": M, "mixer": ..., "model": state_dict}`` (``torch.load(weights_only=True)``). Loading it for a world
@@ -17,9 +17,6 @@ the team optimum and the fleet baselines).
 
 from __future__ import annotations
 
-import csv
-import math
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -28,18 +25,10 @@ import torch
 
 from cw_marl.core import BatchedCore
 from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
-from cw_marl.evaluate import evaluate
-from cw_marl.learners.dqn import copy_network, epsilon_at, learning_rate_at, seed_everything, soft_update
+from cw_marl.learners import offpolicy
+from cw_marl.learners.dqn import epsilon_at
 from cw_marl.learners.dqn_policy import FORMAT as SINGLE_FORMAT
 from cw_marl.learners.dqn_policy import load_blob, save_checkpoint
-from cw_marl.learners.dqn_train import (
-    EVAL_FIELDS,
-    RunLogger,
-    TrainingError,
-    TrainResult,
-    _write_json,
-    new_run_dir,
-)
 from cw_marl.learners.fleet_dqn import (
     FleetCollector,
     FleetDQNConfig,
@@ -55,28 +44,27 @@ from cw_marl.learners.fleet_dqn import (
     uav_features,
     with_previous,
 )
+from cw_marl.learners.loaded import LoadedPolicy
+from cw_marl.learners.offpolicy import TrainResult
 from cw_marl.model.config import WorldConfig, make_world
-from cw_marl.model.validation import ConfigError, check_choice
+from cw_marl.model.validation import ConfigError
 
 FORMAT = "cw-marl-fleet-dqn"
 FORMAT_VERSION = 1
-#: episodes of the training-time evaluations (every ``eval_every_frames``) and of the final selection
-#: (``select_top``): two sets of their own, neither the studies' nor ``cw-marl evaluate``'s (seed 0)
-EVAL_SEED, SELECT_SEED = 12345, 2718
-#: what the time reserved for the final evaluation and the selection is multiplied by (see ``train_fleet``)
-SELECT_MARGIN = 1.25
 
 
 def demonstration(world: WorldConfig, cfg: FleetDQNConfig) -> tuple[object | None, int]:
-    """``(rule, copies)``: the fleet rule ``cfg.demonstrator`` built by the registry on the training world
-    and how many env copies it flies (``round(demo_share * batch_envs)``); ``(None, 0)`` without one. A rule
-    that cannot fly this world (spaced round robin off a ring) is refused in one line."""
+    """``(rule, copies)``: the fleet rule ``cfg.demonstrator`` (:mod:`cw_marl.policies.fleet`, by its registry
+    name) built on the training world and how many env copies it flies (``round(demo_share * batch_envs)``);
+    ``(None, 0)`` without one. A rule that cannot fly this world (spaced round robin off a ring) is refused
+    in one line."""
     if cfg.demonstrator == "none":
         return None, 0
-    from cw_marl.policies.registry import PolicyUnavailableError, make_policy
+    from cw_marl.policies import fleet as fleet_rules
+    from cw_marl.policies.base import PolicySettings, PolicyUnavailableError
 
     try:
-        rule, _ = make_policy(cfg.demonstrator, world, cfg.gamma)
+        rule, _ = getattr(fleet_rules, f"build_{cfg.demonstrator}")(world, cfg.gamma, PolicySettings())
     except PolicyUnavailableError as exc:
         raise ConfigError(f"demonstrator {cfg.demonstrator!r} cannot fly this world: {exc}") from None
     return rule, round(cfg.demo_share * cfg.batch_envs)
@@ -172,9 +160,9 @@ def load_fleet_policy(path: str | Path, world: WorldConfig | None = None) -> Fle
     return FleetBatchedPolicy(world, learner.net)
 
 
-class LoadedFleetPolicy:
-    """A fleet checkpoint ready to drive ``ChaseOrWaitEnv(**env_config)`` (the fleet analogue of
-    ``cw_marl.load_policy``): ``act(observations)`` maps the UAVs' PettingZoo observations (memory mode,
+class LoadedFleetPolicy(LoadedPolicy):
+    """A ``cw-marl-fleet-dqn`` checkpoint as a :class:`~cw_marl.learners.loaded.LoadedPolicy`, ready to drive
+    ``ChaseOrWaitEnv(**env_config)``: ``act(observations)`` maps the UAVs' PettingZoo observations (memory mode,
     target actions) to ``{uav_m: target}`` and keeps each UAV's GRU state between calls; ``reset()``
     starts a new episode. Every UAV's state moves every slot, in flight too, as in training.
 
@@ -183,14 +171,21 @@ class LoadedFleetPolicy:
     a network with ``see_others`` also needs the users the other UAVs hover over or fly to.
     """
 
+    kind = "fleet_dqn"
+    format_version = FORMAT_VERSION
+
     def __init__(self, path: str | Path, world: WorldConfig | None = None):
         self.path = Path(path)
+        blob = read_fleet_checkpoint(path, None if world is None else world.n_uavs)
         self.world, self.config, learner = load_fleet(path, world)
         self.net = learner.net
         self.n_uavs = self.world.n_uavs
+        self.reads_others = bool(self.net.see_others)
         self.agents = [f"uav_{m}" for m in range(self.n_uavs)]
         self.env_config = {**self.world.env_kwargs(), "obs_mode": "memory", "action_space": "target"}
         self.uav_world = replace(self.world, obs_mode="memory")  # what one UAV's observation is checked against
+        self.metadata = {k: blob[k] for k in blob if k not in ("model", "target", "optimizer", "rng", "candidates")}
+        self.batched = FleetBatchedPolicy(self.world, self.net)
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -219,6 +214,12 @@ class LoadedFleetPolicy:
         action = greedy(q, torch.from_numpy(np.stack(masks).astype(bool))[None])[0]
         self.last_q_values = q[0].numpy()
         return {agent: int(action[m]) for m, agent in enumerate(self.agents)}
+
+    def new_memory(self) -> dict:
+        return self.uav_memory()
+
+    def forward_rows(self, uav, obs, mask, position, deciding, memories, others=None):
+        return self.uav_step(uav, obs, mask, memories, others if self.reads_others else None)
 
     def uav_memory(self) -> dict:
         """A fresh memory of one UAV for :meth:`uav_step`: its GRU state ``[1, H]`` and, for networks with
@@ -257,261 +258,60 @@ class LoadedFleetPolicy:
         return action.numpy(), q[:, 0].numpy(), out
 
 
-# ------------------------------------------------------------------------------------------- training
 def value_scale(world: WorldConfig, cfg: FleetDQNConfig) -> float:
     """The network's unit of value: one UAV's largest discounted return ``R / (1 - gamma)`` with
     ``scale_values``, else 1."""
     return float(world.reward / (1.0 - cfg.gamma)) if cfg.scale_values else 1.0
 
 
-def reference_line(world: WorldConfig, gamma: float) -> dict | None:
-    """The exact team optimum (shared observations; on a decentralised world the centralised reference)
-    where the team solver holds the world (M = 2, N <= 5), else None."""
-    if world.n_uavs != 2 or world.n_users > 5:
-        return None
-    from cw_marl.solvers.api import solve_world
+# ------------------------------------------------------------------------------------------- training
+class FleetAlgorithm:
+    """``M >= 1`` UAVs on the slot-level MDP: a frame is one slot of one env copy, every UAV acts."""
 
-    sol = solve_world(replace(world, share_observations=True), gamma)
-    return {"kind": "optimum", "value": float(sol["value_stationary"]), "method": sol["method"],
-            "command": "cw-marl solve --n-uavs 2 (same world, gamma)"}
+    kind = "fleet"
+
+    def __init__(self, world: WorldConfig, cfg: FleetDQNConfig):
+        self.world, self.cfg = world, cfg
+        self.online = FleetLearner(world.n_users, world.n_uavs, cfg, value_scale(world, cfg), world.topology.travel)
+        self._eps = epsilon_at(cfg, 0)
+
+    def start(self, env_seed: int, frames: int) -> None:
+        cfg = self.cfg
+        env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=env_seed,
+                                  world=training_world(self.world, cfg.max_slots), random_start=cfg.random_start)
+        self.collector = FleetCollector(env, self.online.net, *demonstration(env.core.world, cfg))
+        self.replay = make_replay(cfg)
+        self._eps = epsilon_at(cfg, frames)
+
+    def collect(self, frames: int) -> tuple[int, int]:
+        self._eps = epsilon_at(self.cfg, frames)
+        self.replay.extend(self.collector.collect(self.cfg.steps_per_collect, self._eps))
+        got = self.cfg.batch_envs * self.cfg.steps_per_collect
+        return got, got
+
+    @property
+    def epsilon(self) -> float:
+        return self._eps
+
+    def loss(self, target: FleetLearner) -> tuple[torch.Tensor, dict]:
+        return td_loss(self.online, target, training_batch(self.replay, self.cfg), self.cfg)
+
+    def greedy_policy(self, module: FleetLearner) -> FleetBatchedPolicy:
+        return FleetBatchedPolicy(self.world, module.net)
+
+    def save(self, path: Path, module: FleetLearner, **extra) -> Path:
+        return save_fleet_checkpoint(path, self.world, self.cfg, module, **extra)
+
+    def read_last(self, path: Path) -> dict:
+        return read_fleet_checkpoint(path)
 
 
 def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: str | Path = "logs",
-                minutes: float | None = None, progress: bool = False, reference: bool = False,
+                minutes: float | None = None, resume: bool | str | Path = False, progress: bool = False,
+                out: str | Path | None = None, force: bool = False, reference: bool = False,
                 clock: str = "wall") -> TrainResult:
-    """Train the fleet of ``world`` (``n_uavs`` >= 1) in a new run folder ``<logs_dir>/runs/<name>-<time>/``.
-
-    Stops at ``cfg.total_frames`` or after ``minutes``, then evaluates once more; ``best.pt`` is the best
-    evaluated policy. ``reference``: solve the team optimum for the learning curve (M = 2, N <= 5).
-    ``clock``: what ``minutes`` counts, as in :func:`cw_marl.learners.dqn_train.train` (``"wall"`` or
-    ``"cpu"``, this process's CPU time, so runs side by side on shared cores get the same work).
-    """
-    cfg = cfg.validated()
-    check_choice("clock", clock, ("wall", "cpu"))
-    now = time.process_time if clock == "cpu" else time.perf_counter
-    if minutes is not None and not (isinstance(minutes, (int, float)) and minutes > 0 and math.isfinite(minutes)):
-        raise ConfigError(f"minutes must be a number > 0, got {minutes!r}")
-    seed_everything(cfg.seed)
-    torch.set_num_threads(cfg.torch_threads)
-    M, N = world.n_uavs, world.n_users
-    cpu0, c0 = time.process_time(), now()  # the budget counts the setup too (building the env, the kernels)
-    learner = FleetLearner(N, M, cfg, value_scale(world, cfg), world.topology.travel)
-    target = copy_network(learner)
-    optim = torch.optim.Adam(learner.parameters(), lr=cfg.lr)
-    run_dir = new_run_dir(logs_dir, name)
-    info = {"name": name, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "kind": "fleet",
-            "world": world.env_kwargs(), "learner": cfg.to_dict(), "gamma": cfg.gamma, "n_uavs": M,
-            "status": "running", "run_dir": str(run_dir)}
-    _write_json(run_dir / "run.json", info)
-    env = ChaseOrWaitTorchEnv(batch_size=cfg.batch_envs, seed=cfg.seed, world=training_world(world, cfg.max_slots),
-                              random_start=cfg.random_start)
-    collector = FleetCollector(env, learner.net, *demonstration(env.core.world, cfg))
-    replay = make_replay(cfg)
-    best_path, last_path = run_dir / "best.pt", run_dir / "last.pt"
-    candidates: list[dict] = []  # the select_top best-evaluated networks so far, best first (select_best)
-    seconds_per_episode = 0.0    # of the last evaluation, on the run's clock: what the selection will cost
-    metrics = (run_dir / "metrics.csv").open("w", newline="")
-    evals = (run_dir / "evaluations.csv").open("w", newline="")
-    writer, eval_writer = csv.writer(metrics), csv.writer(evals)
-    writer.writerow(["frames", "slots", "updates", "seconds", "frames_per_s", "epsilon", "lr", "loss", "q_mean",
-                     "eval_return", "eval_ci95"])
-    eval_writer.writerow(EVAL_FIELDS)
-    logger = RunLogger(run_dir)
-    frames = updates = 0
-    best = -math.inf
-    eval_return = eval_ci = loss_value = q_mean = float("nan")
-    stopped_by = "total_frames"
-    frames_per_collect = cfg.batch_envs * cfg.steps_per_collect
-    next_eval = cfg.eval_every_frames
-    t0 = time.perf_counter()
-    deadline = None if minutes is None else c0 + 60.0 * minutes
-
-    def evaluation() -> None:
-        nonlocal eval_return, eval_ci, best, seconds_per_episode
-        learner.eval()
-        c = now()
-        ev = evaluate(world, FleetBatchedPolicy(world, learner.net), cfg.gamma, episodes=cfg.eval_episodes,
-                      seed=EVAL_SEED, batch_size=min(cfg.eval_episodes, 4096))
-        seconds_per_episode = (now() - c) / cfg.eval_episodes
-        learner.train()
-        eval_return, eval_ci = ev.mean_return, ev.ci95
-        if cfg.select_top:
-            remember(candidates, cfg.select_top, learner, eval_return, frames, updates)
-        if eval_return > best:
-            best = eval_return
-            save_fleet_checkpoint(best_path, world, cfg, learner, frames=frames, updates=updates, best_eval=best,
-                                  eval_ci95=eval_ci, run=name)
-        eval_writer.writerow([frames, frames, updates, round(time.perf_counter() - t0, 2), eval_return, eval_ci, best])
-        evals.flush()
-        logger.log({"eval_return": eval_return, "eval_ci95": eval_ci, "best_eval": best}, step=frames)
-
-    try:
-        while frames < cfg.total_frames:
-            # the selection at the end runs inside the budget: stop early by what it and the final evaluation
-            # would cost if the run stopped now (the networks kept so far and the last one), estimated from
-            # the last evaluation, with a margin (reserving the selection alone, without a margin, ring16_m3
-            # ran 15.3 CPU-minutes of 15: logs/fleet_study_select_seed0)
-            after = cfg.eval_episodes + cfg.select_episodes * (len(candidates) + 1)
-            reserve = SELECT_MARGIN * seconds_per_episode * after if cfg.select_top else 0.0
-            if deadline is not None and now() > deadline - reserve:
-                stopped_by = "minutes"
-                break
-            eps = epsilon_at(cfg, frames)
-            replay.extend(collector.collect(cfg.steps_per_collect, eps))
-            frames += frames_per_collect
-            done = frames / cfg.total_frames
-            if deadline is not None:
-                done = max(done, (now() - c0) / (60.0 * minutes))
-            lr_now = learning_rate_at(cfg, done)
-            if frames >= max(cfg.learning_starts, cfg.slice_len * cfg.batch_envs):
-                for _ in range(cfg.updates_per_collect):
-                    loss, stats = td_loss(learner, target, training_batch(replay, cfg), cfg)
-                    loss_value, q_mean = float(loss.detach()), stats["q_mean"]
-                    if not math.isfinite(loss_value):
-                        raise TrainingError(f"loss became {loss_value} at frame {frames}; the best checkpoint "
-                                            f"so far is kept ({best_path})")
-                    optim.zero_grad()
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(learner.parameters(), cfg.grad_clip)
-                    for group in optim.param_groups:
-                        group["lr"] = lr_now
-                    optim.step()
-                    soft_update(target, learner, cfg.tau)
-                    updates += 1
-            if frames >= next_eval:
-                next_eval += cfg.eval_every_frames
-                evaluation()
-            elapsed = time.perf_counter() - t0
-            writer.writerow([frames, frames, updates, round(elapsed, 2), round(frames / elapsed), round(eps, 4),
-                             lr_now, loss_value, q_mean, eval_return, eval_ci])
-            logger.log({"loss": loss_value, "epsilon": eps, "lr": lr_now, "frames_per_s": frames / elapsed,
-                        "updates": updates}, step=frames)
-            if progress:
-                print(f"\r{name}: {frames:,} frames, {frames / elapsed:,.0f}/s, eps {eps:.2f}, loss {loss_value:.4f},"
-                      f" eval {eval_return:.3f}", end="", flush=True)
-        evaluation()
-        save_fleet_checkpoint(last_path, world, cfg, learner, target=target.state_dict(),
-                              optimizer=optim.state_dict(), frames=frames, updates=updates, best_eval=best)
-        if cfg.select_top:
-            if all(c["frames"] != frames for c in candidates):  # the last network, if not among the top
-                candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
-                                   "weights": weights_of(learner)})
-            info["selection"] = select_best(world, cfg, learner, candidates, run_dir, name)
-        info["status"] = "finished"
-    except BaseException as exc:
-        info["status"] = f"stopped: {type(exc).__name__}"
-        raise
-    finally:
-        if progress:
-            print()
-        metrics.close()
-        evals.close()
-        logger.close()
-        seconds = time.perf_counter() - t0
-        info.update(frames=frames, slots=frames, updates=updates, best_eval=best, stopped_by=stopped_by,
-                    seconds=round(seconds, 1), cpu_seconds=round(time.process_time() - cpu0, 1), clock=clock)
-        _write_json(run_dir / "run.json", info)
-    ref = reference_line(world, cfg.gamma) if reference else None
-    if ref is not None:
-        info["reference"] = ref
-        _write_json(run_dir / "run.json", info)
-    from cw_marl.viz.learning_curves import write_learning_curve
-
-    curve = write_learning_curve(run_dir)
-    return TrainResult(name, run_dir, best_path, None, frames, frames, updates, best, seconds, stopped_by, curve, ref)
-
-
-# --------------------------------------------------------------------------------- the final selection
-def weights_of(learner: FleetLearner) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in learner.state_dict().items()}
-
-
-def remember(candidates: list[dict], top: int, learner: FleetLearner, eval_return: float, frames: int,
-             updates: int) -> None:
-    """Keep the network just evaluated if it is among the ``top`` best evaluations so far (ties: the earlier
-    one stays ahead; a network already kept, evaluated again at the same frame, is not kept twice);
-    ``candidates`` stays sorted, best first."""
-    if any(c["frames"] == frames for c in candidates):
-        return
-    if len(candidates) >= top and eval_return <= candidates[-1]["eval_return"]:
-        return
-    candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
-                       "weights": weights_of(learner)})
-    candidates.sort(key=lambda c: -c["eval_return"])
-    del candidates[top:]
-
-
-def select_best(world: WorldConfig, cfg: FleetDQNConfig, learner: FleetLearner, candidates: list[dict],
-                run_dir: Path, name: str) -> dict:
-    """Evaluate every candidate (the ``select_top`` best training-time evaluations and the last network) on
-    ``cfg.select_episodes`` episodes of their own (:data:`SELECT_SEED`, common random numbers) and write the
-    best of them there as ``best.pt``; ``selection.csv`` has every candidate's two returns.
-
-    Why: every training-time evaluation runs the same 1,000 episodes, so the maximum over some 30-60 of
-    them favours a network that was lucky on those, and on more episodes the order changes (docs/dqn.md,
-    "The final selection"). The candidates are re-scored on new episodes, so the choice is not scored on
-    the episodes that made it."""
-    scratch = copy_network(learner)
-    scratch.eval()
-    rows = []
-    for c in candidates:
-        scratch.load_state_dict(c["weights"])
-        ev = evaluate(world, FleetBatchedPolicy(world, scratch.net), cfg.gamma, episodes=cfg.select_episodes,
-                      seed=SELECT_SEED, batch_size=min(cfg.select_episodes, 4096))
-        rows.append({"frames": c["frames"], "updates": c["updates"], "eval_return": c["eval_return"],
-                     "select_return": ev.mean_return, "select_ci95": ev.ci95})
-    best = max(range(len(rows)), key=lambda i: rows[i]["select_return"])
-    scratch.load_state_dict(candidates[best]["weights"])
-    chosen = rows[best]
-    save_fleet_checkpoint(run_dir / "best.pt", world, cfg, scratch, frames=chosen["frames"], updates=chosen["updates"],
-                          best_eval=chosen["eval_return"], select_return=chosen["select_return"],
-                          select_ci95=chosen["select_ci95"], select_episodes=cfg.select_episodes, run=name)
-    with (run_dir / "selection.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, ["frames", "updates", "eval_return", "select_return", "select_ci95", "chosen"])
-        writer.writeheader()
-        for i, row in enumerate(rows):
-            writer.writerow({**row, "chosen": int(i == best)})
-    return {"episodes": cfg.select_episodes, "seed": SELECT_SEED, "candidates": len(rows), **chosen}
-
-
-# ------------------------------------------------------------------------------------- for the registry
-def is_fleet_checkpoint(path: str | Path) -> bool:
-    """Whether ``path`` is a readable fleet checkpoint (for ``cw-marl evaluate`` to pick its loader)."""
-    try:
-        read_fleet_checkpoint(path)
-    except ConfigError:
-        return False
-    return True
-
-
-def find_fleet_checkpoint(world: WorldConfig, models_dir: str | Path, gamma: float) -> Path | None:
-    """The newest fleet checkpoint in ``models_dir`` trained on exactly ``world`` with this ``gamma``."""
-    root = Path(models_dir)
-    found = []
-    for path in sorted(root.glob("*.pt")) if root.is_dir() else []:
-        try:
-            blob = read_fleet_checkpoint(path)
-        except ConfigError:
-            continue
-        if blob["world"] == world.env_kwargs() and blob["learner"].get("gamma") == gamma:
-            found.append(path)
-    return max(found, key=lambda p: p.stat().st_mtime) if found else None
-
-
-def build_fleet_policy(world: WorldConfig, gamma: float, settings) -> tuple[FleetBatchedPolicy, str]:
-    """The registry's ``fleet_dqn``: ``settings.dqn_model`` if it is a fleet checkpoint, else one of this
-    world in ``settings.models_dir``, else (``settings.train``) a fresh ``train_fleet`` run of
-    ``settings.train_minutes`` under ``logs/``; ``PolicyUnavailableError`` otherwise."""
-    from cw_marl.policies.registry import PolicyUnavailableError
-
-    if world.n_uavs < 2:
-        raise PolicyUnavailableError("the learned fleet needs n_uavs >= 2 (one UAV: dqn)")
-    path = settings.dqn_model if settings.dqn_model is not None and is_fleet_checkpoint(settings.dqn_model) else None
-    path = path or find_fleet_checkpoint(world, settings.models_dir, gamma)
-    if path is None and settings.train:
-        name = f"fleet_{world.topology.name}{world.n_users}_m{world.n_uavs}"
-        path = train_fleet(world, FleetDQNConfig(gamma=gamma), name, minutes=settings.train_minutes).model_path
-    if path is None:
-        raise PolicyUnavailableError(f"no fleet checkpoint in {settings.models_dir}/ for this world (pass --train "
-                                     f"to train one)")
-    return load_fleet_policy(path, world), str(path)
+    """Train the fleet of ``world`` (``n_uavs`` >= 1) in a new run folder ``<logs_dir>/runs/<name>-<time>/``
+    (or continue one with ``resume``): :func:`cw_marl.learners.offpolicy.run` with :class:`FleetAlgorithm`.
+    ``reference`` solves the team optimum for the learning curve (M = 2, N <= 5)."""
+    return offpolicy.run(FleetAlgorithm, world, cfg, name, logs_dir=logs_dir, minutes=minutes, resume=resume,
+                         progress=progress, out=out, force=force, reference=reference, clock=clock)

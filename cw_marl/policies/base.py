@@ -6,12 +6,52 @@ memory ``(last_seen, k_since_seen)``; never the hidden states of uncovered users
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from cw_marl.core import BatchedCore
 from cw_marl.model.activity import forward
+from cw_marl.model.validation import ConfigError, check_int, check_real
+
+#: The exact optimum is solved on the spot up to this many users by default (ring N = 6 takes ~1 min and
+#: ~1 GiB here); ``max_exact_users`` raises it up to the solver's limit of 8.
+DEFAULT_MAX_EXACT_USERS = 5
+
+
+class PolicyUnavailableError(Exception):
+    """A policy that cannot run on this world; the message goes into the table."""
+
+
+@dataclass
+class PolicySettings:
+    """What building and evaluating a policy takes; the defaults of ``cw-marl compare`` and of a sweep's
+    ``[evaluate]`` table (one home: both read them from here)."""
+
+    episodes: int = 4000                # Monte Carlo episodes, common random numbers from ``seed``
+    seed: int = 0
+    search_episodes: int = 2000         # for the best k_th of the threshold rule (on seed + 1)
+    models_dir: Path = Path("models")
+    dqn_model: Path | None = None       # this checkpoint is the dqn row (instead of a search of models_dir)
+    train: bool = False                 # train a DQN where no checkpoint matches the world
+    train_minutes: float = 10.0
+    tabular_updates: int = 200_000_000
+    max_exact_users: int = DEFAULT_MAX_EXACT_USERS
+    progress: bool = True
+
+    def validated(self) -> PolicySettings:
+        check_int("episodes", self.episodes, 2)
+        check_int("search_episodes", self.search_episodes, 2)
+        check_int("tabular_updates", self.tabular_updates, 1)
+        check_int("max_exact_users", self.max_exact_users, 2, 8)
+        check_int("seed", self.seed, 0)
+        if not isinstance(self.train, bool):
+            raise ConfigError(f"train must be true or false, got {self.train!r}")
+        check_real("train_minutes", self.train_minutes, 0.0, 1e6, low_open=True)
+        return self
+
 
 
 class BatchedPolicy(Protocol):

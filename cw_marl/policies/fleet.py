@@ -299,9 +299,9 @@ def collisions(world, policy, gamma: float, episodes: int = 2000, seed: int = 0,
 
 
 # ------------------------------------------------------------------------------------------ builders
-# registry builders: ``build(world, gamma, settings) -> (policy, detail)`` (cw_marl.policies.registry)
+# registry builders: ``build(world, gamma, settings) -> (policy, detail)`` (cw_marl.registry)
 def _unavailable(msg: str) -> Exception:
-    from cw_marl.policies.registry import PolicyUnavailableError
+    from cw_marl.policies.base import PolicyUnavailableError
 
     return PolicyUnavailableError(msg)
 

@@ -207,7 +207,7 @@ def best_base(world: WorldConfig, gamma: float, episodes: int, seed: int) -> tup
 def build_planner(world: WorldConfig, gamma: float, settings) -> tuple[RolloutPlanner, str]:
     """Registry builder: the rollout planner over the best baseline (searched on ``settings.seed + 1``),
     with its single-environment decision latency in the detail string."""
-    from cw_marl.policies.registry import PolicyUnavailableError
+    from cw_marl.policies.base import PolicyUnavailableError
 
     if world.n_uavs != 1:
         raise PolicyUnavailableError(f"the planner plans one UAV (n_uavs = {world.n_uavs})")

@@ -30,13 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from cw_marl.core import ObservationLayout
-from cw_marl.learners.dqn_policy import (
-    FORMAT_VERSION,
-    LoadedPolicy,
-    RecurrentMemory,
-    check_uav_observation,
-    greedy_step,
-)
+from cw_marl.learners.dqn_policy import check_uav_observation
 
 MODEL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -57,21 +51,23 @@ def check_model_name(name: str) -> str:
     return name
 
 
-class _Served:
-    """What the store, the batcher and ``/v1/models`` read of a served checkpoint (the two kinds below)."""
+class Served:
+    """A loaded checkpoint (:class:`~cw_marl.learners.loaded.LoadedPolicy`, one UAV or a fleet) as the
+    service runs it: what the store, the batcher and ``/v1/models`` read. A session is one UAV's episode
+    with its own memory (``policy.new_memory()``); a fleet has one session per UAV (``uav`` = its index),
+    each acting on that UAV's own observation (decentralised execution). A one-UAV DQN's memory moves at
+    decisions only; a fleet's every slot, as in training (a controller acts for every UAV every slot)."""
 
-    kind: str
-    n_uavs: int
-    format_version: int
-
-    def __init__(self, policy, world, gamma: float):
+    def __init__(self, policy):
         self.policy = policy
-        self.world = world  # what one UAV's observation is checked against
+        self.kind = policy.kind
+        self.n_uavs = policy.n_uavs
+        self.format_version = policy.format_version
+        self.reads_others = policy.reads_others  # a fleet network with see_others: acts also give the others
+        self.world = policy.uav_world  # what one UAV's observation is checked against
         self.env_config = policy.env_config
-        self.gamma = gamma
-        self.observation_size = ObservationLayout.of(world).size
-
-    reads_others = False  # a fleet network with see_others: each act also gives the other UAVs' users
+        self.gamma = policy.gamma
+        self.observation_size = ObservationLayout.of(self.world).size
 
     def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
         return check_uav_observation(self.world, observation, action_mask)
@@ -97,57 +93,15 @@ class _Served:
                              f"over or flies to), got {others!r}")
         return users
 
-
-class ServedDQN(_Served):
-    """A single-UAV DQN checkpoint as the service runs it: a session is one UAV's episode, holding a
-    :class:`RecurrentMemory` that moves at decisions only (in flight it stands, as ``load_policy`` does)."""
-
-    kind = "dqn"
-    n_uavs = 1
-    format_version = FORMAT_VERSION
-
-    def __init__(self, policy: LoadedPolicy):
-        super().__init__(policy, policy.world, policy.config.gamma)
-
-    def new_memory(self) -> RecurrentMemory:
-        pol = self.policy.batched
-        return RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users, pol.state_shape)
+    def new_memory(self):
+        return self.policy.new_memory()
 
     def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
-        pol = self.policy.batched
-        memory = RecurrentMemory.cat([p.session.memory for p in batch])
-        action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel,
-                                        np.stack([p.obs for p in batch]), np.stack([p.mask for p in batch]),
-                                        np.array([p.position for p in batch]),
-                                        np.array([p.deciding for p in batch]), memory)
-        return [memory.row(i) for i in range(len(batch))], _answers(batch, action, q)
-
-
-class ServedFleet(_Served):
-    """A fleet checkpoint (:mod:`cw_marl.learners.fleet_train`) as the service runs it: **one session per
-    UAV** (``uav`` = its index in the fleet), each with its own GRU state, acting on that UAV's own
-    memory-mode observation (decentralised execution; on a shared-observation world the observation already
-    holds the team memory). The state moves every slot, in flight too, as in training: a controller acts for
-    every UAV every slot (``POST /v1/act`` with one item per UAV)."""
-
-    kind = "fleet_dqn"
-
-    def __init__(self, policy):
-        from cw_marl.learners.fleet_train import FORMAT_VERSION as FLEET_FORMAT_VERSION
-
-        self.format_version = FLEET_FORMAT_VERSION
-        super().__init__(policy, policy.uav_world, policy.config.gamma)
-        self.n_uavs = policy.n_uavs
-        self.reads_others = bool(policy.net.see_others)
-
-    def new_memory(self) -> dict:
-        return self.policy.uav_memory()
-
-    def forward(self, batch: list[_Pending]) -> tuple[list, list[dict]]:
-        action, q, memories = self.policy.uav_step(np.array([p.session.uav for p in batch]),
-                                                   np.stack([p.obs for p in batch]),
-                                                   np.stack([p.mask for p in batch]), [p.session.memory for p in batch],
-                                                   [p.others for p in batch] if self.reads_others else None)
+        action, q, memories = self.policy.forward_rows(
+            np.array([p.session.uav for p in batch]), np.stack([p.obs for p in batch]),
+            np.stack([p.mask for p in batch]), np.array([p.position for p in batch]),
+            np.array([p.deciding for p in batch]), [p.session.memory for p in batch],
+            [p.others for p in batch] if self.reads_others else None)
         return memories, _answers(batch, action, q)
 
 
@@ -157,22 +111,20 @@ def _answers(batch: list[_Pending], action: np.ndarray, q: np.ndarray) -> list[d
             for i, p in enumerate(batch)]
 
 
-def load_served(path: Path) -> ServedDQN | ServedFleet:
-    """A checkpoint as a served model: a fleet checkpoint (format ``cw-marl-fleet-dqn``) or a DQN one."""
-    from cw_marl.learners.fleet_train import LoadedFleetPolicy, is_fleet_checkpoint
+def load_served(path: Path) -> Served:
+    """A checkpoint as a served model (:func:`cw_marl.checkpoints.load`)."""
+    from cw_marl.checkpoints import load
 
-    if is_fleet_checkpoint(path):
-        return ServedFleet(LoadedFleetPolicy(path))
-    return ServedDQN(LoadedPolicy(path))
+    return Served(load(path))
 
 
-def discover_models(models_dir: Path) -> dict[str, ServedDQN | ServedFleet]:
+def discover_models(models_dir: Path) -> dict[str, Served]:
     """Every loadable ``*.pt`` directly in ``models_dir`` (``weights_only=True``). A file that fails to load
     for any reason (unreadable, foreign, a ``world`` that is not a keyword dict, weights of another shape)
     is skipped with its name and the reason on stderr, so one bad file does not take the service down."""
     import sys
 
-    models: dict[str, LoadedPolicy] = {}
+    models: dict[str, Served] = {}
     root = Path(models_dir).resolve()
     if not root.is_dir():
         raise ValueError(f"--models {models_dir}: not a directory")
@@ -263,7 +215,7 @@ class ModelBatcher:
     """Micro-batches the act requests of one model; the forward pass runs on the executor that ``executor()``
     returns (a worker thread) or, with ``executor=None``, on the event loop."""
 
-    def __init__(self, policy: ServedDQN | ServedFleet, max_batch: int, max_wait_s: float,
+    def __init__(self, policy: Served, max_batch: int, max_wait_s: float,
                  executor: Callable[[], concurrent.futures.Executor] | None = None):
         self.policy = policy
         self.max_batch = max_batch
@@ -353,7 +305,7 @@ class ModelBatcher:
 class SessionStore:
     """Sessions with a maximum count and idle expiry."""
 
-    def __init__(self, models: dict[str, ServedDQN | ServedFleet], max_sessions: int, idle_seconds: float,
+    def __init__(self, models: dict[str, Served], max_sessions: int, idle_seconds: float,
                  max_batch: int = 256, max_wait_s: float = 0.002, forward_thread: bool = True):
         self.models = models
         self.max_sessions = max_sessions
@@ -384,10 +336,10 @@ class SessionStore:
         if model not in self.models:
             raise ServiceError(404, f"model: unknown model {model!r}; GET /v1/models lists the served ones")
         served = self.models[model]
-        if served.kind == "fleet_dqn" and (uav is None or not 0 <= uav < served.n_uavs):
+        if served.n_uavs > 1 and (uav is None or not 0 <= uav < served.n_uavs):
             raise ServiceError(422, f"uav: model {model!r} is a fleet of {served.n_uavs} UAVs, one session per UAV: "
                                     f"give uav in [0, {served.n_uavs - 1}], got {uav!r}")
-        if served.kind == "dqn" and uav not in (None, 0):
+        if served.n_uavs == 1 and uav not in (None, 0):
             raise ServiceError(422, f"uav: model {model!r} flies one UAV (n_uavs = 1): omit uav or give 0, got {uav!r}")
         self.expire()
         if len(self.sessions) >= self.max_sessions:
@@ -414,7 +366,7 @@ class SessionStore:
 
     def prepare(self, sid: str, observation, action_mask, slot: int | None = None, where: str = "",
                 others=None) -> _Pending:
-        """Look up the session, validate its observation (and ``others``, :meth:`_Served.check_others`) and
+        """Look up the session, validate its observation (and ``others``, :meth:`Served.check_others`) and
         decide what ``slot`` gets (``ServiceError`` naming the field: 422 bad input, 404 no session, 409 a
         slot out of turn). Changes nothing."""
         s = self.get(sid)

@@ -45,9 +45,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cw_marl import registry
 from cw_marl.model.validation import ConfigError
 from cw_marl.model.worlds import expand_pattern
-from cw_marl.policies import registry
 
 GRID_KEYS = ("topology", "n_users", "pattern", "travel_slots", "gamma", "seed", "method")
 
@@ -56,7 +56,7 @@ GRID_KEYS = ("topology", "n_users", "pattern", "travel_slots", "gamma", "seed", 
 class SweepSettings:
     """The defaults of ``cw-marl sweep`` (one home: the sweep file's keys and the CLI's flags fall back to
     these). ``[evaluate]`` defaults are ``cw-marl compare``'s, from
-    :class:`~cw_marl.policies.registry.PolicySettings`."""
+    :class:`~cw_marl.registry.PolicySettings`."""
 
     retries: int = 2
     topology: tuple = ("ring",)

@@ -19,7 +19,7 @@ def run_job(config: dict, models_dir: str = "models") -> dict:
     import torch
 
     from cw_marl.model.config import make_world
-    from cw_marl.policies.registry import PolicySettings, run_policy
+    from cw_marl.registry import PolicySettings, run_policy
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
@@ -46,10 +46,11 @@ def job_checkpoint(world, config: dict, settings) -> Path:
     """The checkpoint of a ``dqn`` job with ``train = true``: one of this world in ``models_dir``, else one
     trained for this job in a run folder named by the whole job's key (seed and every setting included:
     ``logs/runs/sweep_<key>-<time>/``), so two jobs never write the same file."""
-    from cw_marl.policies.registry import find_checkpoint, train_dqn
+    from cw_marl.checkpoints import find
+    from cw_marl.registry import train_dqn
     from cw_marl.sweep.grid import job_key
 
-    found = find_checkpoint(world, Path(settings.models_dir), config["gamma"])
+    found = find(world, config["gamma"], settings.models_dir, "dqn")
     if found is not None:
         return found
     return train_dqn(world, config["gamma"], settings, run=f"sweep_{job_key(config)}")

@@ -307,7 +307,7 @@ def write_table(sweep: Sweep, store: ResultStore) -> dict:
 
 def write_plots(rows: list[dict], root: Path) -> dict:
     """The compare plot per (topology, pattern, travel slots, gamma, seed) over the user counts."""
-    from cw_marl.policies.registry import names
+    from cw_marl.registry import names
     from cw_marl.viz.compare_plot import Point, plot_points
 
     groups = defaultdict(list)

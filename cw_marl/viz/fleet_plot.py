@@ -2,7 +2,7 @@
 per UAV. Draws numbers that ``cw-marl compare --n-uavs 1,2,3,4`` computed; runs nothing.
 
 Each policy is one curve: at M = 1 a fleet rule's point is its single-UAV rule's evaluation
-(:data:`cw_marl.policies.registry.SINGLE_UAV_VERSION`), so a rule and its fleet versions line up.
+(:data:`cw_marl.registry.SINGLE_UAV_VERSION`), so a rule and its fleet versions line up.
 """
 
 from __future__ import annotations

@@ -26,18 +26,15 @@ The optimum as a policy has one home, :func:`optimal_policy`, with one memory-ca
 from __future__ import annotations
 
 import importlib
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from cw_marl.model.config import WorldConfig
-from cw_marl.model.validation import ConfigError, check_int, check_real
+from cw_marl.model.validation import ConfigError
+from cw_marl.policies.base import DEFAULT_MAX_EXACT_USERS, PolicySettings, PolicyUnavailableError
 
 NEEDS = ("solve", "search", "train", "load")
-#: The exact optimum is solved on the spot up to this many users by default (ring N = 6 takes ~1 min and
-#: ~1 GiB here); ``max_exact_users`` raises it up to the solver's limit of 8.
-DEFAULT_MAX_EXACT_USERS = 5
 #: Q-tables up to this many entries are trained on the spot (the memory cap is lowered to fit).
 TABULAR_ENTRY_LIMIT = 3_000_000
 #: The one memory-cap rule of :func:`optimal_policy`: the smallest cap ``K`` whose belief error
@@ -52,38 +49,6 @@ TABULAR_ENTRY_LIMIT = 3_000_000
 #: The cap is never lowered to fit: a world whose capped MDP is over the solver's state budget has no
 #: optimum row (a silently looser cap would be a different problem).
 OPTIMAL_CAP_ERROR = 3e-3
-
-
-class PolicyUnavailableError(Exception):
-    """A policy that cannot run on this world; the message goes into the table."""
-
-
-@dataclass
-class PolicySettings:
-    """What building and evaluating a policy takes; the defaults of ``cw-marl compare`` and of a sweep's
-    ``[evaluate]`` table (one home: both read them from here)."""
-
-    episodes: int = 4000                # Monte Carlo episodes, common random numbers from ``seed``
-    seed: int = 0
-    search_episodes: int = 2000         # for the best k_th of the threshold rule (on seed + 1)
-    models_dir: Path = Path("models")
-    dqn_model: Path | None = None       # this checkpoint is the dqn row (instead of a search of models_dir)
-    train: bool = False                 # train a DQN where no checkpoint matches the world
-    train_minutes: float = 10.0
-    tabular_updates: int = 200_000_000
-    max_exact_users: int = DEFAULT_MAX_EXACT_USERS
-    progress: bool = True
-
-    def validated(self) -> PolicySettings:
-        check_int("episodes", self.episodes, 2)
-        check_int("search_episodes", self.search_episodes, 2)
-        check_int("tabular_updates", self.tabular_updates, 1)
-        check_int("max_exact_users", self.max_exact_users, 2, 8)
-        check_int("seed", self.seed, 0)
-        if not isinstance(self.train, bool):
-            raise ConfigError(f"train must be true or false, got {self.train!r}")
-        check_real("train_minutes", self.train_minutes, 0.0, 1e6, low_open=True)
-        return self
 
 
 #: the fields of :class:`PolicySettings` a sweep file's ``[evaluate]`` table may set
@@ -180,29 +145,6 @@ def _tabular_q(world, gamma, s):
     return TabularPolicy(world, learner.greedy(), K), f"K={K}, {s.tabular_updates:.2g} updates"
 
 
-def find_checkpoint(world: WorldConfig, models_dir: Path, gamma: float) -> Path | None:
-    """A checkpoint in ``models_dir`` trained on this decision problem (same users, graph and gamma);
-    ``local``-observation ones first, then by name."""
-    from cw_marl.learners.dqn_policy import read_checkpoint
-    from cw_marl.model.worlds import same_key, world_key
-
-    want = world_key(world)
-    found = []
-    for path in sorted(Path(models_dir).glob("*.pt")):
-        try:
-            blob = read_checkpoint(path)
-        except ValueError:
-            continue
-        kw = dict(blob["world"])
-        obs_mode = kw.pop("obs_mode", "local")
-        kw.pop("max_slots", None)
-        if not math.isclose(float(blob["learner"].get("gamma", -1)), gamma):
-            continue
-        if same_key(kw, want):
-            found.append((obs_mode != "local", path.name, path))
-    return min(found)[2] if found else None
-
-
 def train_dqn(world: WorldConfig, gamma: float, s: PolicySettings, run: str | None = None) -> Path:
     """Train the recurrent DQN with the default learner settings for ``train_minutes`` in a run folder of its
     own, ``logs/runs/<run>-<time>/`` (``run`` defaults to ``compare_<world label>``), and return that run's
@@ -219,15 +161,38 @@ def train_dqn(world: WorldConfig, gamma: float, s: PolicySettings, run: str | No
     return res.model_path
 
 
-def _dqn(world, gamma, s):
-    from cw_marl.learners.dqn_policy import load_policy
+def _learned(kind: str, trainer: str):
+    """The builder of a learned policy (``dqn``, ``fleet_dqn``): ``settings.dqn_model`` if it holds this
+    kind, else the checkpoint of this world in ``settings.models_dir`` (:func:`cw_marl.checkpoints.find`),
+    else, with ``settings.train``, a fresh run of ``settings.train_minutes`` (``trainer``, a function of this
+    module)."""
 
-    path = s.dqn_model if s.dqn_model is not None else find_checkpoint(world, s.models_dir, gamma)
-    if path is None and s.train:
-        path = train_dqn(world, gamma, s)
-    if path is None:
-        raise PolicyUnavailableError(f"no checkpoint in {s.models_dir}/ for this world (pass --train to train one)")
-    return load_policy(path).batched, str(path)
+    def build(world, gamma, s):
+        from cw_marl import checkpoints
+
+        if kind == "fleet_dqn" and world.n_uavs < 2:
+            raise PolicyUnavailableError("the learned fleet needs n_uavs >= 2 (one UAV: dqn)")
+        path = s.dqn_model
+        if path is not None and checkpoints.format_of(path).kind != kind:
+            path = None
+        path = path or checkpoints.find(world, gamma, s.models_dir, kind)
+        if path is None and s.train:
+            path = globals()[trainer](world, gamma, s)
+        if path is None:
+            raise PolicyUnavailableError(f"no checkpoint in {s.models_dir}/ for this world (pass --train to train "
+                                         f"one)")
+        return checkpoints.load(path).batched, str(path)
+
+    return build
+
+
+def train_fleet(world: WorldConfig, gamma: float, s: PolicySettings) -> Path:
+    """:func:`train_dqn` for a fleet: the fleet learner's defaults, ``train_minutes``, its run's ``best.pt``."""
+    from cw_marl.learners.fleet_dqn import FleetDQNConfig
+    from cw_marl.learners.fleet_train import train_fleet as train
+
+    name = f"fleet_{world.topology.name}{world.n_users}_m{world.n_uavs}"
+    return train(world, FleetDQNConfig(gamma=gamma), name, minutes=s.train_minutes).model_path
 
 
 def _simple(make: Callable[[WorldConfig, float, PolicySettings], object], detail: str = "") -> Build:
@@ -282,7 +247,8 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
                compare_default=True),
     PolicySpec("tabular_q", _tabular_q, ("train",), "the greedy table of Algorithm 1 (refined Q-learning)",
                compare_default=True),
-    PolicySpec("dqn", _dqn, ("load", "train"), "the recurrent DQN checkpoint of this world", compare_default=True),
+    PolicySpec("dqn", _learned("dqn", "train_dqn"), ("load", "train"), "the recurrent DQN checkpoint of this world",
+               compare_default=True),
     PolicySpec("always_stay", _simple(_always_stay), (), "never leave the start user", compare_default=True),
     PolicySpec("always_move", _simple(_always_move), (), "fly on after every slot", compare_default=True),
     PolicySpec("round_robin", _simple(_round_robin, "tie=low"), (), "leave an idle user for the one seen longest ago",
@@ -305,7 +271,7 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
                "Whittle with no two UAVs heading for one user"),
     PolicySpec("partition", "cw_marl.policies.fleet:build_partition", (),
                "each UAV patrols its own arc or segment, round robin inside it"),
-    PolicySpec("fleet_dqn", "cw_marl.learners.fleet_train:build_fleet_policy", ("load", "train"),
+    PolicySpec("fleet_dqn", _learned("fleet_dqn", "train_fleet"), ("load", "train"),
                "the learned fleet: one recurrent Q-network shared by the UAVs, VDN (cw_marl/learners/fleet_dqn.py)"),
     PolicySpec("spaced_round_robin", "cw_marl.policies.fleet:build_spaced_round_robin", (),
                "ring: UAVs evenly spaced, all flying the same way round, never onto a claimed user"),

@@ -1,0 +1,130 @@
+"""Checkpoints: what a ``.pt`` file is, how it becomes a policy, and how one is found for a world.
+
+This module is the one place that decides what kind of checkpoint a file is. :data:`FORMATS` maps each
+format (the file's ``"format"`` entry) to its version and to the loader that turns it into a
+:class:`~cw_marl.learners.loaded.LoadedPolicy`; every command, the registry, the policy service and
+``cw_marl.load_policy`` go through :func:`load`. A file of an unknown format, or of a format version this
+cw-marl does not read, is refused with one :class:`~cw_marl.model.validation.ConfigError` line; it is
+never half-loaded.
+
+:func:`find` is the one matching rule for "a checkpoint of this world": the same decision problem (users,
+graph, travel, fleet size and shared memory; :func:`cw_marl.model.worlds.world_key`, floats to 1e-12),
+the same ``gamma`` (``math.isclose``), and of the files that match, a ``local``-observation one first,
+then the first by name.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from cw_marl.learners.loaded import LoadedPolicy
+from cw_marl.model.config import WorldConfig, make_world
+from cw_marl.model.validation import ConfigError
+
+
+@dataclass(frozen=True)
+class Format:
+    name: str        # the checkpoint's "format" entry
+    version: int     # the "format_version" this cw-marl reads
+    kind: str        # the registry name of the policy it holds
+    loader: str      # "module:Class": (path, world=None) -> LoadedPolicy
+    keys: tuple[str, ...] = ("world", "learner", "model")
+
+    def load(self, path: str | Path, world: WorldConfig | None = None) -> LoadedPolicy:
+        module, _, name = self.loader.partition(":")
+        return getattr(importlib.import_module(module), name)(path, world)
+
+
+#: every checkpoint format, by its ``"format"`` entry
+FORMATS: dict[str, Format] = {f.name: f for f in (
+    Format("cw-marl-dqn", 1, "dqn", "cw_marl.learners.dqn_policy:LoadedDQNPolicy"),
+    Format("cw-marl-fleet-dqn", 1, "fleet_dqn", "cw_marl.learners.fleet_train:LoadedFleetPolicy",
+           ("world", "learner", "model", "n_uavs")),
+)}
+
+
+def read(path: str | Path) -> dict:
+    """The checkpoint's contents (``torch.load(weights_only=True)``), checked against :data:`FORMATS`."""
+    from cw_marl.learners.dqn_policy import load_blob
+
+    path = Path(path)
+    blob = load_blob(path)
+    fmt = FORMATS.get(blob.get("format")) if isinstance(blob, dict) else None
+    if fmt is None:
+        raise ConfigError(f"{path}: not a cw-marl checkpoint (formats: {', '.join(FORMATS)})")
+    if blob.get("format_version") != fmt.version:
+        raise ConfigError(f"{path}: {fmt.name} format version {blob.get('format_version')!r}, this cw-marl reads "
+                          f"version {fmt.version}")
+    for key in fmt.keys:
+        if key not in blob:
+            raise ConfigError(f"{path}: checkpoint lacks {key!r}")
+    return blob
+
+
+def format_of(path: str | Path) -> Format:
+    """The :class:`Format` of a readable checkpoint (ConfigError otherwise)."""
+    return FORMATS[read(path)["format"]]
+
+
+def load(path: str | Path, world: WorldConfig | None = None) -> LoadedPolicy:
+    """Any checkpoint as a :class:`~cw_marl.learners.loaded.LoadedPolicy`; ``world`` flies it on another
+    world than its own where its network can (a per_user DQN on any N and graph; otherwise refused in one
+    line naming the field)."""
+    return format_of(path).load(path, world)
+
+
+def world_of(blob: dict) -> WorldConfig:
+    """The world a checkpoint was trained on."""
+    return make_world(**blob["world"])
+
+
+def find(world: WorldConfig, gamma: float, folder: str | Path, kind: str | None = None) -> Path | None:
+    """The checkpoint in ``folder`` for ``world`` and ``gamma`` by the module's one matching rule (of the
+    :class:`Format` ``kind`` only, if given), or None."""
+    from cw_marl.model.worlds import same_key, world_key
+
+    want = world_key(world)
+    found = []
+    root = Path(folder)
+    for path in sorted(root.glob("*.pt")) if root.is_dir() else []:
+        try:
+            blob = read(path)
+            trained = world_of(blob)
+        except (ConfigError, TypeError):  # not a checkpoint of ours, or a world that no longer builds
+            continue
+        if kind is not None and FORMATS[blob["format"]].kind != kind:
+            continue
+        if not math.isclose(float(blob["learner"].get("gamma", -1)), gamma):
+            continue
+        if same_key(world_key(trained), want):
+            found.append((trained.obs_mode != "local", path.name, path))
+    return min(found)[2] if found else None
+
+
+# ------------------------------------------------------------------------------------------- publishing
+def publish(src: str | Path, out: str | Path, force: bool = False) -> Path:
+    """Copy the checkpoint ``src`` to ``out`` atomically; without ``force`` never over an existing file.
+    ``src`` must be a readable checkpoint (:func:`read`), not any file.
+
+    The copy goes to a unique temporary file in ``out``'s folder first, then ``os.link`` (fails where ``out``
+    exists, even if it appeared a moment ago) or, with ``force``, ``os.replace``."""
+    from cw_marl.learners.runs import publish_file
+
+    read(src)
+    return publish_file(src, out, force)
+
+
+def promote(run: str | Path, out: str | Path | None = None, force: bool = False, logs_dir: str | Path = "logs",
+            models_dir: str | Path = "models") -> Path:
+    """Publish a run's ``best.pt`` (default ``models/<run name>.pt``); never over a file without ``force``."""
+    from cw_marl.learners.runs import find_run, read_run
+
+    run_dir = find_run(run, logs_dir)
+    best = run_dir / "best.pt"
+    if not best.is_file():
+        raise ConfigError(f"{run_dir}: has no best.pt yet (no evaluation finished)")
+    target = Path(out) if out is not None else Path(models_dir) / f"{read_run(run_dir)['name']}.pt"
+    return publish(best, target, force)

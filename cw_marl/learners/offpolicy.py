@@ -1,0 +1,394 @@
+"""The off-policy training loop, written once for one UAV and for a fleet: collect, replay, update,
+evaluate, keep the best, final selection, budget, resume, run folder. It reads top to bottom (:func:`run`).
+
+What differs between learners is an :class:`Algorithm`: the network, the env copies and collector, the
+replay and the TD loss, the greedy policy the evaluator runs, and the checkpoint format.
+
+- :class:`cw_marl.learners.dqn_train.DQNAlgorithm`: one UAV on the **decision-level** MDP (a frame is a
+  decision, a flight is one step of ``n`` slots discounted by ``gamma ** n``, eq. 12).
+- :class:`cw_marl.learners.fleet_train.FleetAlgorithm`: ``M >= 1`` UAVs on the **slot-level** MDP (a
+  frame is one slot of one env copy; the UAVs decide at different slots, so no decision level exists).
+
+Why two algorithms over one loop and not the single UAV as the ``M = 1`` fleet: the two MDPs are
+different problems for the learner. The decision-level one skips flight slots, so the GRU sees one step
+per decision and the n-step target spans decisions; the slot-level one steps through every slot of a
+flight. Running one UAV slot by slot would change what the shipped single-UAV networks learned and
+every figure measured with them. The loop, the config base (:mod:`cw_marl.learners.config`), the run
+folder and the checkpoint handling are shared, so every feature works for both.
+
+A run folder ``<logs>/runs/<name>-<UTC time>/`` (:mod:`cw_marl.learners.runs`) holds ``metrics.csv``
+(one row per collection), ``evaluations.csv`` (one row per evaluation: the learning curve),
+``csv/scalars/`` (torchrl's loggers), ``best.pt``, ``last.pt`` (the resumable state: weights, target,
+optimiser, counters, RNG, the selection's candidates), ``selection.csv`` with ``select_top``,
+``run.json`` and ``learning_curve.png``.
+
+**Budget.** ``minutes`` counts from the call, set-up included (building the network, the env and its
+kernels), on ``clock`` = ``"wall"`` or ``"cpu"`` (this process's CPU time: runs side by side on shared
+cores each get the same work). With ``select_top`` the loop stops early by what the final evaluation and
+the selection would cost (from the last evaluation's time per episode, times :data:`SELECT_MARGIN`), so
+the whole run fits the budget. ``run.json`` records ``seconds`` and ``cpu_seconds``.
+
+**Resume** (``resume=True`` or a run folder) continues a run from its ``last.pt``: weights, target,
+optimiser, counters, exploration, RNG and the selection's candidates. The replay is not saved: it refills
+(one slice per copy) before updates start again.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import torch
+from torch import nn
+
+from cw_marl.evaluate import evaluate
+from cw_marl.learners.config import OffPolicyConfig
+from cw_marl.learners.dqn import copy_network, learning_rate_at, seed_everything, soft_update
+from cw_marl.learners.runs import (
+    RunLogger,
+    TrainingError,
+    find_run,
+    new_run_dir,
+    publish_file,
+    read_run,
+    write_json,
+)
+from cw_marl.model.config import WorldConfig
+from cw_marl.model.validation import ConfigError, check_choice
+
+#: episodes of the training-time evaluations (every ``eval_every_frames``) and of the final selection
+#: (``select_top``): two sets of their own, neither the studies' nor ``cw-marl evaluate``'s (seed 0)
+EVAL_SEED, SELECT_SEED = 12345, 2718
+#: what the time reserved for the final evaluation and the selection is multiplied by (module docstring)
+SELECT_MARGIN = 1.25
+EVAL_FIELDS = ["frames", "slots", "updates", "seconds", "eval_return", "eval_ci95", "best_eval"]
+METRIC_FIELDS = ["frames", "slots", "updates", "seconds", "frames_per_s", "slots_per_s", "epsilon", "lr", "loss",
+                 "q_mean", "eval_return", "eval_ci95"]
+
+
+class Algorithm(Protocol):
+    """What the loop asks of a learner. ``online`` is the trained module (its ``state_dict`` is the
+    checkpoint's ``model``); the target network is the loop's copy of it."""
+
+    world: WorldConfig
+    cfg: OffPolicyConfig
+    online: nn.Module
+    kind: str  # "dqn" or "fleet" (run.json)
+
+    def start(self, env_seed: int, frames: int) -> None:
+        """Build the env copies, the collector and the replay; exploration as at ``frames``."""
+
+    def collect(self, frames: int) -> tuple[int, int]:
+        """One collection into the replay, exploring as at ``frames``: ``(frames, env slots)`` it took."""
+
+    @property
+    def epsilon(self) -> float:
+        """The exploration rate of the latest collection."""
+
+    def loss(self, target: nn.Module) -> tuple[torch.Tensor, dict]:
+        """The TD loss on a fresh replay sample, and statistics (``q_mean``, if known)."""
+
+    def greedy_policy(self, module: nn.Module):
+        """``module``'s greedy policy for :func:`cw_marl.evaluate.evaluate` on ``world``."""
+
+    def save(self, path: Path, module: nn.Module, **extra) -> Path:
+        """Write ``module`` as this algorithm's checkpoint format (atomic)."""
+
+    def read_last(self, path: Path) -> dict:
+        """A ``last.pt`` of this algorithm, checked; the learner config in it as it was trained."""
+
+
+@dataclass
+class TrainResult:
+    run: str
+    run_dir: Path
+    model_path: Path            # the run's best.pt
+    published: Path | None      # ``out`` where the best policy was published, else None
+    frames: int
+    slots: int
+    updates: int
+    best_eval: float
+    seconds: float
+    stopped_by: str
+    learning_curve: Path | None = None
+    reference: dict | None = None
+    cpu_seconds: float = 0.0
+
+
+def reference_line(world: WorldConfig, gamma: float) -> dict | None:
+    """The learning curve's reference: the exact optimum where a solver holds the world (one UAV and
+    N <= 5: ``cw-marl solve``; two UAVs and N <= 5: the team optimum with shared observations, the
+    centralised reference of a decentralised fleet), else the smallest valid upper bound of
+    :mod:`cw_marl.bounds` where it covers the world (``cw-marl bound``), else None."""
+    from dataclasses import replace
+
+    from cw_marl.solvers.api import solve_world
+
+    if world.n_uavs == 1 and world.n_users <= 5:
+        sol = solve_world(world, gamma)
+        return {"kind": "optimum", "value": float(sol["value_stationary"]), "method": sol["method"],
+                "memory_cap": sol.get("memory_cap"), "cap_error": sol.get("cap_error"),
+                "command": "cw-marl solve (same world, gamma)"}
+    if world.n_uavs == 2 and world.n_users <= 5:
+        sol = solve_world(replace(world, share_observations=True), gamma)
+        return {"kind": "optimum", "value": float(sol["value_stationary"]), "method": sol["method"],
+                "command": "cw-marl solve --n-uavs 2 (same world, gamma)"}
+    from cw_marl.bounds import upper_bounds
+
+    try:
+        b = upper_bounds(world, gamma)
+    except (ConfigError, ValueError):  # a world the bounds do not cover (e.g. a fleet): no line
+        return None
+    return {"kind": "bound", "value": float(b["upper_bound"]), "name": b["best"],
+            "command": "cw-marl bound (same world, gamma)"}
+
+
+def check_minutes(minutes: float | None) -> None:
+    if minutes is not None and not (isinstance(minutes, (int, float)) and minutes > 0 and math.isfinite(minutes)):
+        raise ConfigError(f"minutes must be a number > 0, got {minutes!r}")
+
+
+def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir: str | Path = "logs",
+        minutes: float | None = None, resume: bool | str | Path = False, progress: bool = True,
+        out: str | Path | None = None, force: bool = False, reference: bool = False,
+        clock: str = "wall") -> TrainResult:
+    """Train ``algo_cls(world, cfg)`` in a run folder (module docstring) and return what it did.
+
+    ``resume``: ``True`` continues the latest run called ``name``; a path or folder name continues that run.
+    ``out``: publish ``best.pt`` there at the end (refused up front where it exists, unless ``force``).
+    ``reference``: compute the learning curve's reference line (:func:`reference_line`).
+    """
+    from cw_marl.learners.runs import check_publish_target
+
+    cfg = cfg.validated()
+    check_choice("clock", clock, ("wall", "cpu"))
+    check_minutes(minutes)
+    if out is not None:
+        check_publish_target(out, force)
+    now = time.process_time if clock == "cpu" else time.perf_counter
+    cpu0, c0, t0 = time.process_time(), now(), time.perf_counter()  # the budget counts the set-up too
+    deadline = None if minutes is None else c0 + 60.0 * minutes
+
+    # --- the learner, its target copy and the optimiser; a resumed run takes them from last.pt
+    seed_everything(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
+    algo = algo_cls(world, cfg)
+    target = copy_network(algo.online)
+    optim = torch.optim.Adam(algo.online.parameters(), lr=cfg.lr)
+    frames = slots = updates = 0
+    best = -math.inf
+    candidates: list[dict] = []  # the select_top best-evaluated networks so far, best first (remember)
+    if resume:
+        run_dir = find_run(name if resume is True else resume, logs_dir)
+        last_path = run_dir / "last.pt"
+        if not last_path.exists():
+            raise ConfigError(f"--resume: no checkpoint at {last_path} to resume from")
+        blob = algo.read_last(last_path)
+        if blob["world"] != world.env_kwargs() or blob["learner"] != cfg.to_dict():
+            raise ConfigError(f"--resume: {last_path} was trained with another env or learner config")
+        algo.online.load_state_dict(blob["model"])
+        target.load_state_dict(blob["target"])
+        optim.load_state_dict(blob["optimizer"])
+        frames, slots, updates, best = (int(blob["frames"]), int(blob["slots"]), int(blob["updates"]),
+                                        float(blob["best_eval"]))
+        candidates = list(blob.get("candidates", []))
+        torch.set_rng_state(blob["rng"])
+        info = read_run(run_dir)
+        name = info["name"]
+    else:
+        run_dir = new_run_dir(logs_dir, name)
+        info = {"name": name, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "kind": algo.kind,
+                "world": world.env_kwargs(), "learner": cfg.to_dict(), "gamma": cfg.gamma, "n_uavs": world.n_uavs}
+    best_path, last_path = run_dir / "best.pt", run_dir / "last.pt"
+    info.update(status="running", run_dir=str(run_dir))
+    write_json(run_dir / "run.json", info)
+
+    # --- env copies, collector and replay (a resumed run's copies start new episodes from their own seed)
+    algo.start(cfg.seed + frames, frames)
+    new_files = not (run_dir / "metrics.csv").exists()
+    metrics = (run_dir / "metrics.csv").open("a", newline="")
+    evals = (run_dir / "evaluations.csv").open("a", newline="")
+    writer, eval_writer = csv.writer(metrics), csv.writer(evals)
+    if new_files:
+        writer.writerow(METRIC_FIELDS)
+        eval_writer.writerow(EVAL_FIELDS)
+    logger = RunLogger(run_dir)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.total_frames, initial=frames, unit="fr", unit_scale=True, desc=name, disable=None)
+    start_frames, start_slots = frames, slots
+    next_eval = (frames // cfg.eval_every_frames + 1) * cfg.eval_every_frames
+    evaluated_at = -1
+    seconds_per_episode = 0.0  # of the last evaluation, on the run's clock: what the selection will cost
+    loss_value = q_mean = lr_now = eval_return = eval_ci = float("nan")
+    stopped_by = "total_frames"
+
+    def evaluation() -> None:
+        nonlocal eval_return, eval_ci, best, seconds_per_episode, evaluated_at
+        algo.online.eval()
+        c = now()
+        ev = evaluate(world, algo.greedy_policy(algo.online), cfg.gamma, episodes=cfg.eval_episodes,
+                      seed=EVAL_SEED, batch_size=min(cfg.eval_episodes, 4096))
+        seconds_per_episode = (now() - c) / cfg.eval_episodes
+        algo.online.train()
+        eval_return, eval_ci, evaluated_at = ev.mean_return, ev.ci95, frames
+        if cfg.select_top:
+            remember(candidates, cfg.select_top, algo.online, eval_return, frames, updates)
+        if eval_return > best or not best_path.exists():
+            best = max(best, eval_return)
+            algo.save(best_path, algo.online, frames=frames, slots=slots, updates=updates, best_eval=best,
+                      eval_ci95=eval_ci, run=name)
+        eval_writer.writerow([frames, slots, updates, round(time.perf_counter() - t0, 2), eval_return, eval_ci, best])
+        evals.flush()
+        logger.log({"eval_return": eval_return, "eval_ci95": eval_ci, "best_eval": best}, step=frames)
+        checkpoint_last()
+
+    def checkpoint_last() -> None:
+        algo.save(last_path, algo.online, target=target.state_dict(), optimizer=optim.state_dict(), frames=frames,
+                  slots=slots, updates=updates, best_eval=best, rng=torch.get_rng_state(), candidates=candidates)
+
+    stopped: BaseException | None = None
+    try:
+        try:
+            while frames < cfg.total_frames:
+                # --- the budget: stop while the final evaluation and the selection still fit
+                after = cfg.eval_episodes + cfg.select_episodes * (len(candidates) + 1)
+                reserve = SELECT_MARGIN * seconds_per_episode * after if cfg.select_top else 0.0
+                if deadline is not None and now() > deadline - reserve:
+                    stopped_by = "minutes"
+                    break
+                # --- collect into the replay
+                got_frames, got_slots = algo.collect(frames)
+                frames += got_frames
+                slots += got_slots
+                done = frames / cfg.total_frames
+                if deadline is not None:
+                    done = max(done, (now() - c0) / (60.0 * minutes))
+                lr_now = learning_rate_at(cfg, done)
+                # --- updates, once the replay holds enough (after a resume it refills first: a slice per copy)
+                if frames >= cfg.learning_starts and frames - start_frames >= cfg.slice_len * cfg.batch_envs:
+                    for _ in range(cfg.updates_per_collect):
+                        loss, stats = algo.loss(target)
+                        loss_value, q_mean = float(loss.detach()), stats.get("q_mean", float("nan"))
+                        if not math.isfinite(loss_value):
+                            raise TrainingError(f"loss became {loss_value} at frame {frames}; the last good "
+                                                f"checkpoints are kept ({best_path}, {last_path})")
+                        optim.zero_grad()
+                        loss.backward()
+                        torch.nn.utils.clip_grad_norm_(algo.online.parameters(), cfg.grad_clip)
+                        for group in optim.param_groups:
+                            group["lr"] = lr_now
+                        optim.step()
+                        soft_update(target, algo.online, cfg.tau)
+                        updates += 1
+                # --- evaluate, keep the best and the resumable state
+                if frames >= next_eval or frames >= cfg.total_frames:
+                    next_eval += cfg.eval_every_frames
+                    evaluation()
+                elapsed = time.perf_counter() - t0
+                fps, sps = (frames - start_frames) / elapsed, (slots - start_slots) / elapsed
+                writer.writerow([frames, slots, updates, round(elapsed, 2), round(fps), round(sps),
+                                 round(algo.epsilon, 4), lr_now, loss_value, q_mean, eval_return, eval_ci])
+                logger.log({"loss": loss_value, "epsilon": algo.epsilon, "lr": lr_now, "frames_per_s": fps,
+                            "slots_per_s": sps, "updates": updates}, step=frames)
+                if bar is not None:
+                    bar.update(got_frames)
+                    bar.set_postfix(fps=f"{fps:,.0f}", eps=f"{algo.epsilon:.2f}", loss=f"{loss_value:.4f}",
+                                    eval=f"{eval_return:.3f}")
+        finally:
+            if bar is not None:
+                bar.close()
+        if evaluated_at != frames:  # the final evaluation, unless one just happened
+            evaluation()
+        if cfg.select_top:
+            if all(c["frames"] != frames for c in candidates):  # the last network, if not among the top
+                candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
+                                   "weights": weights_of(algo.online)})
+            info["selection"] = select_best(algo, candidates, run_dir, name)
+        info["status"] = "finished"
+    except BaseException as exc:
+        info["status"] = f"stopped: {type(exc).__name__}"
+        stopped = exc
+        raise
+    finally:
+        metrics.close()
+        evals.close()
+        logger.close()
+        seconds = time.perf_counter() - t0
+        info.update(frames=frames, slots=slots, updates=updates, best_eval=best, stopped_by=stopped_by,
+                    seconds=round(seconds, 1), cpu_seconds=round(time.process_time() - cpu0, 1), clock=clock)
+        write_json(run_dir / "run.json", info)
+        if isinstance(stopped, TrainingError) and best_path.exists():
+            from cw_marl.viz.learning_curves import write_learning_curve
+
+            write_learning_curve(run_dir)  # the curve up to the failure
+    published = publish_file(best_path, out, force) if out is not None else None
+    ref = info.get("reference")
+    if reference and (ref is None or info.get("world") != world.env_kwargs()):
+        ref = reference_line(world, cfg.gamma)
+        info["reference"] = ref
+        write_json(run_dir / "run.json", info)
+    from cw_marl.viz.learning_curves import write_learning_curve
+
+    curve = write_learning_curve(run_dir)
+    return TrainResult(name, run_dir, best_path, published, frames, slots, updates, best, seconds, stopped_by,
+                       curve, ref, info["cpu_seconds"])
+
+
+# --------------------------------------------------------------------------------- the final selection
+def weights_of(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def remember(candidates: list[dict], top: int, module: nn.Module, eval_return: float, frames: int,
+             updates: int) -> None:
+    """Keep the network just evaluated if it is among the ``top`` best evaluations so far (ties: the earlier
+    one stays ahead; a network already kept, evaluated again at the same frame, is not kept twice);
+    ``candidates`` stays sorted, best first."""
+    if any(c["frames"] == frames for c in candidates):
+        return
+    if len(candidates) >= top and eval_return <= candidates[-1]["eval_return"]:
+        return
+    candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
+                       "weights": weights_of(module)})
+    candidates.sort(key=lambda c: -c["eval_return"])
+    del candidates[top:]
+
+
+def select_best(algo: Algorithm, candidates: list[dict], run_dir: Path, name: str) -> dict:
+    """Evaluate every candidate (the ``select_top`` best training-time evaluations and the last network) on
+    ``select_episodes`` episodes of their own (:data:`SELECT_SEED`, common random numbers) and write the
+    best of them there as ``best.pt``; ``selection.csv`` has every candidate's two returns.
+
+    Why: every training-time evaluation runs the same episodes, so the maximum over some 30-60 of them
+    favours a network that was lucky on those, and on more episodes the order changes (docs/dqn.md,
+    "The final selection"). The candidates are re-scored on new episodes, so the choice is not scored on
+    the episodes that made it."""
+    cfg, world = algo.cfg, algo.world
+    scratch = copy_network(algo.online)
+    scratch.eval()
+    rows = []
+    for c in candidates:
+        scratch.load_state_dict(c["weights"])
+        ev = evaluate(world, algo.greedy_policy(scratch), cfg.gamma, episodes=cfg.select_episodes,
+                      seed=SELECT_SEED, batch_size=min(cfg.select_episodes, 4096))
+        rows.append({"frames": c["frames"], "updates": c["updates"], "eval_return": c["eval_return"],
+                     "select_return": ev.mean_return, "select_ci95": ev.ci95})
+    best = max(range(len(rows)), key=lambda i: rows[i]["select_return"])
+    scratch.load_state_dict(candidates[best]["weights"])
+    chosen = rows[best]
+    algo.save(run_dir / "best.pt", scratch, frames=chosen["frames"], updates=chosen["updates"],
+              best_eval=chosen["eval_return"], select_return=chosen["select_return"],
+              select_ci95=chosen["select_ci95"], select_episodes=cfg.select_episodes, run=name)
+    with (run_dir / "selection.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, ["frames", "updates", "eval_return", "select_return", "select_ci95", "chosen"])
+        writer.writeheader()
+        for i, row in enumerate(rows):
+            writer.writerow({**row, "chosen": int(i == best)})
+    return {"episodes": cfg.select_episodes, "seed": SELECT_SEED, "candidates": len(rows), **chosen}
