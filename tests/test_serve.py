@@ -484,7 +484,6 @@ def test_the_batcher_waits_on_a_timer_without_spinning():
 def test_a_full_batch_runs_at_once_and_the_forward_pass_is_off_the_loop(monkeypatch):
     """max_batch requests run without waiting out batch_wait_ms (the event), in one pass on the worker
     thread with the thread count torch was set to; the loop answers /v1/health while the pass runs."""
-    import cw_marl.serve.sessions as sessions
 
     threads = 2 if torch.get_num_threads() == 1 else 1  # not the default, so an ignored setting shows
     before = torch.get_num_threads()
