@@ -17,6 +17,7 @@ import torch
 import cw_marl
 from cw_marl.cli import main
 from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+from cw_marl.evaluate import evaluate
 from cw_marl.learners.dqn import (
     Collector,
     DQNConfig,
@@ -33,6 +34,8 @@ from cw_marl.learners.dqn_policy import network_from_checkpoint, read_checkpoint
 from cw_marl.learners.dqn_train import load_config, train
 from cw_marl.learners.runs import TrainingError
 from cw_marl.model import make_world
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
 
 WORLD = make_world("ring", 4, 2, [0.1, 0.2, 0.15, 0.3], [0.9, 0.8, 0.85, 0.75], max_slots=40)
 TINY = DQNConfig(batch_envs=16, steps_per_collect=8, learning_starts=256, replay_frames=4096, slice_len=16,
@@ -206,10 +209,11 @@ def test_collector_stores_zero_states_at_episode_starts_and_real_ones_elsewhere(
 
 
 def test_train_writes_metrics_checkpoints_and_the_policy_api_drives_pettingzoo(tmp_path):
+    models_before = sorted(MODELS.iterdir())
     res = train(WORLD, TINY, "tiny", logs_dir=tmp_path / "logs", progress=False)
     assert res.run_dir.parent == tmp_path / "logs" / "runs" and res.run_dir.name.startswith("tiny-")
     assert res.model_path == res.run_dir / "best.pt" and (res.run_dir / "last.pt").exists()
-    assert not (tmp_path / "models").exists()  # nothing published without out=
+    assert res.published is None and sorted(MODELS.iterdir()) == models_before  # nothing published without out=
     rows = (res.run_dir / "metrics.csv").read_text().strip().splitlines()
     assert rows[0].startswith("frames,slots,updates") and len(rows) >= 3
     blob = torch.load(res.model_path, weights_only=True)
@@ -378,10 +382,18 @@ def test_memory_observation_variants_train_and_act(tmp_path, network):
     cfg = DQNConfig(**{**TINY.to_dict(), "network": network})
     res = train(world, cfg, f"abl_{network}", logs_dir=tmp_path, progress=False)
     pol = cw_marl.load_policy(res.model_path)
+    # best.pt is the network whose evaluation the run recorded as the best: evaluating it again on the
+    # training-time evaluation's episodes gives that return
+    again = evaluate(world, pol.batched, cfg.gamma, episodes=cfg.eval_episodes, seed=12345,
+                     batch_size=min(cfg.eval_episodes, 4096))
+    assert again.mean_return == pytest.approx(res.best_eval, abs=1e-12)
     env = cw_marl.ChaseOrWaitEnv(**pol.env_config)
     obs, _ = env.reset(seed=0)
+    pol.reset()  # a new episode (the batched form above shares the policy's memory)
     for _ in range(20):
-        obs, *_ = env.step(pol.act(obs))
+        action = pol.act(obs)
+        assert obs["uav_0"]["action_mask"][action["uav_0"]] == 1  # the PettingZoo form acts legally
+        obs, *_ = env.step(action)
 
 
 @pytest.mark.slow
@@ -392,7 +404,8 @@ def test_evaluate_command_json_and_versus_optimal(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
     assert set(out) >= {"mean_return", "ci95", "episodes", "ratio_to_optimal", "ratio_ci95", "optimal_value_exact"}
-    assert out["episodes"] == 512 and 0 < out["ratio_to_optimal"] <= 1.2
+    # no policy beats the optimum beyond the Monte Carlo CI
+    assert out["episodes"] == 512 and 0 < out["ratio_to_optimal"] <= 1 + out["ratio_ci95"]
     rc = main(["evaluate", "--model", str(tmp_path / "missing.pt"), "--json"])
     assert rc == 2
 

@@ -174,15 +174,15 @@ def test_torchrl_env_check_two_user():
 @pytest.mark.parametrize("view", ["neighbour", "target"])
 def test_gymnasium_view(view):
     check_env(ChaseOrWaitGymEnv(topology="ring", n_users=5, action_space=view), skip_render_check=True)
-    env = ChaseOrWaitGymEnv(topology="line", n_users=3, max_slots=5, action_space=view)
+    env = ChaseOrWaitGymEnv(topology="line", n_users=4, max_slots=5, action_space=view)
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"observation", "action_mask"}
-    assert env.action_space.n == (3 if view == "neighbour" else 3)
+    assert env.action_space.n == (3 if view == "neighbour" else 4)  # stay, left, right / every user
     while True:
         np.testing.assert_array_equal(env.action_masks(), obs["action_mask"].astype(bool))
         legal = np.flatnonzero(env.action_masks())
         obs, r, term, trunc, info = env.step(np.array(legal[-1]))
-        assert len(info["user_service"]) == 3 and sum(info["user_service"]) == r
+        assert len(info["user_service"]) == 4 and sum(info["user_service"]) == r
         if term or trunc:
             break
     copy = pickle.loads(pickle.dumps(env))

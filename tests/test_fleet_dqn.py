@@ -154,7 +154,7 @@ def test_independent_and_qmix_losses_train_every_weight(mixer):
     loss, _ = td_loss(learner, learner, batch, cfg)
     assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
-    assert all(p.grad is not None for p in learner.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in learner.parameters())
 
 
 def test_collector_reward_is_the_team_reward():
@@ -438,7 +438,7 @@ def test_the_per_target_head_reads_each_targets_own_entries_and_round_trips():
     learner, batch, cfg = _batch(cfg=FleetDQNConfig(**{**TINY.to_dict(), "q_head": "per_target"}))
     loss, _ = td_loss(learner, learner, batch, cfg)
     loss.backward()
-    assert all(p.grad is not None for p in learner.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in learner.parameters())
     with pytest.raises(ConfigError, match="^dueling applies to q_head = 'flat' only"):
         FleetDQNConfig(q_head="per_target", dueling=True).validated()
     with pytest.raises(ConfigError, match="^q_head must be one of"):
