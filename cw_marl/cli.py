@@ -566,57 +566,23 @@ def cmd_sweep(args: argparse.Namespace) -> None:
         sys.exit(1)
 
 
-def is_loopback(host: str) -> bool:
-    import ipaddress
-
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def read_token(path: str | None) -> str | None:
-    from pathlib import Path
-
-    if path is None:
-        return None
-    try:
-        token = Path(path).read_text().strip()
-    except OSError as exc:
-        raise CliError(f"--token-file {path}: {exc.strerror}") from None
-    if len(token) < 16 or any(c.isspace() for c in token):
-        raise CliError(f"--token-file {path}: the token must be one word of at least 16 characters")
-    return token
-
-
 def cmd_serve(args: argparse.Namespace) -> None:
-    from pathlib import Path
+    from cw_marl.serve.app import ServeSettings, read_token_file
 
-    from cw_marl.model.validation import check_int, check_real
-
-    if not Path(args.models).is_dir():
-        raise CliError(f"--models {args.models}: not a directory")
-    token = read_token(args.token_file)
-    if not is_loopback(args.host) and token is None:
-        raise CliError(f"--host {args.host}: binding a non-loopback address needs --token-file (every request "
-                       "must then carry the bearer token)")
-    check_int("port", args.port, 1, 65535)
-    check_int("max_sessions", args.max_sessions, 1)
-    check_real("idle_seconds", args.idle_seconds, 0.0, 1e9, low_open=True)
-    check_int("max_body_bytes", args.max_body_bytes, 256)
-    check_real("batch_wait_ms", args.batch_wait_ms, 0.0, 1000.0)
+    if args.batch_wait_ms > 1000:  # the command line's own, tighter limit (tests use longer waits)
+        raise CliError(f"batch_wait_ms must be in [0, 1000], got {args.batch_wait_ms}")
+    settings = ServeSettings(models_dir=args.models, token=read_token_file(args.token_file), host=args.host,
+                             port=args.port, max_sessions=args.max_sessions, idle_seconds=args.idle_seconds,
+                             max_body_bytes=args.max_body_bytes, batch_wait_ms=args.batch_wait_ms)
     import torch
     import uvicorn
 
-    from cw_marl.serve.app import ServeSettings, create_app
+    from cw_marl.serve.app import create_app
 
     torch.set_num_threads(1)  # micro-batches are small: one thread is fastest and leaves a core to uvicorn
 
-    app = create_app(ServeSettings(models_dir=Path(args.models), token=token, max_sessions=args.max_sessions,
-                                   idle_seconds=args.idle_seconds, max_body_bytes=args.max_body_bytes,
-                                   batch_wait_ms=args.batch_wait_ms))
+    app = create_app(settings)
+    token = settings.token
     n = len(app.state.store.models)
     if n == 0:
         raise CliError(f"--models {args.models}: no loadable checkpoint (*.pt) to serve")

@@ -31,6 +31,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from cw_marl.model.validation import ConfigError, check_int, check_real
 from cw_marl.serve.sessions import ServiceError, SessionStore, discover_models
 
 API_VERSION = "v1"
@@ -112,16 +113,73 @@ class Deleted(BaseModel):
     deleted: str
 
 
-@dataclass
+#: the longest micro-batch wait a service may be given, in milliseconds (the command line allows 1,000)
+MAX_BATCH_WAIT_MS = 60_000.0
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is this machine only (``localhost`` or a loopback address)."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def read_token_file(path: str | Path | None) -> str | None:
+    """The bearer token in ``path`` (None without a file): one word of at least 16 characters."""
+    if path is None:
+        return None
+    try:
+        token = Path(path).read_text().strip()
+    except OSError as exc:
+        raise ConfigError(f"token_file {path}: {exc.strerror}") from None
+    if len(token) < 16 or any(c.isspace() for c in token):
+        raise ConfigError(f"token_file {path}: the token must be one word of at least 16 characters")
+    return token
+
+
+@dataclass(frozen=True)
 class ServeSettings:
+    """Everything the service is started with, checked on construction (a one-line
+    :class:`~cw_marl.model.validation.ConfigError` naming the field), so ``create_app`` called from Python
+    gets the same rules as ``cw-marl serve``: a folder of models, a token of one word of 16 characters or
+    more, and a token wherever ``host`` is not loopback (every request must then carry it)."""
+
     models_dir: Path = Path("models")
     token: str | None = None
+    host: str = "127.0.0.1"     # where uvicorn binds (the rule above; create_app itself binds nothing)
+    port: int = 8000
     max_sessions: int = 1024
     idle_seconds: float = 900.0
     max_body_bytes: int = 1 << 20
     max_batch: int = 256
     batch_wait_ms: float = 1.0
     forward_thread: bool = True  # the forward pass in a worker thread, off the event loop
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "models_dir", Path(self.models_dir))
+        if not self.models_dir.is_dir():
+            raise ConfigError(f"models_dir {self.models_dir}: not a directory")
+        if self.token is not None and (not isinstance(self.token, str) or len(self.token) < 16
+                                       or any(c.isspace() for c in self.token)):
+            raise ConfigError("token: one word of at least 16 characters")
+        if not isinstance(self.host, str) or not self.host:
+            raise ConfigError(f"host must be a host name or address, got {self.host!r}")
+        if not is_loopback(self.host) and self.token is None:
+            raise ConfigError(f"host {self.host}: binding a non-loopback address needs a token (cw-marl serve "
+                              "--token-file F; every request must then carry the bearer token)")
+        check_int("port", self.port, 1, 65535)
+        check_int("max_sessions", self.max_sessions, 1)
+        check_real("idle_seconds", self.idle_seconds, 0.0, 1e9, low_open=True)
+        check_int("max_body_bytes", self.max_body_bytes, 256)
+        check_int("max_batch", self.max_batch, 1)
+        check_real("batch_wait_ms", self.batch_wait_ms, 0.0, MAX_BATCH_WAIT_MS)
+        if not isinstance(self.forward_thread, bool):
+            raise ConfigError(f"forward_thread must be true or false, got {self.forward_thread!r}")
 
 
 def _error(status: int, message: str) -> JSONResponse:
