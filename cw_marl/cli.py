@@ -312,86 +312,30 @@ TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uav
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    from cw_marl.learners.dqn_train import resolve_options, train
+    from cw_marl.learners.dqn_train import fit, resolve_training
+    from cw_marl.learners.offpolicy import check_minutes
     from cw_marl.learners.runs import TrainingError
 
     # defaults < --config file < explicit flags (the train parser's flags default to None: "not given")
-    run, world, cfg = resolve_options(args.config, {k: getattr(args, k) for k in TRAIN_FLAGS})
-    if args.minutes is not None:
-        from cw_marl.model.validation import check_real
-
-        check_real("minutes", args.minutes, 0.0, 1e6, low_open=True)
-    if world.n_uavs > 1 or args.mixer is not None or args.share_observations:
-        return _train_fleet(args, run, world, cfg)
+    run, world, cfg = resolve_training(args.config, {k: getattr(args, k) for k in TRAIN_FLAGS}, args.mixer,
+                                       args.share_observations)
+    check_minutes(args.minutes)
     try:
-        res = train(world, cfg, args.run or run, minutes=args.minutes, resume=args.resume, out=args.out,
-                    force=args.force, reference=not args.no_optimum, progress=not args.json)
+        res = fit(world, cfg, args.run or run, minutes=args.minutes, resume=args.resume, out=args.out,
+                  force=args.force, reference=not args.no_optimum, progress=not args.json)
     except TrainingError as exc:
         raise CliError(str(exc)) from None
     out = {"run": res.run, "run_dir": str(res.run_dir), "model": str(res.published or res.model_path),
-           "published": None if res.published is None else str(res.published), "frames": res.frames,
-           "slots": res.slots, "updates": res.updates, "best_eval_return": res.best_eval,
+           "published": None if res.published is None else str(res.published), "n_uavs": world.n_uavs,
+           "share_observations": world.share_observations, "mixer": getattr(cfg, "mixer", None),
+           "frames": res.frames, "slots": res.slots, "updates": res.updates, "best_eval_return": res.best_eval,
            "reference": res.reference,
            "learning_curve": None if res.learning_curve is None else str(res.learning_curve),
-           "seconds": round(res.seconds, 1), "slots_per_s": round(res.slots / max(res.seconds, 1e-9)),
-           "stopped_by": res.stopped_by}
+           "seconds": round(res.seconds, 1), "cpu_seconds": res.cpu_seconds,
+           "slots_per_s": round(res.slots / max(res.seconds, 1e-9)), "stopped_by": res.stopped_by}
     emit(out, args.json)
     if not args.json and res.published is None:
         print(f"publish it with: cw-marl promote {res.run_dir}   (to models/{res.run}.pt; --out PATH elsewhere)")
-
-
-def fleet_settings(args: argparse.Namespace, cfg, n_uavs: int) -> dict:
-    """The fleet learner's settings: its defaults < ``gamma`` and ``seed`` of the one-UAV resolution
-    (defaults < ``[learner]`` < flags) < the config file's ``[fleet_learner]`` table < the explicit
-    ``--gamma``, ``--seed`` and ``--mixer`` flags. Other ``[learner]`` keys are the one-UAV learner's and
-    are refused here rather than ignored."""
-    from cw_marl.learners.dqn_train import read_config, read_fleet_learner
-
-    out: dict = {"gamma": cfg.gamma, "seed": cfg.seed}
-    if args.config is not None:
-        one_uav = sorted(set(read_config(args.config)[2]) - {"gamma", "seed"})
-        if one_uav:
-            raise CliError(f"learner: {args.config} sets [learner] key(s) {one_uav}, the one-UAV learner's; a "
-                           f"fleet (--n-uavs {n_uavs}) reads its settings from a [fleet_learner] table")
-        out.update(read_fleet_learner(args.config))
-    for key in ("gamma", "seed", "mixer"):
-        if getattr(args, key, None) is not None:
-            out[key] = getattr(args, key)
-    return out
-
-
-def _train_fleet(args: argparse.Namespace, run: str, world, cfg) -> None:
-    """``cw-marl train --n-uavs M`` (M > 1): the learned fleet (cw_marl/learners/fleet_train.py), one shared
-    recurrent Q-network with VDN by default (docs/dqn.md, "Fleets")."""
-    from dataclasses import replace
-
-    from cw_marl.learners.fleet_dqn import FleetDQNConfig
-    from cw_marl.learners.fleet_train import train_fleet
-
-    if world.n_uavs < 2:
-        raise CliError(f"n_uavs: --mixer and --share-observations train a fleet, give --n-uavs >= 2 (got "
-                       f"{world.n_uavs})")
-    for flag, given in (("--network", args.network), ("--user-model", args.user_model)):
-        if given:
-            raise CliError(f"{flag}: a one-UAV network setting; the fleet (--n-uavs {world.n_uavs}) has its own "
-                           f"network, set in a [fleet_learner] table")
-    if args.share_observations:
-        world = replace(world, share_observations=True)
-    from cw_marl.learners.runs import TrainingError
-
-    fleet_cfg = FleetDQNConfig.from_dict(fleet_settings(args, cfg, world.n_uavs))
-    try:
-        res = train_fleet(world, fleet_cfg, args.run or run, minutes=args.minutes, resume=args.resume,
-                          progress=not args.json, out=args.out, force=args.force, reference=not args.no_optimum)
-    except TrainingError as exc:
-        raise CliError(str(exc)) from None
-    published = res.published
-    emit({"run": res.run, "run_dir": str(res.run_dir), "model": str(published or res.model_path),
-          "published": None if published is None else str(published), "n_uavs": world.n_uavs,
-          "share_observations": world.share_observations, "mixer": fleet_cfg.mixer, "frames": res.frames,
-          "updates": res.updates, "best_eval_return": res.best_eval, "reference": res.reference,
-          "learning_curve": None if res.learning_curve is None else str(res.learning_curve),
-          "seconds": round(res.seconds, 1), "stopped_by": res.stopped_by}, args.json)
 
 
 def cmd_promote(args: argparse.Namespace) -> None:

@@ -325,7 +325,7 @@ def test_cli_trains_a_fleet_evaluates_it_and_refuses_what_it_cannot_fly(tmp_path
     assert got["mean_return"] == pytest.approx(want, rel=1e-12)
     for argv, field in ((["evaluate", "--model", model, "--n-uavs", "3"], "n_uavs"),
                         (["train", "--n-users", "4", "--mixer", "vdn"], "n_uavs"),
-                        (["train", "--n-users", "4", "--n-uavs", "2", "--network", "mlp"], "--network"),
+                        (["train", "--n-users", "4", "--n-uavs", "2", "--network", "mlp"], "network"),
                         (["inspect", "--model", model, "--n-uavs", "3"], "n_uavs"),
                         (["train", "--n-users", "4", "--n-uavs", "2", "--out", model], "--out")):  # exists
         assert main(argv) == 2

@@ -18,6 +18,7 @@ import torch
 
 from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
 from cw_marl.learners import offpolicy
+from cw_marl.learners.config import OffPolicyConfig
 from cw_marl.learners.dqn import (
     Collector,
     DQNConfig,
@@ -131,6 +132,53 @@ def resolve_options(config: str | Path | None, flags: dict) -> tuple[str, WorldC
     if name is None:
         name = Path(config).stem if config is not None else f"{world.topology.name}{world.n_users}_cli_seed{cfg.seed}"
     return name, world, cfg
+
+
+def resolve_training(config: str | Path | None, flags: dict, mixer: str | None = None,
+                     share_observations: bool = False) -> tuple[str, WorldConfig, OffPolicyConfig]:
+    """What ``cw-marl train`` trains: the run name, the world and the learner config, one UAV's
+    (:class:`DQNConfig`, :func:`resolve_options`) or, where the world has ``n_uavs > 1`` or a fleet
+    option is given (``mixer``, ``share_observations``), the fleet's (:class:`FleetDQNConfig`).
+
+    The fleet's layers, lowest first: its defaults, ``gamma`` and ``seed`` of the one-UAV resolution
+    (defaults < ``[learner]`` < flags), the config file's ``[fleet_learner]`` table, then the explicit
+    ``gamma``, ``seed`` and ``mixer``. The one-UAV learner's other ``[learner]`` keys and its network flags
+    (``network``, ``user_model``) are refused for a fleet in one line rather than ignored."""
+    from dataclasses import replace
+
+    from cw_marl.learners.fleet_dqn import FleetDQNConfig
+
+    name, world, cfg = resolve_options(config, flags)
+    if world.n_uavs == 1 and mixer is None and not share_observations:
+        return name, world, cfg
+    if world.n_uavs < 2:
+        raise ConfigError(f"n_uavs: --mixer and --share-observations train a fleet, give --n-uavs >= 2 (got "
+                          f"{world.n_uavs})")
+    for key in ("network", "user_model"):
+        if flags.get(key):
+            raise ConfigError(f"{key}: a one-UAV network setting; the fleet (n_uavs = {world.n_uavs}) has its own "
+                              f"network, set in a [fleet_learner] table")
+    settings: dict = {"gamma": cfg.gamma, "seed": cfg.seed}
+    if config is not None:
+        one_uav = sorted(set(read_config(config)[2]) - {"gamma", "seed"})
+        if one_uav:
+            raise ConfigError(f"learner: {config} sets [learner] key(s) {one_uav}, the one-UAV learner's; a fleet "
+                              f"(n_uavs = {world.n_uavs}) reads its settings from a [fleet_learner] table")
+        settings.update(read_fleet_learner(config))
+    explicit = {"gamma": flags.get("gamma"), "seed": flags.get("seed"), "mixer": mixer}
+    settings.update({k: v for k, v in explicit.items() if v is not None})
+    if share_observations:
+        world = replace(world, share_observations=True)
+    return name, world, FleetDQNConfig.from_dict(settings)
+
+
+def fit(world: WorldConfig, cfg: OffPolicyConfig, name: str, **options) -> TrainResult:
+    """Train ``cfg``'s learner on ``world`` (:func:`train` for a :class:`DQNConfig`, the fleet's
+    ``train_fleet`` for a ``FleetDQNConfig``); ``options`` are :func:`cw_marl.learners.offpolicy.run`'s."""
+    from cw_marl.learners.fleet_train import FleetAlgorithm
+
+    algorithm = DQNAlgorithm if isinstance(cfg, DQNConfig) else FleetAlgorithm
+    return offpolicy.run(algorithm, world, cfg, name, **options)
 
 
 # ---------------------------------------------------------------------------------------- the algorithm
