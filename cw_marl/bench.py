@@ -269,6 +269,29 @@ def steady_training_rate(metrics_csv: Path) -> dict:
             "steady_seconds": round(dt, 1)}
 
 
+def bench_env(repeats: int = 3, slots: int | None = None) -> dict:
+    """``cw-marl bench env``: PettingZoo env slots/s in four views (the default neighbour actions with the
+    users listed, the target view, UAV-only agents, and the default per CPU second of this process, which
+    busy neighbours do not move) and the batched core's slots/s; best of ``repeats`` runs with the median
+    beside it. ``slots``: per PettingZoo run (default 20,000) and per batched run (default 500 steps of
+    B = 4096)."""
+    n = slots or 20_000
+    views = {"pettingzoo_slots_per_s": {},
+             "pettingzoo_target_view_slots_per_s": {"action_space": "target"},
+             "pettingzoo_uav_only_slots_per_s": {"passive_users": False},
+             "pettingzoo_cpu_slots_per_s": {"clock": "cpu"}}
+    best, median = {}, {}
+    for key, kw in views.items():
+        best[key], median[key] = best_of(repeats, lambda kw=kw: bench_pettingzoo(slots=n, **kw))
+    core_best, core_median = best_of(repeats, lambda: bench_batched_core(slots=slots or 500))
+    return {**{k: round(v) for k, v in best.items()}, "batched_env_slots_per_s": round(core_best),
+            "median": {**{k: round(v) for k, v in median.items()}, "batched_env_slots_per_s": round(core_median)},
+            "repeats": repeats,
+            "setup": "ring N=8, one UAV, travel_slots=2; PettingZoo env: default (action_space='neighbour', "
+                     "passive users listed), target view, UAV-only agents, the default per CPU second of "
+                     "this process; batched core B=4096"}
+
+
 def bench_train(frames: int = 300_000, draw: int | None = None, changes: dict | None = None) -> dict:
     """Recurrent DQN training throughput on the ring4_hetero config (B = 256 copies): decisions/s and env
     slots/s of the whole run (start, collection, replay, updates, the final evaluation), the same for the

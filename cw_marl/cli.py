@@ -119,23 +119,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
     if args.target != "train" and (args.draw is not None or args.frames is not None or args.set):
         raise CliError(f"--draw, --frames and --set are options of bench train, not of bench {args.target}")
     if args.target == "env":
-        slots = args.slots or 20_000
-        views = {"pettingzoo_slots_per_s": {},  # the default env: neighbour actions, users listed
-                 "pettingzoo_target_view_slots_per_s": {"action_space": "target"},
-                 "pettingzoo_uav_only_slots_per_s": {"passive_users": False},
-                 "pettingzoo_cpu_slots_per_s": {"clock": "cpu"}}  # per CPU second: robust to busy neighbours
-        best, median = {}, {}
-        for key, kw in views.items():
-            best[key], median[key] = bench.best_of(args.repeats,
-                                                   lambda kw=kw: bench.bench_pettingzoo(slots=slots, **kw))
-        core_best, core_median = bench.best_of(args.repeats,
-                                               lambda: bench.bench_batched_core(slots=args.slots or 500))
-        out = {**{k: round(v) for k, v in best.items()}, "batched_env_slots_per_s": round(core_best),
-               "median": {**{k: round(v) for k, v in median.items()}, "batched_env_slots_per_s": round(core_median)},
-               "repeats": args.repeats,
-               "setup": "ring N=8, one UAV, travel_slots=2; PettingZoo env: default (action_space='neighbour', "
-                        "passive users listed), target view, UAV-only agents, the default per CPU second of "
-                        "this process; batched core B=4096"}
+        out = bench.bench_env(repeats=args.repeats, slots=args.slots)
     elif args.target == "ppo":
         out = bench.bench_ppo(timesteps=args.timesteps)
     elif args.target == "train":

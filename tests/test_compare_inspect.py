@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -33,7 +34,10 @@ def test_compare_rows_and_the_optimum_bounds_everyone(small_compare):
     assert [(r.n_users, r.policy) for r in res.rows] == [(N, p) for N in (3, 4) for p in registry.compare_defaults()]
     for N in (3, 4):
         rows = {r.policy: r for r in res.rows if r.n_users == N}
-        assert rows["optimal"].fraction_of_optimal == pytest.approx(1.0)
+        # the optimum's Monte Carlo return agrees with its exact value (value iteration, in its detail)
+        opt = rows["optimal"]
+        exact = float(re.search(r"V=([0-9.]+)", opt.detail).group(1))
+        assert abs(opt.mean_return - exact) <= 2 * opt.ci95, (opt.mean_return, opt.ci95, exact)  # ~4 sigma
         for name, r in rows.items():
             if np.isnan(r.mean_return):
                 assert r.detail  # says why

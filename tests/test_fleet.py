@@ -334,8 +334,10 @@ def test_registry_builds_every_fleet_policy_and_the_team_optimum():
     for name in registry.FLEET_POLICIES:
         ev, detail = registry.run_policy(name, world, 0.9, s)
         assert ev is not None, (name, detail)
-        values[name] = ev.mean_return
+        values[name] = ev
     assert "team value iteration" in registry.make_policy("optimal", world, 0.9, s)[1]
+    best = values.pop("optimal")  # the exact team optimum: no rule beats it beyond the two CIs
+    assert all(ev.mean_return <= best.mean_return + ev.ci95 + best.ci95 for ev in values.values()), values
     with pytest.raises(registry.PolicyUnavailableError, match="ring"):
         registry.make_policy("spaced_round_robin", make_world("line", 4, n_uavs=2), 0.9, s)
 

@@ -106,13 +106,14 @@ def test_checkpoint_trained_on_four_users_runs_on_nine_and_on_a_line(tmp_path, c
         env = cw_marl.ChaseOrWaitEnv(**pol.env_config)
         obs, _ = env.reset(seed=0)
         pol.reset()
-        moves = 0
         for _ in range(60):
             mask = obs["uav_0"]["action_mask"]
             action = pol.act(obs)
-            assert mask[action["uav_0"]] == 1
-            assert pol.last_q_values.shape == (world.n_users,)
-            moves += action["uav_0"] != int(np.argmax(obs["uav_0"]["observation"][:world.n_users]))
+            q = pol.last_q_values
+            assert mask[action["uav_0"]] == 1 and q.shape == (world.n_users,)
+            # a finite Q-value for every legal target, every masked one below them, the action the best legal one
+            assert np.isfinite(q[mask == 1]).all() and np.all(q[mask == 0] < q[mask == 1].min())
+            assert q[action["uav_0"]] == q.max()
             obs, *_ = env.step(action)
     rc = main(["evaluate", "--model", str(res.model_path), "--n-users", "9", "--p", "0.2", "--q", "0.8",
                "--episodes", "256", "--json"])

@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -90,7 +91,9 @@ def test_serial_sweep_table(serial):
     table = pq.read_table(report.files["parquet"]).to_pylist()
     assert [r["key"] for r in table] == [r["key"] for r in rows]
     opt = [r for r in rows if r["policy"] == "optimal"]
-    assert all(float(r["fraction_of_optimal"]) == pytest.approx(1.0) for r in opt)
+    for r in opt:  # the optimum's Monte Carlo return agrees with its exact value (value iteration, in its detail)
+        exact = float(re.search(r"V=([0-9.]+)", r["detail"]).group(1))
+        assert abs(float(r["mean_return"]) - exact) <= 2 * float(r["ci95"]), r  # ~4 sigma
     assert all(Path(v).exists() for v in report.files.values())
 
 
