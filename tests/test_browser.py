@@ -12,8 +12,9 @@ has started):
 - ``save_recording()`` (the viewer's active recording encoded as RRD) reads back with the SDK as this
   recording: the same ids, entity paths and belief values as the file ``cw-marl inspect`` wrote;
 - a click on the time strip moves the viewer's time cursor (read back from ``viewer_state()``) to a slot where
-  the UAV is in flight; the screenshot there (``logs/episode_viewer.png``, the README's picture
-  ``docs/figures/episode_viewer.png``) has the UAV drawn in its colour (WebGL on SwiftShader).
+  the UAV is in flight; the screenshot there (in the test's folder, and at ``$CW_MARL_SCREENSHOT`` where
+  set: ``CW_MARL_SCREENSHOT=docs/figures/episode_viewer.png`` refreshes the README's picture) has the UAV
+  drawn in its colour (WebGL on SwiftShader).
 
 The browser is Debian's ``chromium`` (``make browser`` installs it where it is absent; ``$CW_MARL_CHROMIUM``
 names another); Playwright's own browser download is not used. Every request that leaves 127.0.0.1 is
@@ -41,7 +42,9 @@ import pytest
 from helpers import rerun_binary
 
 ROOT = Path(__file__).resolve().parents[1]
-SCREENSHOT = ROOT / "logs" / "episode_viewer.png"
+#: where the screenshot goes besides the test's own folder: ``$CW_MARL_SCREENSHOT`` (e.g. to refresh
+#: docs/figures/episode_viewer.png); unset, the test writes nothing outside tmp_path
+SCREENSHOT_COPY = os.environ.get("CW_MARL_SCREENSHOT")
 VIEWPORT = {"width": 1600, "height": 900}
 TIME_STRIP_Y = VIEWPORT["height"] - 14  # the collapsed time panel's strip, at the bottom of the page
 CHROMIUM_FLAGS = [
@@ -332,8 +335,10 @@ def test_inspect_recording_opens_in_headless_chromium(tmp_path):
             assert not page.evaluate("() => window._handle.has_panicked()")
         finally:
             context.close()
-    SCREENSHOT.parent.mkdir(exist_ok=True)
+    SCREENSHOT = tmp_path / "episode_viewer.png"
     SCREENSHOT.write_bytes(shot)
+    if SCREENSHOT_COPY:
+        Path(SCREENSHOT_COPY).write_bytes(shot)
     assert not errors, errors
 
     from PIL import Image

@@ -586,7 +586,11 @@ def FUZZ_SESSION(_cache={}):  # noqa: N802, B006 - one live session for the whol
 
 
 def test_fuzz_totals_and_still_healthy():
-    """Runs after the fuzz tests (file order): at least 1,000 generated requests, no 5xx, still healthy."""
+    """At least 1,000 generated requests, no 5xx, and the service still healthy. Whatever order the tests
+    run in: where the fuzz tests above have not run (yet), this test runs the act fuzz itself until 1,000
+    requests were made."""
+    while FUZZED["requests"] < 1000:
+        test_fuzz_act_with_a_live_session()  # hypothesis: max_examples generated bodies per call
     print(f"fuzzed requests: {FUZZED}")
     assert FUZZED["requests"] >= 1000 and FUZZED["5xx"] == 0, FUZZED
     assert call(FUZZ_APP, "GET", "/v1/health").json()["status"] == "ok"
