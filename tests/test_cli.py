@@ -14,7 +14,14 @@ def test_solve_two_user_json(capsys):
     assert d["method"] == "closed_form"
     assert d["regime"] == ["wait_to_move", "wait_to_move"] and d["k_th"] == [4, 4]
     assert set(d) >= {"b_th", "b_L", "b_H", "value_stationary"}
-    assert d["value_stationary"] == pytest.approx(5.4642, abs=1e-4)
+    # the closed form against value iteration, an independent algorithm, on the same world
+    from cw_marl.model import make_world
+    from cw_marl.solvers.belief_mdp import memory_cap_for
+    from cw_marl.solvers.value_iteration import solve
+
+    world = make_world("two_user", travel_slots=3, p=0.1, q=0.9)
+    vi = solve(world, 0.9, memory_cap_for(world, 1e-13), tolerance=1e-10)
+    assert d["value_stationary"] == pytest.approx(vi.value_stationary(), abs=1e-8)
 
 
 def test_solve_two_user_value_iteration_agrees(capsys):

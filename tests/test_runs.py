@@ -239,8 +239,12 @@ def test_explicit_flags_beat_the_toml_file_and_the_file_beats_the_defaults(tmp_p
 def test_a_run_logs_through_torchrl_and_draws_its_curve_with_the_exact_optimum(tmp_path, capsys):
     cfg = DQNConfig(**TINY)
     res = train(TWO_USER, cfg, "curve", logs_dir=tmp_path, progress=False, reference=True)
-    # the reference line is the closed-form optimum of this world (5.4642, as in test_cli)
-    assert res.reference["kind"] == "optimum" and res.reference["value"] == pytest.approx(5.4642, abs=1e-4)
+    # the reference line is this world's optimum: value iteration, independently of the solver it came from
+    from cw_marl.solvers.belief_mdp import memory_cap_for
+    from cw_marl.solvers.value_iteration import solve
+
+    vi = solve(TWO_USER, 0.9, memory_cap_for(TWO_USER, 1e-13), tolerance=1e-10).value_stationary()
+    assert res.reference["kind"] == "optimum" and res.reference["value"] == pytest.approx(vi, abs=1e-6)
     info = json.loads((res.run_dir / "run.json").read_text())
     assert info["reference"]["value"] == res.reference["value"] and info["status"] == "finished"
     evals = (res.run_dir / "evaluations.csv").read_text().strip().splitlines()

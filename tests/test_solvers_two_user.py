@@ -62,15 +62,19 @@ def test_closed_form_values_agree_along_k():
 
 
 def test_fig7_setting_numbers():
-    """Fig. 7 setting (n=3, p=0.1, q=0.9, gamma=0.9): k_th = 4, the optimum 5.4642 from the standard start."""
+    """Fig. 7 setting (n=3, p=0.1, q=0.9, gamma=0.9): value iteration's Q-values over an idle user agree with
+    the closed form of Section 4 (eqs. 6-11): the value at k = 3 and 4 slots since the other user was seen
+    idle is the larger Q-value, staying is better at k = 3 and moving at k = 4 (the closed form's k_th = 4),
+    and the optimum from the standard start is the same (5.46422 by both)."""
     vi = _vi(0.1, 0.9, 3, 0.9)
+    sol = cf.solve_two_user(0.1, 0.9, 3, 0.9)
     K = vi.space.K
-    q3 = vi.q_values(0, 0, digit_of(0, 3, K))[0]
+    q3 = vi.q_values(0, 0, digit_of(0, 3, K))[0]  # [stay, move]
     q4 = vi.q_values(0, 0, digit_of(0, 4, K))[0]
-    assert q3[0] == pytest.approx(3.5308, abs=1e-4) and q3[1] == pytest.approx(3.5113, abs=1e-4)
-    assert q4[1] - q4[0] == pytest.approx(0.0030, abs=1e-4)
-    assert vi.value_stationary() == pytest.approx(5.4642, abs=1e-4)
-    assert cf.solve_two_user(0.1, 0.9, 3, 0.9).k_th == (4, 4)
+    assert max(q3) == pytest.approx(sol.value(0, 0, 3), abs=1e-8)
+    assert max(q4) == pytest.approx(sol.value(0, 0, 4), abs=1e-8)
+    assert q3[0] > q3[1] and q4[1] > q4[0] and sol.k_th == (4, 4)
+    assert vi.value_stationary() == pytest.approx(sol.value_stationary(), abs=1e-8)
 
 
 def test_fig4_regimes_by_travel_time():
