@@ -249,6 +249,16 @@ def test_bound_at_128_users_has_the_json_keys_and_refuses_bad_flags():
     assert {"upper_bound", "bounds", "seconds"} <= set(out)
     assert out["upper_bound"] == min(out["bounds"].values())
     assert math.isfinite(out["upper_bound"]) and out["upper_bound"] > 0
+    # two-sided on this world: round robin, whose return is a lower bound on the optimum, is under the bound
+    # (valid) and within 3% of it (tight: on homogeneous rings the bound is near round robin's return, at
+    # N = 32 it is 5.3362 against 5.328, docs/RESULTS.md)
+    from cw_marl.evaluate import evaluate
+    from cw_marl.model import make_world
+    from cw_marl.policies.baselines import RoundRobin
+
+    rr = evaluate(make_world("ring", 128, 2, 0.2, 0.8), RoundRobin(k_th=0, tie_break="low"), 0.9, episodes=2000,
+                  seed=0)
+    assert rr.mean_return - 3 * rr.ci95 <= out["upper_bound"] <= 1.03 * (rr.mean_return + rr.ci95), (rr, out)
     for bad, field in ((["--gamma", "1.5"], "gamma"), (["--full-max-users", "40"], "full_max_users")):
         res = subprocess.run(cmd[:-3] + bad, capture_output=True, text=True)
         assert res.returncode == 2 and field in res.stderr and len(res.stderr.strip().splitlines()) == 1

@@ -17,6 +17,24 @@ from cw_marl.envs.gym_env import ChaseOrWaitGymEnv  # noqa: E402
 
 WORLD = dict(topology="ring", n_users=5, p=[0.1, 0.3, 0.2, 0.05, 0.25], q=0.8, obs_mode="memory", max_slots=100)
 SMALL = dict(net_arch=[32, 32])
+#: a world where waiting at the start is poor: user 0 is rarely active (stationary activity 0.02 / 0.72),
+#: its neighbours often (0.5 / 0.6), one slot away; a learner that does not learn to leave stays near
+#: always-stay's return
+COLD_START = dict(topology="ring", n_users=3, travel_slots=1, p=[0.02, 0.5, 0.5], q=[0.3, 0.9, 0.9],
+                  obs_mode="memory", max_slots=100)
+
+
+def _return_of(env, act, episodes: int = 5) -> float:
+    """The mean undiscounted episode return of ``act(obs) -> action`` (what ``evaluate_policy`` reports)."""
+    total = 0.0
+    for e in range(episodes):
+        obs, _ = env.reset(seed=100 + e)
+        done = False
+        while not done:
+            obs, r, term, trunc, _ = env.step(act(obs))
+            total += float(r)
+            done = term or trunc
+    return total / episodes
 
 
 @pytest.fixture(autouse=True)
@@ -35,14 +53,15 @@ def test_sb3_env_checker(view):
 @pytest.mark.slow
 def test_sb3_ppo_learns_on_the_default_view():
     """The default view never refuses an action: PPO samples Discrete(1 + max_degree) freely (it crashed at
-    slot 0 on the target view)."""
-    env = ChaseOrWaitGymEnv(**WORLD)
-    model = sb3.PPO("MultiInputPolicy", env, n_steps=256, batch_size=64, n_epochs=2, seed=0, device="cpu",
+    slot 0 on the target view). It learns: a short run leaves the cold start user, beating always-stay."""
+    env = ChaseOrWaitGymEnv(**COLD_START)
+    model = sb3.PPO("MultiInputPolicy", env, n_steps=256, batch_size=64, n_epochs=4, seed=0, device="cpu",
                     policy_kwargs=SMALL)
-    model.learn(2048)
-    assert model.num_timesteps >= 2048
-    mean, _ = evaluate_policy(model, env, n_eval_episodes=2)
-    assert np.isfinite(mean)
+    model.learn(4096)
+    assert model.num_timesteps >= 4096
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=5)
+    stay = _return_of(env, lambda obs: 0)  # action 0 = stay
+    assert mean > 2 * stay, (mean, stay)
 
 
 @pytest.mark.slow
@@ -53,6 +72,13 @@ def test_sb3_dqn_learns_on_the_default_view():
                     device="cpu", policy_kwargs=SMALL)
     model.learn(2500)
     assert model.num_timesteps >= 2500 and model.replay_buffer.size() >= 2000
+    # and it learns: a short run on the cold-start world beats always-stay
+    env = ChaseOrWaitGymEnv(**COLD_START)
+    model = sb3.DQN("MultiInputPolicy", env, learning_starts=500, buffer_size=10_000, train_freq=4,
+                    exploration_fraction=0.3, seed=0, device="cpu", policy_kwargs=SMALL)
+    model.learn(6000)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=5)
+    assert mean > 2 * _return_of(env, lambda obs: 0), mean
 
 
 @pytest.mark.slow
