@@ -353,7 +353,11 @@ def test_cli_compare_runs_a_shared_fleet(tmp_path):
     res = json.loads(out.stdout)
     assert res["worlds"][0]["n_uavs"] == 2 and res["worlds"][0]["share_observations"] is True
     assert [r["policy"] for r in res["rows"]] == ["optimal", "myopic", "myopic_coordinated", "partition"]
-    assert all(r["mean_return"] is not None for r in res["rows"])
+    rows = {r["policy"]: r for r in res["rows"]}
+    # every row has a return, and no rule is above the exact team optimum beyond the two CIs
+    assert all(isinstance(r["mean_return"], float) for r in rows.values())
+    best = rows.pop("optimal")
+    assert all(r["mean_return"] <= best["mean_return"] + r["ci95"] + best["ci95"] for r in rows.values()), rows
 
 
 @pytest.mark.parametrize("N,p,q", [(4, [0.3, 0.05], [0.9, 0.6]), (5, [0.2, 0.1, 0.3], [0.8, 0.7, 0.85])])
