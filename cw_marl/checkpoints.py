@@ -1,9 +1,10 @@
 """Checkpoints: what a ``.pt`` file is, how it becomes a policy, and how one is found for a world.
 
 This module is the one place that decides what kind of checkpoint a file is. :data:`FORMATS` maps each
-format (the file's ``"format"`` entry) to its version and to the loader that turns it into a
-:class:`~cw_marl.learners.loaded.LoadedPolicy`; every command, the registry, the policy service and
-``cw_marl.load_policy`` go through :func:`load`. A file of an unknown format, or of a format version this
+format (the file's ``"format"`` entry, with the version its writer declares) to the loader that turns it
+into a :class:`~cw_marl.learners.loaded.LoadedPolicy`; every command, the registry, the policy service
+and ``cw_marl.load_policy`` go through :func:`load`. (Each loader still checks that a file is its own
+format, so it refuses a wrong file when called directly.) A file of an unknown format, or of a format version this
 cw-marl does not read, is refused with one :class:`~cw_marl.model.validation.ConfigError` line; it is
 never half-loaded.
 
@@ -38,12 +39,18 @@ class Format:
         return getattr(importlib.import_module(module), name)(path, world)
 
 
-#: every checkpoint format, by its ``"format"`` entry
-FORMATS: dict[str, Format] = {f.name: f for f in (
-    Format("cw-marl-dqn", 1, "dqn", "cw_marl.learners.dqn_policy:LoadedDQNPolicy"),
-    Format("cw-marl-fleet-dqn", 1, "fleet_dqn", "cw_marl.learners.fleet_train:LoadedFleetPolicy",
-           ("world", "learner", "model", "n_uavs")),
-)}
+def _formats() -> dict[str, Format]:
+    from cw_marl.learners import dqn_policy, fleet_train
+
+    return {f.name: f for f in (
+        Format(dqn_policy.FORMAT, dqn_policy.FORMAT_VERSION, "dqn", "cw_marl.learners.dqn_policy:LoadedDQNPolicy"),
+        Format(fleet_train.FORMAT, fleet_train.FORMAT_VERSION, "fleet_dqn",
+               "cw_marl.learners.fleet_train:LoadedFleetPolicy", ("world", "learner", "model", "n_uavs")),
+    )}
+
+
+#: every checkpoint format, by its ``"format"`` entry (names and versions are their writers' constants)
+FORMATS: dict[str, Format] = _formats()
 
 
 def read(path: str | Path) -> dict:

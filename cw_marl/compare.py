@@ -298,7 +298,8 @@ def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: i
 
 
 def evaluate_checkpoint(path: Path, episodes: int, seed: int = 0):
-    """``(LoadedPolicy, Evaluation)``: a DQN checkpoint on its own world and gamma, from the standard start."""
+    """``(LoadedPolicy, Evaluation)``: a checkpoint (one UAV or a fleet) on its own world and gamma, from the
+    standard start."""
     from cw_marl.checkpoints import load
     from cw_marl.evaluate import evaluate
 

@@ -55,6 +55,11 @@ def test_resume_continues_a_killed_run_where_it_stopped(learner, tmp_path, monke
     monkeypatch.setattr(offpolicy, "evaluate", real)
     with pytest.raises(ConfigError, match="another env or learner config"):
         fit(world, type(cfg)(**{**cfg.to_dict(), "lr": 5e-4}), "r", logs_dir=tmp_path, resume=True, progress=False)
+    original = (run_dir / "last.pt").read_bytes()
+    torch.save({k: v for k, v in saved.items() if k != "rng"}, run_dir / "last.pt")  # an older writer's file
+    with pytest.raises(ConfigError, match=r"lacks \['rng'\]"):
+        fit(world, cfg, "r", logs_dir=tmp_path, resume=True, progress=False)
+    (run_dir / "last.pt").write_bytes(original)
     res = fit(world, cfg, "r", logs_dir=tmp_path, resume=True, progress=False)
     assert res.run_dir == run_dir and res.frames == cfg.total_frames
     assert res.updates > saved["updates"]

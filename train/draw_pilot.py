@@ -34,10 +34,10 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from cw_marl import registry  # noqa: E402
 from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
 from cw_marl.model import draws as world_draws  # noqa: E402
 from cw_marl.model.validation import ConfigError, parse_settings  # noqa: E402
-from cw_marl import registry  # noqa: E402
 
 #: the baselines the pilot compares with (the planner takes minutes per world: the study has it)
 BASELINES = ("always_move", "round_robin", "threshold", "whittle", "myopic")

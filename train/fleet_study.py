@@ -44,10 +44,10 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from cw_marl import registry  # noqa: E402
 from cw_marl.evaluate import Evaluation, evaluate, paired_ratio  # noqa: E402
 from cw_marl.model.config import make_world  # noqa: E402
 from cw_marl.model.draws import draw_users  # noqa: E402
-from cw_marl import registry  # noqa: E402
 
 GAMMA = 0.9
 TRAVEL_SLOTS = 2

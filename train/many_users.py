@@ -38,9 +38,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from cw_marl import registry  # noqa: E402
 from cw_marl.evaluate import Evaluation, evaluate, paired_ratio  # noqa: E402
 from cw_marl.model import draws as world_draws  # noqa: E402
-from cw_marl import registry  # noqa: E402
 
 #: the baselines: every policy of ``cw-marl compare``'s default table that needs no solver, no Q-table and
 #: no checkpoint (the exact optimum stops at N <= 5; tabular_q's tables do not fit these worlds)
@@ -381,8 +381,8 @@ def decision_latency_ms(model: Path, calls: int = LATENCY_CALLS, seed: int = 0) 
     on a one-copy core of the checkpoint's world, timing only the slots where the UAV decides."""
     import numpy as np
 
+    from cw_marl import load_policy
     from cw_marl.core import BatchedCore
-    from cw_marl.learners.dqn_policy import load_policy
 
     policy = load_policy(model).batched
     core = BatchedCore(policy.world, 1, np.random.default_rng(seed))

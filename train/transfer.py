@@ -209,7 +209,8 @@ def _ev(e) -> dict:
 
 def run_target(target: dict, args: argparse.Namespace, out: Path) -> dict:
     """Train (or reuse) the per_user network and the reference of one target, evaluate, write the result."""
-    from cw_marl.learners.dqn_policy import load_policy, read_checkpoint
+    from cw_marl import load_policy
+    from cw_marl.learners.dqn_policy import read_checkpoint
 
     world = world_draws.world(target)
     gamma = target["gamma"]

@@ -1,7 +1,8 @@
 """A fleet of UAVs that learn together: one recurrent Q-network shared by all ``M`` UAVs (CleanRL style).
 
-Read top to bottom: config, features, network, mixer, collector, loss. The training loop, checkpoints and
-the evaluator's policy are in :mod:`cw_marl.learners.fleet_train`; the choices in ``docs/dqn.md``, "Fleets".
+Read top to bottom: config, features, network, mixer, collector, loss. The algorithm the shared training
+loop (:mod:`cw_marl.learners.offpolicy`) runs, the checkpoints and the evaluator's policy are in
+:mod:`cw_marl.learners.fleet_train`; the choices in ``docs/dqn.md``, "Fleets".
 
 **Slot level, every UAV every slot.** The UAVs' decisions fall in different slots (one hovers while the
 other is in flight), so there is no common "decision" step for the team. Training therefore steps the

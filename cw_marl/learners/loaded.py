@@ -1,7 +1,7 @@
 """What every checkpoint becomes once loaded: one :class:`LoadedPolicy` type, whatever the learner.
 
 :func:`cw_marl.checkpoints.load` (and ``cw_marl.load_policy``) return one of its subclasses, chosen by the
-checkpoint's format in :data:`cw_marl.checkpoints.FORMATS`; nothing else looks at the format.
+checkpoint's format in :data:`cw_marl.checkpoints.FORMATS`, the one place that picks a loader by format.
 """
 
 from __future__ import annotations

@@ -66,6 +66,8 @@ EVAL_SEED, SELECT_SEED = 12345, 2718
 #: what the time reserved for the final evaluation and the selection is multiplied by (module docstring)
 SELECT_MARGIN = 1.25
 EVAL_FIELDS = ["frames", "slots", "updates", "seconds", "eval_return", "eval_ci95", "best_eval"]
+#: what a ``last.pt`` must hold to be resumed
+RESUME_KEYS = ("model", "target", "optimizer", "frames", "slots", "updates", "best_eval", "rng")
 METRIC_FIELDS = ["frames", "slots", "updates", "seconds", "frames_per_s", "slots_per_s", "epsilon", "lr", "loss",
                  "q_mean", "eval_return", "eval_ci95"]
 
@@ -188,6 +190,10 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         if not last_path.exists():
             raise ConfigError(f"--resume: no checkpoint at {last_path} to resume from")
         blob = algo.read_last(last_path)
+        missing = [k for k in RESUME_KEYS if k not in blob]
+        if missing:
+            raise ConfigError(f"--resume: {last_path} lacks {missing} (written by an older cw-marl); it cannot be "
+                              f"resumed, start a new run")
         if blob["world"] != world.env_kwargs() or blob["learner"] != cfg.to_dict():
             raise ConfigError(f"--resume: {last_path} was trained with another env or learner config")
         algo.online.load_state_dict(blob["model"])
@@ -199,6 +205,11 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         torch.set_rng_state(blob["rng"])
         info = read_run(run_dir)
         name = info["name"]
+        with (run_dir / "metrics.csv").open(newline="") as f:
+            header = next(csv.reader(f), None)
+        if header != METRIC_FIELDS:
+            raise ConfigError(f"--resume: {run_dir / 'metrics.csv'} has the columns of an older cw-marl ({header}); "
+                              f"start a new run")
     else:
         run_dir = new_run_dir(logs_dir, name)
         info = {"name": name, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "kind": algo.kind,

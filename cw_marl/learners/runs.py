@@ -99,8 +99,8 @@ def check_publish_target(out: str | Path, force: bool) -> Path:
 
 
 def publish_file(src: str | Path, out: str | Path, force: bool = False) -> Path:
-    """:func:`publish` without the checkpoint check (a Q-table of ``cw-marl tabular``): the same atomic copy,
-    never over an existing file without ``force``."""
+    """:func:`cw_marl.checkpoints.publish` without the checkpoint check (a Q-table of ``cw-marl tabular``):
+    the same atomic copy, never over an existing file without ``force``."""
     out = check_publish_target(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
@@ -125,7 +125,7 @@ def publish_file(src: str | Path, out: str | Path, force: bool = False) -> Path:
 class RunLogger:
     """The run's numbers through torchrl's loggers: ``CSVLogger`` always (``<run>/csv/scalars/NAME.csv``,
     lines ``step,value``), ``TensorboardLogger`` when ``tensorboard`` is installed (``<run>/tensorboard/``).
-    The step is the number of decisions (frames)."""
+    The step is the number of frames (decisions of one UAV, or slots of a fleet's env copies)."""
 
     def __init__(self, run_dir: Path):
         from torchrl.record.loggers import CSVLogger

@@ -9,7 +9,7 @@ unconditionally (no protection against a retry).
 
 **Micro-batching.** Concurrent ``act`` requests for one model are answered by one batched forward pass: a
 request joins the model's queue; the batch runs once its oldest request has waited ``max_wait_s`` (a loop
-timer) or ``max_batch`` have joined (an event), and one :func:`greedy_step` serves them all. The forward
+timer) or ``max_batch`` have joined (an event), and one ``policy.forward_rows`` call serves them all. The forward
 pass runs in one worker thread (with the creating thread's ``torch.get_num_threads()``), so the event loop
 keeps reading requests meanwhile; sessions are read by that thread and written only on the event loop,
 one batch of a model at a time, so they need no locks.

@@ -1,7 +1,7 @@
-"""Learning curves of recurrent DQN runs: evaluation return against decisions, with the reference line.
+"""Learning curves of training runs (one UAV or a fleet): evaluation return against frames, with the reference line.
 
 Reads only what a run wrote (``run.json`` and ``evaluations.csv`` in ``logs/runs/<name>-<time>/``, see
-:mod:`cw_marl.learners.dqn_train`): no training, solving or evaluation happens here. The reference line is
+:mod:`cw_marl.learners.offpolicy`): no training, solving or evaluation happens here. The reference line is
 the one the run stored: the exact optimum from the standard start where the world is solvable, or an upper
 bound, or none.
 """
