@@ -361,10 +361,12 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
            "horizon_slots": ev.horizon, "gamma": gamma, "hit_rate": ev.hit_rate}
     if args.vs_optimal:
         from cw_marl.compare import versus_optimal
+        from cw_marl.model.validation import check_real
         from cw_marl.registry import PolicyUnavailableError
 
+        check_real("state_budget", args.state_budget, 1.0, 1e9)
         try:
-            out.update(versus_optimal(world, gamma, ev, args.episodes, args.seed))
+            out.update(versus_optimal(world, gamma, ev, args.episodes, args.seed, args.state_budget))
         except PolicyUnavailableError as exc:
             raise CliError(f"--vs-optimal: {exc}") from None
     emit(out, args.json)
@@ -648,6 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (common random numbers)")
     p.add_argument("--vs-optimal", action="store_true",
                    help="also evaluate the exact optimum on the same seeds and report the ratio with its CI")
+    p.add_argument("--state-budget", type=float, default=3e7,
+                   help="--vs-optimal: the most belief states the solver may take (default 3e7, about 1 GiB)")
     p.add_argument("--json", action="store_true")
     add_world_flags(p)  # given ones override the checkpoint's world (per_user networks run on any N and graph)
     p.set_defaults(func=cmd_evaluate, topology=None, travel_slots=None, p=None, q=None, reward=None, n_uavs=None,

@@ -282,14 +282,15 @@ def write_outputs(result: CompareResult, out_dir: Path, title: str = "policies v
 
 
 # ------------------------------------------------------------------------------------ one checkpoint
-def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: int, seed: int) -> dict:
+def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: int, seed: int,
+                   state_budget: float | None = None) -> dict:
     """The exact optimum (:func:`~cw_marl.registry.optimal_policy`, its one cap rule) beside a
     Monte Carlo evaluation ``ev``, and the ratio of the two Monte Carlo means on common random numbers with
     a paired (delta-method) 95% CI. Raises :class:`PolicyUnavailableError` where the optimum is not solved."""
     from cw_marl.evaluate import evaluate
     from cw_marl.solvers.belief_mdp import MAX_EXACT_USERS
 
-    policy, sol = registry.optimal_policy(world, gamma, max_users=MAX_EXACT_USERS)
+    policy, sol = registry.optimal_policy(world, gamma, max_users=MAX_EXACT_USERS, state_budget=state_budget)
     opt = evaluate(world, policy, gamma, episodes=episodes, seed=seed)
     ratio, ci = paired_ratio(ev, opt)
     return {"optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,

@@ -73,9 +73,11 @@ class PolicySpec:
 
 
 # ------------------------------------------------------------------------------------ the optimum
-def optimal_cap(world: WorldConfig, max_users: int = DEFAULT_MAX_EXACT_USERS) -> int:
+def optimal_cap(world: WorldConfig, max_users: int = DEFAULT_MAX_EXACT_USERS, state_budget: float | None = None
+                ) -> int:
     """The memory cap of :func:`optimal_policy` on ``world`` (:data:`OPTIMAL_CAP_ERROR`), or
-    :class:`PolicyUnavailableError` where the exact solver is not run on it."""
+    :class:`PolicyUnavailableError` where the exact solver is not run on it: more users than ``max_users``,
+    or more belief states than ``state_budget`` (default the solver's, 3e7: about 1 GiB here)."""
     from cw_marl.solvers.api import DEFAULT_STATE_BUDGET
     from cw_marl.solvers.belief_mdp import memory_cap_for
     from cw_marl.solvers.memory import belief_state_count
@@ -84,22 +86,24 @@ def optimal_cap(world: WorldConfig, max_users: int = DEFAULT_MAX_EXACT_USERS) ->
         raise PolicyUnavailableError(f"not solved: the exact solver drives one UAV (n_uavs = {world.n_uavs})")
     if world.n_users > max_users:
         raise PolicyUnavailableError(f"not solved: N > {max_users} (raise --max-exact-users, up to 8)")
+    budget = DEFAULT_STATE_BUDGET if state_budget is None else state_budget
     K = memory_cap_for(world, OPTIMAL_CAP_ERROR)
     states = belief_state_count(world.n_users, K)
-    if states > DEFAULT_STATE_BUDGET:
+    if states > budget:
         raise PolicyUnavailableError(f"not solved: {states:,} states at K={K} (cap error {OPTIMAL_CAP_ERROR}), over "
-                                     f"the budget of {DEFAULT_STATE_BUDGET:,.0f}")
+                                     f"the budget of {budget:,.0f} (raise it with --state-budget)")
     return K
 
 
-def optimal_policy(world: WorldConfig, gamma: float, max_users: int = DEFAULT_MAX_EXACT_USERS):
+def optimal_policy(world: WorldConfig, gamma: float, max_users: int = DEFAULT_MAX_EXACT_USERS,
+                   state_budget: float | None = None):
     """The exact optimum as a batched policy: ``(TablePolicy, BeliefMDPSolution)``, value iteration to
     1e-7 at :func:`optimal_cap`. The one place the optimum is built (compare, sweeps, inspect,
     ``evaluate --vs-optimal`` and the figures)."""
     from cw_marl.policies.optimal import TablePolicy
     from cw_marl.solvers.value_iteration import solve
 
-    sol = solve(world, gamma, optimal_cap(world, max_users), tolerance=1e-7)
+    sol = solve(world, gamma, optimal_cap(world, max_users, state_budget), tolerance=1e-7)
     return TablePolicy(sol), sol
 
 

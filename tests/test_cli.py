@@ -1,6 +1,7 @@
 """The command line: stable JSON, one-line errors with exit code 2."""
 
 import json
+from pathlib import Path
 
 import pytest
 from helpers import run
@@ -171,3 +172,13 @@ def test_steady_training_rate_counts_only_collections_with_gradient_steps(tmp_pa
                    "steady_seconds": 1.0}
     path.write_text("frames,slots,updates,seconds\n2048,3000,0,9.0\n4096,6000,8,10.0\n")
     assert steady_training_rate(path) == {}
+
+
+def test_evaluate_vs_optimal_names_the_state_budget(capsys):
+    """A world over the solver's state budget is refused in one line that says how to raise it; a budget
+    that is no number of states is refused naming the field."""
+    model = str(Path(__file__).resolve().parents[1] / "models" / "ring4_hetero.pt")
+    rc, _, err = run(capsys, "evaluate", "--model", model, "--episodes", "50", "--vs-optimal", "--state-budget", "10")
+    assert rc == 2 and "over the budget of 10" in err and "--state-budget" in err and len(err.strip().splitlines()) == 1
+    rc, _, err = run(capsys, "evaluate", "--model", model, "--episodes", "50", "--vs-optimal", "--state-budget", "0")
+    assert rc == 2 and "state_budget" in err

@@ -6,6 +6,11 @@ the exact optimum on common random numbers (`cw-marl evaluate --vs-optimal`) and
 docs/RESULTS.md. Two runs at a time (one per core).
 
     python train/generalization.py --draws 12 --minutes 10
+    python train/generalization.py --draws 12 --minutes 10 --evaluate-only   # evaluate the drawK.pt trained
+
+``--state-budget`` is the exact solver's (``cw-marl evaluate --vs-optimal --state-budget``): 4e7 belief states
+by default, so draw 6 (a line of 5 users whose memory cap is 22 at cap error 3e-3: 34,188,010 states) is
+solved rather than skipped; it holds in memory here.
 """
 
 from __future__ import annotations
@@ -37,22 +42,31 @@ def draws(n: int, seed: int) -> list[dict]:
     return out
 
 
-def run_one(d: dict, minutes: float, out_dir: Path, episodes: int) -> dict:
+def run_one(d: dict, minutes: float, out_dir: Path, episodes: int, state_budget: float = 4e7,
+            evaluate_only: bool = False) -> dict:
     cli = [sys.executable, "-m", "cw_marl.cli"]
     flags = ["--topology", d["topology"], "--n-users", str(d["n_users"]), "--travel-slots", str(d["travel_slots"]),
              "--p", ",".join(map(str, d["p"])), "--q", ",".join(map(str, d["q"])), "--gamma", "0.9"]
     model = out_dir / f"draw{d['id']}.pt"
     # --force: the study replaces its own drawK.pt of an earlier run; --no-optimum: evaluate --vs-optimal solves
-    train = subprocess.run(cli + ["train", *flags, "--minutes", str(minutes), "--out", str(model), "--force",
-                                  "--no-optimum", "--run", f"generalization_draw{d['id']}", "--json"],
-                           cwd=ROOT, capture_output=True, text=True)
-    if train.returncode != 0:
-        return {**d, "error": train.stderr.strip().splitlines()[-1]}
+    run = f"generalization_draw{d['id']}"
+    if evaluate_only:  # the model an earlier run of this command trained, and what its run recorded
+        from cw_marl.learners.runs import find_run, read_run
+
+        trained = read_run(find_run(run, ROOT / "logs"))
+        if not model.is_file():
+            return {**d, "error": f"--evaluate-only: no {model}"}
+    else:
+        train = subprocess.run(cli + ["train", *flags, "--minutes", str(minutes), "--out", str(model), "--force",
+                                      "--no-optimum", "--run", run, "--json"], cwd=ROOT, capture_output=True, text=True)
+        if train.returncode != 0:
+            return {**d, "error": train.stderr.strip().splitlines()[-1]}
+        trained = json.loads(train.stdout)
     ev = subprocess.run(cli + ["evaluate", "--model", str(model), "--episodes", str(episodes), "--vs-optimal",
-                               "--json"], cwd=ROOT, capture_output=True, text=True)
+                               "--state-budget", str(state_budget), "--json"], cwd=ROOT, capture_output=True, text=True)
     if ev.returncode != 0:
         return {**d, "error": ev.stderr.strip().splitlines()[-1]}
-    return {**d, **json.loads(train.stdout), **json.loads(ev.stdout)}
+    return {**d, "frames": trained["frames"], **json.loads(ev.stdout)}
 
 
 def main() -> None:
@@ -63,12 +77,16 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="logs/generalization")
+    ap.add_argument("--state-budget", type=float, default=4e7, help="the exact solver's belief-state budget")
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="evaluate the drawK.pt of an earlier run of this command instead of training again")
     args = ap.parse_args()
     out_dir = ROOT / args.out
     out_dir.mkdir(parents=True, exist_ok=True)
     ds = draws(args.draws, args.seed)
     with ThreadPoolExecutor(args.workers) as pool:
-        results = list(pool.map(lambda d: run_one(d, args.minutes, out_dir, args.episodes), ds))
+        results = list(pool.map(lambda d: run_one(d, args.minutes, out_dir, args.episodes, args.state_budget,
+                                                  args.evaluate_only), ds))
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
     rows = ["| draw | topology | N | n | p | q | decisions trained | DQN / optimum |",
             "|---|---|---|---|---|---|---|---|"]
