@@ -209,11 +209,11 @@ def test_explicit_flags_beat_the_toml_file_and_the_file_beats_the_defaults(tmp_p
                    "q = [0.9, 0.8, 0.85, 0.75]\n[learner]\ngamma = 0.8\nseed = 5\nlr = 0.002\n")
     seen = {}
 
-    def fake_train(world, learner, run, **kw):
+    def fake_fit(world, learner, run, **kw):  # what cw-marl train runs (dqn_train.fit)
         seen.update(world=world, cfg=learner, run=run)
         raise ConfigError("stop here")
 
-    monkeypatch.setattr(dqn_train, "train", fake_train)
+    monkeypatch.setattr(dqn_train, "fit", fake_fit)
     assert main(["train", "--config", str(cfg)]) == 2
     assert seen["cfg"].seed == 5 and seen["cfg"].gamma == 0.8 and seen["world"].n_users == 4
     assert list(seen["world"].activity.p) == [0.1, 0.2, 0.15, 0.3]

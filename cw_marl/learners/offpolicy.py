@@ -205,9 +205,9 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         torch.set_rng_state(blob["rng"])
         info = read_run(run_dir)
         name = info["name"]
-        with (run_dir / "metrics.csv").open(newline="") as f:
-            header = next(csv.reader(f), None)
-        if header != METRIC_FIELDS:
+        metrics_path = run_dir / "metrics.csv"
+        header = next(csv.reader(metrics_path.open(newline="")), None) if metrics_path.exists() else None
+        if header is not None and header != METRIC_FIELDS:  # none: the run was killed before it wrote one
             raise ConfigError(f"--resume: {run_dir / 'metrics.csv'} has the columns of an older cw-marl ({header}); "
                               f"start a new run")
     else:
@@ -220,12 +220,12 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
 
     # --- env copies, collector and replay (a resumed run's copies start new episodes from their own seed)
     algo.start(cfg.seed + frames, frames)
-    new_files = not (run_dir / "metrics.csv").exists()
     metrics = (run_dir / "metrics.csv").open("a", newline="")
     evals = (run_dir / "evaluations.csv").open("a", newline="")
     writer, eval_writer = csv.writer(metrics), csv.writer(evals)
-    if new_files:
+    if metrics.tell() == 0:  # a new file (or one a killed run left empty): its header first
         writer.writerow(METRIC_FIELDS)
+    if evals.tell() == 0:
         eval_writer.writerow(EVAL_FIELDS)
     logger = RunLogger(run_dir)
     bar = None
