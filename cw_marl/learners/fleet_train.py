@@ -313,6 +313,6 @@ def train_fleet(world: WorldConfig, cfg: FleetDQNConfig, name: str, logs_dir: st
     """Train the fleet of ``world`` (``n_uavs`` >= 1) in a new run folder ``<logs_dir>/runs/<name>-<time>/``
     (or continue one with ``resume``): :func:`cw_marl.learners.offpolicy.run` with :class:`FleetAlgorithm`.
     ``reference`` draws the learning curve's reference line (:func:`cw_marl.learners.offpolicy.reference_line`:
-    the exact team optimum where M = 2 and N <= 5, else none)."""
+    the exact team optimum where M = 2 and N <= 5, else the smallest valid bound of :mod:`cw_marl.bounds`)."""
     return offpolicy.run(FleetAlgorithm, world, cfg, name, logs_dir=logs_dir, minutes=minutes, resume=resume,
                          progress=progress, out=out, force=force, reference=reference, clock=clock)

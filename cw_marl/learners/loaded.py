@@ -6,6 +6,7 @@ checkpoint's format in :data:`cw_marl.checkpoints.FORMATS`, the one place that p
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ import numpy as np
 from cw_marl.model.config import WorldConfig
 
 
-class LoadedPolicy:
+class LoadedPolicy(ABC):
     """A trained checkpoint ready to act.
 
     - ``world``: the world it flies (its own, or the one it was loaded for); ``gamma``: the discount it was
@@ -43,18 +44,22 @@ class LoadedPolicy:
     def gamma(self) -> float:
         return float(self.config.gamma)
 
+    @abstractmethod
     def reset(self, seed: int | None = None) -> None:
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def act(self, observations: dict) -> dict:
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def new_memory(self):
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def forward_rows(self, uav: np.ndarray, obs: np.ndarray, mask: np.ndarray, position: np.ndarray,
                      deciding: np.ndarray, memories: list, others: list | None = None
                      ) -> tuple[np.ndarray, np.ndarray, list]:
-        """Rows of single UAVs -> ``(target [B], q [B, N] unmasked or -inf where masked, next memories)``;
+        """Rows of single UAVs -> ``(target [B], q [B, N] (masked targets below every legal one), next memories)``;
         the memories given are not changed."""
-        raise NotImplementedError
+        ...

@@ -205,8 +205,10 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         torch.set_rng_state(blob["rng"])
         info = read_run(run_dir)
         name = info["name"]
-        metrics_path = run_dir / "metrics.csv"
-        header = next(csv.reader(metrics_path.open(newline="")), None) if metrics_path.exists() else None
+        header = None
+        if (run_dir / "metrics.csv").exists():
+            with (run_dir / "metrics.csv").open(newline="") as f:
+                header = next(csv.reader(f), None)
         if header is not None and header != METRIC_FIELDS:  # none: the run was killed before it wrote one
             raise ConfigError(f"--resume: {run_dir / 'metrics.csv'} has the columns of an older cw-marl ({header}); "
                               f"start a new run")
