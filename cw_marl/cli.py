@@ -137,6 +137,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = bench.bench_inspect()
     elif args.target == "compare":
         out = bench.bench_compare(episodes=2_000 if args.quick else 20_000)
+    elif args.target == "bound":
+        out = bench.bench_bound(bench.BOUND_DRAWS[:1] if args.quick else bench.BOUND_DRAWS)
     elif args.target == "serve":
         from cw_marl.serve.loadgen import bench_serve
 
@@ -223,7 +225,8 @@ def cmd_bound(args: argparse.Namespace) -> None:
             if isinstance(v, list):
                 setattr(args, key, [v[i % len(v)] for i in range(args.n_users)])
     world = world_from_args(args)
-    out = upper_bounds(world, check_gamma(args.gamma), full_max_users=args.full_max_users, progress=not args.json)
+    out = upper_bounds(world, check_gamma(args.gamma), full_max_users=args.full_max_users, progress=not args.json,
+                       coupled=not args.no_coupled, window=args.window, memory=args.memory)
     text = "\n".join([f"{'upper_bound':>15}: {out['upper_bound']:.6f} ({out['best']})"]
                      + [f"{k:>15}: {v:.6f}" for k, v in out["bounds"].items()]
                      + [f"{'seconds':>15}: {out['seconds']:.3f}"])
@@ -524,7 +527,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
 
 
-BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo", "compare")
+BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo", "compare", "bound")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -542,7 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slots", type=int, default=None, help="slots to time per run (default per target)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported, the median beside it")
     p.add_argument("--quick", action="store_true",
-                   help="solve: skip the ring N=6 case (about a minute); compare: 2,000 episodes, not 20,000")
+                   help="solve: skip the ring N=6 case (about a minute); compare: 2,000 episodes, not 20,000; "
+                        "bound: the ring of 128 users only (draw 12), not the line and the geometric graph")
     p.add_argument("--timesteps", type=int, default=200_000,
                    help="ppo: env steps of Stable-Baselines3 PPO training (a few minutes; needs the [rl] extra)")
     p.add_argument("--draw", type=int, default=None,
@@ -565,10 +569,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("bound", help="upper bounds on the optimum at any N: Lagrangian (Whittle) relaxations "
-                       "with travel, the fully observed MDP (small N)")
+                       "with travel, the position-coupled program, the fully observed MDP (small N)")
     add_world_flags(p)
     p.add_argument("--full-max-users", type=int, default=12,
                    help="solve the fully observed MDP up to this many users (N 2^N states, at most 16)")
+    p.add_argument("--window", type=int, default=None,
+                   help="coupled bound: each user sees the UAV's distance exactly up to this many slots "
+                        "(default 8; larger: tighter and slower)")
+    p.add_argument("--memory", type=int, default=None,
+                   help="coupled bound: at most this many slots since a user was seen are kept exactly (default 48)")
+    p.add_argument("--no-coupled", action="store_true", help="skip the position-coupled bound (one UAV only)")
     p.add_argument("--repeat", action="store_true", help="repeat --p/--q lists cyclically to --n-users")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bound)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 
+from cw_marl.bounds.coupled import DEFAULT_MEMORY, DEFAULT_WINDOW, ProgramTooLargeError, coupled_bound
 from cw_marl.bounds.fully_observed import MAX_FULL_USERS, fully_observed_bound
 from cw_marl.bounds.lagrangian import lagrangian_bound
 from cw_marl.model.config import WorldConfig
@@ -19,10 +20,19 @@ DEFAULT_FULL_MAX_USERS = 12
 
 
 def upper_bounds(world: WorldConfig, gamma: float, full_max_users: int = DEFAULT_FULL_MAX_USERS,
-                 progress: bool = False) -> dict:
-    """Every bound that applies to ``world`` (docs/theory.md, "Upper bounds on the optimum")."""
+                 progress: bool = False, coupled: bool = True, window: int | None = None,
+                 memory: int | None = None) -> dict:
+    """Every bound that applies to ``world`` (docs/theory.md, "Upper bounds on the optimum").
+
+    ``coupled``: also the position-coupled bound (one UAV; :mod:`cw_marl.bounds.coupled`) with ``window``
+    and ``memory`` (defaults :data:`~cw_marl.bounds.coupled.DEFAULT_WINDOW`, ``DEFAULT_MEMORY``). A
+    program too large for memory is skipped with its estimated size under the defaults, and refused
+    (``ValueError``) when ``window`` or ``memory`` was asked for."""
     gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
     full_max_users = check_int("full_max_users", full_max_users, 0, MAX_FULL_USERS)
+    asked = window is not None or memory is not None
+    window = check_int("window", DEFAULT_WINDOW if window is None else window, 1)
+    memory = check_int("memory", DEFAULT_MEMORY if memory is None else memory, 1)
     t0 = time.perf_counter()
     bounds: dict[str, float] = {}
     details: dict[str, dict | str] = {}
@@ -41,6 +51,22 @@ def upper_bounds(world: WorldConfig, gamma: float, full_max_users: int = DEFAULT
         fo = fully_observed_bound(world, gamma, progress=progress)
         bounds["fully_observed"] = fo.value
         details["fully_observed"] = {"sweeps": fo.sweeps, "iterate": fo.iterate, "seconds": fo.seconds}
+    if not coupled:
+        details["coupled"] = "skipped: not asked for"
+    elif world.n_uavs != 1:
+        details["coupled"] = (f"skipped: n_uavs = {world.n_uavs} (one UAV only: the bound ties every user to "
+                              f"one UAV's position)")
+    else:
+        try:
+            cb = coupled_bound(world, gamma, window=window, memory=memory, progress=progress)
+            bounds["coupled"] = cb.value
+            details["coupled"] = {"window": cb.window, "memory": cb.memory, "program_value": cb.lp_value,
+                                  "residual": cb.residual, "variables": cb.variables,
+                                  "constraints": cb.constraints, "seconds": cb.seconds}
+        except ProgramTooLargeError as exc:
+            if asked:
+                raise
+            details["coupled"] = f"skipped: {exc}"
     best = min(bounds, key=bounds.get)
     return {"upper_bound": bounds[best], "best": best, "bounds": bounds, "gamma": gamma,
             "n_users": world.n_users, "seconds": time.perf_counter() - t0, "details": details}
