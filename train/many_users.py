@@ -243,18 +243,21 @@ def tables(results: list[dict], out: Path) -> str:
                             "policy": name, "upper_bound": (r["bound"] or {}).get("upper_bound", ""),
                             **{k: row.get(k, "") for k in cols[5:11] if k != "upper_bound"},
                             "detail": row["detail"]})
-    lines = ["| draw | topology | N | gamma | travel | hot / sticky / fast | upper bound | best of planner + "
-             "baselines | DQN | DQN / best ± 95% CI | DQN / bound | decisions trained |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| draw | topology | N | gamma | travel | hot / sticky / fast | upper bound (which) | best of planner + "
+             "baselines | best / bound | DQN | DQN / best ± 95% CI | DQN / bound | decisions trained |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         d = r["draw"]
         kinds = "/".join(str(d["kinds"].count(k.name)) for k in world_draws.MIXTURE)
-        travel = f"n = {d['travel_slots']}" if "travel_slots" in d else f"1..4 (graph seed {d['graph_seed']})"
+        travel = (f"n = {d['travel_slots']}" if "travel_slots" in d else
+                  f"1..3 per edge (travel seed {d['travel_seed']})" if "travel_seed" in d else
+                  f"1..4 (graph seed {d['graph_seed']})")
         best, dqn = r["policies"][r["best"]], r["policies"].get("dqn", {})
-        ub = f"{r['bound']['upper_bound']:.3f}" if r["bound"] else "n/a"
+        ub = f"{r['bound']['upper_bound']:.3f} ({r['bound']['best']})" if r["bound"] else "n/a"
         dqn_ret = f"{dqn['mean_return']:.3f} ± {dqn['ci95']:.3f}" if "mean_return" in dqn else dqn.get("detail", "")
         lines.append(f"| {d['id']} | {d['topology']} | {d['n_users']} | {d['gamma']} | {travel} | {kinds} | {ub} | "
-                     f"{r['best']} {best['mean_return']:.3f} ± {best['ci95']:.3f} | {dqn_ret} | "
+                     f"{r['best']} {best['mean_return']:.3f} ± {best['ci95']:.3f} | "
+                     f"{_pct(best.get('fraction_of_bound'))} | {dqn_ret} | "
                      f"{_pct(r.get('dqn_fraction_of_best'), r.get('dqn_fraction_of_best_ci95'))} | "
                      f"{_pct(dqn.get('fraction_of_bound'))} | {r['train']['frames']:,} |")
     notes = sorted({n for r in results for n in r["notes"]})
@@ -550,6 +553,9 @@ def _one_thread() -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=world_draws.DESIGN_SIZE, help="the first DRAWS draws of the design")
+    ap.add_argument("--complete", type=int, default=len(world_draws.COMPLETE_USERS),
+                    help="and the first COMPLETE complete-graph draws (ids from "
+                         f"{world_draws.COMPLETE_FIRST_ID}: N = 32, 64, 128; 0 = none)")
     ap.add_argument("--only", default=None, help="comma-separated draw ids (of the first --draws) to run")
     ap.add_argument("--minutes", type=float, default=10.0, help="training per draw: one core's CPU minutes")
     ap.add_argument("--episodes", type=int, default=4000, help="evaluation episodes per policy (common random numbers)")
@@ -581,12 +587,15 @@ def main() -> None:
     if out.resolve().is_relative_to((ROOT / "models").resolve()):
         ap.error("--out must not be under models/ (the study never writes there)")
     out.mkdir(parents=True, exist_ok=True)
-    ds = world_draws.draws(args.draws, args.seed)
+    if args.complete < 0:
+        ap.error(f"--complete must be >= 0, got {args.complete}")
+    ds = world_draws.draws(args.draws, args.seed) + world_draws.complete_draws(args.complete, args.seed)
     if args.only:
         ids = {int(v) for v in args.only.split(",")}
         bad = sorted(ids - {d["id"] for d in ds})
         if bad:
-            ap.error(f"--only: no draw(s) {bad} among the first {args.draws}")
+            ap.error(f"--only: no draw(s) {bad} among the first {args.draws} and the {args.complete} complete "
+                     f"graph(s)")
         ds = [d for d in ds if d["id"] in ids]
     t0 = time.perf_counter()
     done = {d["id"]: r for d in ds if (r := finished(d, args, out)) is not None}

@@ -19,6 +19,12 @@ The kinds are shuffled over the users. Travel: a ring or line has one travel tim
 ``travel_slots ~ U{1, 2, 3}``; a geometric graph has travel slots from distance (1..4,
 :func:`cw_marl.model.topology.geometric`, its own ``graph_seed``). All of it is deterministic from the
 study seed: draw ``i`` uses ``numpy.random.default_rng([seed, i])``.
+
+**Complete graphs** (draws :data:`COMPLETE_FIRST_ID` and on, :func:`complete_draws`): every pair of users
+joined by one edge of ``U{1, 2, 3}`` travel slots (its own ``travel_seed``), N in :data:`COMPLETE_USERS`,
+the same users' recipe, and the discount the design gives a fourth topology (index 3). There any good user
+is one short flight from any other, so the upper bounds are tight (docs/theory.md, 6.4) and a policy is
+measured against a certificate, not only against other policies.
 """
 
 from __future__ import annotations
@@ -27,7 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cw_marl.model import topology
 from cw_marl.model.config import WorldConfig, make_world
+from cw_marl.model.topology import Topology
 from cw_marl.model.validation import check_int
 
 DRAW_USERS = (8, 16, 32, 64, 128)
@@ -41,6 +49,11 @@ STUDY_SEED = 2026
 HOT_FRACTION = 0.15
 #: ring / line travel slots are drawn uniformly from these
 RING_TRAVEL_SLOTS = (1, 2, 3)
+#: user counts of the complete-graph family, and the id of its first draw
+COMPLETE_USERS = (32, 64, 128)
+COMPLETE_FIRST_ID = 100
+#: travel slots of each complete-graph edge are drawn uniformly from these
+COMPLETE_TRAVEL_SLOTS = (1, 2, 3)
 
 
 @dataclass(frozen=True)
@@ -88,8 +101,16 @@ def draw(i: int, seed: int = STUDY_SEED) -> dict:
     ``gamma``, ``travel_slots`` or ``graph_seed``, ``kinds``, ``p``, ``q``). :func:`world` builds it."""
     i = check_int("draw", i, 0)
     seed = check_int("seed", seed, 0)
-    a, b = divmod(i % DESIGN_SIZE, len(DRAW_TOPOLOGIES))
     rng = np.random.default_rng([seed, i])
+    if i >= COMPLETE_FIRST_ID:
+        n_users = COMPLETE_USERS[(i - COMPLETE_FIRST_ID) % len(COMPLETE_USERS)]
+        a = DRAW_USERS.index(n_users)
+        out = {"id": i, "seed": seed, "topology": "complete", "n_users": n_users,
+               "gamma": DRAW_GAMMAS[(a + len(DRAW_TOPOLOGIES)) % len(DRAW_GAMMAS)],
+               "travel_seed": int(rng.integers(0, 2**31 - 1))}
+        out["kinds"], out["p"], out["q"] = draw_users(n_users, rng)
+        return out
+    a, b = divmod(i % DESIGN_SIZE, len(DRAW_TOPOLOGIES))
     topology = DRAW_TOPOLOGIES[b]
     n_users = DRAW_USERS[a]
     out: dict = {"id": i, "seed": seed, "topology": topology, "n_users": n_users,
@@ -107,7 +128,23 @@ def draws(n: int = DESIGN_SIZE, seed: int = STUDY_SEED) -> list[dict]:
     return [draw(i, seed) for i in range(check_int("draws", n, 1))]
 
 
+def complete_draws(n: int = len(COMPLETE_USERS), seed: int = STUDY_SEED) -> list[dict]:
+    """The first ``n`` complete-graph draws (ids from :data:`COMPLETE_FIRST_ID`; default: N = 32, 64, 128)."""
+    return [draw(COMPLETE_FIRST_ID + i, seed) for i in range(check_int("complete_draws", n, 0))]
+
+
+def complete_graph(n_users: int, travel_seed: int) -> Topology:
+    """Every pair of ``n_users`` users joined by an edge of ``U{1, 2, 3}`` travel slots (seeded)."""
+    n_users = check_int("n_users", n_users, 2)
+    rng = np.random.default_rng(check_int("travel_seed", travel_seed, 0))
+    pairs = [(i, j) for i in range(n_users) for j in range(i + 1, n_users)]
+    slots = rng.choice(COMPLETE_TRAVEL_SLOTS, size=len(pairs))
+    return topology.graph(n_users, [(i, j, int(n)) for (i, j), n in zip(pairs, slots, strict=True)], name="complete")
+
+
 def world(d: dict, max_slots: int = 200) -> WorldConfig:
     """The world of a draw (one UAV, reward 1, local observations)."""
+    if d["topology"] == "complete":
+        return make_world(complete_graph(d["n_users"], d["travel_seed"]), p=d["p"], q=d["q"], max_slots=max_slots)
     graph = {"graph_seed": d["graph_seed"]} if d["topology"] == "geometric" else {"travel_slots": d["travel_slots"]}
     return make_world(d["topology"], d["n_users"], p=d["p"], q=d["q"], max_slots=max_slots, **graph)
