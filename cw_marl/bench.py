@@ -510,3 +510,30 @@ def bench_compare(episodes: int = 20_000, seed: int = 0, gamma: float = 0.95, wo
                     "episodes (seed + 1) included; kernels compiled before timing; seconds: wall clock, "
                     "cpu_seconds: this process's CPU time (the machine may be shared: see the load average)")
     return out
+
+
+#: the worlds of ``cw-marl bench bound``: the many-users study's N = 128 draws (ring, line, geometric)
+BOUND_DRAWS = (12, 13, 14)
+
+
+def bench_bound(draw_ids: tuple[int, ...] = BOUND_DRAWS) -> dict:
+    """Seconds and value of every upper bound (``cw-marl bound``'s set) on the study's N = 128 worlds
+    (:mod:`cw_marl.model.draws`; draw 12 is the ring of 128 users with 3 travel slots per edge)."""
+    from cw_marl.bounds.api import upper_bounds
+    from cw_marl.model import draws
+
+    out: dict = {"worlds": {}}
+    for i in draw_ids:
+        d = draws.draw(i)
+        world = draws.world(d)
+        b = upper_bounds(world, d["gamma"], progress=True)
+        seconds = {k: round(v["seconds"], 3) for k, v in b["details"].items() if isinstance(v, dict)}
+        out["worlds"][f"draw{i}"] = {"topology": d["topology"], "n_users": d["n_users"], "gamma": d["gamma"],
+                                     "bounds": {k: round(v, 6) for k, v in b["bounds"].items()},
+                                     "seconds": seconds, "upper_bound": round(b["upper_bound"], 6),
+                                     "best": b["best"]}
+    out["load_average_1_5_15_min"] = [round(x, 2) for x in os.getloadavg()]
+    out["cpus"] = os.cpu_count()
+    out["setup"] = ("cw_marl.bounds.api.upper_bounds with its defaults (coupled: window 8, memory 48) on the "
+                    "many-users draws; seconds: wall clock per bound (the machine may be shared)")
+    return out
