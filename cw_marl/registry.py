@@ -236,6 +236,23 @@ def _whittle(world, gamma, s):
     return Whittle(gamma)
 
 
+def _head_for_best(world, gamma, s):
+    from cw_marl.policies.baselines import HeadForBest
+
+    return HeadForBest(gamma)
+
+
+def _planner_dqn(world, gamma, s):
+    """The rollout planner whose base is this world's DQN checkpoint (one-step improvement on the learner)."""
+    from cw_marl.policies.planner import RolloutPlanner, decision_latency
+
+    dqn, detail = make_policy("dqn", world, gamma, s)
+    planner = RolloutPlanner(world, gamma, dqn, seed=s.seed)
+    latency = decision_latency(RolloutPlanner(world, gamma, make_policy("dqn", world, gamma, s)[0], seed=s.seed + 2))
+    return planner, (f"rollout of the dqn ({detail}), {planner.rollouts} rollouts x {planner.horizon} slots, "
+                     f"{latency * 1e3:.1f} ms/decision (B=1)")
+
+
 def _random(world, gamma, s):
     from cw_marl.policies.baselines import RandomPolicy
 
@@ -263,6 +280,10 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
     PolicySpec("random", _simple(_random), (), "a uniformly random legal action", compare_default=True),
     PolicySpec("planner", "cw_marl.policies.planner:build_planner", ("search",),
                "rollouts of the best baseline from the exact belief, one-decision lookahead (issue 14)"),
+    PolicySpec("planner_dqn", _planner_dqn, ("load",),
+               "the planner with this world's DQN checkpoint as its base: one-step improvement on the learner"),
+    PolicySpec("head_for_best", _simple(_head_for_best), (),
+               "fly to the user where staying for ever is worth most, and stay (a planner base)"),
     # fleets (issue 15; cw_marl/policies/fleet.py): on a world with n_uavs > 1 the rules above are the
     # independent ones (each UAV on its own memory); these add coordination, parts or spacing
     PolicySpec("threshold_coordinated", "cw_marl.policies.fleet:build_threshold_coordinated", ("search",),

@@ -3,12 +3,15 @@ optimum (value iteration) where the optimum's choice is clear, and near it in re
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+import torch
 
 from cw_marl.core import BatchedCore
 from cw_marl.evaluate import evaluate, paired_ratio
-from cw_marl.model import make_world
+from cw_marl.model import line, make_world
 from cw_marl.policies.base import belief
 from cw_marl.policies.index import Whittle
 from cw_marl.policies.planner import RolloutPlanner, base_candidate, decision_latency
@@ -16,6 +19,7 @@ from cw_marl.registry import PolicySettings, PolicyUnavailableError, make_policy
 from cw_marl.solvers.value_iteration import solve
 
 pytestmark = pytest.mark.usefixtures("one_numba_thread")  # tests/conftest.py
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def run_slots(world, policy, batch: int, slots: int, seed: int = 0):
@@ -121,3 +125,57 @@ def test_registry_builds_the_planner_with_its_latency_and_refuses_fleets():
         make_policy("planner", make_world("ring", 4, 2, 0.2, 0.8, n_uavs=2), 0.9, PolicySettings(search_episodes=50))
     with pytest.raises(ValueError, match="rollouts"):
         RolloutPlanner(world, 0.9, Whittle(0.9), rollouts=0)
+
+
+# ----------------------------------------------------------------------- bases: head_for_best, a checkpoint
+def test_next_hops_follow_a_shortest_route():
+    from cw_marl.policies.baselines import next_hops
+
+    dist, hop = next_hops(line(4, [1, 3, 2]).travel)
+    np.testing.assert_array_equal(dist[0], [0, 1, 4, 6])
+    assert hop[0, 3] == 1 and hop[3, 0] == 2 and hop[2, 2] == 2
+
+
+def test_head_for_best_flies_to_the_best_stay_and_stays():
+    from cw_marl.policies.baselines import HeadForBest
+
+    # a line of 4: the start user and its neighbours are cold, user 3 is sticky and often active
+    world = make_world(line(4, 2), p=[0.05, 0.05, 0.05, 0.3], q=[0.2, 0.2, 0.2, 0.97])
+    pol = HeadForBest(0.95)
+    core = BatchedCore(world, 4, np.random.default_rng(0))
+    core.reset()
+    pol.reset(core)
+    at = []
+    for _ in range(60):
+        a = pol.act(core)
+        core.step(a)
+        at.append(core.position[:, 0].copy())
+    assert (np.array(at[-20:]) == 3).all()  # there after 3 edges of 2 slots, and staying
+
+
+def test_stay_value_of_head_for_best_is_the_sum_of_eq_3():
+    # the closed form in HeadForBest: sum_t gamma^t T^t(b) = b_H / (1 - gamma) + (b - b_H) / (1 - gamma rho)
+    p, q, g, b = 0.1, 0.85, 0.93, 0.9
+    rho, b_h = q - p, p / (1 - (q - p))
+    direct = sum(g ** t * (b_h + rho ** t * (b - b_h)) for t in range(2000))
+    assert b_h / (1 - g) + (b - b_h) / (1 - g * rho) == pytest.approx(direct, rel=1e-10)
+
+
+def test_a_checkpoint_base_forks_its_memory_for_the_rollouts():
+    from cw_marl.checkpoints import load
+
+    world = make_world("ring", 4, 2, 0.2, 0.8)
+    base = load(ROOT / "models" / "compare_ring4_homogeneous.pt").batched
+    core = BatchedCore(world, 3, np.random.default_rng(1))
+    core.reset()
+    base.reset(core)
+    for _ in range(5):
+        core.step(base.act(core))
+    fork = base.fork(np.array([2, 0]), 3)
+    assert torch.equal(fork.memory.state[:3], base.memory.state[[2, 2, 2]])
+    assert torch.equal(fork.memory.state[3:], base.memory.state[[0, 0, 0]])
+    fork.memory.state += 1  # a fork's memory is its own
+    assert not torch.equal(fork.memory.state[:1], base.memory.state[2:3])
+    planner = RolloutPlanner(world, 0.9, base, rollouts=8, seed=0)
+    ev = evaluate(world, planner, 0.9, episodes=8, seed=0)
+    assert np.isfinite(ev.mean_return) and planner.decisions > 0

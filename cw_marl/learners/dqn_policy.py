@@ -205,6 +205,23 @@ class DQNBatchedPolicy:
         self.memory = RecurrentMemory.fresh(batch, self.hidden_size, self.world.n_users, self.state_shape)
         self.last_q_values: np.ndarray | None = None  # [B, N] by target user, from the latest act()
 
+    def fork(self, rows: np.ndarray, repeats: int) -> DQNBatchedPolicy:
+        """A policy for simulated copies: copy ``rows[i]``'s memory, each ``repeats`` times in a row (the
+        planner's rollouts continue from the real history). The network is shared."""
+        out = DQNBatchedPolicy(self.world, self.net)
+        idx = torch.from_numpy(np.repeat(np.asarray(rows, dtype=np.int64), repeats))
+        out.memory = RecurrentMemory(*(getattr(self.memory, f)[idx].clone() for f in ("state", "elapsed", "previous",
+                                                                                      "first")))
+        out.last_q_values = None
+        return out
+
+    def took(self, actions: np.ndarray, position: np.ndarray, deciding: np.ndarray) -> None:
+        """Record that the copies ``deciding`` took ``actions`` [B] (not the ones :meth:`act` chose): the
+        slots of that decision are the memory's only action-dependent part."""
+        took = np.where(actions == position, 1, self.travel[position, actions])
+        self.memory.elapsed = torch.where(torch.from_numpy(np.asarray(deciding, dtype=bool)),
+                                          torch.from_numpy(took.astype(np.int64)), self.memory.elapsed)
+
     def act_arrays(self, obs: np.ndarray, mask: np.ndarray, position: np.ndarray, deciding: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
         """Actions ``[B]`` and Q-values ``[B, N]`` for local observations ``[B, D]`` and masks ``[B, N]``;

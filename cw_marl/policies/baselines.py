@@ -202,3 +202,54 @@ class AlwaysMove:
         out = np.where(move, ahead, core.position)
         self._came_from = np.where(move, core.position, self._came_from)
         return out
+
+
+def next_hops(travel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(dist [N, N], hop [N, N])``: shortest travel slots between users, and the first user on a
+    shortest route from ``z`` to ``j`` (``hop[z, z] = z``; ties to the lowest index)."""
+    from cw_marl.model.topology import shortest_travel
+
+    dist = shortest_travel(travel)
+    t = np.where(travel > 0, travel, np.inf).astype(np.float64)
+    via = t[:, :, None] + dist[None, :, :]  # [z, k, j]: first edge z -> k, then the shortest route k -> j
+    hop = np.argmin(via, axis=1)
+    np.fill_diagonal(hop, np.arange(len(travel)))
+    return dist, hop
+
+
+class HeadForBest:
+    """Fly to the user where staying for ever is worth most, and stay there (a planner base, issue 31).
+
+    At each decision over user ``z`` with beliefs ``b`` (eq. 3), the value of flying to ``j`` (``d =
+    dist(z, j)`` slots, 0 for ``z``) and staying for ever is ``gamma^d R (b_H / (1 - gamma) + (T^d(b_j) -
+    b_H) / (1 - gamma rho))`` (the discounted sum of ``T^t``, eq. 3, ``rho = q - p``); the UAV takes the
+    first edge of a shortest route to the best ``j``, or stays when ``j = z``. Re-decided at every
+    decision, so a user that turns out idle is left when another's value is higher."""
+
+    name = "head_for_best"
+
+    def __init__(self, gamma: float):
+        from cw_marl.model.validation import check_real
+
+        self.gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
+        self._world = None
+
+    def reset(self, core: BatchedCore) -> None:
+        if self._world is not core.world:
+            self._world = core.world
+            self._dist, self._hop = next_hops(core.world.topology.travel)
+
+    def act(self, core: BatchedCore) -> np.ndarray:
+        from cw_marl.policies.base import belief
+
+        self.reset(core)
+        act = core.world.activity
+        g = self.gamma
+        rho = act.q - act.p
+        d = self._dist[core.position]  # [B, M, N]
+        b = belief(core)
+        arrive = act.b_H + rho ** d * (b - act.b_H)
+        value = g ** d * core.world.reward * (act.b_H / (1 - g) + (arrive - act.b_H) / (1 - g * rho))
+        best = np.argmax(value, axis=-1)
+        out = self._hop[core.position, best]
+        return np.where(core.remaining == 0, out, core.position)

@@ -62,6 +62,7 @@ class RolloutPlanner:
     def reset(self, core: BatchedCore) -> None:
         if core.world.n_users != self.world.n_users or core.world.n_uavs != 1:
             raise ValueError("the planner was built for another world (number of users or UAVs)")
+        self.base.reset(core)
 
     # ----------------------------------------------------------------------------- planning
     def sample_users(self, core: BatchedCore, rows: np.ndarray) -> np.ndarray:
@@ -71,10 +72,13 @@ class RolloutPlanner:
         b = belief(core)[rows, 0, :]  # [D, N]
         return (self._rng.random((rows.size, self.rollouts, b.shape[1])) < b[:, None, :]).astype(np.int8)
 
-    def action_values(self, core: BatchedCore, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def action_values(self, core: BatchedCore, rows: np.ndarray, base: BatchedPolicy | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
         """``(targets [D, A], returns [D, A, R])`` for the copies ``rows`` of ``core`` (all hovering):
         the candidate targets (index 0 = stay; padding repeats stay and gets ``-inf``) and each one's
-        rollout returns (rollout ``r`` of every candidate shares its users and streams)."""
+        rollout returns (rollout ``r`` of every candidate shares its users and streams). ``base``: the
+        policy the rollouts follow (default the planner's; a base with memory passes its fork, made
+        before it saw this decision)."""
         topo = self.world.topology
         pos = core.position[rows, 0]
         targets = topo.action_targets[pos]  # [D, A]
@@ -105,6 +109,13 @@ class RolloutPlanner:
         discount = np.ones(S)
         elapsed = np.zeros(S, dtype=np.int64)
         action = first
+        # a base with memory (a recurrent checkpoint) continues from each row's real history; it sees the
+        # first decision (its memory moves) but the candidate is what is taken
+        if base is None:
+            base = self.base.fork(rows, A * R) if hasattr(self.base, "fork") else self.base
+        if hasattr(base, "took"):
+            base.act(sim)
+            base.took(first[:, 0], sim.position[:, 0], np.ones(S, dtype=bool))
         while True:
             r, slots = sim.step_decision(action)
             live = elapsed < self.horizon
@@ -113,7 +124,7 @@ class RolloutPlanner:
             elapsed += slots
             if elapsed.min() >= self.horizon:
                 break
-            action = self.base.act(sim)
+            action = base.act(sim)
         returns = ret.reshape(D, A, R)
         duplicate = (np.arange(A)[None, :] > 0) & (targets == pos[:, None])
         return targets, np.where(duplicate[..., None], -np.inf, returns)
@@ -142,12 +153,18 @@ class RolloutPlanner:
         plan = hovering & ((core.covered[:, 0] == 0) if self.stay_if_active else True)
         plan &= core.world.topology.stay_or_neighbour[core.position[:, 0]].sum(axis=1) > 1
         rows = np.flatnonzero(plan)
-        per_chunk = max(1, self.max_sim_copies // (self.world.topology.action_targets.shape[1] * self.rollouts))
-        base_action = self.base.act(core)[:, 0] if rows.size else None
-        for lo in range(0, rows.size, per_chunk):
-            chunk = rows[lo:lo + per_chunk]
-            targets, returns = self.action_values(core, chunk)
+        A = self.world.topology.action_targets.shape[1]
+        per_chunk = max(1, self.max_sim_copies // (A * self.rollouts))
+        chunks = [rows[lo:lo + per_chunk] for lo in range(0, rows.size, per_chunk)]
+        # a base with memory: fork it for the rollouts before it sees this slot, and let it see every slot
+        stateful = hasattr(self.base, "fork")
+        forks = [self.base.fork(c, A * self.rollouts) if stateful else self.base for c in chunks]
+        base_action = self.base.act(core)[:, 0] if (rows.size or stateful) else None
+        for chunk, base in zip(chunks, forks, strict=True):
+            targets, returns = self.action_values(core, chunk, base)
             out[chunk, 0] = self.choose(targets, returns, base_action[chunk])
+        if hasattr(self.base, "took"):
+            self.base.took(out[:, 0], core.position[:, 0], hovering)
         self.decisions += int(rows.size)
         self.planning_seconds += time.perf_counter() - t0
         return out
@@ -171,11 +188,11 @@ def decision_latency(planner: RolloutPlanner, decisions: int = 20, seed: int = 0
     return float(np.median(times)) if times else 0.0
 
 
-BASE_CANDIDATES = ("whittle", "myopic", "round_robin", "round_robin_high", "always_stay")
+BASE_CANDIDATES = ("whittle", "myopic", "round_robin", "round_robin_high", "always_stay", "head_for_best")
 
 
 def base_candidate(name: str, gamma: float) -> BatchedPolicy:
-    from cw_marl.policies.baselines import AlwaysStay, RoundRobin
+    from cw_marl.policies.baselines import AlwaysStay, HeadForBest, RoundRobin
     from cw_marl.policies.index import Myopic, Whittle
 
     if name == "whittle":
@@ -188,6 +205,8 @@ def base_candidate(name: str, gamma: float) -> BatchedPolicy:
         return RoundRobin(tie_break="high")
     if name == "always_stay":
         return AlwaysStay()
+    if name == "head_for_best":
+        return HeadForBest(gamma)
     raise ValueError(f"base must be one of {', '.join(BASE_CANDIDATES)}, got {name!r}")
 
 
