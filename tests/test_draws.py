@@ -37,3 +37,16 @@ def test_complete_graph_refuses_bad_input():
         draws.complete_graph(4, -1)
     with pytest.raises(ValueError, match="n_users"):
         draws.complete_graph(1, 0)
+
+
+def test_a_complete_graph_round_trips_like_a_checkpoints_world():
+    from cw_marl.model import make_world
+
+    world = draws.world(draws.draw(100))
+    again = make_world(**world.env_kwargs())  # what a checkpoint records and loads
+    assert again.topology.name == "complete"
+    np.testing.assert_array_equal(again.topology.travel, world.topology.travel)
+    small = make_world("complete", 4, [1, 2, 3, 1, 2, 3], 0.2, 0.8)  # per edge: (0,1), (0,2), ..., (2,3)
+    assert small.topology.travel[0, 3] == 3 and small.topology.travel[2, 3] == 3 and small.topology.max_degree == 3
+    with pytest.raises(ValueError, match="n_users is required"):
+        make_world("complete", None, 2, 0.2, 0.8)

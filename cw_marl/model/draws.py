@@ -137,9 +137,8 @@ def complete_graph(n_users: int, travel_seed: int) -> Topology:
     """Every pair of ``n_users`` users joined by an edge of ``U{1, 2, 3}`` travel slots (seeded)."""
     n_users = check_int("n_users", n_users, 2)
     rng = np.random.default_rng(check_int("travel_seed", travel_seed, 0))
-    pairs = [(i, j) for i in range(n_users) for j in range(i + 1, n_users)]
-    slots = rng.choice(COMPLETE_TRAVEL_SLOTS, size=len(pairs))
-    return topology.graph(n_users, [(i, j, int(n)) for (i, j), n in zip(pairs, slots, strict=True)], name="complete")
+    slots = rng.choice(COMPLETE_TRAVEL_SLOTS, size=n_users * (n_users - 1) // 2)
+    return topology.complete(n_users, [int(n) for n in slots])
 
 
 def world(d: dict, max_slots: int = 200) -> WorldConfig:

@@ -24,7 +24,7 @@ import numpy as np
 
 from cw_marl.model.validation import ConfigError, check_int, check_real
 
-TOPOLOGY_NAMES = ("two_user", "line", "ring", "graph", "geometric", "grid")
+TOPOLOGY_NAMES = ("two_user", "line", "ring", "graph", "geometric", "grid", "complete")
 #: travel slots of an edge where none is given (line, ring, two_user, grid, a graph's ``(i, j)`` edges)
 DEFAULT_TRAVEL_SLOTS = 2
 #: ``geometric``: the travel slots of an edge as long as the connection radius, so slots lie in 1..4
@@ -167,6 +167,15 @@ def graph(n_users: int, edges: Iterable[Sequence[int]], travel_slots: int = DEFA
                     _circle(n_users) if positions is None else _check_positions(positions, n_users))
     _check_connected(topo)
     return topo
+
+
+def complete(n_users: int, travel_slots: int | Sequence[int] = DEFAULT_TRAVEL_SLOTS) -> Topology:
+    """Every pair of users joined by one edge; ``travel_slots``: one for all edges or one per edge, in the
+    order ``(0, 1), (0, 2), ..., (N - 2, N - 1)``. Drawn with the users on a circle."""
+    n_users = check_int("n_users", n_users, 2)
+    pairs = [(i, j) for i in range(n_users) for j in range(i + 1, n_users)]
+    slots = _edge_slots(travel_slots, len(pairs))
+    return graph(n_users, [(i, j, n) for (i, j), n in zip(pairs, slots, strict=True)], name="complete")
 
 
 def _check_positions(positions, n_users: int) -> np.ndarray:
@@ -334,7 +343,8 @@ def make_topology(topology: str | Topology, n_users: int | None = None,
       is the slots of a two-entry edge;
     - ``"geometric"``: ``n_users``, ``graph_seed`` (default 0), ``travel_slots`` = the slots of the longest
       edge (default :data:`GEOMETRIC_TRAVEL_SLOTS`); see :func:`geometric`;
-    - ``"grid"``: ``grid`` = ``"ROWSxCOLS"`` or ``[rows, cols]`` (``n_users``, if given, must be rows x cols).
+    - ``"grid"``: ``grid`` = ``"ROWSxCOLS"`` or ``[rows, cols]`` (``n_users``, if given, must be rows x cols);
+    - ``"complete"``: ``n_users`` and ``travel_slots`` (one, or one per edge in :func:`complete`'s order).
     """
     given = {"edges": edges, "graph_seed": graph_seed, "grid": grid}
     owner = {"edges": "graph", "graph_seed": "geometric", "grid": "grid"}
@@ -364,6 +374,10 @@ def make_topology(topology: str | Topology, n_users: int | None = None,
             raise ConfigError("travel_slots of topology 'geometric' is one integer (the slots of its longest edge), "
                               f"got a list of {len(slots)}")
         return geometric(n_users, 0 if graph_seed is None else graph_seed, slots)
+    if topology == "complete":
+        if n_users is None:
+            raise ConfigError("n_users is required for topology 'complete' (an integer >= 2)")
+        return complete(n_users, _default_slots(travel_slots))
     if topology == "grid":
         if grid is None:
             raise ConfigError("grid is required for topology 'grid': ROWSxCOLS, e.g. 4x8")
