@@ -53,11 +53,11 @@ DEFAULT_WINDOW = 8
 DEFAULT_MEMORY = 48
 #: a user's memory is the fewest slots ``K`` with ``(q - p)^K <= MEMORY_TOLERANCE`` (at most the cap)
 MEMORY_TOLERANCE = 1e-4
-#: the linear program is refused beyond this many nonzeros (about 250 bytes each in HiGHS' interior point
-#: method with its factorisation, measured on this machine): 8 GiB
-MAX_NONZEROS = 32_000_000
-#: bytes per nonzero of the program, for the estimate printed with a refusal
-BYTES_PER_NONZERO = 250
+#: bytes of peak memory per nonzero of the program (building it and HiGHS' dual simplex together): 503 and 524
+#: on the study's draws 12 and 13 (0.42M and 0.47M nonzeros), rounded up
+BYTES_PER_NONZERO = 550
+#: the program is refused beyond this many nonzeros: about 8 GiB at BYTES_PER_NONZERO
+MAX_NONZEROS = 16_000_000
 #: HiGHS dual simplex: on the study's N = 128 worlds 3-5x faster than its interior point method here, and its
 #: duals come from a vertex (exact complementary slackness)
 _METHOD = "highs-ds"
@@ -212,18 +212,20 @@ def _build_guard(world: WorldConfig, window: int, memory: int) -> None:
     """Refuse before building when the users' state tables alone would be too large."""
     U = 2 * memory_of(world.activity.p, world.activity.q, memory) + 1
     cells = int((2 + (2 * window + 1) * U).sum())
-    if cells > MAX_NONZEROS:
+    if 4 * cells > MAX_NONZEROS:  # every state has an action of at least 4 nonzeros
         raise ProgramTooLargeError(f"window={window}, memory={memory} on N={world.n_users}: the users' state tables "
-                              f"alone would hold {cells:.3g} cells (~{cells * BYTES_PER_NONZERO / 2**30:.1f} GiB "
-                              f"as a program), more than {MAX_NONZEROS:.3g}; use a smaller --window or --memory")
+                                   f"alone would hold {cells:.3g} states (at least {4 * cells:.3g} nonzeros, "
+                                   f"~{4 * cells * BYTES_PER_NONZERO / 2**30:.1f} GiB), more than {MAX_NONZEROS:.3g} "
+                                   f"nonzeros; use a smaller --window or --memory")
 
 
 def _size_guard(nonzeros: int, window: int, memory: int, n_users: int) -> None:
     if nonzeros > MAX_NONZEROS:
-        raise ProgramTooLargeError(f"window={window}, memory={memory} on N={n_users}: the position-coupled program has "
-                              f"{nonzeros:.3g} nonzeros (~{nonzeros * BYTES_PER_NONZERO / 2**30:.1f} GiB to solve), "
-                              f"more than {MAX_NONZEROS:.3g} (~{MAX_NONZEROS * BYTES_PER_NONZERO / 2**30:.0f} GiB); "
-                              f"use a smaller --window or --memory")
+        raise ProgramTooLargeError(f"window={window}, memory={memory} on N={n_users}: the position-coupled program "
+                                   f"has {nonzeros:.3g} nonzeros (~{nonzeros * BYTES_PER_NONZERO / 2**30:.1f} GiB to "
+                                   f"solve), more than {MAX_NONZEROS:.3g} (~"
+                                   f"{MAX_NONZEROS * BYTES_PER_NONZERO / 2**30:.0f} GiB); use a smaller --window or "
+                                   f"--memory")
 
 
 def coupled_bound(world: WorldConfig, gamma: float, window: int = DEFAULT_WINDOW, memory: int = DEFAULT_MEMORY,
