@@ -10,8 +10,8 @@ optimum, so the slack is an upper bound on how far the optimum can be from the b
 planner's returns come from ``train/many_users.py``, which reports them against the same bounds.
 
 Writes ``OUT/draw<i>.json`` per world (resumable: a finished world is skipped when its settings match),
-``OUT/results.json`` and ``OUT/results.md``; ``--write-docs`` puts the table into docs/RESULTS.md (section
-``bound_study``).
+``OUT/results.json`` and ``OUT/results.md``; ``--write-docs`` puts the table into
+docs/notes/results_detail.md (section ``bound_study``; docs/RESULTS.md holds the headline).
 
     python train/bound_study.py --workers 2 --write-docs          # draws 12-14 and 100-102
     python train/bound_study.py --only 3,100 --episodes 500 --out logs/bound_study_smoke
@@ -91,7 +91,7 @@ def report(results: list[dict], cmd: str) -> str:
         cells = []
         for n in names:
             v = r["bounds"].get(n)
-            cells.append("n/a" if v is None else f"{v:.3f} ({100 * r['slack'][n]:.1f}%)")
+            cells.append("n/a" if v is None else f"{v:.3f} ({100 * r['slack'][n]:.2f}%)")
         sec = r["bound_seconds"].get("coupled")
         best = r["policies"][r["best"]]
         lines.append(f"| {d['id']} | {d['topology']} | {d['n_users']} | {d['gamma']} | {r['best']} "
@@ -110,7 +110,7 @@ def main() -> None:
     ap.add_argument("--memory", type=int, default=None, help="coupled bound's memory cap (default: its own)")
     ap.add_argument("--workers", type=int, default=1, help="worlds run side by side (one process each)")
     ap.add_argument("--out", default="logs/bound_study")
-    ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md")
+    ap.add_argument("--write-docs", action="store_true", help="write the table into docs/notes/results_detail.md")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
     if args.workers < 1 or args.episodes < 2:
@@ -149,7 +149,7 @@ def main() -> None:
     if args.write_docs:
         from cw_marl.viz.results_doc import write_section
 
-        write_section(ROOT / "docs" / "RESULTS.md", "bound_study",
+        write_section(ROOT / "docs" / "notes" / "results_detail.md", "bound_study",
                       "## How tight are the bounds at N = 128? (issue 31)\n\n" + md)
     print(md)
 

@@ -486,23 +486,26 @@ def cost_table(costs: list[dict]) -> str:
 
 
 def cost_notes(workers: int) -> str:
-    """How the cost columns were measured (the text under the cost table)."""
+    """How the cost columns were measured (the short text under the cost table). In full: the columns are
+    computed at report time from each draw's checkpoint (``best.pt``) and run folder. Decisions/s and
+    slots/s: the run's decisions (frames) and env slots over its training CPU time (one core; the
+    ``--minutes`` budget; its wall time where a run stopped otherwise), evaluations during training
+    included. Parameters: the elements of every tensor of the checkpoint's ``model`` state dict. Replay
+    memory: the ``make_replay`` storage plus the episode-opening ``make_opening_replay`` one, of the
+    checkpoint's DQNConfig, given their full shapes from one collected batch on torch's meta device, tensors'
+    bytes summed (what the buffers hold once full). Decision latency: median of ``LATENCY_CALLS`` greedy
+    decisions, batch 1, one torch thread, through ``load_policy(...).batched.act`` (the evaluator's path),
+    measured now. Minutes to 98%: wall minutes from the start of training (its budget counts CPU time, so on
+    busy cores the wall minutes run longer) to the first evaluation (``evaluations.csv``) with at least
+    ``TIME_TO_FRACTION`` of the run's best evaluation return (training-time evaluations use their own
+    episodes)."""
     side = f"{workers} worlds side by side, one core each" if workers > 1 else "one world at a time"
     return " ".join((
-        "Cost columns are computed at report time from each draw's checkpoint (`best.pt`) and run folder; the",
-        f"training numbers were measured while the study ran ({side}, on cores shared with other work: noisy).",
-        "Decisions/s and slots/s: the run's decisions (frames) and env slots over its training CPU time",
-        "(one core; the `--minutes` budget; its wall time where a run stopped otherwise), evaluations during",
-        "training included. Parameters: the elements of every tensor of the checkpoint's",
-        "`model` state dict. Replay memory: the `make_replay` storage plus the episode-opening",
-        "`make_opening_replay` one, of the checkpoint's DQNConfig, given their full shapes from one collected",
-        "batch on torch's meta device, tensors' bytes summed (what the buffers hold once full). Decision",
-        f"latency: median of {LATENCY_CALLS} greedy decisions, batch 1, one torch thread, through",
-        "`load_policy(...).batched.act` (the evaluator's path), measured now. Minutes to 98%: wall minutes",
-        "from the start of training (its budget `--minutes` counts CPU time, so on busy cores the wall",
-        "minutes run longer) to the first evaluation (`evaluations.csv`) with at least",
-        f"{100 * TIME_TO_FRACTION:g}% of the run's best evaluation return (the best one is the checkpoint",
-        "evaluated above; training-time evaluations use their own episodes)."))
+        "Costs come from each draw's checkpoint and run folder at report time; training rates were measured",
+        f"while the study ran ({side}, shared cores: noisy) per training CPU second. Replay memory: both",
+        f"replay storages at full size. Latency: median of {LATENCY_CALLS} greedy batch-1 decisions, one",
+        f"thread. Minutes to {100 * TIME_TO_FRACTION:g}%: wall minutes to the first training evaluation at",
+        f"{100 * TIME_TO_FRACTION:g}% of the run's best. In full: `cost_notes` in `train/many_users.py`."))
 
 
 def report(results: list[dict], out: Path, figure_link: str | None, workers: int = 1) -> tuple[str, list[dict]]:

@@ -15,6 +15,12 @@ numbers), so their comparison is not blurred by sampling noise. Rollout with the
 does worse than its base policy (Bertsekas, "Rollout algorithms"); here the expectation is sampled and the
 horizon truncated, so that holds up to the Monte Carlo and truncation errors.
 
+The base may have memory (a recurrent checkpoint, registry policy ``planner_dqn``): it then implements
+``fork(rows, repeats)`` (its memory of ``rows``, each repeated, for the rollouts, taken before it sees the
+decision) and ``took(actions, position, deciding)`` (the decision actually taken), and the planner is one-step
+policy improvement on the learner. Bases searched by :func:`best_base`: :data:`BASE_CANDIDATES`, among them
+``head_for_best`` (fly to the user where staying for ever is worth most, and stay).
+
 Over an active user it stays without planning (Lemma 1; value iteration confirms it on rings and lines,
 ``tests/test_solver_oracle.py``); ``stay_if_active=False`` plans there too.
 """
