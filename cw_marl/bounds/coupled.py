@@ -1,4 +1,4 @@
-"""The position-coupled bound: each user's relaxed problem carries where the UAV is (docs/theory.md, 6.4).
+"""The position-coupled bound: each user's relaxed problem carries where the UAV is (docs/theory.md, 6.5).
 
 The relaxation of weakly coupled dynamic programs with a shared state component (Adelman & Mersereau,
 Operations Research 56(3), 2008), with the UAV's position (:mod:`.positions`) as the shared state. User
@@ -230,10 +230,16 @@ def _size_guard(nonzeros: int, window: int, memory: int, n_users: int) -> None:
 
 def coupled_bound(world: WorldConfig, gamma: float, window: int = DEFAULT_WINDOW, memory: int = DEFAULT_MEMORY,
                   progress: bool = False, time_limit: float | None = None) -> CoupledBound:
-    """Solve the position-coupled relaxation of a one-UAV world and certify it (module docstring)."""
+    """Solve the position-coupled relaxation of a one-UAV world and certify it (module docstring).
+
+    ``window``: slots within which each user sees the UAV's distance exactly; ``memory``: the cap on the
+    slots since a user was seen kept exactly (:func:`memory_of`); ``time_limit``: seconds for HiGHS (the
+    duals it has by then are certified all the same: still a valid bound, a looser one)."""
     gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
     window = check_int("window", window, 1)
     memory = check_int("memory", memory, 1)
+    if time_limit is not None:
+        time_limit = check_real("time_limit", time_limit, 0.0, 1e7, low_open=True)
     _check(world)
     _build_guard(world, window, memory)
     t0 = time.perf_counter()
