@@ -518,7 +518,11 @@ BOUND_DRAWS = (12, 13, 14)
 
 def bench_bound(draw_ids: tuple[int, ...] = BOUND_DRAWS) -> dict:
     """Seconds and value of every upper bound (``cw-marl bound``'s set) on the study's N = 128 worlds
-    (:mod:`cw_marl.model.draws`; draw 12 is the ring of 128 users with 3 travel slots per edge)."""
+    (:mod:`cw_marl.model.draws`; draw 12 is the ring of 128 users with 3 travel slots per edge), and the
+    coupled program's size; for the first world also its memory, the rise of this process's peak resident
+    memory over its nonzeros (later worlds reuse memory the first one freed, so a rise says less there)."""
+    import resource
+
     from cw_marl.bounds.api import upper_bounds
     from cw_marl.model import draws
 
@@ -526,12 +530,20 @@ def bench_bound(draw_ids: tuple[int, ...] = BOUND_DRAWS) -> dict:
     for i in draw_ids:
         d = draws.draw(i)
         world = draws.world(d)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
         b = upper_bounds(world, d["gamma"], progress=True)
+        rise = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak) * 1024
         seconds = {k: round(v["seconds"], 3) for k, v in b["details"].items() if isinstance(v, dict)}
-        out["worlds"][f"draw{i}"] = {"topology": d["topology"], "n_users": d["n_users"], "gamma": d["gamma"],
-                                     "bounds": {k: round(v, 6) for k, v in b["bounds"].items()},
-                                     "seconds": seconds, "upper_bound": round(b["upper_bound"], 6),
-                                     "best": b["best"]}
+        row = {"topology": d["topology"], "n_users": d["n_users"], "gamma": d["gamma"],
+               "bounds": {k: round(v, 6) for k, v in b["bounds"].items()}, "seconds": seconds,
+               "upper_bound": round(b["upper_bound"], 6), "best": b["best"]}
+        coupled = b["details"].get("coupled")
+        if isinstance(coupled, dict):
+            row["coupled_nonzeros"] = coupled["nonzeros"]
+            if not out["worlds"]:
+                row["peak_memory_rise_mib"] = round(rise / 2**20, 1)
+                row["bytes_per_nonzero"] = round(rise / coupled["nonzeros"])
+        out["worlds"][f"draw{i}"] = row
     out["load_average_1_5_15_min"] = [round(x, 2) for x in os.getloadavg()]
     out["cpus"] = os.cpu_count()
     out["setup"] = ("cw_marl.bounds.api.upper_bounds with its defaults (coupled: window 8, memory 48) on the "

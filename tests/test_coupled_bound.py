@@ -87,7 +87,8 @@ def test_stale_mixture_reproduces_the_belief_of_eq_3(p, q, K):
 
 def test_memory_is_what_the_chain_needs_and_at_most_the_cap():
     K = memory_of(np.array([0.02, 0.3, 0.2]), np.array([0.98, 0.9, 0.25]), 48)
-    np.testing.assert_array_equal(K, [48, int(np.ceil(np.log(1e-4) / np.log(0.6))), 4])
+    # rho = 0.96 needs 226 slots (capped at 48); 0.6^18 = 1.02e-4 > 1e-4 >= 0.6^19; 0.05^3 > 1e-4 >= 0.05^4
+    np.testing.assert_array_equal(K, [48, 19, 4])
 
 
 # ------------------------------------------------------------------------- validity and tightness

@@ -27,12 +27,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "train"))
+
+from many_users import BASELINES  # noqa: E402  (the same baselines as the many-users study)
 
 from cw_marl import registry  # noqa: E402
 from cw_marl.model import draws as world_draws  # noqa: E402
 
-#: the baselines of train/many_users.py (no solver, no table, no checkpoint)
-BASELINES = tuple(n for n in registry.compare_defaults() if n not in ("optimal", "tabular_q", "dqn"))
 DEFAULT_ONLY = "12,13,14,100,101,102"
 
 

@@ -29,6 +29,9 @@ sys.path.insert(0, str(ROOT))
 
 from cw_marl.viz.results_doc import write_section  # noqa: E402
 
+#: the exact solver's belief-state budget (module docstring: the largest draw needs 3.4e7)
+STATE_BUDGET = 4e7
+
 
 def draws(n: int, seed: int) -> list[dict]:
     rng = np.random.default_rng(seed)
@@ -42,7 +45,7 @@ def draws(n: int, seed: int) -> list[dict]:
     return out
 
 
-def run_one(d: dict, minutes: float, out_dir: Path, episodes: int, state_budget: float = 4e7,
+def run_one(d: dict, minutes: float, out_dir: Path, episodes: int, state_budget: float = STATE_BUDGET,
             evaluate_only: bool = False) -> dict:
     cli = [sys.executable, "-m", "cw_marl.cli"]
     flags = ["--topology", d["topology"], "--n-users", str(d["n_users"]), "--travel-slots", str(d["travel_slots"]),
@@ -77,7 +80,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="logs/generalization")
-    ap.add_argument("--state-budget", type=float, default=4e7, help="the exact solver's belief-state budget")
+    ap.add_argument("--state-budget", type=float, default=STATE_BUDGET, help="the exact solver's belief-state budget")
     ap.add_argument("--evaluate-only", action="store_true",
                     help="evaluate the drawK.pt of an earlier run of this command instead of training again")
     args = ap.parse_args()

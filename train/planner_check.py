@@ -33,8 +33,6 @@ from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
 from cw_marl.model import make_world  # noqa: E402
 
 GAMMA = 0.9
-#: the exact solver's state budget: the largest generalization draw needs 3.4e7 belief states
-STATE_BUDGET = 4e7
 
 
 def worlds(seed: int = 2026, n_draws: int = 12) -> dict:
@@ -60,6 +58,8 @@ def check(name: str, world, args: argparse.Namespace) -> dict:
         versus = None if args.versus is None else registry.make_policy(args.versus, world, GAMMA, settings)[0]
     except registry.PolicyUnavailableError as exc:
         return {"world": name, "skipped": str(exc)}
+    from generalization import STATE_BUDGET  # the budget that solves every generalization draw
+
     optimal, sol = registry.optimal_policy(world, GAMMA, state_budget=STATE_BUDGET)
     ev = evaluate(world, policy, GAMMA, episodes=args.episodes, seed=args.seed)
     opt = evaluate(world, optimal, GAMMA, episodes=args.episodes, seed=args.seed)

@@ -53,8 +53,8 @@ DEFAULT_WINDOW = 8
 DEFAULT_MEMORY = 48
 #: a user's memory is the fewest slots ``K`` with ``(q - p)^K <= MEMORY_TOLERANCE`` (at most the cap)
 MEMORY_TOLERANCE = 1e-4
-#: bytes of peak memory per nonzero of the program (building it and HiGHS' dual simplex together): 503 and 524
-#: on the study's draws 12 and 13 (0.42M and 0.47M nonzeros), rounded up
+#: bytes of peak memory per nonzero of the program (building it and HiGHS' dual simplex together): 507 on the
+#: study's draw 12, 0.42M nonzeros (``cw-marl bench bound --quick --json``, ``bytes_per_nonzero``), rounded up
 BYTES_PER_NONZERO = 550
 #: the program is refused beyond this many nonzeros: about 8 GiB at BYTES_PER_NONZERO
 MAX_NONZEROS = 16_000_000
@@ -77,6 +77,8 @@ class CoupledBound:
     """The largest Bellman residual of the certified value functions (before inflation)."""
     variables: int
     constraints: int
+    nonzeros: int
+    """Of the program's matrix (what :data:`MAX_NONZEROS` limits)."""
     seconds: float
     user_values: np.ndarray = field(repr=False)
     """``W_j`` per user; ``value - user_values.sum()`` is the position term ``U``."""
@@ -129,7 +131,7 @@ def _info(memory: int, p: float, q: float):
     return U, nxt, prob, arrive, first
 
 
-def _user_problem(j: int, cls_j: np.ndarray, moves: np.ndarray, start: int, n_classes: int, memory: int,
+def _user_problem(cls_j: np.ndarray, moves: np.ndarray, start: int, n_classes: int, memory: int,
                   p: float, q: float, R: float) -> _UserProblem:
     """User ``j``'s problem on classes (``moves [M, 2]``: the class moves) and information states."""
     U, nxt, nprob, arrive, first = _info(memory, p, q)
@@ -265,7 +267,7 @@ def coupled_bound(world: WorldConfig, gamma: float, window: int = DEFAULT_WINDOW
         bar.update()
         bar.close()
     return CoupledBound(float(W.sum() + Ub), lp_value, window, memory, max(res_users, res_pos), n_var, n_con,
-                        time.perf_counter() - t0, W)
+                        nonzeros, time.perf_counter() - t0, W)
 
 
 def _build(world: WorldConfig, window: int, memory: int):
@@ -279,7 +281,7 @@ def _build(world: WorldConfig, window: int, memory: int):
     users = []
     for j in range(world.n_users):
         moves = np.unique(np.stack([cls[j, graph.succ_from], cls[j, graph.succ_to]], -1), axis=0)
-        users.append(_user_problem(j, cls[j], moves, start, 2 * window + 2, int(memories[j]), float(act.p[j]),
+        users.append(_user_problem(cls[j], moves, start, 2 * window + 2, int(memories[j]), float(act.p[j]),
                                    float(act.q[j]), R))
     return users, cls, graph, start
 
@@ -296,31 +298,52 @@ def dual_bound(world: WorldConfig, gamma: float, lam: np.ndarray, window: int = 
         raise ConfigError(f"lam must have shape (n_users, 2 window + 2) = {(world.n_users, 2 * window + 2)}, "
                           f"got {lam.shape}")
     users, cls, graph, start = _build(world, window, memory)
-    V = []
-    for j, u in enumerate(users):
-        cost = u.reward - lam[j, u.cls]
-        v = np.zeros(u.n_states)
-        for _ in range(max_sweeps):
-            tv = np.full(u.n_states, -np.inf)
-            np.maximum.at(tv, u.frm, cost + gamma * (u.prob * v[u.to]).sum(-1))
-            done = np.max(np.abs(tv - v)) * gamma / (1.0 - gamma) < tolerance
-            v = tv
-            if done:
-                break
-        V.append(v)
-    Lam = lam[np.arange(world.n_users)[:, None], cls].sum(axis=0)
-    u = np.zeros(graph.n_positions)
+    V = [_iterate(_user_bellman(u, lam[j], gamma), np.zeros(u.n_states), gamma, tolerance, max_sweeps)
+         for j, u in enumerate(users)]
+    U = _iterate(_position_bellman(graph, _position_prices(lam, cls), gamma), np.zeros(graph.n_positions), gamma,
+                 tolerance, max_sweeps)
+    W, _ = _certify_users(users, lam, V, gamma)
+    Ub, _ = _certify_positions(graph, cls, lam, U, start, gamma)
+    return float(W.sum() + Ub)
+
+
+def _iterate(apply, v: np.ndarray, gamma: float, tolerance: float, max_sweeps: int) -> np.ndarray:
+    """Value iteration with ``apply`` from ``v`` until ``gamma / (1 - gamma) ||T v - v|| < tolerance``."""
     for _ in range(max_sweeps):
-        best = np.full(u.size, -np.inf)
-        np.maximum.at(best, graph.succ_from, u[graph.succ_to])
-        tu = Lam + gamma * best
-        done = np.max(np.abs(tu - u)) * gamma / (1.0 - gamma) < tolerance
-        u = tu
+        tv = apply(v)
+        done = np.max(np.abs(tv - v)) * gamma / (1.0 - gamma) < tolerance
+        v = tv
         if done:
             break
-    W, _ = _certify_users(users, lam, V, gamma)
-    Ub, _ = _certify_positions(graph, cls, lam, u, start, gamma)
-    return float(W.sum() + Ub)
+    return v
+
+
+def _user_bellman(u: _UserProblem, lam_j: np.ndarray, gamma: float):
+    """User ``j``'s Bellman operator paying ``lam_j`` per slot in each class."""
+    cost = u.reward - lam_j[u.cls]
+
+    def apply(v: np.ndarray) -> np.ndarray:
+        tv = np.full(u.n_states, -np.inf)
+        np.maximum.at(tv, u.frm, cost + gamma * (u.prob * v[u.to]).sum(-1))
+        return tv
+
+    return apply
+
+
+def _position_prices(lam: np.ndarray, cls: np.ndarray) -> np.ndarray:
+    """``Lam(z) = sum_j lam_j(c_j(z))`` ``[Z]``."""
+    return lam[np.arange(cls.shape[0])[:, None], cls].sum(axis=0)
+
+
+def _position_bellman(graph, Lam: np.ndarray, gamma: float):
+    """``T U(z) = Lam(z) + gamma max_z' U(z')`` over the position moves."""
+
+    def apply(u: np.ndarray) -> np.ndarray:
+        best = np.full(u.size, -np.inf)
+        np.maximum.at(best, graph.succ_from, u[graph.succ_to])
+        return Lam + gamma * best
+
+    return apply
 
 
 def _solve(users, cls, graph, start, gamma, n_classes, time_limit):
@@ -399,26 +422,13 @@ def _certify_users(users, lam, V, gamma):
     W = np.empty(len(users))
     worst = 0.0
     for j, u in enumerate(users):
-        cost = u.reward - lam[j, u.cls]
-
-        def apply(v, u=u, cost=cost):
-            tv = np.full(u.n_states, -np.inf)
-            np.maximum.at(tv, u.frm, cost + gamma * (u.prob * v[u.to]).sum(-1))
-            return tv
-
-        W[j], eps = _supersolution(np.asarray(V[j], dtype=np.float64), apply, lambda v, u=u: float(u.init @ v), gamma)
+        W[j], eps = _supersolution(np.asarray(V[j], dtype=np.float64), _user_bellman(u, lam[j], gamma),
+                                   lambda v, u=u: float(u.init @ v), gamma)
         worst = max(worst, eps)
     return W, worst
 
 
 def _certify_positions(graph, cls, lam, U, start, gamma):
-    """A certified ``U(start)`` for ``T U(z) = Lam(z) + gamma max_z' U(z')`` (:func:`_supersolution`)."""
-    N = cls.shape[0]
-    Lam = lam[np.arange(N)[:, None], cls].sum(axis=0)  # [Z]
-
-    def apply(u):
-        best = np.full(u.size, -np.inf)
-        np.maximum.at(best, graph.succ_from, u[graph.succ_to])
-        return Lam + gamma * best
-
-    return _supersolution(np.asarray(U, dtype=np.float64), apply, lambda u: float(u[start]), gamma)
+    """A certified ``U(start)`` (:func:`_supersolution` with :func:`_position_bellman`)."""
+    return _supersolution(np.asarray(U, dtype=np.float64), _position_bellman(graph, _position_prices(lam, cls), gamma),
+                          lambda u: float(u[start]), gamma)

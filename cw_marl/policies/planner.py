@@ -38,6 +38,11 @@ from cw_marl.model.validation import check_int, check_real
 from cw_marl.policies.base import BatchedPolicy, belief
 
 
+def _has_memory(base) -> bool:
+    """A base with memory implements ``fork`` and ``took`` (module docstring)."""
+    return hasattr(base, "fork")
+
+
 def default_horizon(gamma: float, tail: float = 0.02) -> int:
     """Slots after which ``gamma^T < tail`` (at most 400): the rollouts' truncation."""
     return min(400, int(math.ceil(math.log(tail) / math.log(gamma))))
@@ -118,8 +123,8 @@ class RolloutPlanner:
         # a base with memory (a recurrent checkpoint) continues from each row's real history; it sees the
         # first decision (its memory moves) but the candidate is what is taken
         if base is None:
-            base = self.base.fork(rows, A * R) if hasattr(self.base, "fork") else self.base
-        if hasattr(base, "took"):
+            base = self.base.fork(rows, A * R) if _has_memory(self.base) else self.base
+        if _has_memory(base):
             base.act(sim)
             base.took(first[:, 0], sim.position[:, 0], np.ones(S, dtype=bool))
         while True:
@@ -163,13 +168,13 @@ class RolloutPlanner:
         per_chunk = max(1, self.max_sim_copies // (A * self.rollouts))
         chunks = [rows[lo:lo + per_chunk] for lo in range(0, rows.size, per_chunk)]
         # a base with memory: fork it for the rollouts before it sees this slot, and let it see every slot
-        stateful = hasattr(self.base, "fork")
+        stateful = _has_memory(self.base)
         forks = [self.base.fork(c, A * self.rollouts) if stateful else self.base for c in chunks]
         base_action = self.base.act(core)[:, 0] if (rows.size or stateful) else None
         for chunk, base in zip(chunks, forks, strict=True):
             targets, returns = self.action_values(core, chunk, base)
             out[chunk, 0] = self.choose(targets, returns, base_action[chunk])
-        if hasattr(self.base, "took"):
+        if stateful:
             self.base.took(out[:, 0], core.position[:, 0], hovering)
         self.decisions += int(rows.size)
         self.planning_seconds += time.perf_counter() - t0
