@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from cw_marl import gymnasium_ids as _gymnasium_ids
+
 if TYPE_CHECKING:
     from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
     from cw_marl.learners.loaded import LoadedPolicy
@@ -17,6 +19,9 @@ __version__ = "0.1.0"
 
 # top-level name -> the module that defines it (imported on first access)
 _LAZY = {"ChaseOrWaitEnv": "cw_marl.envs.pettingzoo_env", "make_world": "cw_marl.model"}
+
+# gymnasium.make("cw_marl/ChaseOrWait-v1"): registered now if gymnasium is loaded, else when it loads
+_gymnasium_ids.register_when_gymnasium_loads()
 
 
 def load_policy(path, world=None) -> LoadedPolicy:

@@ -127,7 +127,7 @@ def test_pettingzoo_bad_input():
     with pytest.raises(ValueError, match="agent must be one of"):
         env.observation_space("uav_7")
     with pytest.raises(ValueError, match="render_mode"):
-        ChaseOrWaitEnv(render_mode="rgb_array")
+        ChaseOrWaitEnv(render_mode="video")
     with pytest.raises(ValueError, match="action_space must be 'neighbour' or 'target'"):
         ChaseOrWaitEnv(action_space="users")
     with pytest.raises(ValueError, match="passive_users must be True or False"):

@@ -19,7 +19,8 @@ class ChaseOrWaitGymEnv(gym.Env, EzPickle):
     ``info["user_service"]`` holds the users' rewards of the slot.
     """
 
-    metadata = {"render_modes": ["ansi", "human"], "render_fps": ChaseOrWaitEnv.metadata["render_fps"]}
+    metadata = {"render_modes": ChaseOrWaitEnv.metadata["render_modes"],
+                "render_fps": ChaseOrWaitEnv.metadata["render_fps"]}
 
     def __init__(self, **kwargs):
         if kwargs.get("n_uavs", 1) != 1:
@@ -59,4 +60,9 @@ class ChaseOrWaitGymEnv(gym.Env, EzPickle):
         return self._env._live[0][0].astype(bool)
 
     def render(self):
+        """As :meth:`ChaseOrWaitEnv.render`: a text line (``"ansi"``), a ``uint8[H, W, 3]`` frame
+        (``"rgb_array"``, what ``RecordVideo`` records) or ``None`` (``"human"`` prints)."""
         return self._env.render()
+
+    def close(self):
+        self._env.close()

@@ -23,7 +23,9 @@ Version history (``metadata["name"]``):
 - ``chase_or_wait_v0``: target actions only, users always listed as passive agents.
 - ``chase_or_wait_v1``: ``action_space="neighbour"`` is the default (``"target"`` gives v0's view);
   ``passive_users`` option (``True`` keeps v0's agent list); picklable (``EzPickle``, for subprocess vector
-  envs); ``metadata["render_fps"]``; spaces cached per instance.
+  envs); ``metadata["render_fps"]``; spaces cached per instance; ``render_mode="rgb_array"`` (frames for
+  ``RecordVideo``), and ``"human"`` prints and returns ``None`` as the render API asks; the world keywords
+  ``edges``, ``graph_seed`` and ``grid`` of ``make_world``; ``travel_slots`` defaults to the topology's own.
 """
 
 from __future__ import annotations
@@ -113,11 +115,15 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     """The chase-or-wait world as a PettingZoo parallel environment.
 
     Keywords (all with defaults) are those of :func:`cw_marl.model.make_world`: ``topology`` (``"two_user"``,
-    ``"line"``, ``"ring"`` or a :class:`~cw_marl.model.Topology`), ``n_users``, ``travel_slots``, ``p``,
+    ``"line"``, ``"ring"``, ``"graph"`` with ``edges``, ``"grid"`` with ``grid``, ``"geometric"`` with
+    ``graph_seed``, ``"complete"``, or a :class:`~cw_marl.model.Topology`), ``n_users``, ``travel_slots``, ``p``,
     ``q`` (float or per-user sequence), ``reward``, ``n_uavs``, ``obs_mode`` (``"local"`` or ``"memory"``),
     ``max_slots``, ``share_observations`` (one team memory for a fleet), plus ``action_space``
     (``"neighbour"``, the default, or ``"target"``; see the module docstring), ``passive_users`` (list the
-    users as passive agents, default True) and ``render_mode`` (``"ansi"`` or ``"human"``).
+    users as passive agents, default True) and ``render_mode``: ``"ansi"`` (``render()`` returns a text line),
+    ``"human"`` (every slot prints it) or ``"rgb_array"`` (``render()`` returns a ``uint8[360, 640, 3]``
+    frame: the graph with each user active or idle, every UAV and its flight, the beliefs as bars, the
+    slot, the reward and the return so far; :mod:`cw_marl.viz.frames`).
 
     A UAV's observation is ``{"observation": float32 Box, "action_mask": int8 Box}``. Episodes end by
     truncation at ``max_slots``.
@@ -127,27 +133,32 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     arrays (``[0.]`` and ``[1.]``).
     """
 
-    metadata = {"name": "chase_or_wait_v1", "render_modes": ["ansi", "human"], "render_fps": 10,
+    metadata = {"name": "chase_or_wait_v1", "render_modes": ["ansi", "human", "rgb_array"], "render_fps": 10,
                 "is_parallelizable": True}
 
     def __init__(self, topology: str | Topology | dict = "ring", n_users: int | None = None,
-                 travel_slots: int | Sequence[int] = 2, p: float | Sequence[float] = 0.2,
+                 travel_slots: int | Sequence[int] | None = None, p: float | Sequence[float] = 0.2,
                  q: float | Sequence[float] = 0.8, reward: float = 1.0, n_uavs: int = 1,
                  obs_mode: str = "local", max_slots: int = 200, action_space: str = DEFAULT_ACTION_SPACE,
-                 passive_users: bool = True, render_mode: str | None = None, share_observations: bool = False):
+                 passive_users: bool = True, render_mode: str | None = None, share_observations: bool = False,
+                 edges=None, graph_seed: int | None = None, grid: str | Sequence[int] | None = None):
         EzPickle.__init__(self, topology=topology, n_users=n_users, travel_slots=travel_slots, p=p, q=q,
                           reward=reward, n_uavs=n_uavs, obs_mode=obs_mode, max_slots=max_slots,
                           action_space=action_space, passive_users=passive_users, render_mode=render_mode,
-                          share_observations=share_observations)
+                          share_observations=share_observations, edges=edges, graph_seed=graph_seed, grid=grid)
         self.world: WorldConfig = make_world(topology, n_users, travel_slots, p, q, reward, n_uavs,
-                                             obs_mode, max_slots, share_observations)
+                                             obs_mode, max_slots, share_observations, edges=edges,
+                                             graph_seed=graph_seed, grid=grid)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None, 'ansi' or 'human', got {render_mode!r}")
+            raise ValueError(f"render_mode must be None, 'ansi', 'human' or 'rgb_array', got {render_mode!r}")
         if action_space not in ACTION_SPACES:
             raise ValueError(f"action_space must be 'neighbour' or 'target', got {action_space!r}")
         if not isinstance(passive_users, (bool, np.bool_)):
             raise ValueError(f"passive_users must be True or False, got {passive_users!r}")
         self.render_mode = render_mode
+        self._drawer = None  # the rgb_array frame drawer, made on the first frame
+        self._last_reward = 0.0  # the team's reward of the last slot and the return so far (for render)
+        self._return = 0.0
         self.action_view = action_space
         self.passive_users = bool(passive_users)
         N, M = self.world.n_users, self.world.n_uavs
@@ -243,6 +254,7 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
                       core.last_uav_reward[0], core.last_user_service[0])
         self.agents = list(self.possible_agents)
         self._slot = 0
+        self._last_reward = self._return = 0.0
         self._service = np.zeros(self.world.n_users, dtype=np.float32)
         obs = self._observe()
         return obs, {a: {} for a in self.agents}
@@ -315,8 +327,11 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         else:
             agents = self.agents
             truncations = self._false.copy()
-        if self.render_mode == "human":
-            print(self.render())
+        if self.render_mode is not None:
+            self._last_reward = float(rows[4].sum())
+            self._return += self._last_reward
+            if self.render_mode == "human":
+                print(self._text())
         # terminations: every agent is live until the episode ends; infos: fresh dicts (callers may write to them)
         return obs, rewards, self._false.copy(), truncations, {a: {} for a in agents}
 
@@ -398,19 +413,35 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         c = self._core
         return np.concatenate([c.user_state[0], c.position[0], c.remaining[0]]).astype(np.float32)
 
-    def render(self) -> str | None:
+    def render(self) -> str | np.ndarray | None:
+        """``"ansi"``: the slot as a text line; ``"rgb_array"``: the frame (``uint8[H, W, 3]``); ``"human"``:
+        prints the text line and returns ``None``; no render mode: ``None``."""
         if self.render_mode is None:
             return None
+        if self.render_mode == "rgb_array":
+            if self._drawer is None:
+                from cw_marl.viz.frames import FrameDrawer
+
+                self._drawer = FrameDrawer(self.world)
+            return self._drawer.draw(self._core, self._slot, self._last_reward, self._return)
+        if self.render_mode == "human":
+            print(self._text())
+            return None
+        return self._text()
+
+    def _text(self) -> str:
         c = self._core
         users = "".join("#" if s else "." for s in c.user_state[0])
         uavs = ", ".join(
             f"uav_{m}@{int(c.position[0, m])}" if c.remaining[0, m] == 0
             else f"uav_{m} {int(c.origin[0, m])}->{int(c.position[0, m])} ({int(c.remaining[0, m])} left)"
             for m in range(self.world.n_uavs))
-        return f"slot {self._slot:4d}  users {users}  {uavs}"
+        return f"slot {self._slot:4d}  users {users}  {uavs}  reward {self._last_reward:g}  return {self._return:g}"
 
     def close(self) -> None:
-        pass
+        if self._drawer is not None:
+            self._drawer.close()
+            self._drawer = None
 
 
 def _local_observation_rows(world: WorldConfig, span: int) -> np.ndarray:

@@ -18,6 +18,11 @@ run the same core and give the same returns (``tests/test_envs.py``).
 users with this probability, else at the standard start (exploring starts, for training:
 ``DQNConfig.random_start``). The draws come from a generator of their own, so the users' chains are the
 same as with ``random_start = 0``.
+
+``render(copy=0)`` returns one copy's frame (``uint8[H, W, 3]``, :mod:`cw_marl.viz.frames`: the graph, the
+UAVs and their flight, the beliefs, the slot, the reward and the return so far), the hook torchrl's
+``PixelRenderTransform`` calls, so ``env.append_transform(PixelRenderTransform())`` with a
+``VideoRecorder`` records copy 0's episode.
 """
 
 from __future__ import annotations
@@ -75,6 +80,10 @@ class ChaseOrWaitTorchEnv(EnvBase):
             truncated=Categorical(2, shape=(B, 1), dtype=torch.bool),
             shape=(B,))
         self._action_leaf = self.full_action_spec["uav", "action"]
+        # per copy: the team's reward of the last step and the undiscounted return so far (for render)
+        self._last_reward = np.zeros(B)
+        self._return = np.zeros(B)
+        self._drawer = None
 
     # ------------------------------------------------------------------ torchrl API
     def _set_seed(self, seed: int | None) -> None:
@@ -102,6 +111,9 @@ class ChaseOrWaitTorchEnv(EnvBase):
         if tensordict is not None and "_reset" in tensordict.keys():
             reset_mask = tensordict.get("_reset").reshape(self.batch_size).cpu().numpy()
         self.core.reset(reset_mask, position=self._start_positions())
+        done = slice(None) if reset_mask is None else reset_mask
+        self._last_reward[done] = 0.0
+        self._return[done] = 0.0
         obs, mask = self._observe()
         B = self.batch_size[0]
         false = torch.zeros(B, 1, dtype=torch.bool)
@@ -126,9 +138,24 @@ class ChaseOrWaitTorchEnv(EnvBase):
             extra["slots"] = torch.from_numpy(slots).reshape(-1, 1)
         else:
             reward = torch.from_numpy(self.core.step(actions).uav_reward).unsqueeze(-1)
+        team = reward.reshape(reward.shape[0], -1).sum(dim=1).numpy()
+        self._last_reward[:] = team
+        self._return += team
         obs, mask = self._observe()
         # a decision under way when max_slots is reached completes first (episodes may run n - 1 slots over)
         truncated = torch.from_numpy(self.core.slot >= self.world.max_slots).reshape(-1, 1)
         return TensorDict({"uav": self._uav_td(obs, mask, reward), "done": truncated.clone(),
                            "terminated": torch.zeros_like(truncated), "truncated": truncated, **extra},
                           batch_size=self.batch_size)
+
+    def render(self, copy: int = 0) -> np.ndarray:
+        """``uint8[H, W, 3]``: the frame of copy ``copy`` now (see the module docstring)."""
+        B = self.batch_size[0]
+        if isinstance(copy, bool) or not isinstance(copy, (int, np.integer)) or not 0 <= copy < B:
+            raise ValueError(f"copy must be an integer in [0, {B - 1}], got {copy!r}")
+        if self._drawer is None:
+            from cw_marl.viz.frames import FrameDrawer
+
+            self._drawer = FrameDrawer(self.world)
+        return self._drawer.draw(self.core, int(self.core.slot[copy]), float(self._last_reward[copy]),
+                                 float(self._return[copy]), copy)

@@ -40,12 +40,24 @@ ROUTE_TAIL = 24
 
 
 def layout(world: WorldConfig) -> np.ndarray:
-    """``[N, 2]`` drawing positions: a line on the x axis, anything else on the unit circle."""
+    """``[N, 2]`` drawing positions: a line on the x axis from -1 to 1; any other graph at its topology's own
+    drawing (a ring on the unit circle, user 0 at the top, clockwise; a grid or geometric world at its
+    users' places), centred and scaled into the unit square."""
     N = world.n_users
     if world.topology.name in ("line", "two_user"):
         return np.stack([np.linspace(-1.0, 1.0, N), np.zeros(N)], axis=1)
-    ang = np.pi / 2 - 2 * np.pi * np.arange(N) / N  # user 0 at the top, clockwise
-    return np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    pos = np.asarray(world.topology.positions, dtype=np.float64)
+    pos = pos - (pos.max(axis=0) + pos.min(axis=0)) / 2
+    return pos / max(float(np.abs(pos).max()), 1e-12)
+
+
+def uav_xy(core: BatchedCore, xy: np.ndarray, copy: int = 0) -> np.ndarray:
+    """``[M, 2]`` drawing positions of the UAVs of copy ``copy``: over their user while hovering, a straight
+    line's fraction ``(slots flown) / (edge slots)`` from origin to target in flight."""
+    rem, n = core.remaining[copy], core.edge_slots[copy]
+    frac = np.where(rem == 0, 1.0, (n - rem) / np.maximum(n, 1))[:, None]
+    a, b = xy[core.origin[copy]], xy[core.position[copy]]
+    return a + frac * (b - a)
 
 
 @dataclass
@@ -114,11 +126,8 @@ def run_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int)
     for t in range(T):
         out.user_state[t] = core.user_state[0]
         out.belief[t] = belief(core)[0, 0]
-        rem, n = int(core.remaining[0, 0]), int(core.edge_slots[0, 0])
-        frac = 1.0 if rem == 0 else (n - rem) / n
-        a, b = xy[core.origin[0, 0]], xy[core.position[0, 0]]
-        out.uav_xy[t] = a + frac * (b - a)
-        deciding = rem == 0
+        out.uav_xy[t] = uav_xy(core, xy)[0]
+        deciding = core.remaining[0, 0] == 0
         action = policy.act(core)
         if deciding:
             q = q_values_of(policy, core)
@@ -149,11 +158,8 @@ def run_fleet_episode(world: WorldConfig, policy, gamma: float, slots: int, seed
     for t in range(T):
         out.user_state[t] = core.user_state[0]
         out.belief[t] = belief(core)[0, :K]
-        rem, n = core.remaining[0], core.edge_slots[0]
-        frac = np.where(rem == 0, 1.0, (n - rem) / np.maximum(n, 1))[:, None]
-        a, b = xy[core.origin[0]], xy[core.position[0]]
-        out.uav_xy[t] = a + frac * (b - a)
-        deciding = rem == 0
+        out.uav_xy[t] = uav_xy(core, xy)
+        deciding = core.remaining[0] == 0
         action = policy.act(core)
         for m in np.flatnonzero(deciding):
             out.decisions.append((t, f"UAV {m}: {describe(core, int(action[0, m]), k_th, int(m))}"))
