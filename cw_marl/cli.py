@@ -48,21 +48,25 @@ def _int_list(text: str) -> list[int]:
 
 
 def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring", n_users_list: bool = False) -> None:
-    """The environment flags shared by ``solve``, ``compare``, ``train`` ... (per-user lists allowed)."""
+    """The world flags, one definition for every command that takes a world (``solve``, ``bound``,
+    ``tabular``, ``train``, ``evaluate``, ``compare``, ``inspect``): the topology and its graph (``--edges``,
+    ``--graph-seed``, ``--grid``), travel slots (one, or one per edge), the users' chains, the reward, the
+    fleet size and gamma. ``n_users_list`` (compare): ``--n-users`` and ``--n-uavs`` take lists, one world
+    per pair. :data:`WORLD_FLAGS` lists them (tests/test_cli.py checks every such command has all)."""
     g = p.add_argument_group("environment")
+    g.add_argument("--topology", default=default_topology,
+                   help="two_user | line | ring | complete | graph (--edges) | geometric (--graph-seed) | "
+                        "grid (--grid)")
     if n_users_list:
-        g.add_argument("--topology", default=default_topology, help="two_user | line | ring")
         g.add_argument("--n-users", type=_int_list, default=None,
-                       help="comma-separated user counts, e.g. 3,4,5,8,16,32 (line, ring)")
-    else:  # one world: a general graph too (docs/model.md, "Topologies")
-        g.add_argument("--topology", default=default_topology,
-                       help="two_user | line | ring | graph (--edges) | geometric (--graph-seed) | grid (--grid)")
-        g.add_argument("--n-users", type=int, default=None, help="number of users (line, ring, geometric)")
-        g.add_argument("--edges", default=None, metavar="FILE",
-                       help="graph: edge list, one 'i,j,travel_slots' a line (.csv/.txt), or .json/.toml")
-        g.add_argument("--graph-seed", type=int, default=None,
-                       help="geometric: seed of the random geometric graph (default 0)")
-        g.add_argument("--grid", default=None, metavar="ROWSxCOLS", help="grid: a street grid, e.g. 4x8")
+                       help="comma-separated user counts, e.g. 3,4,5,8,16,32 (graph, grid: the graph's own)")
+    else:
+        g.add_argument("--n-users", type=int, default=None, help="number of users (line, ring, complete, geometric)")
+    g.add_argument("--edges", default=None, metavar="FILE",
+                   help="graph: edge list, one 'i,j,travel_slots' a line (.csv/.txt), or .json/.toml")
+    g.add_argument("--graph-seed", type=int, default=None,
+                   help="geometric: seed of the random geometric graph (default 0)")
+    g.add_argument("--grid", default=None, metavar="ROWSxCOLS", help="grid: a street grid, e.g. 4x8")
     g.add_argument("--travel-slots", type=_ints, default=None,
                    help="slots per edge (n; default 2), or one per edge; geometric: slots of the longest edge "
                         "(default 4)")
@@ -75,6 +79,11 @@ def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring
     else:
         g.add_argument("--n-uavs", type=int, default=1, help="fleet size M (UAVs)")
     g.add_argument("--gamma", type=float, default=0.9, help="discount factor in (0, 1)")
+
+
+#: the option strings :func:`add_world_flags` defines: every command that takes a world accepts all of them
+WORLD_FLAGS = ("--topology", "--n-users", "--edges", "--graph-seed", "--grid", "--travel-slots", "--p", "--q",
+               "--reward", "--n-uavs", "--gamma")
 
 
 #: the flags that name a general graph (make_world keywords of the same names)

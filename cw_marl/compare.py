@@ -39,8 +39,11 @@ class CompareSettings(PolicySettings):
 
     policies: tuple[str, ...] = field(default_factory=_default_policies)
     topology: str = "ring"
-    n_users: tuple[int, ...] = ()                 # user counts; two_user: always 2
-    travel_slots: int | list[int] = 2
+    n_users: tuple[int, ...] = ()                 # user counts; two_user: always 2; graph, grid: the graph's
+    travel_slots: int | list[int] | None = None   # None: the topology's default (2; geometric: 4)
+    edges: str | list | None = None               # graph: an edge file or a list of (i, j[, travel_slots])
+    graph_seed: int | None = None                 # geometric: the graph's seed (default 0)
+    grid: str | list[int] | None = None           # grid: "ROWSxCOLS" or [rows, cols]
     p: float | list[float] = 0.2
     q: float | list[float] = 0.8
     reward: float = 1.0
@@ -70,11 +73,17 @@ class CompareSettings(PolicySettings):
 
     def worlds(self) -> list[WorldConfig]:
         """One world per user count and fleet size (``ValueError`` naming ``n_users`` where none is given)."""
-        n_users = [2] if self.topology == "two_user" else list(self.n_users)
+        if self.topology == "two_user":
+            n_users = [2]
+        elif not self.n_users and self.topology in ("graph", "grid"):
+            n_users = [None]  # the edge file's or the grid's own users
+        else:
+            n_users = list(self.n_users)
         if not n_users:
             raise ConfigError("n_users: give one or more user counts, e.g. --n-users 3,4,5")
         return worlds_for(self.topology, n_users, self.travel_slots, self.p, self.q, self.reward,
-                          repeat=bool(self.repeat), n_uavs=self.n_uavs, share_observations=self.share_observations)
+                          repeat=bool(self.repeat), n_uavs=self.n_uavs, share_observations=self.share_observations,
+                          edges=self.edges, graph_seed=self.graph_seed, grid=self.grid)
 
 
 @dataclass
@@ -109,7 +118,8 @@ class CompareResult:
 
 
 #: the keys a ``--config`` file may set (a ``[compare]`` table, or the file's top level)
-CONFIG_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "share_observations", "gamma",
+CONFIG_KEYS = ("topology", "n_users", "travel_slots", "edges", "graph_seed", "grid", "p", "q", "reward", "n_uavs",
+               "share_observations", "gamma",
                "repeat", "episodes",
                "seed", "policies", "train", "train_minutes", "tabular_updates", "max_exact_users", "search_episodes")
 

@@ -207,3 +207,61 @@ def test_inspect_bad_input(capsys, tmp_path):
     assert rc == 2 and ".rrd" in err
     rc, _, err = run(capsys, "inspect", "--policy", "optimal", "--n-users", "12", "--out", str(tmp_path / "x.rrd"))
     assert rc == 2 and "max-exact-users" in err
+
+
+# ------------------------------------------------------------------ every command takes every world
+
+#: the subcommands that take a world; each must define every flag of cli.WORLD_FLAGS
+WORLD_COMMANDS = ("solve", "bound", "tabular", "train", "evaluate", "compare", "inspect")
+
+
+def test_every_command_that_takes_a_world_accepts_the_same_world_flags():
+    import argparse
+
+    from cw_marl.cli import WORLD_FLAGS, build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name in WORLD_COMMANDS:
+        flags = {s for a in sub.choices[name]._actions for s in a.option_strings}
+        missing = [f for f in WORLD_FLAGS if f not in flags]
+        assert not missing, f"cw-marl {name} lacks {missing}"
+    # and no other command defines a world flag of its own spelling
+    for name, parser in sub.choices.items():
+        if name not in WORLD_COMMANDS:
+            flags = {s for a in parser._actions for s in a.option_strings}
+            assert not flags & {"--edges", "--grid", "--graph-seed"}, name
+
+
+def test_compare_and_inspect_on_a_graph_from_an_edge_file(capsys, tmp_path):
+    from cw_marl.model import make_world
+    from cw_marl.solvers.value_iteration import solve
+
+    edges = tmp_path / "my_graph.csv"
+    edges.write_text("0,1,1\n1,2,2\n2,3,1\n0,3,2\n0,2,3\n")
+    world_flags = ["--topology", "graph", "--edges", str(edges), "--p", "0.3", "--q", "0.7"]
+    rc, out, _ = run(capsys, "compare", *world_flags, "--policies", "optimal,myopic,round_robin",
+                     "--episodes", "2000", "--out", str(tmp_path / "cmp"), "--json")
+    assert rc == 0
+    rows = {r["policy"]: r for r in json.loads(out)["rows"]}
+    assert {r["n_users"] for r in rows.values()} == {4}
+    # the optimum row is the value iteration of that graph (an independent solve of the same edges)
+    world = make_world("graph", edges=[(0, 1, 1), (1, 2, 2), (2, 3, 1), (0, 3, 2), (0, 2, 3)], p=0.3, q=0.7)
+    v = solve(world, 0.9, 40, tolerance=1e-9).value_stationary()
+    opt = rows["optimal"]
+    assert abs(opt["mean_return"] - v) <= opt["ci95"] + 1e-6
+    assert rows["myopic"]["mean_return"] <= v + rows["myopic"]["ci95"]
+    rc, out, _ = run(capsys, "inspect", "--policy", "myopic", *world_flags, "--out", str(tmp_path / "g.rrd"),
+                     "--json")
+    assert rc == 0 and Path(json.loads(out)["files"][0]["path"]).stat().st_size > 0
+
+
+def test_compare_takes_a_grid_and_a_geometric_graph_from_a_config_file(capsys, tmp_path):
+    cfg = tmp_path / "cmp.toml"
+    cfg.write_text('[compare]\ntopology = "grid"\ngrid = "2x3"\npolicies = ["myopic"]\nepisodes = 200\n')
+    rc, out, _ = run(capsys, "compare", "--config", str(cfg), "--out", str(tmp_path / "a"), "--json")
+    assert rc == 0 and [r["n_users"] for r in json.loads(out)["rows"]] == [6]
+    rc, out, _ = run(capsys, "compare", "--topology", "geometric", "--n-users", "5,7", "--graph-seed", "2",
+                     "--policies", "myopic", "--episodes", "200", "--out", str(tmp_path / "b"), "--json")
+    assert rc == 0 and [r["n_users"] for r in json.loads(out)["rows"]] == [5, 7]
+    rc, _, err = run(capsys, "compare", "--topology", "ring", "--n-users", "4", "--grid", "2x2")
+    assert rc == 2 and "grid applies to topology 'grid' only" in err

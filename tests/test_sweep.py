@@ -193,6 +193,9 @@ def test_without_ray_the_process_pool_runs_and_says_so_once(tmp_path):
     ("[sweep]\nretries = -1\n[grid]\nn_users = [3]\nmethod = ['random']\n", "retries"),
     ("[evaluate]\nepisodez = 3\n[grid]\nn_users = [3]\nmethod = ['random']\n", "episodez"),
     ("not toml [", "TOML"),
+    ("[grid]\nn_users = [4]\nmethod = ['random']\ngrid = ['2x2']\n", "grid applies to topology 'grid'"),
+    ("[grid]\ntopology = ['graph']\nmethod = ['random']\nedges = []\n", "edges must be a non-empty list"),
+    ("[grid]\ntopology = ['grid']\nmethod = ['random']\ngrid = ['1x1']\n", "grid"),
 ])
 def test_bad_sweep_files(tmp_path, capsys, text, needle):
     p = tmp_path / "bad.toml"
@@ -202,3 +205,29 @@ def test_bad_sweep_files(tmp_path, capsys, text, needle):
     assert main(["sweep", "--config", str(p), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert needle in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_sweep_names_graphs_as_every_command_does(tmp_path, capsys):
+    """edges (relative to the sweep file), grid and graph_seed cross only their own topology's jobs, and a
+    job's number is the one ``cw-marl compare`` gives on the same world flags."""
+    (tmp_path / "g.csv").write_text("0,1,1\n1,2,2\n2,3,1\n0,3,2\n")
+    p = tmp_path / "graphs.toml"
+    p.write_text("[sweep]\nname = 'graphs'\n[grid]\ntopology = ['graph', 'grid', 'geometric']\n"
+                 "n_users = [6]\nedges = ['g.csv']\ngrid = ['2x3']\ngraph_seed = [1, 2]\n"
+                 "method = ['myopic']\n[evaluate]\nepisodes = 300\n")
+    with pytest.raises(ValueError, match=r"graph6\[g\].*must be connected"):  # the edge file has 4 users
+        load_sweep(p)
+    p.write_text(p.read_text().replace("'geometric'", "'ring'"))
+    with pytest.raises(ValueError, match="graph_seed applies to topology 'geometric'"):
+        load_sweep(p)
+    p.write_text(p.read_text().replace("n_users = [6]\n", "").replace("graph_seed = [1, 2]\n", "")
+                 .replace(", 'ring'", ""))
+    jobs = load_sweep(p).jobs
+    assert sorted(j.label.split("/")[0] for j in jobs) == ["graph4[g]", "grid6[2x3]"]
+    run_sweep(load_sweep(p), out_root=tmp_path / "out", executor="serial", progress=False)
+    rows = {r["topology"]: r for r in _rows(tmp_path / "out" / "graphs" / "results.csv")}
+    rc = main(["compare", "--topology", "graph", "--edges", str(tmp_path / "g.csv"), "--policies", "myopic",
+               "--episodes", "300", "--out", str(tmp_path / "cmp"), "--json"])
+    assert rc == 0
+    (row,) = json.loads(capsys.readouterr().out)["rows"]
+    assert float(rows["graph"]["mean_return"]) == pytest.approx(row["mean_return"], abs=1e-12)

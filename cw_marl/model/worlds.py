@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cw_marl.model.config import WorldConfig, make_world
+from cw_marl.model.topology import make_topology
 from cw_marl.model.validation import ConfigError
 
 #: the user counts of the comparison rings (docs/RESULTS.md, ``cw-marl demo``, sweeps/compare_rings.toml)
@@ -34,17 +35,26 @@ def expand_pattern(values: float | Sequence[float], n_users: int, name: str, rep
     return [values[i % len(values)] for i in range(n_users)]
 
 
-def worlds_for(topology: str, n_users: Sequence[int], travel_slots=2, p=0.2, q=0.8, reward: float = 1.0,
-               repeat: bool = False, n_uavs: int | Sequence[int] = 1,
-               share_observations: bool = False) -> list[WorldConfig]:
+def worlds_for(topology: str, n_users: Sequence[int | None], travel_slots=None, p=0.2, q=0.8, reward: float = 1.0,
+               repeat: bool = False, n_uavs: int | Sequence[int] = 1, share_observations: bool = False,
+               edges=None, graph_seed: int | None = None, grid=None) -> list[WorldConfig]:
     """One world per user count and fleet size (``n_uavs``: one count or a list, e.g. ``(1, 2, 3, 4)``; the
-    worlds ordered by user count, then fleet size), ``p`` / ``q`` expanded by :func:`expand_pattern`."""
+    worlds ordered by user count, then fleet size), ``p`` / ``q`` expanded by :func:`expand_pattern`.
+
+    ``edges``, ``graph_seed`` and ``grid`` name a general graph as in :func:`make_world`; a user count of
+    ``None`` is the graph's own (an edge file's or a grid's users). ``travel_slots=None``: the topology's
+    default."""
     fleets = [n_uavs] if np.isscalar(n_uavs) else list(n_uavs)
     if not fleets:
         raise ConfigError("n_uavs: give one or more fleet sizes, e.g. --n-uavs 1,2,3,4")
-    return [make_world(topology, N, travel_slots, expand_pattern(p, N, "p", repeat), expand_pattern(q, N, "q", repeat),
-                       reward=reward, n_uavs=M, share_observations=share_observations)
-            for N in n_users for M in fleets]
+    graph = {k: v for k, v in (("edges", edges), ("graph_seed", graph_seed), ("grid", grid)) if v is not None}
+    out = []
+    for N in n_users:
+        topo = make_topology(topology, N, travel_slots, **graph)
+        N = topo.n_users
+        out += [make_world(topo, N, None, expand_pattern(p, N, "p", repeat), expand_pattern(q, N, "q", repeat),
+                           reward=reward, n_uavs=M, share_observations=share_observations) for M in fleets]
+    return out
 
 
 def refuse_fleet_checkpoint(path, checkpoint_world: dict, n_uavs: int | Sequence[int] | None) -> None:

@@ -31,6 +31,12 @@ A sweep file::
     train = false
     train_minutes = 10.0
 
+A grid may name general graphs with ``edges`` (edge files, relative to the sweep file's folder),
+``graph_seed`` and ``grid`` (``"ROWSxCOLS"``), each a list: the same world keys as every command's
+``--edges``, ``--graph-seed`` and ``--grid``. Each crosses only the jobs of the topology it belongs to
+(``graph``, ``geometric``, ``grid``), which the ``topology`` list must hold; ``n_users`` may be left out
+when every topology is ``graph`` or ``grid`` (the graph's own users).
+
 A method is one of the compare policies: each job builds that policy on its world (solving, searching or
 training as the policy needs) and evaluates it on common random numbers from ``seed``, exactly as
 ``cw-marl compare --seed S`` does, so a sweep reproduces a compare table number for number.
@@ -50,6 +56,8 @@ from cw_marl.model.validation import ConfigError
 from cw_marl.model.worlds import expand_pattern
 
 GRID_KEYS = ("topology", "n_users", "pattern", "travel_slots", "gamma", "seed", "method")
+#: the keys that name a general graph, and the topology each belongs to (make_world's keywords)
+GRAPH_KEYS = {"edges": "graph", "graph_seed": "geometric", "grid": "grid"}
 
 
 @dataclass(frozen=True)
@@ -91,8 +99,9 @@ class Job:
     @property
     def label(self) -> str:
         c = self.config
-        return (f"{c['topology']}{c['n_users']}/{c['pattern']}/n{c['travel_slots']}/g{c['gamma']}/s{c['seed']}/"
-                f"{c['method']}")
+        graph = "".join(f"[{Path(str(c[k])).stem if k == 'edges' else c[k]}]" for k in GRAPH_KEYS if k in c)
+        return (f"{c['topology']}{c['n_users']}{graph}/{c['pattern']}/n{c['travel_slots']}/g{c['gamma']}/"
+                f"s{c['seed']}/{c['method']}")
 
 
 @dataclass
@@ -105,6 +114,11 @@ class Sweep:
 
 def _fail(path, msg: str):
     raise ConfigError(f"{path}: {msg}")
+
+
+def graph_of(config: dict) -> dict:
+    """The general-graph keywords of a job's config (``edges``, ``graph_seed``, ``grid``; none for a ring)."""
+    return {k: config[k] for k in GRAPH_KEYS if k in config}
 
 
 def job_key(config: dict) -> str:
@@ -135,13 +149,28 @@ def load_sweep(path: str | Path) -> Sweep:
     if not isinstance(retries, int) or not 0 <= retries <= 10:
         _fail(path, f"[sweep] retries must be an integer in 0..10, got {retries!r}")
     grid = raw.get("grid", {})
-    bad = sorted(set(grid) - set(GRID_KEYS))
+    bad = sorted(set(grid) - set(GRID_KEYS) - set(GRAPH_KEYS))
     if bad:
-        _fail(path, f"[grid]: unknown key(s) {bad}; known: {', '.join(GRID_KEYS)}")
-    missing = [k for k in ("n_users", "method") if k not in grid]
+        _fail(path, f"[grid]: unknown key(s) {bad}; known: {', '.join((*GRID_KEYS, *GRAPH_KEYS))}")
+    own_users = all(t in ("graph", "grid") for t in grid.get("topology", DEFAULTS.topology))
+    missing = [k for k in ("n_users", "method") if k not in grid and not (k == "n_users" and own_users)]
     if missing:
         _fail(path, f"[grid]: missing {missing}")
     axes = {k: grid.get(k, list(getattr(DEFAULTS, k)) if hasattr(DEFAULTS, k) else None) for k in GRID_KEYS}
+    if "n_users" not in grid:
+        axes["n_users"] = [None]  # graph, grid: the graph's own users
+    graphs = {}
+    for key, owner in GRAPH_KEYS.items():
+        if key not in grid:
+            continue
+        values = grid[key]
+        if not isinstance(values, list) or not values:
+            _fail(path, f"[grid] {key} must be a non-empty list, got {values!r}")
+        if owner not in axes["topology"]:
+            _fail(path, f"[grid] {key} applies to topology {owner!r}, which the topology list lacks")
+        if key == "edges":  # files relative to the sweep file
+            values = [str((path.parent / v).resolve()) if isinstance(v, str) else v for v in values]
+        graphs[owner] = [(key, v) for v in values]
     for k, v in axes.items():
         if not isinstance(v, list) or not v:
             _fail(path, f"[grid] {k} must be a non-empty list, got {v!r}")
@@ -161,15 +190,25 @@ def load_sweep(path: str | Path) -> Sweep:
         _fail(path, f"[evaluate]: unknown key(s) {bad}; known: {', '.join(EVALUATE_KEYS)}")
     ev.update(raw.get("evaluate", {}))
     jobs = []
-    for topo, N, pname, n, gamma, seed, method in itertools.product(*(axes[k] for k in GRID_KEYS)):
+    from cw_marl.model.topology import make_topology
+
+    for topo, N, pname, n, gamma, seed, method, graph in (
+            (*combo, graph) for combo in itertools.product(*(axes[k] for k in GRID_KEYS))
+            for graph in graphs.get(combo[0], [None])):
         pat = patterns[pname]
+        extra = dict([graph]) if graph else {}
+        if N is None:
+            try:
+                N = make_topology(topo, None, n, **extra).n_users
+            except ValueError as exc:
+                _fail(path, f"[grid] topology {topo!r}: {exc}")
         try:
             p = expand_pattern(pat["p"], N, "p", repeat=True)
             q = expand_pattern(pat["q"], N, "q", repeat=True)
         except (ValueError, TypeError) as exc:
             _fail(path, f"[patterns.{pname}]: {exc}")
         config = {"topology": topo, "n_users": N, "pattern": pname, "travel_slots": n, "p": p, "q": q,
-                  "gamma": gamma, "seed": seed, "method": method, "evaluate": ev}
+                  "gamma": gamma, "seed": seed, "method": method, "evaluate": ev, **extra}
         jobs.append(Job(job_key(config), config))
     keys = [j.key for j in jobs]
     if len(set(keys)) != len(keys):
@@ -177,10 +216,12 @@ def load_sweep(path: str | Path) -> Sweep:
     # validate every world now, not in a worker half an hour later
     from cw_marl.model.config import make_world
 
-    for j in {(j.config["topology"], j.config["n_users"], j.config["travel_slots"]): j for j in jobs}.values():
+    worlds = {json.dumps([j.config[k] for k in ("topology", "n_users", "travel_slots")] + [graph_of(j.config)]): j
+              for j in jobs}
+    for j in worlds.values():
         c = j.config
         try:
-            make_world(c["topology"], c["n_users"], c["travel_slots"], c["p"], c["q"])
+            make_world(c["topology"], c["n_users"], c["travel_slots"], c["p"], c["q"], **graph_of(c))
         except ValueError as exc:
             _fail(path, f"job {j.label}: {exc}")
     return Sweep(name, retries, jobs, path)

@@ -20,12 +20,13 @@ def run_job(config: dict, models_dir: str = "models") -> dict:
 
     from cw_marl.model.config import make_world
     from cw_marl.registry import PolicySettings, run_policy
+    from cw_marl.sweep.grid import graph_of
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     c = config
     ev = c["evaluate"]
-    world = make_world(c["topology"], c["n_users"], c["travel_slots"], c["p"], c["q"])
+    world = make_world(c["topology"], c["n_users"], c["travel_slots"], c["p"], c["q"], **graph_of(c))
     settings = PolicySettings(episodes=ev["episodes"], seed=c["seed"], search_episodes=ev["search_episodes"],
                               models_dir=models_dir, train=ev["train"], train_minutes=ev["train_minutes"],
                               tabular_updates=ev["tabular_updates"], max_exact_users=ev["max_exact_users"],

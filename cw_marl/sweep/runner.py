@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from cw_marl.model.validation import ConfigError
-from cw_marl.sweep.grid import DEFAULTS, Job, Sweep
+from cw_marl.sweep.grid import DEFAULTS, Job, Sweep, graph_of
 from cw_marl.sweep.jobs import run_job
 
 EXECUTORS = ("auto", "ray", "process", "serial")
@@ -269,7 +269,8 @@ def table_rows(sweep: Sweep, store: ResultStore) -> list[dict]:
                and docs[j.key] and docs[j.key]["status"] == "finished"}
     for job in sweep.jobs:
         c, doc = job.config, docs[job.key]
-        row = {"key": job.key, "topology": c["topology"], "n_users": c["n_users"], "pattern": c["pattern"],
+        row = {"key": job.key, "topology": c["topology"], "graph": json.dumps(graph_of(c)) if graph_of(c) else "",
+               "n_users": c["n_users"], "pattern": c["pattern"],
                "travel_slots": c["travel_slots"], "gamma": c["gamma"], "seed": c["seed"], "policy": c["method"],
                "status": doc["status"] if doc else "missing", "mean_return": None, "ci95": None,
                "hit_rate": None, "fraction_of_optimal": None, "fraction_ci95": None, "episodes": 0,
