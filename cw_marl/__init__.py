@@ -25,7 +25,8 @@ _gymnasium_ids.register_when_gymnasium_loads()
 
 
 def load_policy(path, world=None) -> LoadedPolicy:
-    """Load any cw-marl checkpoint, one UAV or a fleet (:func:`cw_marl.checkpoints.load`); ``world`` (a
+    """Load any cw-marl checkpoint, one UAV or a fleet (:func:`cw_marl.checkpoints.load`), from a path or by
+    the name of a shipped checkpoint (``load_policy("ring4_hetero")``; models/README.md lists them); ``world`` (a
     ``make_world(...)``) flies it on another world than its own where its network can (a per_user DQN on any
     N and graph)."""
     from cw_marl.checkpoints import load

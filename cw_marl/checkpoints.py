@@ -12,6 +12,11 @@ never half-loaded.
 graph, travel, fleet size and shared memory; :func:`cw_marl.model.worlds.world_key`, floats to 1e-12),
 the same ``gamma`` (``math.isclose``), and of the files that match, a ``local``-observation one first,
 then the first by name.
+
+:func:`resolve` turns what a user typed into a file: a path that exists, else the name of a shipped
+checkpoint (``"ring4_hetero"`` or ``"ring4_hetero.pt"``, package data ``cw_marl.models``: the repository's
+``models/`` in a clone, installed with the wheel elsewhere; :func:`shipped_models`). :func:`read` and
+:func:`load` take either.
 """
 
 from __future__ import annotations
@@ -53,11 +58,34 @@ def _formats() -> dict[str, Format]:
 FORMATS: dict[str, Format] = _formats()
 
 
+def shipped_models() -> Path:
+    """The folder of the checkpoints shipped with cw-marl (package data ``cw_marl.models``)."""
+    from cw_marl.models import FOLDER
+
+    return FOLDER
+
+
+def resolve(path_or_name: str | Path) -> Path:
+    """A checkpoint file from a path, or from the name of a shipped checkpoint (with or without ``.pt``).
+
+    A path that exists wins; a bare name (no folder) that names no file is looked up among
+    :func:`shipped_models`; anything else is refused in one line that lists the shipped names."""
+    path = Path(path_or_name)
+    if path.exists() or len(path.parts) != 1:
+        return path
+    shipped = shipped_models() / (path.name if path.suffix == ".pt" else f"{path.name}.pt")
+    if shipped.is_file():
+        return shipped
+    names = ", ".join(sorted(p.stem for p in shipped_models().glob("*.pt")))
+    raise ConfigError(f"{path_or_name}: no such checkpoint file, nor a shipped checkpoint (shipped: {names})")
+
+
 def read(path: str | Path) -> dict:
-    """The checkpoint's contents (``torch.load(weights_only=True)``), checked against :data:`FORMATS`."""
+    """The checkpoint's contents (``torch.load(weights_only=True)``), checked against :data:`FORMATS`;
+    ``path`` may name a shipped checkpoint (:func:`resolve`)."""
     from cw_marl.learners.dqn_policy import load_blob
 
-    path = Path(path)
+    path = resolve(path)
     blob = load_blob(path)
     fmt = FORMATS.get(blob.get("format")) if isinstance(blob, dict) else None
     if fmt is None:
@@ -79,7 +107,8 @@ def format_of(path: str | Path) -> Format:
 def load(path: str | Path, world: WorldConfig | None = None) -> LoadedPolicy:
     """Any checkpoint as a :class:`~cw_marl.learners.loaded.LoadedPolicy`; ``world`` flies it on another
     world than its own where its network can (a per_user DQN on any N and graph; otherwise refused in one
-    line naming the field)."""
+    line naming the field). ``path`` may name a shipped checkpoint (:func:`resolve`)."""
+    path = resolve(path)
     return format_of(path).load(path, world)
 
 

@@ -100,6 +100,15 @@ def world_from_args(args: argparse.Namespace, **overrides):
     return make_world(**kw)
 
 
+def models_or_shipped(models: str | None):
+    """``--models FOLDER``, or the shipped checkpoints' folder where it is not given."""
+    from pathlib import Path
+
+    from cw_marl.models import FOLDER
+
+    return FOLDER if models is None else Path(models)
+
+
 def check_gamma(gamma: float) -> float:
     from cw_marl.model.validation import check_real
 
@@ -170,13 +179,13 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     t0 = time.perf_counter()
     out = Path(args.out)
+    models = checkpoints.shipped_models() if args.models is None else Path(args.models)
     print(f"cw-marl demo: rings of N = {', '.join(map(str, RING_USERS))} users, travel slots 2, gamma "
           f"{cmp.RING_GAMMA}, {args.episodes} episodes per policy on common random numbers; DQN checkpoints from "
-          f"{args.models}/{' (training missing ones)' if args.train else ''}")
-    models = Path(args.models)
+          f"{models}/{' (training missing ones)' if args.train else ''}")
     if not any(models.glob("*.pt")):
-        print(f"cw-marl demo: no DQN checkpoints in {models}/ (they ship in the repository's models/ folder: pass "
-              f"--models PATH_TO_REPO/models{'' if args.train else ', or --train to train them'}); the dqn rows "
+        print(f"cw-marl demo: no DQN checkpoints in {models}/ (the shipped ones are the default: leave out "
+              f"--models{'' if args.train else ', or pass --train to train them'}); the dqn rows "
               f"{'are trained' if args.train else 'and the episode recording are skipped'}")
     settings = cmp.demo_settings(args.episodes, models, args.train, args.train_minutes)
     written = []
@@ -198,7 +207,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     if model.is_file():
         print(f"recorded one episode of {model} ({rec[0]['slots']} slots, return {rec[0]['return']:.3f})")
     else:
-        print(f"no {model}: episode recording skipped (pass --models PATH_TO_REPO/models)")
+        print(f"no {model}: episode recording skipped (leave out --models for the shipped checkpoints)")
     print(f"\nfiles ({time.perf_counter() - t0:.0f} s):")
     for p in written:
         print(f"  {p}")
@@ -263,12 +272,13 @@ def cmd_figures(args: argparse.Namespace) -> None:
     if "compare" in parts:
         from cw_marl.viz.compare_results import compare_section
 
-        write_section(docs / "RESULTS.md", "compare_rings", compare_section(docs / "figures", Path(args.models)))
+        write_section(docs / "RESULTS.md", "compare_rings",
+                      compare_section(docs / "figures", models_or_shipped(args.models)))
         print(f"wrote {docs / 'figures'}/compare_rings_*.png and the comparison section of {docs / 'RESULTS.md'}")
     if "dqn" in parts:
         from cw_marl.viz.dqn_results import dqn_section
 
-        write_section(docs / "RESULTS.md", "dqn_results", dqn_section(Path(args.models)))
+        write_section(docs / "RESULTS.md", "dqn_results", dqn_section(models_or_shipped(args.models)))
         print(f"wrote the recurrent DQN section of {docs / 'RESULTS.md'}")
 
 
@@ -513,6 +523,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
 
     if args.batch_wait_ms > 1000:  # the command line's own, tighter limit (tests use longer waits)
         raise CliError(f"batch_wait_ms must be in [0, 1000], got {args.batch_wait_ms}")
+    args.models = models_or_shipped(args.models)
     settings = ServeSettings(models_dir=args.models, token=read_token_file(args.token_file), host=args.host,
                              port=args.port, max_sessions=args.max_sessions, idle_seconds=args.idle_seconds,
                              max_body_bytes=args.max_body_bytes, batch_wait_ms=args.batch_wait_ms)
@@ -598,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one part: two_user (Figs. 4-6, seconds), tabular (Figs. 7-9, Tables 2-3, ~13 min) or "
                         "dqn (the shipped checkpoints against the optimum and the baselines, ~5 min) or compare (every "
                         "policy on rings of 3-32 users, ~15 min)")
-    p.add_argument("--models", default="models", help="dqn part: folder of the shipped checkpoints")
+    p.add_argument("--models", default=None, help="dqn part: folder of the checkpoints (default: the shipped ones)")
     p.add_argument("--quick", action="store_true", help="tabular part with 1/20 of the updates (a smoke run)")
     p.set_defaults(func=cmd_figures)
 
@@ -734,7 +745,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("serve", help="serve the DQN checkpoints of a folder over HTTP (FastAPI, OpenAPI schema)")
-    p.add_argument("--models", default="models", help="checkpoints are loaded from this folder only")
+    p.add_argument("--models", default=None, help="checkpoints are loaded from this folder only (default: the shipped "
+                   "checkpoints, package data cw_marl.models)")
     p.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs --token-file)")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--token-file", default=None, help="file holding the bearer token every request must carry")
@@ -747,7 +759,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job on embedded defaults (what `make demo` runs)")
     p.add_argument("--episodes", type=int, default=2000)
-    p.add_argument("--models", default="models", help="folder of the shipped checkpoints")
+    p.add_argument("--models", default=None, help="folder of the DQN checkpoints (default: the shipped ones, "
+                   "package data cw_marl.models)")
     p.add_argument("--train", action="store_true", help="train DQNs for worlds without a checkpoint")
     p.add_argument("--train-minutes", type=float, default=10.0)
     p.add_argument("--out", default="logs/demo")

@@ -20,6 +20,7 @@ from cw_marl.evaluate import Evaluation, paired_ratio
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError
 from cw_marl.model.worlds import RING_PATTERNS, RING_USERS, ring_worlds, worlds_for
+from cw_marl.models import FOLDER as SHIPPED_MODELS
 from cw_marl.registry import PolicySettings, PolicyUnavailableError
 
 __all__ = ["CompareResult", "CompareSettings", "PolicyUnavailableError", "Row", "compare", "markdown_table",
@@ -388,9 +389,10 @@ def compare_rings(settings: CompareSettings, users: Sequence[int] = RING_USERS) 
 DEMO_RECORDING = "ring5_hotcold.pt"
 
 
-def demo_settings(episodes: int = 2000, models_dir: Path = Path("models"), train: bool = False,
+def demo_settings(episodes: int = 2000, models_dir: Path | None = None, train: bool = False,
                   train_minutes: float = 10.0) -> CompareSettings:
     """``cw-marl demo``'s comparison: shorter searches and half the Q-updates of ``compare``'s defaults,
-    so the whole demo stays within minutes."""
-    return CompareSettings(episodes=episodes, models_dir=Path(models_dir), train=train, train_minutes=train_minutes,
+    so the whole demo stays within minutes. ``models_dir=None``: the shipped checkpoints."""
+    models_dir = SHIPPED_MODELS if models_dir is None else Path(models_dir)
+    return CompareSettings(episodes=episodes, models_dir=models_dir, train=train, train_minutes=train_minutes,
                            search_episodes=1000, tabular_updates=100_000_000)

@@ -20,8 +20,8 @@ import json
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-MODELS = ROOT / "models"
+from cw_marl.models import FOLDER as MODELS  # the repository's models/ (package data cw_marl.models)
+
 MANIFEST = MODELS / "manifest.json"
 README = MODELS / "README.md"
 MEASURE_EPISODES = 4000

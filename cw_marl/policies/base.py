@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from cw_marl.models import FOLDER as SHIPPED_MODELS
 
 from cw_marl.core import BatchedCore
 from cw_marl.model.activity import forward
@@ -33,7 +34,7 @@ class PolicySettings:
     episodes: int = 4000                # Monte Carlo episodes, common random numbers from ``seed``
     seed: int = 0
     search_episodes: int = 2000         # for the best k_th of the threshold rule (on seed + 1)
-    models_dir: Path = Path("models")
+    models_dir: Path = SHIPPED_MODELS   # the shipped checkpoints (package data cw_marl.models)
     dqn_model: Path | None = None       # this checkpoint is the dqn row (instead of a search of models_dir)
     train: bool = False                 # train a DQN where no checkpoint matches the world
     train_minutes: float = 10.0

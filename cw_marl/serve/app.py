@@ -32,6 +32,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from cw_marl.model.validation import ConfigError, check_int, check_real
+from cw_marl.models import FOLDER as SHIPPED_MODELS
 from cw_marl.serve.sessions import ServiceError, SessionStore, discover_models
 
 API_VERSION = "v1"
@@ -149,7 +150,7 @@ class ServeSettings:
     gets the same rules as ``cw-marl serve``: a folder of models, a token of one word of 16 characters or
     more, and a token wherever ``host`` is not loopback (every request must then carry it)."""
 
-    models_dir: Path = Path("models")
+    models_dir: Path = SHIPPED_MODELS  # the shipped checkpoints (package data cw_marl.models)
     token: str | None = None
     host: str = "127.0.0.1"     # where uvicorn binds (the rule above; create_app itself binds nothing)
     port: int = 8000

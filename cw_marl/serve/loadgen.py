@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cw_marl.models import FOLDER as SHIPPED_MODELS
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -138,7 +140,7 @@ def run_load(port: int, model: str, observations: list[tuple[list, list]], concu
             "p99_ms": round(float(np.percentile(lat, 99)), 3), "seconds": seconds}
 
 
-def bench_serve(models_dir: str | Path = "models", model: str = "ring4_hetero", seconds: float = 8.0) -> dict:
+def bench_serve(models_dir: str | Path = SHIPPED_MODELS, model: str = "ring4_hetero", seconds: float = 8.0) -> dict:
     models_dir = Path(models_dir)
     observations = recorded_observations(models_dir / f"{model}.pt")
     port = free_port()

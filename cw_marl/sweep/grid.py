@@ -54,6 +54,7 @@ from pathlib import Path
 from cw_marl import registry
 from cw_marl.model.validation import ConfigError
 from cw_marl.model.worlds import expand_pattern
+from cw_marl.models import FOLDER as SHIPPED_MODELS
 
 GRID_KEYS = ("topology", "n_users", "pattern", "travel_slots", "gamma", "seed", "method")
 #: the keys that name a general graph, and the topology each belongs to (make_world's keywords)
@@ -75,7 +76,7 @@ class SweepSettings:
     patterns: tuple = (("default", 0.2, 0.8),)   # (name, p, q) when the file has no [patterns]
     executor: str = "auto"
     workers: int | None = None                    # None: one per core
-    models_dir: str = "models"
+    models_dir: str = str(SHIPPED_MODELS)          # the shipped checkpoints (package data cw_marl.models)
     out_root: str = "logs/sweeps"
 
     @staticmethod
