@@ -49,8 +49,8 @@ def _int_list(text: str) -> list[int]:
 
 def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring", n_users_list: bool = False) -> None:
     """The world flags, one definition for every command that takes a world (``solve``, ``bound``,
-    ``tabular``, ``train``, ``evaluate``, ``compare``, ``inspect``): the topology and its graph (``--edges``,
-    ``--graph-seed``, ``--grid``), travel slots (one, or one per edge), the users' chains, the reward, the
+    ``tabular``, ``train``, ``evaluate``, ``compare``, ``inspect``, ``render``): the topology and its graph
+    (``--edges``, ``--graph-seed``, ``--grid``), travel slots (one, or one per edge), the users' chains, the reward, the
     fleet size and gamma. ``n_users_list`` (compare): ``--n-users`` and ``--n-uavs`` take lists, one world
     per pair. :data:`WORLD_FLAGS` lists them (tests/test_cli.py checks every such command has all)."""
     g = p.add_argument_group("environment")
@@ -453,10 +453,10 @@ def cmd_compare(args: argparse.Namespace) -> None:
         print("written: " + ", ".join(paths.values()))
 
 
-def cmd_inspect(args: argparse.Namespace) -> None:
+def policy_of(args: argparse.Namespace):
+    """``--model PATH`` (a checkpoint on its own world) or ``--policy NAME`` on the world flags:
+    ``(world, gamma, batched policy, name)`` for ``inspect`` and ``render``."""
     from pathlib import Path
-
-    from cw_marl.viz.episode_recording import record
 
     if (args.model is None) == (args.policy is None):
         raise CliError("give exactly one of --model PATH or --policy NAME")
@@ -466,24 +466,30 @@ def cmd_inspect(args: argparse.Namespace) -> None:
 
         refuse_fleet_checkpoint(args.model, checkpoints.read(args.model)["world"], args.n_uavs)
         loaded = checkpoints.load(args.model)  # a learned fleet: every UAV, its route and its memory
-        world, gamma, policy = loaded.world, loaded.gamma, loaded.batched
-        name = Path(args.model).stem
-    else:
-        from cw_marl import registry
+        return loaded.world, loaded.gamma, loaded.batched, Path(args.model).stem
+    from cw_marl import registry
 
-        allowed = registry.by_name()
-        if args.policy not in allowed:
-            raise CliError(f"--policy must be one of {', '.join(allowed)} (for the DQN use --model), "
-                           f"got {args.policy!r}")
-        gamma = check_gamma(args.gamma)
-        world = world_from_args(args, n_uavs=1 if args.n_uavs is None else args.n_uavs,
-                                share_observations=args.share_observations)
-        try:
-            policy, _ = registry.make_policy(args.policy, world, gamma,
-                                             registry.PolicySettings(seed=args.seed, progress=False))
-        except registry.PolicyUnavailableError as exc:
-            raise CliError(f"--policy {args.policy}: {exc}") from None
-        name = args.policy
+    allowed = registry.by_name()
+    if args.policy not in allowed:
+        raise CliError(f"--policy must be one of {', '.join(allowed)} (for the DQN use --model), "
+                       f"got {args.policy!r}")
+    gamma = check_gamma(args.gamma)
+    world = world_from_args(args, n_uavs=1 if args.n_uavs is None else args.n_uavs,
+                            share_observations=args.share_observations)
+    try:
+        policy, _ = registry.make_policy(args.policy, world, gamma,
+                                         registry.PolicySettings(seed=args.seed, progress=False))
+    except registry.PolicyUnavailableError as exc:
+        raise CliError(f"--policy {args.policy}: {exc}") from None
+    return world, gamma, policy, args.policy
+
+
+def cmd_inspect(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl.viz.episode_recording import record
+
+    world, gamma, policy, name = policy_of(args)
     out = Path(args.out) if args.out else Path("logs") / f"{name}.rrd"
     files = record(world, policy, gamma, out, episodes=args.episodes, slots=args.slots, seed=args.seed, name=name)
     if args.json:
@@ -492,6 +498,55 @@ def cmd_inspect(args: argparse.Namespace) -> None:
         for f in files:
             print(f"{f['path']}: {f['slots']} slots, {f['decisions']} decisions, return {f['return']:.3f}")
         print(f"open with: rerun {files[0]['path']}")
+
+
+#: what ``cw-marl render --out`` may write: a video, or one frame
+RENDER_SUFFIXES = (".mp4", ".gif", ".png")
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from cw_marl.evaluate import horizon_for
+    from cw_marl.model.validation import check_int
+    from cw_marl.viz.episode_recording import episode_seeds, run_episode
+    from cw_marl.viz.frames import episode_frames
+
+    out = Path(args.out)
+    if out.suffix.lower() not in RENDER_SUFFIXES:
+        raise CliError(f"--out must end in {', '.join(RENDER_SUFFIXES)} (a video, or one frame), got {args.out!r}")
+    world, gamma, policy, name = policy_of(args)
+    T = check_int("slots", args.slots if args.slots is not None else horizon_for(gamma), 1, 100_000)
+    if out.suffix.lower() == ".png":
+        check_int("slot", args.slot, 0, T - 1)
+        T = args.slot + 1
+    trace = run_episode(world, policy, gamma, T, episode_seeds(args.seed, 1)[0])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frames = episode_frames(world, trace)
+    if out.suffix.lower() == ".png":
+        import matplotlib.image
+
+        *_, frame = frames
+        matplotlib.image.imsave(out, frame)
+        what = f"slot {args.slot}"
+    else:
+        try:
+            import imageio.v2 as imageio
+        except ImportError:
+            raise CliError("--out .mp4/.gif needs imageio: pip install 'cw-marl[video]'") from None
+        from tqdm import tqdm
+
+        from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
+
+        fps = ChaseOrWaitEnv.metadata["render_fps"]
+        with imageio.get_writer(out, fps=fps) as writer:
+            for frame in tqdm(frames, total=T, desc="frames", disable=args.json, leave=False):
+                writer.append_data(frame)
+        what = f"{T} slots at {fps} frames/s"
+    info = {"path": str(out), "policy": name, "slots": T, "return": trace.ret,
+            "frame": args.slot if out.suffix.lower() == ".png" else None}
+    emit(info, args.json, f"{out}: {name}, {what} (episode 0 of cw-marl inspect --seed {args.seed}, "
+                          f"discounted return {trace.ret:.3f} over {T} slots)")
 
 
 def cmd_sweep(args: argparse.Namespace) -> None:
@@ -732,6 +787,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="logs/NAME.rrd (several episodes: NAME_ep0.rrd, NAME_ep1.rrd ...)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_inspect, n_uavs=None)  # None: not given (a checkpoint flies its own fleet size)
+
+    p = sub.add_parser("render", help="one episode of a policy as video frames: an MP4 (or GIF), or the PNG of "
+                       "one slot (the frames of render_mode='rgb_array')")
+    p.add_argument("--model", default=None, help="a checkpoint (its own world), by path or shipped name")
+    p.add_argument("--policy", default=None, help="or a policy by name (optimal, threshold, myopic ...) on the "
+                   "world flags")
+    add_world_flags(p)
+    p.add_argument("--out", required=True, help="FILE.mp4 or FILE.gif (the episode), or FILE.png (one frame)")
+    p.add_argument("--slot", type=int, default=0, help="--out FILE.png: the slot drawn (default 0)")
+    p.add_argument("--slots", type=int, default=None, help="slots of the episode (default: gamma^T < 1e-6)")
+    p.add_argument("--seed", type=int, default=0, help="the users' seed: episode 0 of cw-marl inspect --seed")
+    p.add_argument("--share-observations", action="store_true",
+                   help="a fleet (--n-uavs > 1) with one team memory; default: one memory per UAV")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_render, n_uavs=None)
 
     p = sub.add_parser("sweep", help="a grid of solve/train/evaluate jobs on Ray (or a process pool): one table")
     p.add_argument("--config", required=True, help="sweeps/NAME.toml")

@@ -212,7 +212,7 @@ def test_inspect_bad_input(capsys, tmp_path):
 # ------------------------------------------------------------------ every command takes every world
 
 #: the subcommands that take a world; each must define every flag of cli.WORLD_FLAGS
-WORLD_COMMANDS = ("solve", "bound", "tabular", "train", "evaluate", "compare", "inspect")
+WORLD_COMMANDS = ("solve", "bound", "tabular", "train", "evaluate", "compare", "inspect", "render")
 
 
 def test_every_command_that_takes_a_world_accepts_the_same_world_flags():

@@ -84,14 +84,14 @@ def test_record_video_writes_an_mp4_of_the_episode(tmp_path):
     from gymnasium.wrappers import RecordVideo
 
     env = RecordVideo(ChaseOrWaitGymEnv(topology="ring", n_users=6, render_mode="rgb_array", max_slots=30),
-                      str(tmp_path), episode_trigger=lambda e: True, disable_logger=True)
+                      str(tmp_path / "videos"), episode_trigger=lambda e: True, disable_logger=True)
     env.reset(seed=0)
     done = False
     while not done:
         _, _, term, trunc, _ = env.step(env.action_space.sample())
         done = term or trunc
     env.close()
-    (video,) = tmp_path.glob("*.mp4")
+    (video,) = (tmp_path / "videos").glob("*.mp4")
     frames = imageio.imread(video, plugin="pyav") if _has_pyav() else imageio.imread(video)
     assert len(frames) == 31  # the reset frame and one per slot
     assert frames[0].std() > 10
@@ -204,3 +204,31 @@ def test_the_pettingzoo_env_has_its_module_form():
     aec = chase_or_wait_v1.env(topology="ring", n_users=4, passive_users=False)
     aec.reset(seed=0)
     assert aec.possible_agents == ["uav_0"] and aec.agent_selection == "uav_0"
+
+
+# ------------------------------------------------------------------ cw-marl render
+
+
+def test_render_writes_a_frame_and_a_video_of_the_inspected_episode(capsys, tmp_path):
+    import json
+
+    from helpers import run
+
+    edges = tmp_path / "g.csv"
+    edges.write_text("\n".join(",".join(map(str, e)) for e in EDGES) + "\n")
+    flags = ["--policy", "myopic", "--topology", "graph", "--edges", str(edges)]
+    rc, out, _ = run(capsys, "render", *flags, "--slot", "7", "--out", str(tmp_path / "f.png"), "--json")
+    assert rc == 0 and json.loads(out)["slots"] == 8
+    import matplotlib.image
+
+    png = matplotlib.image.imread(tmp_path / "f.png")
+    env = ChaseOrWaitGymEnv(topology="graph", edges=EDGES, render_mode="rgb_array")
+    env.reset(seed=0)
+    assert png.shape[:2] == env.render().shape[:2] and png.std() > 0.05
+    pytest.importorskip("imageio")
+    rc, out, _ = run(capsys, "render", *flags, "--slots", "12", "--out", str(tmp_path / "e.mp4"), "--json")
+    assert rc == 0 and (tmp_path / "e.mp4").stat().st_size > 1000
+    rc, _, err = run(capsys, "render", *flags, "--out", str(tmp_path / "e.avi"))
+    assert rc == 2 and "--out must end in .mp4, .gif, .png" in err
+    rc, _, err = run(capsys, "render", *flags, "--slots", "5", "--slot", "9", "--out", str(tmp_path / "f.png"))
+    assert rc == 2 and "slot" in err

@@ -121,7 +121,7 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     ``max_slots``, ``share_observations`` (one team memory for a fleet), plus ``action_space``
     (``"neighbour"``, the default, or ``"target"``; see the module docstring), ``passive_users`` (list the
     users as passive agents, default True) and ``render_mode``: ``"ansi"`` (``render()`` returns a text line),
-    ``"human"`` (every slot prints it) or ``"rgb_array"`` (``render()`` returns a ``uint8[360, 640, 3]``
+    ``"human"`` (every slot prints it) or ``"rgb_array"`` (``render()`` returns a ``uint8[368, 640, 3]``
     frame: the graph with each user active or idle, every UAV and its flight, the beliefs as bars, the
     slot, the reward and the return so far; :mod:`cw_marl.viz.frames`).
 

@@ -301,6 +301,12 @@ def episode_paths(out: Path, episodes: int) -> list[Path]:
     return [out.with_name(f"{out.stem}_ep{i}.rrd") for i in range(episodes)]
 
 
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """The users' seeds of episodes ``0 .. episodes-1`` of ``cw-marl inspect --seed seed`` (and of
+    ``cw-marl render``, so its frames are the recording's episode 0)."""
+    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(episodes)]
+
+
 def record(world: WorldConfig, policy, gamma: float, out: Path, episodes: int = 1, slots: int | None = None,
            seed: int = 0, name: str = "episode") -> list[dict]:
     """Run and record ``episodes`` episodes; returns one summary per file."""
@@ -310,9 +316,9 @@ def record(world: WorldConfig, policy, gamma: float, out: Path, episodes: int = 
     check_int("episodes", episodes, 1, 1000)
     T = check_int("slots", slots if slots is not None else horizon_for(gamma), 1, 1_000_000)
     summaries = []
-    seeds = np.random.SeedSequence(seed).spawn(episodes)
+    seeds = episode_seeds(seed, episodes)
     for i, path in enumerate(episode_paths(out, episodes)):
-        trace = run_episode(world, policy, gamma, T, int(seeds[i].generate_state(1)[0]))
+        trace = run_episode(world, policy, gamma, T, seeds[i])
         write_recording(world, trace, path, f"{name}-episode-{i}", gamma)
         summaries.append({"path": str(path), "slots": T, "return": trace.ret,
                           "decisions": len(trace.decisions), "served": int(trace.reward.sum())})

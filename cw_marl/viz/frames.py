@@ -4,7 +4,8 @@ A frame (``uint8[H, W, 3]``) shows, left, the graph: its edges, each user green 
 idle, every UAV in its own colour over its user or part-way along the edge it flies (the flown fraction of
 the edge's travel slots); right, each UAV's belief that each user is active (``T^k(u)``, eq. 3, ``b_H``
 for users never seen) as bars, one group of bars per memory (one UAV's, a fleet's per UAV, or the team
-memory); above, the slot, the last slot's reward and the return so far. Positions, colours, the flight
+memory); above, the slot, the last slot's reward and the rewards so far (undiscounted: an env has no
+gamma). Positions, colours, the flight
 interpolation and the beliefs come from the Rerun recording's own code (:mod:`cw_marl.viz.episode_recording`),
 so a video and a recording of the same episode agree.
 
@@ -22,7 +23,7 @@ from cw_marl.policies.base import belief
 from cw_marl.viz.episode_recording import ACTIVE, FLEET_COLOURS, IDLE, layout, uav_xy
 
 #: frame size in pixels (width, height) unless the env is given another
-DEFAULT_SIZE = (640, 360)
+DEFAULT_SIZE = (640, 368)  # both divisible by 16, the video codecs' macro block
 _DPI = 80
 
 
@@ -71,6 +72,8 @@ class FrameDrawer:
         bars.set_ylabel("belief b_j (eq. 3)", fontsize=8)
         bars.set_xlabel("user", fontsize=8)
         bars.tick_params(labelsize=7)
+        if N <= 16:
+            bars.set_xticks(range(N))
         w = 0.8 / self.memories
         offsets = (np.arange(self.memories) - (self.memories - 1) / 2) * w
         bar_colours = colours if self.memories > 1 else ["#1f77b4"]
@@ -81,17 +84,23 @@ class FrameDrawer:
     def draw(self, core: BatchedCore, slot: int, reward: float, episode_return: float, copy: int = 0) -> np.ndarray:
         """``uint8[H, W, 3]``: copy ``copy`` of ``core`` now, after ``slot`` slots, with the last slot's
         ``reward`` and the ``episode_return`` so far."""
+        return self.draw_state(core.user_state[copy], uav_xy(core, self.xy, copy),
+                               belief(core)[copy, : self.memories], slot, reward, episode_return)
+
+    def draw_state(self, user_state: np.ndarray, uavs_xy: np.ndarray, beliefs: np.ndarray, slot: int,
+                   reward: float, episode_return: float) -> np.ndarray:
+        """``uint8[H, W, 3]`` from the arrays an episode trace holds: ``user_state [N]``, ``uavs_xy [M, 2]``
+        (drawing coordinates, :func:`~cw_marl.viz.episode_recording.uav_xy`), ``beliefs [memories, N]``."""
         N = self.world.n_users
-        state = core.user_state[copy]
+        state = np.asarray(user_state)
         self.users.set_facecolors(np.where(state[:, None] == 1, _hex_rgba(ACTIVE), _hex_rgba(IDLE)))
-        self.uavs.set_offsets(uav_xy(core, self.xy, copy) + (0.0, 0.1))  # just above, the user stays visible
-        b = belief(core)[copy, : self.memories]
+        self.uavs.set_offsets(np.asarray(uavs_xy).reshape(-1, 2) + (0.0, 0.1))  # just above: the user stays visible
+        b = np.asarray(beliefs).reshape(self.memories, N)
         for k, group in enumerate(self.bars):
             for j, rect in enumerate(group):
                 rect.set_height(float(b[k, j]))
-        active = int(state.sum())
-        self.title.set_text(f"slot {slot:4d}   reward {reward:g}   return {episode_return:g}   "
-                            f"active users {active}/{N}")
+        self.title.set_text(f"slot {slot:4d}   reward {reward:g}   rewards so far {episode_return:g}   "
+                            f"active users {int(state.sum())}/{N}")
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
 
@@ -101,3 +110,21 @@ class FrameDrawer:
 
 def _hex_rgba(rgba: int) -> np.ndarray:
     return np.array([(rgba >> s & 0xFF) / 255.0 for s in (24, 16, 8, 0)])
+
+
+def episode_frames(world: WorldConfig, trace, size: tuple[int, int] = DEFAULT_SIZE):
+    """The frames (``uint8[H, W, 3]``, one per slot) of an episode recorded by
+    :func:`cw_marl.viz.episode_recording.run_episode`: what the users, the UAVs and their memories were at
+    the start of each slot, with the reward of the slot before it."""
+    drawer = FrameDrawer(world, size)
+    T = len(trace.reward)
+    fleet = trace.uav_xy.ndim == 3
+    total = 0.0
+    try:
+        for t in range(T):
+            last = float(trace.reward[t - 1]) if t else 0.0
+            total += last
+            beliefs = trace.belief[t] if fleet else trace.belief[t][None]
+            yield drawer.draw_state(trace.user_state[t], trace.uav_xy[t], beliefs, t, last, total)
+    finally:
+        drawer.close()

@@ -1,12 +1,20 @@
-"""Small matplotlib helpers shared by the figure modules (PNG output, no display)."""
+"""Small matplotlib helpers shared by the figure modules (PNG output, no display).
+
+The figures are written to files, so the commands need no display: Agg, unless the user has chosen a
+backend already (``MPLBACKEND``, as a Jupyter kernel sets it, or pyplot imported first, as
+``%matplotlib inline`` does); a library must not take a notebook's inline plots away.
+"""
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")
+if "matplotlib.pyplot" not in sys.modules and not os.environ.get("MPLBACKEND"):
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
