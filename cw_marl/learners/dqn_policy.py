@@ -7,6 +7,7 @@ it is. That is the decision-level MDP the network was trained on.
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -149,25 +150,73 @@ class RecurrentMemory:
 
 @torch.no_grad()
 def greedy_step(net: QNetwork, n_max: int, obs_mode: str, travel: np.ndarray, obs: np.ndarray, mask: np.ndarray,
-                position: np.ndarray, deciding: np.ndarray, memory: RecurrentMemory
+                position: np.ndarray, deciding: np.ndarray, memory: RecurrentMemory, step: GreedyStep | None = None
                 ) -> tuple[np.ndarray, np.ndarray, RecurrentMemory]:
     """One greedy slot for ``B`` copies: actions ``[B]``, Q-values ``[B, N]`` (``-inf`` where masked) and
     the new memory. Copies not ``deciding`` (in flight) keep their memory and their target. The batched
-    evaluator, ``load_policy`` and the policy service all act through this one function."""
-    feats = features(torch.from_numpy(np.asarray(obs, dtype=np.float32)), memory.elapsed, n_max, obs_mode,
-                     memory.previous if net.previous_position else None)
-    action_t, q, next_state = net.greedy_step(feats, torch.from_numpy(np.asarray(mask, dtype=bool)), memory.state,
-                                              memory.first)
-    action = action_t.numpy()
-    dec = torch.from_numpy(np.asarray(deciding, dtype=bool))
-    state = torch.where(dec[:, None, None], next_state, memory.state)
-    stay = action == position
-    took = np.where(stay, 1, travel[position, action])
-    elapsed = torch.where(dec, torch.from_numpy(took), memory.elapsed)
-    here = nn.functional.one_hot(torch.from_numpy(np.asarray(position, dtype=np.int64)), net.n_users).float()
-    previous = torch.where(dec[:, None], here, memory.previous)
-    first = torch.where(dec[:, None], False, memory.first)
-    return np.where(deciding, action, position), q.numpy(), RecurrentMemory(state, elapsed, previous, first)
+    evaluator, ``load_policy`` and the policy service all act through this one function; ``step``: the same
+    computation compiled (:func:`compiled_step`, the service's)."""
+    args = (torch.from_numpy(np.asarray(obs, dtype=np.float32)), torch.from_numpy(np.asarray(mask, dtype=bool)),
+            torch.from_numpy(np.asarray(position, dtype=np.int64)), torch.from_numpy(np.asarray(deciding, dtype=bool)),
+            memory.state, memory.elapsed, memory.previous, memory.first)
+    if step is None:
+        step = GreedyStep(net, n_max, obs_mode, travel)
+    action, q, state, elapsed, previous, first = step(*args)
+    return action.numpy(), q.numpy(), RecurrentMemory(state, elapsed, previous, first)
+
+
+class GreedyStep(nn.Module):
+    """:func:`greedy_step` on tensors: ``(obs, mask, position, deciding, state, elapsed, previous, first) ->
+    (action, q, state, elapsed, previous, first)``, the memory moving where ``deciding``."""
+
+    def __init__(self, net: QNetwork, n_max: int, obs_mode: str, travel: np.ndarray):
+        super().__init__()
+        # the network is not a submodule: tracing would visit the torchrl wrappers' attributes (one of them
+        # raises, deprecated); a traced step holds the weights as they are (a served checkpoint's never change)
+        object.__setattr__(self, "net", net)
+        self.n_max, self.obs_mode = n_max, obs_mode
+        self.register_buffer("travel", torch.tensor(np.asarray(travel), dtype=torch.int64), persistent=False)
+
+    def forward(self, obs, mask, position, deciding, state, elapsed, previous, first):
+        net = self.net
+        feats = features(obs, elapsed, self.n_max, self.obs_mode, previous if net.previous_position else None)
+        action, q, next_state = net.greedy_step(feats, mask, state, first)
+        state = torch.where(deciding[:, None, None], next_state, state)
+        took = torch.where(action == position, torch.ones_like(action), self.travel[position, action])
+        elapsed = torch.where(deciding, took, elapsed)
+        here = nn.functional.one_hot(position, net.n_users).to(previous.dtype)
+        previous = torch.where(deciding[:, None], here, previous)
+        first = first & ~deciding[:, None]
+        return torch.where(deciding, action, position), q, state, elapsed, previous, first
+
+
+def compiled_step(policy: DQNBatchedPolicy) -> torch.jit.ScriptModule | None:
+    """:class:`GreedyStep` of a ``gru`` or ``mlp`` network traced with TorchScript (None for ``per_user``).
+
+    The same operations in the same order, so the same numbers (tests/test_serve.py compares the service
+    with ``load_policy``). What it buys is the GIL: eagerly every one of the step's ~30 small torch calls
+    releases and retakes the GIL, and beside a busy event loop each retake waits (0.2 ms alone became
+    71 ms beside a busy thread in a measurement); a traced call releases it once (docs/serve.md)."""
+    net = policy.net
+    if net.network not in ("gru", "mlp"):
+        return None
+    N = net.n_users
+    D = ObservationLayout(N, policy.obs_mode).size
+    B = 2
+    example = (torch.zeros(B, D), torch.ones(B, N, dtype=torch.bool), torch.zeros(B, dtype=torch.int64),
+               torch.ones(B, dtype=torch.bool), torch.zeros(B, *policy.state_shape), torch.zeros(B, dtype=torch.int64),
+               torch.zeros(B, N), torch.ones(B, 1, dtype=torch.bool))
+    example[0][:, 0] = 1.0  # hovering over user 0
+    net.requires_grad_(False)  # a loaded policy only acts: its weights go into the trace as constants
+    import warnings
+
+    with torch.no_grad(), warnings.catch_warnings():
+        # torch.jit.trace is deprecated in favour of torch.compile (whose compiled calls still release the GIL
+        # per op); the GRU's own shape checks become constants, which is what they are for one network
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        return torch.jit.trace(GreedyStep(net, policy.n_max, policy.obs_mode, policy.travel).eval(), example,
+                               check_trace=False)
 
 
 class DQNBatchedPolicy:
@@ -185,6 +234,7 @@ class DQNBatchedPolicy:
         self.hidden_size = net.hidden_size
         self.state_shape = net.state_shape  # recurrent state per copy: [1, H] (gru), [N, H + 3] (per_user)
         self.obs_mode = world.obs_mode
+        self.step = GreedyStep(net, self.n_max, self.obs_mode, self.travel)  # made once, called every slot
 
     def check_world(self, world: WorldConfig) -> None:
         if world.n_users != self.world.n_users or not np.array_equal(world.topology.travel, self.travel):
@@ -227,7 +277,7 @@ class DQNBatchedPolicy:
         """Actions ``[B]`` and Q-values ``[B, N]`` for local observations ``[B, D]`` and masks ``[B, N]``;
         only the copies in ``deciding`` advance their memory."""
         action, q, self.memory = greedy_step(self.net, self.n_max, self.obs_mode, self.travel, obs, mask, position,
-                                             deciding, self.memory)
+                                             deciding, self.memory, self.step)
         return action, q
 
     def act(self, core: BatchedCore) -> np.ndarray:
@@ -277,10 +327,17 @@ class LoadedDQNPolicy(LoadedPolicy):
         pol = self.batched
         return RecurrentMemory.fresh(1, pol.hidden_size, pol.world.n_users, pol.state_shape)
 
+    def compile_for_serving(self) -> bool:
+        """Trace the greedy step for :meth:`forward_rows` (:func:`compiled_step`); False where the network
+        has no traced form (``per_user``), which then runs eagerly."""
+        self._compiled = compiled_step(self.batched)
+        return self._compiled is not None
+
     def forward_rows(self, uav, obs, mask, position, deciding, memories, others=None):
         pol = self.batched
+        step = getattr(self, "_compiled", None) or pol.step
         action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel, obs, mask, position, deciding,
-                                        RecurrentMemory.cat(memories))
+                                        RecurrentMemory.cat(memories), step)
         return action, q, [memory.row(i) for i in range(len(memories))]
 
 
@@ -288,34 +345,86 @@ def check_uav_observation(world: WorldConfig, observation, action_mask) -> tuple
     """Validate one UAV's PettingZoo observation for this world; returns ``(obs, mask, position, deciding)``.
 
     Refuses (``ValueError`` naming the field) a wrong length, non-finite values, a position that is not
-    one-hot, a mask that is not 0/1, has no legal action, or allows a target the UAV cannot take.
-    """
-    N = world.n_users
-    layout = ObservationLayout.of(world)
-    D = layout.size
-    try:
-        obs = np.asarray(observation, dtype=np.float32)
-        mask = np.asarray(action_mask)
-    except (TypeError, ValueError):
-        raise ValueError("observation and action_mask must be arrays of numbers") from None
-    if obs.shape != (D,):
-        raise ValueError(f"observation must have length {D} ({world.obs_mode} mode, N={N}), got shape {obs.shape}")
-    if not np.all(np.isfinite(obs)):
-        raise ValueError("observation must hold finite numbers")
-    onehot = obs[layout.position]
-    if not (np.all((onehot == 0) | (onehot == 1)) and onehot.sum() == 1):
-        raise ValueError(f"observation[0:{N}] must be a one-hot position (exactly one 1, the rest 0)")
-    position = int(onehot.argmax())
-    if obs[layout.in_flight] not in (0.0, 1.0):
-        raise ValueError(f"observation[{layout.in_flight}] (in flight) must be 0 or 1")
-    deciding = bool(obs[layout.in_flight] == 0.0)
-    if mask.shape != (N,) or not np.all((mask == 0) | (mask == 1)):
-        raise ValueError(f"action_mask must be {N} values of 0 or 1, got shape {mask.shape}")
-    mask = mask.astype(np.int8)
-    if not mask.any():
-        raise ValueError("action_mask must allow at least one action (it has no 1)")
-    legal = world.topology.stay_or_neighbour[position] if deciding else (np.arange(N) == position)
-    if np.any(mask.astype(bool) & ~legal):
-        raise ValueError(f"action_mask allows a target user {position} cannot reach "
-                         f"({'stay or a neighbour' if deciding else 'in flight only the target'})")
-    return obs, mask, position, deciding
+    one-hot, a mask that is not 0/1, has no legal action, or allows a target the UAV cannot take. Callers
+    that check many observations of one world keep an :class:`ObservationChecker` (the policy service)."""
+    return ObservationChecker(world)(observation, action_mask)
+
+
+class ObservationChecker:
+    """:func:`check_uav_observation` for one world, its layout and legal targets computed once.
+
+    Lists (what a JSON body holds) are checked element by element in Python after one conversion to the
+    float32 the network reads, so the rules are those of the array checks, on the same values; a dozen
+    small NumPy reductions cost more than the whole forward pass of a micro-batch (the service's profile,
+    docs/serve.md). Anything else takes the array path."""
+
+    def __init__(self, world: WorldConfig):
+        self.world = world
+        self.layout = ObservationLayout.of(world)
+        N = world.n_users
+        self._hover_legal = [tuple(bool(v) for v in row) for row in world.topology.stay_or_neighbour]
+        self._flight_legal = [tuple(j == z for j in range(N)) for z in range(N)]
+        self._mask_values = frozenset((0, 1))
+
+    def __call__(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        if type(observation) is list and type(action_mask) is list:
+            try:
+                return self._lists(observation, action_mask)
+            except (TypeError, ValueError):  # not all numbers, or a rule broken: the array path says which
+                pass
+        return self._arrays(observation, action_mask)
+
+    def _lists(self, observation: list, action_mask: list) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        layout, N = self.layout, self.world.n_users
+        if len(observation) != layout.size or len(action_mask) != N:
+            raise ValueError("shape")
+        obs = np.array(observation, dtype=np.float32)
+        values = obs.tolist()
+        if not all(map(math.isfinite, values)):
+            raise ValueError("finite")
+        onehot = values[layout.position]
+        if onehot.count(1.0) != 1 or onehot.count(0.0) != N - 1:
+            raise ValueError("one-hot")
+        position = onehot.index(1.0)
+        flight = values[layout.in_flight]
+        if flight != 0.0 and flight != 1.0:
+            raise ValueError("in flight")
+        deciding = flight == 0.0
+        if not set(action_mask) <= self._mask_values or 1 not in action_mask:
+            raise ValueError("mask")
+        legal = self._hover_legal[position] if deciding else self._flight_legal[position]
+        if any(m and not ok for m, ok in zip(action_mask, legal, strict=True)):
+            raise ValueError("reach")
+        return obs, np.array(action_mask, dtype=np.int8), position, deciding
+
+    def _arrays(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        world = self.world
+        N = world.n_users
+        layout = self.layout
+        D = layout.size
+        try:
+            obs = np.asarray(observation, dtype=np.float32)
+            mask = np.asarray(action_mask)
+        except (TypeError, ValueError):
+            raise ValueError("observation and action_mask must be arrays of numbers") from None
+        if obs.shape != (D,):
+            raise ValueError(f"observation must have length {D} ({world.obs_mode} mode, N={N}), got shape {obs.shape}")
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observation must hold finite numbers")
+        onehot = obs[layout.position]
+        if not (np.all((onehot == 0) | (onehot == 1)) and onehot.sum() == 1):
+            raise ValueError(f"observation[0:{N}] must be a one-hot position (exactly one 1, the rest 0)")
+        position = int(onehot.argmax())
+        if obs[layout.in_flight] not in (0.0, 1.0):
+            raise ValueError(f"observation[{layout.in_flight}] (in flight) must be 0 or 1")
+        deciding = bool(obs[layout.in_flight] == 0.0)
+        if mask.shape != (N,) or not np.all((mask == 0) | (mask == 1)):
+            raise ValueError(f"action_mask must be {N} values of 0 or 1, got shape {mask.shape}")
+        mask = mask.astype(np.int8)
+        if not mask.any():
+            raise ValueError("action_mask must allow at least one action (it has no 1)")
+        legal = world.topology.stay_or_neighbour[position] if deciding else (np.arange(N) == position)
+        if np.any(mask.astype(bool) & ~legal):
+            raise ValueError(f"action_mask allows a target user {position} cannot reach "
+                             f"({'stay or a neighbour' if deciding else 'in flight only the target'})")
+        return obs, mask, position, deciding

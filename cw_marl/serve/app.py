@@ -187,6 +187,25 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"detail": message}, status_code=status)
 
 
+class ServiceApp(FastAPI):
+    """The service's FastAPI app with :class:`GuardMiddleware` in front of FastAPI's own stack (its error,
+    telemetry and body-limit middleware, the router): the token and size checks see every request first,
+    and ``POST /v1/sessions/{id}/act`` goes straight to its handler. FastAPI's per-request work before the
+    first middleware (an OpenTelemetry look-up in the environment, five ASGI layers) was a tenth of the act
+    path's CPU in the service's profile (docs/serve.md)."""
+
+    guard: GuardMiddleware | None = None
+
+    async def __call__(self, scope, receive, send) -> None:
+        if self.guard is None:
+            return await super().__call__(scope, receive, send)
+        return await self.guard(scope, receive, send)
+
+    async def fastapi_call(self, scope, receive, send) -> None:
+        """FastAPI's own ``__call__``: what the guard passes every other request to."""
+        return await FastAPI.__call__(self, scope, receive, send)
+
+
 class GuardMiddleware:
     """Pure-ASGI guard before routing: bearer token (401) and request body size (413)."""
 
@@ -296,7 +315,7 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
         task.cancel()
         store.close()
 
-    app = FastAPI(title="cw-marl policy service", version=API_VERSION, lifespan=lifespan,
+    app = ServiceApp(title="cw-marl policy service", version=API_VERSION, lifespan=lifespan,
                   description="Trained recurrent DQN policies for chase-or-wait UAVs; one session per UAV.")
     app.state.store = store
 
@@ -367,5 +386,5 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
         results = await asyncio.gather(*[store.submit(p) for p in prepared])
         return Response(json.dumps({"results": results}), media_type="application/json")
 
-    app.add_middleware(GuardMiddleware, token=s.token, max_body_bytes=s.max_body_bytes, fast_act=act_handler)
+    app.guard = GuardMiddleware(app.fastapi_call, token=s.token, max_body_bytes=s.max_body_bytes, fast_act=act_handler)
     return app

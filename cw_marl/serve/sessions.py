@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from cw_marl.core import ObservationLayout
-from cw_marl.learners.dqn_policy import check_uav_observation
+from cw_marl.learners.dqn_policy import ObservationChecker
 
 MODEL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -68,9 +68,12 @@ class Served:
         self.env_config = policy.env_config
         self.gamma = policy.gamma
         self.observation_size = ObservationLayout.of(self.world).size
+        self._check = ObservationChecker(self.world)  # one per model: its layout and legal targets once
+        # a DQN's greedy step traced with TorchScript: one GIL release per forward pass, not one per torch call
+        self.compiled = bool(getattr(policy, "compile_for_serving", lambda: False)())
 
     def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
-        return check_uav_observation(self.world, observation, action_mask)
+        return self._check(observation, action_mask)
 
     def check_others(self, others) -> np.ndarray | None:
         """``others`` of an act: required (``M - 1`` users in ``[0, N - 1]``) where the network reads them,
@@ -106,9 +109,10 @@ class Served:
 
 
 def _answers(batch: list[_Pending], action: np.ndarray, q: np.ndarray) -> list[dict]:
-    return [{"action": int(action[i]),
-             "q_values": [float(v) if legal else None for v, legal in zip(q[i], p.mask, strict=True)]}
-            for i, p in enumerate(batch)]
+    """The JSON answers of a batch: the target and the Q-values, ``None`` where masked (Python floats from one
+    ``tolist`` per batch, not a NumPy scalar per entry)."""
+    return [{"action": a, "q_values": [v if legal else None for v, legal in zip(row, p.mask.tolist(), strict=True)]}
+            for p, a, row in zip(batch, action.tolist(), q.tolist(), strict=True)]
 
 
 def load_served(path: Path) -> Served:
