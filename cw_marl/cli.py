@@ -136,6 +136,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
     if args.target != "train" and (args.draw is not None or args.frames is not None or args.set):
         raise CliError(f"--draw, --frames and --set are options of bench train, not of bench {args.target}")
+    if args.target != "serve" and (args.repeat is not None or args.profile or args.source is not None):
+        raise CliError(f"--repeat, --profile and --source are options of bench serve, not of bench {args.target}")
     if args.target == "env":
         out = bench.bench_env(repeats=args.repeats, slots=args.slots)
     elif args.target == "ppo":
@@ -160,7 +162,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
     elif args.target == "serve":
         from cw_marl.serve.loadgen import bench_serve
 
-        out = bench_serve()
+        out = bench_serve(repeat=1 if args.repeat is None else args.repeat, profile=args.profile,
+                          source=args.source, progress=not args.json or args.repeat not in (None, 1))
     else:
         raise CliError(f"bench target must be one of {', '.join(BENCH_TARGETS)}, got {args.target!r}")
     emit(out, args.json)
@@ -596,10 +599,17 @@ def cmd_serve(args: argparse.Namespace) -> None:
         raise CliError(f"--models {args.models}: no loadable checkpoint (*.pt) to serve")
     print(f"cw-marl serve: {n} models from {args.models} on http://{args.host}:{args.port} "
           f"(OpenAPI: /openapi.json){'; bearer token required' if token else ''}", file=sys.stderr)
+    from cw_marl.serve.trace import install_from_env
     from cw_marl.serve.tuning import tune_gc_for_serving
 
+    tracer = install_from_env()  # CW_MARL_SERVE_TRACE=FILE: every act's spans (cw-marl bench serve --profile)
+    if tracer is not None:
+        tracer.save_at_shutdown(app)
     tune_gc_for_serving()
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
+    # no proxy-header rewriting (the service is reached directly; a proxy in front must be trusted by its own
+    # rules) and no Server header: two layers less on every request
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False, proxy_headers=False,
+                server_header=False)
 
 
 BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo", "compare", "bound")
@@ -630,6 +640,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="train: decisions to train (default 300,000)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="train: a [learner] key on top of the setup's settings (repeatable; VALUE read as JSON)")
+    p.add_argument("--repeat", type=int, default=None,
+                   help="serve: back-to-back runs, each figure's median and worst reported (default 1)")
+    p.add_argument("--profile", action="store_true",
+                   help="serve: trace every act in the service and report where the slowest 1%% spent their time")
+    p.add_argument("--source", default=None, metavar="DIR",
+                   help="serve: benchmark the service of another source tree (e.g. git archive of an older commit)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
