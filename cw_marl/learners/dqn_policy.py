@@ -195,8 +195,8 @@ def compiled_step(policy: DQNBatchedPolicy) -> torch.jit.ScriptModule | None:
 
     The same operations in the same order, so the same numbers (tests/test_serve.py compares the service
     with ``load_policy``). What it buys is the GIL: eagerly every one of the step's ~30 small torch calls
-    releases and retakes the GIL, and beside a busy event loop each retake waits (0.2 ms alone became
-    71 ms beside a busy thread in a measurement); a traced call releases it once (docs/serve.md)."""
+    releases and retakes the GIL, and beside a busy event loop each retake waits; traced, the step waits
+    a fifth as long (``cw-marl bench serve --profile``'s ``gil`` figures, docs/serve.md)."""
     net = policy.net
     if net.network not in ("gru", "mlp"):
         return None

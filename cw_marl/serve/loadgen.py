@@ -259,10 +259,16 @@ def bench_serve(models_dir: str | Path = SHIPPED_MODELS, model: str = "ring4_het
                       + ("" if stolen is None else f"; CPU stolen by the host {stolen:.1%}"),
                       file=sys.stderr, flush=True)
     summary = summarise(runs)
+    gil = None
+    if profile:  # the forward pass's GIL contention, measured in this process (no service running)
+        from cw_marl.serve.trace import gil_contention
+
+        gil = gil_contention(model)
     out = {"model": model, "repeat": repeat, "source": None if source is None else str(source),
            **{phase: {fig: v["median"] for fig, v in summary[phase].items()} for phase in PHASES},
            "worst": {phase: {fig: v["worst"] for fig, v in summary[phase].items()} for phase in PHASES},
            "runs": runs,
+           **({"gil": gil} if gil is not None else {}),
            "load": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
            "client_cpus": sorted(client_cpus() or []),
            "setup": "cw-marl serve in its own process, asyncio keep-alive clients on loopback, one session per "

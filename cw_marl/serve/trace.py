@@ -182,3 +182,56 @@ def tail_shares(path: str | Path, since: float | None = None, until: float | Non
             "all_overlapping_gc": round(float(overlap.mean()), 3),
             "gc_generations_in_slowest": sorted(set(gens)), "collections": int(len(gcs)),
             "gc_ms_total": round(float((gcs[:, 1] - gcs[:, 0]).sum() * 1e3), 3) if len(gcs) else 0.0}
+
+
+def gil_contention(model: str = "ring4_hetero", batch: int = 8, seconds: float = 1.0) -> dict:
+    """Milliseconds per greedy step of ``batch`` rows of a shipped model, eager and traced, alone and beside
+    a Python thread that never blocks (what a busy event loop is to the forward-pass thread)."""
+    import threading
+
+    import torch
+
+    import cw_marl
+    from cw_marl.learners.dqn_policy import RecurrentMemory, compiled_step
+
+    torch.set_num_threads(1)
+    pol = cw_marl.load_policy(model).batched
+    N = pol.net.n_users
+    from cw_marl.core import ObservationLayout
+
+    D = ObservationLayout(N, pol.obs_mode).size
+    obs = torch.zeros(batch, D)
+    obs[:, 0] = 1.0
+    args = (obs, torch.ones(batch, N, dtype=torch.bool), torch.zeros(batch, dtype=torch.int64),
+            torch.ones(batch, dtype=torch.bool))
+    memory = RecurrentMemory.fresh(batch, pol.hidden_size, N, pol.state_shape)
+    args += (memory.state, memory.elapsed, memory.previous, memory.first)
+
+    def per_call(step) -> float:
+        with torch.no_grad():
+            step(*args)
+            t0, n = time.perf_counter(), 0
+            while time.perf_counter() - t0 < seconds:
+                step(*args)
+                n += 1
+        return (time.perf_counter() - t0) / n * 1e3
+
+    def spin(stop: list) -> None:
+        n = 0
+        while not stop:
+            n += 1
+
+    def beside_spinner(step) -> float:
+        stop: list = []
+        spinner = threading.Thread(target=spin, args=(stop,), daemon=True)
+        spinner.start()
+        try:
+            return per_call(step)
+        finally:
+            stop.append(1)
+            spinner.join()
+
+    out = {"model": model, "batch": batch}
+    for name, step in (("eager", pol.step), ("traced", compiled_step(pol))):
+        out[name] = {"alone_ms": round(per_call(step), 3), "beside_busy_thread_ms": round(beside_spinner(step), 3)}
+    return out
