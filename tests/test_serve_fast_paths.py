@@ -126,3 +126,5 @@ def test_bench_refuses_the_serve_options_elsewhere(capsys):
 
     with pytest.raises(ValueError, match=r"repeat must be an integer in \[1, 100\]"):
         bench_serve(repeat=0)
+    rc, _, err = run(capsys, "bench", "serve", "--source", "/nonexistent")
+    assert rc == 2 and "source: /nonexistent is not a cw-marl source tree" in err

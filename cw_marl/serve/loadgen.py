@@ -241,6 +241,10 @@ def bench_serve(models_dir: str | Path = SHIPPED_MODELS, model: str = "ring4_het
     from cw_marl.model.validation import check_int
 
     check_int("repeat", repeat, 1, 100)
+    if source is not None and not (Path(source) / "cw_marl" / "serve" / "app.py").is_file():
+        from cw_marl.model.validation import ConfigError
+
+        raise ConfigError(f"source: {source} is not a cw-marl source tree (it has no cw_marl/serve/app.py)")
     observations = recorded_observations(Path(models_dir) / f"{model}.pt")
     if source is not None:  # that tree's own checkpoints (its loader reads its format)
         models_dir = Path(source) / "models"
