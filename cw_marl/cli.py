@@ -182,7 +182,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     t0 = time.perf_counter()
     out = Path(args.out)
-    models = checkpoints.shipped_models() if args.models is None else Path(args.models)
+    models = models_or_shipped(args.models)
     print(f"cw-marl demo: rings of N = {', '.join(map(str, RING_USERS))} users, travel slots 2, gamma "
           f"{cmp.RING_GAMMA}, {args.episodes} episodes per policy on common random numbers; DQN checkpoints from "
           f"{models}/{' (training missing ones)' if args.train else ''}")

@@ -85,10 +85,8 @@ def test_the_traced_greedy_step_equals_the_eager_one(name):
         memory.state = torch.randn(memory.state.shape)
         memory.first = torch.from_numpy(rng.random((B, 1)) < 0.3)
         memory.elapsed = torch.from_numpy(rng.integers(1, 4, B))
-        a1, q1, m1 = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel, o, m, position, deciding, memory,
-                                 pol.step)
-        a2, q2, m2 = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel, o, m, position, deciding, memory,
-                                 traced)
+        a1, q1, m1 = greedy_step(pol.step, o, m, position, deciding, memory)
+        a2, q2, m2 = greedy_step(traced, o, m, position, deciding, memory)
         np.testing.assert_array_equal(a1, a2)
         np.testing.assert_array_equal(q1, q2)
         for f in ("state", "elapsed", "previous", "first"):

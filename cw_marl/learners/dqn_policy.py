@@ -149,18 +149,16 @@ class RecurrentMemory:
 
 
 @torch.no_grad()
-def greedy_step(net: QNetwork, n_max: int, obs_mode: str, travel: np.ndarray, obs: np.ndarray, mask: np.ndarray,
-                position: np.ndarray, deciding: np.ndarray, memory: RecurrentMemory, step: GreedyStep | None = None
-                ) -> tuple[np.ndarray, np.ndarray, RecurrentMemory]:
+def greedy_step(step: GreedyStep | torch.jit.ScriptModule, obs: np.ndarray, mask: np.ndarray, position: np.ndarray,
+                deciding: np.ndarray, memory: RecurrentMemory) -> tuple[np.ndarray, np.ndarray, RecurrentMemory]:
     """One greedy slot for ``B`` copies: actions ``[B]``, Q-values ``[B, N]`` (``-inf`` where masked) and
     the new memory. Copies not ``deciding`` (in flight) keep their memory and their target. The batched
-    evaluator, ``load_policy`` and the policy service all act through this one function; ``step``: the same
-    computation compiled (:func:`compiled_step`, the service's)."""
+    evaluator, ``load_policy`` and the policy service all act through this one function; ``step`` is a
+    policy's :class:`GreedyStep` (``DQNBatchedPolicy.step``) or the same computation traced
+    (:func:`compiled_step`, the service's)."""
     args = (torch.from_numpy(np.asarray(obs, dtype=np.float32)), torch.from_numpy(np.asarray(mask, dtype=bool)),
             torch.from_numpy(np.asarray(position, dtype=np.int64)), torch.from_numpy(np.asarray(deciding, dtype=bool)),
             memory.state, memory.elapsed, memory.previous, memory.first)
-    if step is None:
-        step = GreedyStep(net, n_max, obs_mode, travel)
     action, q, state, elapsed, previous, first = step(*args)
     return action.numpy(), q.numpy(), RecurrentMemory(state, elapsed, previous, first)
 
@@ -276,8 +274,7 @@ class DQNBatchedPolicy:
                    ) -> tuple[np.ndarray, np.ndarray]:
         """Actions ``[B]`` and Q-values ``[B, N]`` for local observations ``[B, D]`` and masks ``[B, N]``;
         only the copies in ``deciding`` advance their memory."""
-        action, q, self.memory = greedy_step(self.net, self.n_max, self.obs_mode, self.travel, obs, mask, position,
-                                             deciding, self.memory, self.step)
+        action, q, self.memory = greedy_step(self.step, obs, mask, position, deciding, self.memory)
         return action, q
 
     def act(self, core: BatchedCore) -> np.ndarray:
@@ -336,8 +333,7 @@ class LoadedDQNPolicy(LoadedPolicy):
     def forward_rows(self, uav, obs, mask, position, deciding, memories, others=None):
         pol = self.batched
         step = getattr(self, "_compiled", None) or pol.step
-        action, q, memory = greedy_step(pol.net, pol.n_max, pol.obs_mode, pol.travel, obs, mask, position, deciding,
-                                        RecurrentMemory.cat(memories), step)
+        action, q, memory = greedy_step(step, obs, mask, position, deciding, RecurrentMemory.cat(memories))
         return action, q, [memory.row(i) for i in range(len(memories))]
 
 
