@@ -706,7 +706,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_world_flags(p)
     p.add_argument("--seed", type=int, default=None, help="learner seed (default 0)")
     p.add_argument("--network", default=None,
-                   help="gru (default) | mlp | per_user (one shared-weight cell per user: runs on any N and graph)")
+                   help="auto (default: gru, or belief where a decision has more than 18 targets) | gru | mlp | "
+                        "per_user (one shared-weight cell per user) | belief (each user's belief from its p and q, "
+                        "no cell); per_user and belief run on any N and graph")
     p.add_argument("--user-model", action="store_const", const=True, default=None,
                    help="per_user only: feed each cell its user's belief, b_H and lambda from p and q "
                         "([learner] user_model; docs/dqn.md)")

@@ -48,10 +48,13 @@ def test_parameter_count_does_not_depend_on_n_or_the_graph():
     assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
 
 
-def test_plain_tensor_greedy_step_equals_the_tensordict_path():
+@pytest.mark.parametrize("network", ["per_user", "belief"])
+def test_plain_tensor_greedy_step_equals_the_tensordict_path(network):
     torch.manual_seed(1)
-    world = make_world("line", 5, [1, 2, 3, 1])
-    net = _net(world, DQNConfig(network="per_user")).eval()
+    world = make_world("line", 5, [1, 2, 3, 1], [0.1, 0.3, 0.2, 0.05, 0.4], [0.9, 0.5, 0.6, 0.97, 0.45])
+    net = QNetwork(world.n_users, DQNConfig(network=network), world.obs_mode, travel=world.topology.travel,
+                   activity=(world.activity.p, world.activity.q)).eval()
+    H = 64 if network == "per_user" else 0  # belief: no cell, the state is the exact memory only
     B, N = 64, world.n_users
     feats = torch.zeros(B, feature_size(N, "local", previous_position=True))
     pos = torch.randint(0, N, (B,))
@@ -68,12 +71,12 @@ def test_plain_tensor_greedy_step_equals_the_tensordict_path():
     assert torch.equal(td["action"], action)
     assert torch.equal(td["action_value"], q)
     assert torch.equal(td[("next", "recurrent_state")], nxt)
-    assert nxt.shape == (B, N, 64 + 3)
+    assert nxt.shape == (B, N, H + 3)
     assert bool(mask[torch.arange(B), action].all())
     # the memory channels: the current user was just seen (k = 0, u = what is seen now)
-    assert torch.equal(nxt[torch.arange(B), pos, 64], torch.ones(B))
-    assert torch.equal(nxt[torch.arange(B), pos, 65], feats[:, N + 2])
-    assert torch.equal(nxt[torch.arange(B), pos, 66], torch.zeros(B))
+    assert torch.equal(nxt[torch.arange(B), pos, H], torch.ones(B))
+    assert torch.equal(nxt[torch.arange(B), pos, H + 1], feats[:, N + 2])
+    assert torch.equal(nxt[torch.arange(B), pos, H + 2], torch.zeros(B))
 
 
 def test_collector_and_replay_keep_per_user_states_and_slices_recompute_step_by_step():
@@ -149,7 +152,8 @@ def test_an_unknown_network_name_is_one_line_naming_the_field(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_per_user_learns_the_two_user_optimum(tmp_path):
+@pytest.mark.parametrize("network", ["per_user", "belief"])
+def test_per_user_learns_the_two_user_optimum(tmp_path, network):
     """Two users 3 slots apart, sticky users (p = 0.1, q = 0.9): the optimum (closed form, eqs. 6-11) moves
     only after the covered user was idle long enough; always staying scores 92% of it. About 30 s here."""
     from cw_marl.compare import versus_optimal
@@ -157,7 +161,7 @@ def test_per_user_learns_the_two_user_optimum(tmp_path):
     from cw_marl.solvers.closed_form import solve_two_user
 
     world = make_world("two_user", travel_slots=3, p=0.1, q=0.9, max_slots=100)
-    cfg = DQNConfig(network="per_user", batch_envs=32, learning_starts=1000, replay_frames=20_000,
+    cfg = DQNConfig(network=network, batch_envs=32, learning_starts=1000, replay_frames=20_000,
                     total_frames=20_000, eps_frames=10_000, eval_every_frames=20_000, eval_episodes=500,
                     max_slots=100, slice_len=16, burn_in=4, slices_per_batch=16, opening_slices=4,
                     opening_replay=512, updates_per_collect=4, lr=3e-3, seed=0)
@@ -243,6 +247,18 @@ def test_user_model_inputs_are_the_beliefs_of_eqs_2_to_5():
     np.testing.assert_allclose(x[..., N_INPUTS + 1].numpy(), on_arrival, atol=1e-5)
     np.testing.assert_allclose(x[..., N_INPUTS + 2].numpy(), np.broadcast_to(b_h, (B, N)), atol=1e-6)
     np.testing.assert_allclose(x[..., N_INPUTS + 3].numpy(), np.broadcast_to(q - p, (B, N)), atol=1e-6)
+    # the belief network: the same inputs, then gamma, the flight's discount gamma^n and the travel-discounted
+    # index (1 - gamma) gamma^n T^n(b) / (1 - gamma q), n the travel slots to the target (0: stay)
+    g = 0.9
+    belief_net = QNetwork(4, DQNConfig(network="belief", gamma=g, encoder=8, head=8), world.obs_mode,
+                          travel=world.topology.travel, activity=(p, q)).per_user
+    xb, _ = belief_net._memory_step(feats, torch.ones(B, N, dtype=torch.bool), memory)
+    n = world.topology.travel[pos]
+    assert xb.shape == (B, N, N_INPUTS + 4 + 3)
+    np.testing.assert_allclose(xb[..., :N_INPUTS + 4].numpy(), x.numpy(), atol=1e-6)
+    np.testing.assert_allclose(xb[..., -3].numpy(), np.full((B, N), g), atol=1e-7)
+    np.testing.assert_allclose(xb[..., -2].numpy(), g ** n, rtol=1e-5)
+    np.testing.assert_allclose(xb[..., -1].numpy(), (1 - g) * g ** n * on_arrival / (1 - g * q), rtol=1e-4, atol=1e-6)
 
 
 def test_user_model_needs_per_user_and_a_checkpoint_takes_the_new_worlds_users(tmp_path):
@@ -283,3 +299,61 @@ def test_train_user_model_flag_reaches_the_config_and_needs_per_user(capsys):
     rc = main(["train", "--user-model", "--n-users", "3", "--no-optimum"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "user_model" in err and "per_user" in err
+
+
+# ------------------------------------------------------------------ belief: no cell, the users' model as inputs
+def test_auto_network_is_the_gru_on_sparse_graphs_and_belief_where_a_decision_has_many_targets(tmp_path):
+    from cw_marl.learners.dqn import AUTO_GRU_MAX_TARGETS, auto_network
+    from cw_marl.learners.dqn_policy import learner_as_trained, read_checkpoint
+    from cw_marl.model import draws
+
+    # targets of a decision = 1 (stay) + the neighbours: 3 on a ring, N on a complete graph
+    assert AUTO_GRU_MAX_TARGETS == 18
+    assert auto_network(make_world("ring", 64).topology.travel) == "gru"
+    assert auto_network(make_world("complete", 18).topology.travel) == "gru"     # 18 targets
+    assert auto_network(make_world("complete", 19).topology.travel) == "belief"  # 19 targets
+    # every ring, line and geometric draw of the many-users study keeps the GRU it was measured with
+    for d in draws.draws():
+        assert DQNConfig(gamma=d["gamma"]).for_world(draws.world(d)).network == "gru", d["id"]
+    for d in draws.complete_draws():
+        assert DQNConfig(gamma=d["gamma"]).for_world(draws.world(d)).network == "belief", d["id"]
+    # a run records the resolved network, and its checkpoint loads as that network
+    world = make_world("complete", 20, 1, [0.3] * 4 + [0.05] * 16, [0.85] * 4 + [0.95] * 16, max_slots=20)
+    cfg = DQNConfig(batch_envs=8, steps_per_collect=4, learning_starts=32, replay_frames=1024, slice_len=8,
+                    slices_per_batch=4, burn_in=2, total_frames=64, eval_every_frames=64, eval_episodes=8,
+                    max_slots=20, opening_slices=0, encoder=8, head=8)
+    assert cfg.network == "auto" and DQNConfig().encoder is None
+    # auto's belief network has its own layer sizes; sizes given explicitly are kept
+    assert (DQNConfig().for_world(world).encoder, DQNConfig().for_world(world).head) == (16, 32)
+    assert DQNConfig(encoder=24).for_world(world).encoder == 24
+    assert (DQNConfig().for_world(WORLD4).network, DQNConfig().for_world(WORLD4).encoder) == ("gru", 64)
+    res = train(world, cfg, "auto20", logs_dir=tmp_path / "logs", progress=False)
+    assert read_checkpoint(res.model_path)["learner"]["network"] == "belief"
+    pol = cw_marl.load_policy(res.model_path)
+    assert pol.net.network == "belief" and pol.net.state_shape == (20, 3)
+    # a checkpoint from before the key trained the GRU, whatever its world
+    old = {k: v for k, v in DQNConfig().to_dict().items() if k != "network"}
+    assert learner_as_trained(old)["network"] == "gru"
+
+
+def test_belief_network_has_no_cell_and_its_weights_fit_any_world():
+    worlds = [make_world("ring", 3), make_world("complete", 40), make_world("line", 8, 3)]
+    nets = [QNetwork(w.n_users, DQNConfig(network="belief"), travel=w.topology.travel,
+                     activity=(w.activity.p, w.activity.q)) for w in worlds]
+    assert len({n_parameters(n) for n in nets}) == 1
+    assert not any("cell" in k for k in nets[0].state_dict())
+    assert nets[1].state_shape == (40, 3)  # seen, u, k per user: 400k decisions x 128 users x 3 floats = 614 MB
+    with pytest.raises(ConfigError, match="needs the users' p and q"):
+        QNetwork(3, DQNConfig(network="belief"), travel=worlds[0].topology.travel)
+
+
+@pytest.mark.parametrize("network", ["per_user", "belief"])
+def test_the_split_head_is_the_head_on_the_concatenated_inputs(network):
+    torch.manual_seed(0)
+    net = QNetwork(6, DQNConfig(network=network, encoder=8, hidden=8, head=8),
+                   travel=make_world("ring", 6).topology.travel, activity=(np.full(6, 0.2), np.full(6, 0.8))).per_user
+    W = 8
+    F = net.head[0].in_features - 3 * W
+    h, pooled, x = torch.randn(3, 5, 6, W), torch.randn(3, 5, 2 * W), torch.randn(3, 5, 6, F)
+    whole = net.head(torch.cat([h, pooled[:, :, None].expand(-1, -1, 6, -1), x], dim=-1)).squeeze(-1)
+    torch.testing.assert_close(net.score(h, pooled, x), whole, rtol=1e-5, atol=1e-5)

@@ -164,7 +164,7 @@ def study_reference(target: dict, args: argparse.Namespace) -> dict | None:
     from cw_marl.learners.dqn import DQNConfig
 
     return _marker_ok(Path(args.study_dir) / f"draw{target['id']}.train.json", target, args.minutes,
-                      DQNConfig(gamma=target["gamma"]).to_dict())
+                      DQNConfig(gamma=target["gamma"]).for_world(world_draws.world(target)).to_dict())
 
 
 def reference(target: dict, world, args: argparse.Namespace, out: Path) -> dict:

@@ -33,6 +33,8 @@ class OffPolicyConfig:
 
     #: what ``from_dict`` calls these keys in its message ("learner", "fleet learner")
     WHAT: ClassVar[str] = "learner"
+    #: layer sizes that may be None, "the chosen network's own" (the one-UAV learner's ``network = "auto"``)
+    SIZED_BY_NETWORK: ClassVar[tuple[str, ...]] = ()
 
     gamma: float = 0.9
     batch_envs: int = 64                  # parallel env copies (B)
@@ -51,9 +53,9 @@ class OffPolicyConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_frames: int = 200_000
-    encoder: int = 64
+    encoder: int | None = 64
     hidden: int = 64
-    head: int = 64
+    head: int | None = 64
     previous_position: bool = False       # the user before the current one, one-hot, as an input
     total_frames: int = 5_000_000         # --minutes stops earlier
     eval_every_frames: int = 100_000
@@ -75,6 +77,8 @@ class OffPolicyConfig:
         for name in ("batch_envs", "steps_per_collect", "updates_per_collect", "replay_frames", "slice_len",
                      "slices_per_batch", "eps_frames", "encoder", "hidden", "head", "total_frames",
                      "eval_every_frames", "eval_episodes", "max_slots", "torch_threads"):
+            if getattr(self, name) is None and name in self.SIZED_BY_NETWORK:
+                continue  # the network's own size, resolved where the network is chosen
             check_int(name, getattr(self, name), 1)
         check_int("learning_starts", self.learning_starts, 0)
         check_int("select_top", self.select_top, 0)

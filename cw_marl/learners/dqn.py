@@ -32,7 +32,8 @@ on; episodes only end by truncation, so every target bootstraps.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -45,6 +46,7 @@ from torchrl.modules import MLP, EGreedyModule, GRUModule, QValueModule, set_rec
 
 from cw_marl.core import ObservationLayout
 from cw_marl.learners.config import OffPolicyConfig
+from cw_marl.learners.networks import NETWORKS, PER_USER
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError, check_choice, check_int
 
@@ -90,8 +92,13 @@ class DQNConfig(OffPolicyConfig):
     opening_slices: int = 16              # extra slices per batch: whole episode openings (0 = none)
     opening_replay: int = 8_192           # episode openings kept for them
     loss: str = "mse"                     # "mse" (targets' mean) or "huber" (smooth L1, delta 1: biased here)
-    network: str = "gru"                  # "gru" (recurrent), "mlp" (no memory: the ablation) or "per_user"
-                                          # (one shared-weight cell per user: any N, any graph; networks.py)
+    network: str = "auto"                 # "auto" (auto_network: gru, or belief where a decision has many
+                                          # targets), "gru" (recurrent), "mlp" (no memory: the ablation), "per_user"
+                                          # (one shared-weight cell per user: any N, any graph; networks.py) or
+                                          # "belief" (per_user's inputs with the user model, no cell: the
+                                          # belief is the sufficient statistic; any N, any graph)
+    encoder: int | None = None            # None: the network's own (NETWORK_SIZES: 64, the belief network 16)
+    head: int | None = None               # None: the network's own (64, the belief network 32)
     user_model: bool = False              # per_user only: each user's belief now and on arrival, b_H and
                                           # lambda = q - p as inputs (the model the planner knows; networks.py)
 
@@ -101,18 +108,59 @@ class DQNConfig(OffPolicyConfig):
         if self.updates_per_collect is None and isinstance(self.gamma, (int, float)):
             object.__setattr__(self, "updates_per_collect", updates_for_gamma(self.gamma))
 
+    SIZED_BY_NETWORK: ClassVar[tuple[str, ...]] = ("encoder", "head")
+
+    def for_world(self, world: WorldConfig) -> DQNConfig:
+        """This config with ``network = "auto"`` resolved for ``world`` (:func:`auto_network`) and the layer
+        sizes left at None set to that network's own (:data:`NETWORK_SIZES`): what a run records and a
+        checkpoint keeps, so a checkpoint always names the network it holds."""
+        return self.resolved(world.topology.travel)
+
+    def resolved(self, travel: np.ndarray | None) -> DQNConfig:
+        """:meth:`for_world` from the world's ``[N, N]`` travel slots; without them ``auto`` is the GRU (the
+        only network that needs none)."""
+        network = self.network
+        if network == "auto":
+            network = "gru" if travel is None else auto_network(travel)
+        encoder, head = NETWORK_SIZES.get(network, NETWORK_SIZES["gru"])
+        return replace(self, network=network, encoder=encoder if self.encoder is None else self.encoder,
+                       head=head if self.head is None else self.head)
+
     def validated(self) -> DQNConfig:
         super().validated()
         check_int("opening_slices", self.opening_slices, 0)
         check_int("opening_replay", self.opening_replay, 1)
-        check_choice("network", self.network, ("gru", "mlp", "per_user"))
+        check_choice("network", self.network, NETWORKS)
         check_choice("loss", self.loss, ("mse", "huber"))
         if not isinstance(self.user_model, bool):
             raise ConfigError(f"user_model must be true or false, got {self.user_model!r}")
-        if self.user_model and self.network != "per_user":
+        if self.user_model and self.network != "per_user":  # belief has it always
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
         return self
+
+
+def auto_network(travel: np.ndarray) -> str:
+    """The network ``network = "auto"`` trains on a world of ``travel`` slots (``[N, N]``, 0: no edge):
+    ``gru`` while no decision has more than :data:`AUTO_GRU_MAX_TARGETS` targets (stay or a neighbour),
+    ``belief`` beyond. The GRU's flat head learns one output per user from what the GRU remembers, and with
+    dozens of targets a decision it settles on a fixed tour (78.5% of the bound on the complete graph of 64
+    users); the ``belief`` network scores every target with one set of weights from that target's belief
+    and model, as the index policies do (docs/dqn.md, "Belief network")."""
+    targets = 1 + int((np.asarray(travel) > 0).sum(axis=1).max())
+    return "gru" if targets <= AUTO_GRU_MAX_TARGETS else "belief"
+
+
+#: ``(encoder, head)`` of each network where the config leaves them at None. The belief network runs its
+#: layers on every (copy, user) pair, so its widths cost N times more than the GRU's: at 16 and 32 it trains
+#: 3.4 times more decisions a CPU-minute than at 64 and 64 on the complete graph of 64 users, and reaches the
+#: bound's 99.6% there in 10 minutes (docs/dqn.md, "Belief network")
+NETWORK_SIZES = {"gru": (64, 64), "mlp": (64, 64), "per_user": (64, 64), "belief": (16, 32)}
+
+#: the most targets of one decision (stay and the neighbours) at which ``network = "auto"`` trains the GRU:
+#: 18 on the study's geometric graph of 64 users (draw 11), the densest world where the GRU is measured at
+#: or above the best policy (docs/RESULTS.md, "Many users")
+AUTO_GRU_MAX_TARGETS = 18
 
 
 #: memory-mode ``k`` features are divided by this (and clipped at 1): slots since seen, in "long ago" units
@@ -146,13 +194,16 @@ class QNetwork(nn.Module):
     def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None,
                  activity: tuple[np.ndarray, np.ndarray] | None = None):
         super().__init__()
+        cfg = cfg.resolved(travel)  # "auto" and the default sizes, from the world's travel (DQNConfig.for_world)
+        self.config = cfg
         self.n_users = n_users
         self.network = cfg.network
-        self.recurrent = cfg.network in ("gru", "per_user")
+        self.recurrent = cfg.network != "mlp"
         self.previous_position = cfg.previous_position
-        self.user_model = cfg.user_model  # per_user: the world's users' p and q are buffers of the network
+        # per_user with user_model, and belief: the world's users' p and q are buffers of the network
+        self.user_model = cfg.user_model or cfg.network == "belief"
         self.state_shape: tuple[int, ...] = (1, cfg.hidden)  # recurrent_state per copy (per_user: [N, H + 3])
-        if cfg.network == "per_user":  # cw_marl/learners/networks.py; ``travel``: the world's [N, N] slots
+        if cfg.network in PER_USER:  # cw_marl/learners/networks.py; ``travel``: the world's [N, N] slots
             self._build_per_user(n_users, cfg, obs_mode, travel, activity)
             return
         self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode, cfg.previous_position),
@@ -178,11 +229,13 @@ class QNetwork(nn.Module):
         from cw_marl.learners.networks import PerUserQ
 
         if travel is None:
-            raise ConfigError("network 'per_user' needs the world's travel slots (QNetwork(..., travel=...))")
-        if cfg.user_model and activity is None:
-            raise ConfigError("user_model = true needs the users' p and q (QNetwork(..., activity=(p, q)))")
+            raise ConfigError(f"network {cfg.network!r} needs the world's travel slots (QNetwork(..., travel=...))")
+        if self.user_model and activity is None:
+            raise ConfigError(f"network {cfg.network!r} with the user model needs the users' p and q "
+                              "(QNetwork(..., activity=(p, q)))")
         self.per_user = PerUserQ(n_users, obs_mode, travel, cfg.encoder, cfg.hidden, cfg.head, cfg.previous_position,
-                                 activity if cfg.user_model else None)
+                                 activity if self.user_model else None, cell=cfg.network == "per_user",
+                                 gamma=float(cfg.gamma))
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(
@@ -199,7 +252,7 @@ class QNetwork(nn.Module):
         The same modules in the same order, without the TensorDict plumbing (0.74 -> 0.54 ms a call at batch 1
         here); tests/test_dqn.py checks it equals ``self.greedy`` exactly.
         """
-        if self.network == "per_user":
+        if self.network in PER_USER:
             q, state = self.per_user(features, action_mask, state, is_init)
             q = q.masked_fill(~action_mask, torch.finfo(torch.float32).min)
             return q.argmax(dim=-1), q, state

@@ -37,7 +37,9 @@ def save_checkpoint(path: str | Path, world: WorldConfig, cfg: DQNConfig, net: Q
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"format": FORMAT, "format_version": FORMAT_VERSION, "world": world.env_kwargs(),
-            "learner": cfg.to_dict(), "model": net.state_dict(), **extra}
+            # the network the weights are (``network = "auto"`` names what it resolved to)
+            "learner": {**cfg.to_dict(), **{k: getattr(net.config, k) for k in ("network", "encoder", "head")}},
+            "model": net.state_dict(), **extra}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
@@ -90,6 +92,7 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("n_step", 1)  # and with one-step targets
     learner.setdefault("random_start", 0.0)  # and from the standard start only
     learner.setdefault("user_model", False)  # and without the users' model as inputs
+    learner.setdefault("network", "gru")  # and, from before "auto" and the other networks, with the GRU
     learner.setdefault("select_top", 0)  # and without the final selection
     learner.setdefault("select_episodes", 4_000)
     return learner
@@ -101,7 +104,7 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: 
     instead (refused in one line where the checkpoint's network cannot run there:
     :func:`cw_marl.learners.networks.check_world_override`)."""
     trained = make_world(**blob["world"])
-    cfg = DQNConfig.from_dict(learner_as_trained(blob["learner"]))
+    cfg = DQNConfig.from_dict(learner_as_trained(blob["learner"])).for_world(trained)
     if world is None:
         world = trained
     else:

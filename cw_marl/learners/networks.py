@@ -16,6 +16,14 @@ that user:
   and its correlation ``lambda = q - p``. Then a cell knows a hot or a sticky user on sight, on any world,
   instead of inferring its kind from the few observations a large world allows.
 
+``network = "belief"`` is the same network without the cell: the user model's inputs are always on, and
+given ``p`` and ``q`` the belief (eqs. 2-3, from the exactly kept ``u`` and ``k``) is all that the UAV's
+history says of a user, so there is nothing left for a cell to remember. Each user's inputs go through
+two layers instead, and three more inputs carry the discount: ``gamma``, the flight's discount
+``gamma ** n`` and the travel-discounted index ``(1 - gamma) gamma ** n T^n(b) / (1 - gamma q)`` (what
+arriving at the user and staying while it is active is worth, in units of ``R / (1 - gamma)``). The
+recurrent state is then the memory alone, ``[B, N, 3]``.
+
 The Q-value of target ``i`` comes from cell ``i``'s output, those inputs (the travel to ``i`` among them)
 and a pooled summary of all cells (mean and max over users); "stay" is the current position's target.
 Nothing sized by ``N`` is a parameter, so one checkpoint runs on any topology and any ``N``
@@ -52,10 +60,16 @@ TRAVEL_SCALE = 10.0
 N_INPUTS = 10
 #: the inputs ``user_model`` adds: belief now, belief on arrival, ``b_H``, ``lambda``
 N_MODEL_INPUTS = 4
+#: the inputs the ``belief`` network adds, from the discount: ``gamma``, the flight's discount
+#: ``gamma ** n`` and the travel-discounted index ``(1 - gamma) gamma ** n T^n(b) / (1 - gamma q)``
+N_DISCOUNT_INPUTS = 3
 #: memory channels after the GRU state: seen, u, k
 MEMORY = 3
 
-NETWORKS = ("gru", "mlp", "per_user")
+#: ``network`` values (``auto``: :func:`cw_marl.learners.dqn.auto_network` picks gru or belief for the world)
+NETWORKS = ("auto", "gru", "mlp", "per_user", "belief")
+#: the networks built on :class:`PerUserQ` (``belief``: without its cell, with the user model)
+PER_USER = ("per_user", "belief")
 #: the networks whose input size depends on N (one checkpoint serves one N and one obs_mode)
 SIZED_BY_N = ("gru", "mlp")
 
@@ -71,7 +85,8 @@ class PerUserQ(nn.Module):
     """
 
     def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
-                 previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None):
+                 previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None,
+                 cell: bool = True, gamma: float | None = None):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
@@ -84,18 +99,34 @@ class PerUserQ(nn.Module):
             self.register_buffer("lam", torch.tensor(correlation(p, q), dtype=torch.float32), persistent=False)
             self.register_buffer("b_h", torch.tensor(stationary_belief(p, q), dtype=torch.float32),
                                  persistent=False)
-        n_inputs = N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
+        # the belief network reads the discount too (it has no cell to learn what a flight costs)
+        self.gamma = None if cell else gamma
+        if not cell and not (isinstance(gamma, float) and 0.0 < gamma < 1.0):
+            raise ConfigError(f"gamma: the belief network needs the discount in (0, 1), got {gamma!r}")
+        if self.gamma is not None:
+            self.register_buffer("q", torch.tensor(np.asarray(activity[1], dtype=np.float32).reshape(-1)),
+                                 persistent=False)
+        n_inputs = (N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
+                    + (N_DISCOUNT_INPUTS if self.gamma is not None else 0))
         self.n_users = n_users
         self.layout = ObservationLayout(n_users, obs_mode)
         self.n_max = max(1, int(travel.max()))  # features() divides the previous decision's slots by it
         self.previous_position = previous_position
-        self.hidden = hidden
-        self.state_shape = (n_users, hidden + MEMORY)
+        self.has_cell = bool(cell)
+        if not self.has_cell and activity is None:
+            raise ConfigError("a per-user network without its cell needs the users' p and q (activity): the "
+                              "belief is then what the cell would have to learn")
+        self.hidden = hidden if self.has_cell else 0
+        self.state_shape = (n_users, self.hidden + MEMORY)
         # [N, N] travel slots of each edge, 0 where there is none: the world, not a weight
         self.register_buffer("travel", torch.tensor(np.array(travel, dtype=np.float32)), persistent=False)
         self.encoder = nn.Sequential(nn.Linear(n_inputs, encoder), nn.ReLU())
-        self.cell = nn.GRUCell(encoder, hidden)
-        self.head = MLP(in_features=3 * hidden + n_inputs, out_features=1, num_cells=[head],
+        width = hidden if self.has_cell else encoder     # what each user's embedding holds
+        if self.has_cell:
+            self.cell = nn.GRUCell(encoder, hidden)
+        else:  # ``belief`` network: one more layer in place of the cell
+            self.embed = nn.Sequential(nn.Linear(encoder, encoder), nn.ReLU())
+        self.head = MLP(in_features=3 * width + n_inputs, out_features=1, num_cells=[head],
                         activation_class=nn.ReLU)
 
     # ---------------------------------------------------------------------------------------- inputs
@@ -134,9 +165,26 @@ class PerUserQ(nn.Module):
         ]
         if self.user_model:
             belief = torch.where(seen > 0.5, self._forward_belief(u, k), self.b_h)   # eqs. (2)-(3), (5)
-            inputs += [belief, self._forward_belief(belief, slots_to), self.b_h.expand_as(belief),
-                       self.lam.expand_as(belief)]
+            arrival = self._forward_belief(belief, slots_to)
+            inputs += [belief, arrival, self.b_h.expand_as(belief), self.lam.expand_as(belief)]
+            if self.gamma is not None:  # what a slot of the target is worth on arrival, in units of R / (1 - gamma)
+                g = self.gamma
+                flight = torch.pow(torch.tensor(g), slots_to)
+                inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * self.q)]
         return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
+
+    def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``head([h_i, pooled, x_i])`` for every user ``i``: ``h [S, L, N, W]``, ``pooled [S, L, 2W]``,
+        ``x [S, L, N, F]`` -> ``[S, L, N]``. The head's first layer is applied to its three parts apart, the
+        pooled part once per copy and step instead of once per user (the same weights and the same sum; at
+        N = 128 the concatenated ``[S, L, N, 3W + F]`` input was the largest tensor of an update)."""
+        first = self.head[0]
+        W = h.shape[-1]
+        w_h, w_pool, w_x = first.weight.split([W, 2 * W, x.shape[-1]], dim=1)
+        z = h @ w_h.T + (pooled @ w_pool.T + first.bias).unsqueeze(-2) + x @ w_x.T
+        for layer in list(self.head)[1:]:
+            z = layer(z)
+        return z.squeeze(-1)
 
     def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """``T^k(b) = lambda^k (b - b_H) + b_H`` (eqs. 2-3) per user, ``k >= 0`` slots (``0 < lambda < 1``:
@@ -163,16 +211,19 @@ class PerUserQ(nn.Module):
             mems.append(memory)
         x = torch.stack(xs, dim=1)                                     # [S, L, N, F]
         embed = self.encoder(x)                                        # all steps at once
-        hs = []
-        for t in range(L):  # the cells: one GRUCell over every (copy, user)
-            h = torch.where(reset[:, t, None, None], 0.0, h)
-            h = self.cell(embed[:, t].reshape(S * N, -1), h.reshape(S * N, H)).reshape(S, N, H)
-            hs.append(h)
-        h_all = torch.stack(hs, dim=1)                                 # [S, L, N, H]
+        if self.has_cell:
+            hs = []
+            for t in range(L):  # the cells: one GRUCell over every (copy, user)
+                h = torch.where(reset[:, t, None, None], 0.0, h)
+                h = self.cell(embed[:, t].reshape(S * N, -1), h.reshape(S * N, H)).reshape(S, N, H)
+                hs.append(h)
+            h_all = torch.stack(hs, dim=1)                             # [S, L, N, H]
+        else:  # the belief (an input) is the user's sufficient statistic: no recurrence to learn
+            h_all = self.embed(embed)                                  # [S, L, N, E]
         pooled = torch.cat([h_all.mean(dim=2), h_all.amax(dim=2)], dim=-1)  # [S, L, 2H]
-        head_in = torch.cat([h_all, pooled[:, :, None].expand(-1, -1, N, -1), x], dim=-1)
-        q = self.head(head_in).squeeze(-1)                             # [S, L, N]
-        next_state = torch.cat([h_all, torch.stack(mems, dim=1)], dim=-1)
+        q = self.score(h_all, pooled, x)                               # [S, L, N]
+        mems = torch.stack(mems, dim=1)
+        next_state = torch.cat([h_all, mems], dim=-1) if self.has_cell else mems
         if single:
             return q[:, 0], next_state[:, 0]
         return q, next_state
