@@ -80,7 +80,8 @@ def train_draw(d: dict, world, args: argparse.Namespace, out: Path) -> dict:
     from cw_marl.learners.dqn_train import train
 
     marker = out / f"draw{d['id']}.train.json"
-    cfg = DQNConfig(gamma=d["gamma"])  # the default learner settings; only the world's discount
+    # the default learner settings (network "auto" resolved for the world); only the world's discount
+    cfg = DQNConfig(gamma=d["gamma"]).for_world(world)
     if marker.is_file():
         done = json.loads(marker.read_text())
         # a run of other learner defaults is not reused (markers from before the learner was recorded: the
@@ -123,6 +124,24 @@ def upper_bound(world, gamma: float, full_max_users: int) -> dict | None:
     return {"upper_bound": b["upper_bound"], "best": b["best"], "bounds": b["bounds"], "seconds": b["seconds"]}
 
 
+def draw_bound(d: dict, world, args: argparse.Namespace, out: Path) -> tuple[dict | None, float]:
+    """The draw's upper bound and the seconds it took: ``OUT/draw<i>.bound.json`` where it holds this draw
+    and ``--full-max-users`` (the bound depends on nothing else; the coupled bound of the complete graph of
+    128 users takes a quarter of an hour), else computed and written there."""
+    path = out / f"draw{d['id']}.bound.json"
+    key = {"draw": d, "full_max_users": args.full_max_users}
+    if path.is_file():
+        done = json.loads(path.read_text())
+        if done.get("key") == key:
+            return done["bound"], done["seconds"]
+    t = time.perf_counter()
+    bound = upper_bound(world, d["gamma"], args.full_max_users)
+    seconds = time.perf_counter() - t
+    if bound is not None:
+        path.write_text(json.dumps({"key": key, "bound": bound, "seconds": seconds}, indent=2))
+    return bound, seconds
+
+
 def planner_set(world, gamma: float, built: dict, args: argparse.Namespace) -> dict:
     """The planner on a time-budgeted episode set, and every other built policy on the same episodes.
 
@@ -154,9 +173,7 @@ def run_draw(d: dict, args: argparse.Namespace, out: Path, bar=None) -> dict:
     stage("train")
     trained = train_draw(d, world, args, out)
     stage("bound")
-    t = time.perf_counter()
-    bound = upper_bound(world, gamma, args.full_max_users)
-    bound_seconds = time.perf_counter() - t
+    bound, bound_seconds = draw_bound(d, world, args, out)
     settings = registry.PolicySettings(episodes=args.episodes, seed=args.eval_seed,
                                        search_episodes=args.search_episodes, dqn_model=Path(trained["model"]),
                                        progress=False).validated()
@@ -220,7 +237,8 @@ def finished(d: dict, args: argparse.Namespace, out: Path) -> dict | None:
     from cw_marl.learners.dqn import DQNConfig
 
     # trained with other learner defaults than today's (e.g. before updates_for_gamma): not finished
-    return r if trained_learner(r["train"], out) == DQNConfig(gamma=d["gamma"]).to_dict() else None
+    default = DQNConfig(gamma=d["gamma"]).for_world(world_draws.world(d))
+    return r if trained_learner(r["train"], out) == default.to_dict() else None
 
 
 def _pct(v: float | None, ci: float | None = None) -> str:
