@@ -79,10 +79,11 @@ def test_a_training_marker_is_reused_only_for_the_same_learner_settings(tmp_path
         marker = tmp_path / f"m{random_start}.train.json"
         marker.write_text(json.dumps({"draw": d, "minutes": 10.0, "clock": "cpu", "model": str(model),
                                       "run_dir": str(run_dir)}))
-        got = transfer._marker_ok(marker, d, 10.0, DQNConfig(gamma=0.9).to_dict())
+        got = transfer._marker_ok(marker, d, 10.0, DQNConfig(gamma=0.9).for_world(world).to_dict())
         assert (got is not None) == reused
-        assert transfer._marker_ok(marker, d, 10.0, cfg.to_dict()) is not None  # its own settings: reused
-        assert transfer._marker_ok(marker, d, 5.0, cfg.to_dict()) is None  # other minutes: not
+        own = cfg.for_world(world).to_dict()  # as a run records it: the network and sizes resolved
+        assert transfer._marker_ok(marker, d, 10.0, own) is not None  # its own settings: reused
+        assert transfer._marker_ok(marker, d, 5.0, own) is None  # other minutes: not
 
 
 def test_set_changes_the_per_user_settings_only_and_checks_them_at_once():

@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         from cw_marl.learners.dqn import DQNConfig
 
         # every check before the training: a bad value must not cost the --minutes first
-        cfg = DQNConfig.from_dict({"gamma": d["gamma"], **changes})
+        cfg = DQNConfig.from_dict({"gamma": d["gamma"], **changes}).for_world(world)
         registry.PolicySettings(episodes=args.episodes, seed=args.eval_seed,
                                 search_episodes=args.search_episodes).validated()
         if args.model is not None:

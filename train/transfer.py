@@ -133,7 +133,10 @@ def per_user_changes(pairs: list[str]) -> dict:
     DQNConfig.from_dict({"gamma": 0.9, "network": "per_user", **PER_USER, **out})  # bad: one line
     # the fields' declared defaults, not a built config's: updates_per_collect = None resolves by gamma, so
     # an explicit value must stay even where it equals what gamma 0.9 would resolve to
+    from cw_marl.learners.dqn import NETWORK_SIZES
+
     default = {f.name: f.default for f in fields(DQNConfig)}
+    default["encoder"], default["head"] = NETWORK_SIZES["per_user"]  # a size left at None is the network's
     return {k: v for k, v in sorted({**PER_USER, **out}.items()) if v != default[k]}
 
 

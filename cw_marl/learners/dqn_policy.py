@@ -27,6 +27,13 @@ FORMAT = "cw-marl-dqn"
 FORMAT_VERSION = 1
 
 
+def _as_built(net) -> dict:
+    """A one-UAV network's own network name and layer sizes (``network = "auto"`` and sizes left at None, as
+    the network resolved them); nothing for the fleet's learner, whose config holds its sizes."""
+    built = getattr(net, "config", None)
+    return {} if built is None else {k: getattr(built, k) for k in ("network", "encoder", "head")}
+
+
 def save_checkpoint(path: str | Path, world: WorldConfig, cfg: DQNConfig, net: QNetwork, **extra) -> Path:
     """Weights, the full env and learner config and the format version; loadable with weights_only=True.
 
@@ -37,9 +44,7 @@ def save_checkpoint(path: str | Path, world: WorldConfig, cfg: DQNConfig, net: Q
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"format": FORMAT, "format_version": FORMAT_VERSION, "world": world.env_kwargs(),
-            # the network the weights are (``network = "auto"`` names what it resolved to)
-            "learner": {**cfg.to_dict(), **{k: getattr(net.config, k) for k in ("network", "encoder", "head")}},
-            "model": net.state_dict(), **extra}
+            "learner": {**cfg.to_dict(), **_as_built(net)}, "model": net.state_dict(), **extra}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
