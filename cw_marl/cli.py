@@ -225,6 +225,8 @@ def cmd_solve(args: argparse.Namespace) -> None:
     from cw_marl.solvers.api import solve_world, to_builtin
 
     gamma = check_gamma(args.gamma)
+    if args.horizon is not None:
+        return solve_finite_mission(args, gamma)
     # a fleet's exact optimum is the team optimum with one shared memory (docs/model.md, "Several UAVs")
     world = world_from_args(args, share_observations=True) if args.n_uavs > 1 else world_from_args(args)
     if args.memory_cap is not None and world.n_users == 2 and world.n_uavs == 1:
@@ -234,6 +236,42 @@ def cmd_solve(args: argparse.Namespace) -> None:
     out = to_builtin(solve_world(world, gamma, method=args.method, memory_cap=args.memory_cap,
                                  tolerance=args.tolerance, progress=not args.json))
     text = "\n".join(f"{k:>17}: {v}" for k, v in out.items())
+    emit(out, args.json, text)
+
+
+def solve_finite_mission(args: argparse.Namespace, gamma: float) -> None:
+    """``cw-marl solve --horizon T``: the two-user mission of ``T`` slots by backward induction; the start
+    value, and each covered user's time threshold against the slots left."""
+    import time
+
+    from cw_marl.solvers.finite_horizon import MAX_HORIZON, solve_finite_horizon
+
+    world = world_from_args(args)
+    if world.topology.name != "two_user" or world.n_uavs != 1:
+        raise CliError(f"--horizon: a finite mission is solved exactly for two users and one UAV (--topology "
+                       f"two_user), got topology {world.topology.name} with {world.n_users} users and "
+                       f"{world.n_uavs} UAVs")
+    if args.method is not None or args.memory_cap is not None:
+        raise CliError("--horizon: backward induction keeps the memory exactly; --method and --memory-cap do not "
+                       "apply")
+    horizon = args.horizon
+    if isinstance(horizon, bool) or not 1 <= horizon <= MAX_HORIZON:
+        raise CliError(f"--horizon must be an integer in [1, {MAX_HORIZON}], got {horizon}")
+    t0 = time.perf_counter()
+    sol = solve_finite_horizon(tuple(world.activity.p), tuple(world.activity.q), int(world.topology.travel[0, 1]),
+                               gamma, horizon, world.reward)
+    seconds = time.perf_counter() - t0
+    k_th = [[None if (k := sol.k_th(t, c)) == float("inf") else k for t in range(1, horizon + 1)] for c in (0, 1)]
+    out = {"method": "backward_induction", "horizon": horizon, "value_stationary": sol.value_stationary(),
+           "k_th": [k_th[c][-1] for c in (0, 1)], "k_th_by_slots_left": k_th, "gamma": gamma,
+           "solve_seconds": seconds}
+    shown = min(horizon, 20)
+    text = "\n".join([f"{'method':>17}: backward_induction over {horizon} slots",
+                      f"{'value_stationary':>17}: {out['value_stationary']}",
+                      f"{'k_th (t = T)':>17}: {out['k_th']}"]
+                     + [f"{f'k_th user {c}':>17}: t = 1..{shown}: "
+                        + " ".join("-" if k is None else str(k) for k in k_th[c][:shown]) for c in (0, 1)]
+                     + [f"{'solve_seconds':>17}: {seconds:.3f}"])
     emit(out, args.json, text)
 
 
@@ -656,6 +694,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default: closed_form for two users, value_iteration otherwise")
     p.add_argument("--memory-cap", type=int, default=None, help="K: memory cap of value iteration")
     p.add_argument("--tolerance", type=float, default=1e-9, help="value iteration: bound on |V - V*|")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="a mission of this many slots (two users: exact backward induction; Remark 2, "
+                        "docs/theory.md section 7)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)
 

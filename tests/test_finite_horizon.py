@@ -124,3 +124,23 @@ def test_bad_horizon_and_state_are_refused_by_name():
         fh.value(3, 0, 0, k=0)
     with pytest.raises(ValueError, match="k \\+ t must be <= n \\+ 2T = 12"):
         fh.value(3, 0, 0, k=10)
+
+
+def test_cli_solve_horizon_gives_the_backward_induction_and_refuses_other_worlds(capsys):
+    import json
+
+    from cw_marl.cli import main
+
+    assert main(["solve", "--p", "0.1", "--q", "0.9", "--travel-slots", "3", "--gamma", "0.95",
+                 "--horizon", "12", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    V, _, _ = brute_force(0.1, 0.9, 3, 0.95)
+    bh = 0.5
+    assert out["value_stationary"] == pytest.approx((1 - bh) * V(12, 0, 0, bh) + bh * V(12, 0, 1, bh), abs=1e-12)
+    fh = solve_finite_horizon(0.1, 0.9, 3, 0.95, 12)
+    assert out["k_th_by_slots_left"][0] == [None if fh.k_th(t, 0) == INF else fh.k_th(t, 0) for t in range(1, 13)]
+    for argv, field in ((["--topology", "ring", "--n-users", "3"], "two users"), (["--horizon", "0"], "--horizon"),
+                        (["--memory-cap", "5"], "--memory-cap")):
+        rc = main(["solve", *(["--horizon", "5"] if "--horizon" not in argv else []), *argv])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and len(err.splitlines()) == 1 and field in err, err
