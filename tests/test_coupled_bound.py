@@ -124,7 +124,7 @@ def test_every_multiplier_gives_a_bound_above_the_optimum():
 
 
 def test_compare_rings_within_ten_percent_of_the_optimum():
-    # the N = 3..5 comparison rings (docs/RESULTS.md, "Upper bounds on the optimum")
+    # the N = 3..5 comparison rings (docs/RESULTS.md, "How near the optimum at 128 users?")
     for n in (3, 4, 5):
         for p, q in ((0.2, 0.8), ([0.3, 0.05], [0.9, 0.6])):
             pp = p if np.isscalar(p) else [p[i % 2] for i in range(n)]
