@@ -21,10 +21,11 @@ test: $(STAMP) browser
 	$(PY) -m ruff check cw_marl tests
 	$(PY) -m pytest -q
 
-# The developers' lane: every test not marked slow (pyproject.toml [tool.pytest.ini_options] markers).
+# The developers' lane: every test not marked slow (pyproject.toml [tool.pytest.ini_options] markers), on both
+# cores (pytest-xdist): 2:41 here against 5:30 in one process.
 test-fast: $(STAMP)
 	$(PY) -m ruff check cw_marl tests
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n 2
 
 bench: $(STAMP)
 	$(VENV)/bin/cw-marl bench env --json

@@ -231,6 +231,7 @@ def test_bound_of_a_world_the_optimum_is_known_in_closed_form():
     assert out["bounds"]["fully_observed"] == pytest.approx(7.5, abs=1e-6)
 
 
+@pytest.mark.slow  # about 30 s here: in make test, not in make test-fast
 def test_bounds_above_monte_carlo_returns_at_large_n_and_with_two_uavs():
     # no exact optimum here: every policy's return (Monte Carlo, 3 CIs) must stay below the bound
     for world in (make_world("ring", 32, 2, [0.3, 0.05] * 16, [0.9, 0.6] * 16),
@@ -242,6 +243,7 @@ def test_bounds_above_monte_carlo_returns_at_large_n_and_with_two_uavs():
             assert ev.mean_return - 3 * ev.ci95 <= ub, (policy.name, ev.mean_return, ub)
 
 
+@pytest.mark.slow  # about 30 s here: in make test, not in make test-fast
 def test_bound_at_128_users_has_the_json_keys_and_refuses_bad_flags():
     cmd = [sys.executable, "-m", "cw_marl.cli", "bound", "--topology", "ring", "--n-users", "128", "--p", "0.2",
            "--q", "0.8", "--travel-slots", "2", "--gamma", "0.9", "--json"]

@@ -39,6 +39,7 @@ def _user_pixels(env) -> np.ndarray:
     return np.stack([height - xy[:, 1], xy[:, 0]], axis=1).round().astype(int)
 
 
+@pytest.mark.slow  # 10-20 s each here: in make test, not in make test-fast
 @pytest.mark.parametrize("world", [dict(topology="ring", n_users=8),
                                    dict(topology="graph", edges=EDGES)])
 def test_an_episode_renders_to_frames_that_show_the_users_and_change(world):
