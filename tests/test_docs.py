@@ -140,3 +140,26 @@ def test_design_docs_have_no_dated_diary_headings(name):
     dated = [line for line in (DOCS / name).read_text().splitlines()
              if re.match(r"#{1,6} ", line) and re.search(r"\b20\d\d-\d\d-\d\d\b", line)]
     assert not dated, f"docs/{name}: dated headings belong in docs/notes/: {dated}"
+
+
+def test_a_study_writes_its_table_into_the_doc_that_holds_its_section(tmp_path, monkeypatch):
+    """fleet_study.py and transfer.py --write-docs --doc FILE: the section is replaced where it is, in FILE;
+    a --doc outside docs/ or not Markdown is refused by name."""
+    import argparse
+
+    from cw_marl.viz import results_doc
+
+    monkeypatch.setattr(results_doc, "ROOT", tmp_path)
+    notes = tmp_path / "docs" / "notes" / "tuning.md"
+    notes.parent.mkdir(parents=True)
+    notes.write_text("# Notes\n\n<!-- BEGIN run_a -->\nold table\n<!-- END run_a -->\n\nafter\n")
+    ap = argparse.ArgumentParser()
+    results_doc.add_doc_arguments(ap, "run_a", "Run A")
+    args = ap.parse_args(["--write-docs", "--doc", "docs/notes/tuning.md"])
+    assert results_doc.write_study_doc(args, "| new | table |\n") == notes.resolve()
+    text = notes.read_text()
+    assert "old table" not in text and "## Run A\n\n| new | table |" in text and text.endswith("after\n")
+    assert results_doc.write_study_doc(ap.parse_args([]), "x") is None  # without --write-docs: nothing
+    for bad in ("README.md", "docs/notes/tuning.txt", "docs/../x.md"):
+        with pytest.raises(ValueError, match="--doc must be a .md file under docs/"):
+            results_doc.doc_path(ap.parse_args(["--doc", bad]))

@@ -48,6 +48,7 @@ from cw_marl import registry  # noqa: E402
 from cw_marl.evaluate import Evaluation, evaluate, paired_ratio  # noqa: E402
 from cw_marl.model.config import make_world  # noqa: E402
 from cw_marl.model.draws import draw_users  # noqa: E402
+from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_study_doc  # noqa: E402
 
 GAMMA = 0.9
 TRAVEL_SLOTS = 2
@@ -244,12 +245,15 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a learner setting changed from FleetDQNConfig() (repeatable), e.g. previous_position=true")
     ap.add_argument("--workers", type=int, default=1, help="worlds run side by side (one process and core each)")
-    ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md")
-    ap.add_argument("--section", default="fleet_learned", help="the RESULTS.md section --write-docs writes")
-    ap.add_argument("--title", default="The learned fleet against the team optimum and the fleet baselines (issue 15)",
-                    help="the section's heading")
+    add_doc_arguments(ap, "fleet_learned",
+                      "The learned fleet against the team optimum and the fleet baselines (issue 15)",
+                      "docs/RESULTS.md")
     ap.add_argument("--report-only", action="store_true", help="re-render the report from finished worlds in --out")
     args = ap.parse_args()
+    try:
+        doc_path(args)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.workers < 1:
         ap.error(f"--workers must be >= 1, got {args.workers}")
     if not args.minutes > 0:
@@ -306,10 +310,7 @@ def main() -> None:
             "paired 95% CIs).\n\n")
     md = head + report(results)
     (out / "results.md").write_text(md)
-    if args.write_docs:
-        from cw_marl.viz.results_doc import write_section
-
-        write_section(ROOT / "docs" / "RESULTS.md", args.section, f"## {args.title}\n\n" + md)
+    write_study_doc(args, md)
     print(md)
     print(f"{len(results)} world(s) in {time.perf_counter() - t0:.0f} s; files in {out}/")
 

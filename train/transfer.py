@@ -52,6 +52,7 @@ import many_users  # noqa: E402  (train/many_users.py: the study whose checkpoin
 
 from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
 from cw_marl.model import draws as world_draws  # noqa: E402
+from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_study_doc  # noqa: E402
 
 #: the user count of the training worlds
 TRAIN_USERS = 16
@@ -321,10 +322,8 @@ def main() -> None:
     ap.add_argument("--study", default="logs/many_users",
                     help="the many-users study's output folder, whose draw<id>.train.json name the references")
     ap.add_argument("--out", default="logs/transfer", help="results and training runs (OUT/runs/)")
-    ap.add_argument("--write-docs", action="store_true", help="write the table into docs/RESULTS.md (the full study)")
-    ap.add_argument("--section", default="many_users_transfer", help="the RESULTS.md section --write-docs writes")
-    ap.add_argument("--title", default="Many users: one network for any N (issue 14, transfer)",
-                    help="the section's heading")
+    add_doc_arguments(ap, "many_users_transfer", "Many users: one network for any N (issue 14, transfer)",
+                      "docs/notes/results_history.md")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--workers", type=int, default=1, help="targets run side by side (one process and core each)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -334,6 +333,10 @@ def main() -> None:
                     help="only train the per_user networks (e.g. while the study still trains the references); "
                          "a later run without it reuses them")
     args = ap.parse_args()
+    try:
+        doc_path(args)
+    except ValueError as exc:
+        ap.error(str(exc))
     from tqdm import tqdm
 
     if args.workers < 1:
@@ -395,10 +398,7 @@ def main() -> None:
           f"trained on N = {TRAIN_USERS} only).\n\n"
           + table(results))
     (out / "results.md").write_text(md)
-    if args.write_docs:
-        from cw_marl.viz.results_doc import write_section
-
-        write_section(ROOT / "docs" / "RESULTS.md", args.section, f"## {args.title}\n\n" + md)
+    write_study_doc(args, md)
     print(md)
     print(f"{len(results)} target(s) in {time.perf_counter() - t0:.0f} s; files in {out}/")
 
