@@ -124,6 +124,12 @@ def test_bad_horizon_and_state_are_refused_by_name():
         fh.value(3, 0, 0, k=0)
     with pytest.raises(ValueError, match="k \\+ t must be <= n \\+ 2T = 12"):
         fh.value(3, 0, 0, k=10)
+    for call, field in ((lambda: fh.value(3, 2, 0), "c must be"), (lambda: fh.value(3, 0, 0, k=3, seen=2), "seen"),
+                        (lambda: fh.k_th(3, -1), "c must be"),
+                        (lambda: solve_finite_horizon(0.2, 0.8, 2, 1.5, 5), "gamma"),
+                        (lambda: horizon_for(0.9, 0.0), "tolerance"), (lambda: horizon_for(1.0, 1e-6), "gamma")):
+        with pytest.raises(ValueError, match=field):
+            call()
 
 
 def test_cli_solve_horizon_gives_the_backward_induction_and_refuses_other_worlds(capsys):

@@ -357,3 +357,17 @@ def test_the_split_head_is_the_head_on_the_concatenated_inputs(network):
     h, pooled, x = torch.randn(3, 5, 6, W), torch.randn(3, 5, 2 * W), torch.randn(3, 5, 6, F)
     whole = net.head(torch.cat([h, pooled[:, :, None].expand(-1, -1, 6, -1), x], dim=-1)).squeeze(-1)
     torch.testing.assert_close(net.score(h, pooled, x), whole, rtol=1e-5, atol=1e-5)
+
+
+def test_belief_network_refusals_name_the_field():
+    with pytest.raises(ConfigError, match="user_model: the belief network always has"):
+        DQNConfig(network="belief", user_model=True).validated()
+    with pytest.raises(ConfigError, match="network must be one of"):
+        QNetwork(4, DQNConfig(network="bogus"), travel=WORLD4.topology.travel)
+    from cw_marl.learners.networks import PerUserQ
+
+    with pytest.raises(ConfigError, match="needs the users' p and q"):
+        PerUserQ(4, "local", WORLD4.topology.travel, 8, 8, 8, cell=False, gamma=0.9)
+    with pytest.raises(ConfigError, match="gamma: the belief network needs the discount"):
+        PerUserQ(4, "local", WORLD4.topology.travel, 8, 8, 8, activity=(WORLD4.activity.p, WORLD4.activity.q),
+                 cell=False, gamma=1.0)

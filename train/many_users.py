@@ -124,12 +124,17 @@ def upper_bound(world, gamma: float, full_max_users: int) -> dict | None:
     return {"upper_bound": b["upper_bound"], "best": b["best"], "bounds": b["bounds"], "seconds": b["seconds"]}
 
 
+#: the bounds' version in ``draw<i>.bound.json``: raise it when a bound of cw_marl/bounds changes its value, so
+#: that cached bounds are computed again
+BOUND_VERSION = 1
+
+
 def draw_bound(d: dict, world, args: argparse.Namespace, out: Path) -> tuple[dict | None, float]:
-    """The draw's upper bound and the seconds it took: ``OUT/draw<i>.bound.json`` where it holds this draw
-    and ``--full-max-users`` (the bound depends on nothing else; the coupled bound of the complete graph of
-    128 users takes a quarter of an hour), else computed and written there."""
+    """The draw's upper bound and the seconds it took: ``OUT/draw<i>.bound.json`` where it holds this draw,
+    ``--full-max-users`` and :data:`BOUND_VERSION` (the bound depends on nothing else; the coupled bound of
+    the complete graph of 128 users takes a quarter of an hour), else computed and written there."""
     path = out / f"draw{d['id']}.bound.json"
-    key = {"draw": d, "full_max_users": args.full_max_users}
+    key = {"draw": d, "full_max_users": args.full_max_users, "bounds": BOUND_VERSION}
     if path.is_file():
         done = json.loads(path.read_text())
         if done.get("key") == key:

@@ -84,7 +84,7 @@ def sweep(worlds: int, seed: int = 0, slots_left: int = 120) -> dict:
             if rise is not None:
                 horizon_fails += 1
                 # the last slot-left count at which the threshold is below its value 60 slots later
-                latest_dip = max(latest_dip, max(t for t in range(1, slots_left - 60) if ks[t - 1] < ks[t + 59]))
+                latest_dip = max([latest_dip] + [t for t in range(1, slots_left - 60) if ks[t - 1] < ks[t + 59]])
                 if len(examples) < 3:
                     examples.append({"p": p, "q": q, "travel_slots": n, "gamma": g, "covered": c,
                                      "k_th_t1_to_12": ks[:12]})

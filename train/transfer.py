@@ -192,7 +192,8 @@ def train_per_user(d: dict, args: argparse.Namespace, out: Path) -> dict:
     name = f"per_user-{d['topology']}{d['n_users']}-g{d['gamma']}" + "".join(
         f"-{k}{str(v).lower()}" for k, v in sorted(changes.items()))  # another setting: another marker
     marker = out / f"{name}.train.json"
-    cfg = DQNConfig.from_dict({"gamma": d["gamma"], "network": "per_user", **changes})
+    # resolved as a run records it (the sizes left out are the per_user network's own)
+    cfg = DQNConfig.from_dict({"gamma": d["gamma"], "network": "per_user", **changes}).for_world(world_draws.world(d))
     done = _marker_ok(marker, d, args.minutes, cfg.to_dict())
     if done is not None:
         return done

@@ -134,7 +134,10 @@ class DQNConfig(OffPolicyConfig):
         check_choice("loss", self.loss, ("mse", "huber"))
         if not isinstance(self.user_model, bool):
             raise ConfigError(f"user_model must be true or false, got {self.user_model!r}")
-        if self.user_model and self.network != "per_user":  # belief has it always
+        if self.user_model and self.network == "belief":
+            raise ConfigError("user_model: the belief network always has the users' model as inputs; leave "
+                              "user_model out (false)")
+        if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
         return self
@@ -153,7 +156,7 @@ def auto_network(travel: np.ndarray) -> str:
 
 #: ``(encoder, head)`` of each network where the config leaves them at None. The belief network runs its
 #: layers on every (copy, user) pair, so its widths cost N times more than the GRU's: at 16 and 32 it trains
-#: 3.4 times more decisions a CPU-minute than at 64 and 64 on the complete graph of 64 users, and reaches the
+#: 4.0 times more decisions a CPU-minute than at 64 and 64 on the complete graph of 64 users, and reaches the
 #: bound's 99.6% there in 10 minutes (docs/dqn.md, "Belief network")
 NETWORK_SIZES = {"gru": (64, 64), "mlp": (64, 64), "per_user": (64, 64), "belief": (16, 32)}
 
@@ -194,6 +197,7 @@ class QNetwork(nn.Module):
     def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None,
                  activity: tuple[np.ndarray, np.ndarray] | None = None):
         super().__init__()
+        check_choice("network", cfg.network, NETWORKS)
         cfg = cfg.resolved(travel)  # "auto" and the default sizes, from the world's travel (DQNConfig.for_world)
         self.config = cfg
         self.n_users = n_users

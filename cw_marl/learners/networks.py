@@ -91,6 +91,9 @@ class PerUserQ(nn.Module):
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
             raise ConfigError(f"travel must be [{n_users}, {n_users}] for N = {n_users}, got {travel.shape}")
+        if not cell and activity is None:
+            raise ConfigError("a per-user network without its cell needs the users' p and q (activity): the "
+                              "belief is then what the cell would have to learn")
         self.user_model = activity is not None
         if self.user_model:  # the users' p and q (``user_model``): the world, like travel, not a weight
             p, q = (np.asarray(a, dtype=np.float64).reshape(-1) for a in activity)
@@ -113,9 +116,6 @@ class PerUserQ(nn.Module):
         self.n_max = max(1, int(travel.max()))  # features() divides the previous decision's slots by it
         self.previous_position = previous_position
         self.has_cell = bool(cell)
-        if not self.has_cell and activity is None:
-            raise ConfigError("a per-user network without its cell needs the users' p and q (activity): the "
-                              "belief is then what the cell would have to learn")
         self.hidden = hidden if self.has_cell else 0
         self.state_shape = (n_users, self.hidden + MEMORY)
         # [N, N] travel slots of each edge, 0 where there is none: the world, not a weight

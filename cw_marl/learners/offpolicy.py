@@ -179,6 +179,7 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     algo = algo_cls(world, cfg)
+    cfg = algo.cfg  # as the algorithm resolved it for the world (the one-UAV network "auto"): what is recorded
     target = copy_network(algo.online)
     optim = torch.optim.Adam(algo.online.parameters(), lr=cfg.lr)
     frames = slots = updates = 0

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cw_marl.model.validation import check_int
+from cw_marl.model.validation import check_int, check_real
 from cw_marl.solvers.closed_form import INF, TwoUserProblem
 
 #: the horizons a backward induction may take (two tables of ``8 T (n + 2T)`` entries: 14 GB at 10^4, so
@@ -66,6 +66,8 @@ class FiniteHorizonSolution:
     def value(self, t: int, c: int, x: int, k: float = INF, seen: int = 0) -> float:
         """``V^t(c, x, (seen, k))`` where the table is exact: ``k + t <= n + 2T`` (module docstring)."""
         check_int("t", t, 0, self.horizon)
+        for name, v in (("c", c), ("x", x), ("seen", seen)):
+            check_int(name, v, 0, 1)
         kk = self._k(k)
         limit = self.problem.travel_slots + 2 * self.horizon
         if kk != self.stationary and kk + t > limit:
@@ -83,6 +85,7 @@ class FiniteHorizonSolution:
         """The smallest ``k >= n`` at which the UAV leaves the idle covered user ``c`` with ``t`` slots left
         (the other user seen idle ``k`` slots ago), or ``inf`` if it stays for every ``k <= n + T``."""
         check_int("t", t, 0, self.horizon)
+        check_int("c", c, 0, 1)
         n = self.problem.travel_slots
         row = self.move[t, c, 0, 0, n:n + self.horizon + 1]
         hit = np.flatnonzero(row)
@@ -99,6 +102,7 @@ def solve_finite_horizon(p, q, travel_slots: int, gamma: float, horizon: int, re
     """Backward induction over ``horizon`` slots for two users (module docstring); ``p`` and ``q`` one value
     or one per user, as :func:`cw_marl.solvers.closed_form.solve_two_user`."""
     check_int("horizon", horizon, 1, MAX_HORIZON)
+    check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
     pr = TwoUserProblem.make(p, q, travel_slots, gamma, reward)
     n, g, R, T = pr.travel_slots, pr.gamma, pr.reward, int(horizon)
     check_int("travel_slots", n, 1)
@@ -143,4 +147,6 @@ def solve_finite_horizon(p, q, travel_slots: int, gamma: float, horizon: int, re
 def horizon_for(gamma: float, tolerance: float, reward: float = 1.0) -> int:
     """The fewest slots ``T`` with ``gamma^T R / (1 - gamma) <= tolerance``: beyond them the mission's end
     changes the value by at most ``tolerance``."""
+    check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
+    check_real("tolerance", tolerance, 0.0, math.inf, low_open=True)
     return max(1, math.ceil(math.log(tolerance * (1 - gamma) / reward) / math.log(gamma)))
