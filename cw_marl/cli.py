@@ -240,38 +240,60 @@ def cmd_solve(args: argparse.Namespace) -> None:
 
 
 def solve_finite_mission(args: argparse.Namespace, gamma: float) -> None:
-    """``cw-marl solve --horizon T``: the two-user mission of ``T`` slots by backward induction; the start
-    value, and each covered user's time threshold against the slots left."""
+    """``cw-marl solve --horizon T``: a mission of ``T`` slots. Two users: exact backward induction with the
+    start value and each covered user's time threshold against the slots left; the other worlds value
+    iteration holds (one UAV): backward induction on the capped belief MDP (``--memory-cap``, default the smaller
+    of value iteration's cap and the one that makes it exact, ``n_max + T + 1``)."""
     import time
 
-    from cw_marl.solvers.finite_horizon import MAX_HORIZON, solve_finite_horizon
+    from cw_marl.solvers.belief_mdp import cap_error
+    from cw_marl.solvers.finite_horizon import MAX_HORIZON, solve_finite_horizon, solve_mission
 
     world = world_from_args(args)
-    if world.topology.name != "two_user" or world.n_uavs != 1:
-        raise CliError(f"--horizon: a finite mission is solved exactly for two users and one UAV (--topology "
-                       f"two_user), got topology {world.topology.name} with {world.n_users} users and "
-                       f"{world.n_uavs} UAVs")
-    if args.method is not None or args.memory_cap is not None:
-        raise CliError("--horizon: backward induction keeps the memory exactly; --method and --memory-cap do not "
-                       "apply")
     horizon = args.horizon
     if isinstance(horizon, bool) or not 1 <= horizon <= MAX_HORIZON:
         raise CliError(f"--horizon must be an integer in [1, {MAX_HORIZON}], got {horizon}")
+    if args.method is not None:
+        raise CliError("--horizon: a mission is solved by backward induction; --method does not apply")
+    if world.n_uavs != 1:
+        raise CliError(f"--horizon: a finite mission is solved for one UAV, got n_uavs = {world.n_uavs}")
     t0 = time.perf_counter()
-    sol = solve_finite_horizon(tuple(world.activity.p), tuple(world.activity.q), int(world.topology.travel[0, 1]),
-                               gamma, horizon, world.reward)
-    seconds = time.perf_counter() - t0
-    k_th = [[None if (k := sol.k_th(t, c)) == float("inf") else k for t in range(1, horizon + 1)] for c in (0, 1)]
-    out = {"method": "backward_induction", "horizon": horizon, "value_stationary": sol.value_stationary(),
-           "k_th": [k_th[c][-1] for c in (0, 1)], "k_th_by_slots_left": k_th, "gamma": gamma,
-           "solve_seconds": seconds}
-    shown = min(horizon, 20)
-    text = "\n".join([f"{'method':>17}: backward_induction over {horizon} slots",
+    if world.topology.name == "two_user":
+        if args.memory_cap is not None:
+            raise CliError("--horizon: two users are solved with the memory kept exactly; --memory-cap does not "
+                           "apply")
+        sol = solve_finite_horizon(tuple(world.activity.p), tuple(world.activity.q),
+                                   int(world.topology.travel[0, 1]), gamma, horizon, world.reward)
+        seconds = time.perf_counter() - t0
+        k_th = [[None if (k := sol.k_th(t, c)) == float("inf") else k for t in range(1, horizon + 1)]
+                for c in (0, 1)]
+        out = {"method": "backward_induction", "horizon": horizon, "value_stationary": sol.value_stationary(),
+               "k_th": [k_th[c][-1] for c in (0, 1)], "k_th_by_slots_left": k_th, "gamma": gamma,
+               "solve_seconds": seconds}
+        shown = min(horizon, 20)
+        text = "\n".join([f"{'method':>17}: backward_induction over {horizon} slots",
+                          f"{'value_stationary':>17}: {out['value_stationary']}",
+                          f"{'k_th (t = T)':>17}: {out['k_th']}"]
+                         + [f"{f'k_th user {c}':>17}: t = 1..{shown}: "
+                            + " ".join("-" if k is None else str(k) for k in k_th[c][:shown]) for c in (0, 1)]
+                         + [f"{'solve_seconds':>17}: {seconds:.3f}"])
+        return emit(out, args.json, text)
+    from cw_marl.solvers.api import default_memory_cap
+
+    exact_cap = int(world.topology.travel.max()) + horizon + 1
+    K = args.memory_cap if args.memory_cap is not None else min(default_memory_cap(world), exact_cap)
+    try:
+        sol = solve_mission(world, gamma, horizon, K, progress=not args.json)
+    except ValueError as exc:  # the exact solver's limits (users, memory), named
+        raise CliError(f"--horizon: {exc}") from None
+    out = {"method": "backward_induction", "horizon": horizon, "memory_cap": K,
+           "cap_error": 0.0 if K >= exact_cap else cap_error(world, K),
+           "value_stationary": sol.value_stationary(), "value_by_slots_left": sol.start_values[1:].tolist(),
+           "gamma": gamma, "solve_seconds": sol.solve_seconds}
+    text = "\n".join([f"{'method':>17}: backward_induction over {horizon} slots (memory cap {K})",
                       f"{'value_stationary':>17}: {out['value_stationary']}",
-                      f"{'k_th (t = T)':>17}: {out['k_th']}"]
-                     + [f"{f'k_th user {c}':>17}: t = 1..{shown}: "
-                        + " ".join("-" if k is None else str(k) for k in k_th[c][:shown]) for c in (0, 1)]
-                     + [f"{'solve_seconds':>17}: {seconds:.3f}"])
+                      f"{'cap_error':>17}: {out['cap_error']:.3g}",
+                      f"{'solve_seconds':>17}: {sol.solve_seconds:.3f}"])
     emit(out, args.json, text)
 
 

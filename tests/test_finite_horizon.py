@@ -132,7 +132,7 @@ def test_bad_horizon_and_state_are_refused_by_name():
             call()
 
 
-def test_cli_solve_horizon_gives_the_backward_induction_and_refuses_other_worlds(capsys):
+def test_cli_solve_horizon_gives_the_backward_induction_and_refuses_bad_flags(capsys):
     import json
 
     from cw_marl.cli import main
@@ -145,8 +145,48 @@ def test_cli_solve_horizon_gives_the_backward_induction_and_refuses_other_worlds
     assert out["value_stationary"] == pytest.approx((1 - bh) * V(12, 0, 0, bh) + bh * V(12, 0, 1, bh), abs=1e-12)
     fh = solve_finite_horizon(0.1, 0.9, 3, 0.95, 12)
     assert out["k_th_by_slots_left"][0] == [None if fh.k_th(t, 0) == INF else fh.k_th(t, 0) for t in range(1, 13)]
-    for argv, field in ((["--topology", "ring", "--n-users", "3"], "two users"), (["--horizon", "0"], "--horizon"),
+    for argv, field in ((["--method", "closed_form"], "--method"), (["--horizon", "0"], "--horizon"),
                         (["--memory-cap", "5"], "--memory-cap")):
         rc = main(["solve", *(["--horizon", "5"] if "--horizon" not in argv else []), *argv])
         err = capsys.readouterr().err.strip()
         assert rc == 2 and len(err.splitlines()) == 1 and field in err, err
+
+
+# ------------------------------------------------------------------ any small graph: the capped belief MDP
+def test_mission_on_the_belief_mdp_is_the_exact_two_user_induction_and_tends_to_value_iteration():
+    from cw_marl.model import make_world
+    from cw_marl.solvers.finite_horizon import solve_mission
+    from cw_marl.solvers.value_iteration import solve
+
+    # two users with a cap no memory reaches within the mission: the same numbers as the exact induction
+    T = 16
+    two = make_world("two_user", travel_slots=3, p=0.1, q=0.9)
+    m = solve_mission(two, 0.95, T, memory_cap=3 + T + 1)
+    fh = solve_finite_horizon(0.1, 0.9, 3, 0.95, T)
+    for t in range(T + 1):
+        assert m.value_stationary(t) == pytest.approx(fh.value_stationary(t), abs=1e-12)
+    # a ring of 4 users with uneven travel: V^T rises to value iteration's optimum of the same capped MDP
+    ring = make_world("ring", 4, [1, 2, 1, 2], [0.1, 0.2, 0.15, 0.3], [0.9, 0.8, 0.85, 0.75])
+    K, g = 12, 0.9
+    v = solve(ring, g, K, tolerance=1e-10).value_stationary()
+    for T in (5, 40, 200):
+        vt = solve_mission(ring, g, T, memory_cap=K).value_stationary()
+        assert -1e-9 <= v - vt <= g**T / (1 - g) + 1e-9, T
+    assert abs(v - vt) <= 1e-8
+
+
+def test_cli_solve_horizon_on_a_ring_and_its_refusals(capsys):
+    import json
+
+    from cw_marl.cli import main
+
+    assert main(["solve", "--topology", "ring", "--n-users", "3", "--horizon", "6", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["memory_cap"] == 2 + 6 + 1 and out["cap_error"] == 0.0  # exact: no memory reaches the cap
+    values = out["value_by_slots_left"]
+    assert len(values) == 6 and all(a <= b + 1e-12 for a, b in zip(values, values[1:], strict=False))
+    # one slot left: stay and collect R if the covered user is active, i.e. b_H of user 0
+    assert values[0] == pytest.approx(0.2 / (1 - 0.8 + 0.2))
+    rc = main(["solve", "--topology", "ring", "--n-users", "3", "--n-uavs", "2", "--horizon", "5"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "one UAV" in err

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from cw_marl.model.validation import check_int, check_real
@@ -150,3 +151,120 @@ def horizon_for(gamma: float, tolerance: float, reward: float = 1.0) -> int:
     check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
     check_real("tolerance", tolerance, 0.0, math.inf, low_open=True)
     return max(1, math.ceil(math.log(tolerance * (1 - gamma) / reward) / math.log(gamma)))
+
+
+# --------------------------------------------------------------- any graph the exact solver holds
+@numba.njit(cache=True, parallel=True)
+def _mission_layer(layers, out, policy, sp_digits, succ, prob_active, arrival_digit, others, frame_stride,
+                   axis_stride, neighbours, degree, travel, p, q, reward, gamma_pow):  # pragma: no cover
+    """``V^t`` into ``out [N, S, 2]`` from ``layers[i] = V^{t-1-i}`` (zeros before the mission's start):
+    a stay reads ``V^{t-1}``, a flight of ``n`` slots ``V^{t-n}``, which is zero where it lands after the
+    end. The backup is value_iteration's ``_backup`` with the layer of each action's landing slot; the
+    greedy action goes to ``policy`` (0 = stay, ``1 + a``; ties stay)."""
+    N = out.shape[0]
+    S = out.shape[1]
+    n_axes = sp_digits.shape[1]
+    gamma = gamma_pow[1]
+    for z in range(N):
+        for flat in numba.prange(S):
+            s1 = 0
+            for a in range(n_axes):
+                s1 += succ[1, sp_digits[flat, a]] * axis_stride[a]
+            v0 = layers[0, z, s1, 0]
+            v1 = layers[0, z, s1, 1]
+            best0 = gamma * ((1.0 - p[z]) * v0 + p[z] * v1)
+            best1 = reward + gamma * ((1.0 - q[z]) * v0 + q[z] * v1)
+            arg0 = 0
+            arg1 = 0
+            for ai in range(degree[z]):
+                j = neighbours[z, ai]
+                n = travel[z, j]
+                idx = 0
+                b = 0.0
+                for a in range(n_axes):
+                    i = others[z, a]
+                    d = sp_digits[flat, a]
+                    if i == j:
+                        b = prob_active[j, d, n]
+                    else:
+                        idx += succ[n, d] * frame_stride[j, i]
+                g = gamma_pow[n]
+                k0 = idx + arrival_digit[0, n] * frame_stride[j, z]
+                k1 = idx + arrival_digit[1, n] * frame_stride[j, z]
+                m0 = g * ((1.0 - b) * layers[n - 1, j, k0, 0] + b * layers[n - 1, j, k0, 1])
+                m1 = g * ((1.0 - b) * layers[n - 1, j, k1, 0] + b * layers[n - 1, j, k1, 1])
+                if m0 > best0:
+                    best0 = m0
+                    arg0 = 1 + ai
+                if m1 > best1:
+                    best1 = m1
+                    arg1 = 1 + ai
+            out[z, flat, 0] = best0
+            out[z, flat, 1] = best1
+            policy[z, flat, 0] = arg0
+            policy[z, flat, 1] = arg1
+
+
+@dataclass(frozen=True)
+class MissionSolution:
+    """Backward induction on the capped belief MDP of a small graph (:func:`solve_mission`):
+    ``start_values[t]`` is the optimum from the standard start with ``t`` slots left; ``V`` and ``policy``
+    (``[N, S, 2]``, value_iteration's layout) are those of ``t = T``."""
+
+    space: object
+    gamma: float
+    horizon: int
+    start_values: np.ndarray
+    V: np.ndarray
+    policy: np.ndarray
+    solve_seconds: float
+
+    def value_stationary(self, t: int | None = None) -> float:
+        t = self.horizon if t is None else check_int("t", t, 0, self.horizon)
+        return float(self.start_values[t])
+
+
+def solve_mission(world, gamma: float, horizon: int, memory_cap: int, progress: bool = False,
+                  memory_limit_bytes: float = 8 * 2**30) -> MissionSolution:
+    """The optimum of a mission of ``horizon`` slots on ``world`` by backward induction on the belief MDP
+    capped at ``memory_cap`` (:mod:`cw_marl.solvers.belief_mdp`: one UAV, the worlds and memory value
+    iteration holds; a memory that reaches ``K`` slots becomes stationary, value iteration's cap error).
+    With ``memory_cap > n_max + horizon`` no memory reaches the cap within the mission, and the result is
+    exact. Keeps ``n_max`` layers of the value table."""
+    import time
+
+    from cw_marl.solvers.belief_mdp import BeliefStateSpace, check_solvable
+
+    check_int("horizon", horizon, 1, MAX_HORIZON)
+    check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
+    n_max = int(world.topology.travel.max())
+    check_solvable(world, memory_cap, memory_limit_bytes / max(1, n_max + 1))
+    t0 = time.perf_counter()
+    space = BeliefStateSpace(world, memory_cap)
+    N, S = world.n_users, space.s_mem
+    act = world.activity
+    layers = np.zeros((n_max, N, S, 2))
+    out = np.zeros((N, S, 2))
+    policy = np.zeros((N, S, 2), dtype=np.int8)
+    gamma_pow = float(gamma) ** np.arange(n_max + 1)
+    z0, f0 = space.start_index()
+    b0 = float(act.b_H[z0])
+    start = np.zeros(horizon + 1)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=horizon, desc="backward induction", unit="slot", leave=False, disable=None)
+    for t in range(1, horizon + 1):
+        _mission_layer(layers, out, policy, space.digits, space.succ, space.prob_active, space.arrival_digit,
+                       space.others, space.frame_stride, space.axis_stride, space.neighbours, space.degree,
+                       space.travel, act.p, act.q, float(world.reward), gamma_pow)
+        layers[1:] = layers[:-1]
+        layers[0] = out
+        start[t] = (1 - b0) * out[z0, f0, 0] + b0 * out[z0, f0, 1]
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
+    return MissionSolution(space, float(gamma), int(horizon), start, out.copy(), policy.copy(),
+                           time.perf_counter() - t0)
