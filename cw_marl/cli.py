@@ -717,8 +717,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--memory-cap", type=int, default=None, help="K: memory cap of value iteration")
     p.add_argument("--tolerance", type=float, default=1e-9, help="value iteration: bound on |V - V*|")
     p.add_argument("--horizon", type=int, default=None,
-                   help="a mission of this many slots (two users: exact backward induction; Remark 2, "
-                        "docs/theory.md section 7)")
+                   help="a mission of this many slots, by backward induction (two users: exactly; other "
+                        "small graphs: on the capped belief MDP; Remark 2, docs/theory.md section 7)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)
 

@@ -197,7 +197,8 @@ class GreedyStep(nn.Module):
 
 
 def compiled_step(policy: DQNBatchedPolicy) -> torch.jit.ScriptModule | None:
-    """:class:`GreedyStep` of a ``gru`` or ``mlp`` network traced with TorchScript (None for ``per_user``).
+    """:class:`GreedyStep` of a ``gru`` or ``mlp`` network traced with TorchScript (None for the per-user
+    networks, ``per_user`` and ``belief``).
 
     The same operations in the same order, so the same numbers (tests/test_serve.py compares the service
     with ``load_policy``). What it buys is the GIL: eagerly every one of the step's ~30 small torch calls
@@ -238,7 +239,7 @@ class DQNBatchedPolicy:
         self.n_max = n_max_of(world)
         self.travel = world.topology.travel
         self.hidden_size = net.hidden_size
-        self.state_shape = net.state_shape  # recurrent state per copy: [1, H] (gru), [N, H + 3] (per_user)
+        self.state_shape = net.state_shape  # per copy: [1, H] (gru), [N, H + 3] (per_user), [N, 3] (belief)
         self.obs_mode = world.obs_mode
         self.step = GreedyStep(net, self.n_max, self.obs_mode, self.travel)  # made once, called every slot
 
@@ -334,7 +335,7 @@ class LoadedDQNPolicy(LoadedPolicy):
 
     def compile_for_serving(self) -> bool:
         """Trace the greedy step for :meth:`forward_rows` (:func:`compiled_step`); False where the network
-        has no traced form (``per_user``), which then runs eagerly."""
+        has no traced form (``per_user``, ``belief``), which then runs eagerly."""
         self._compiled = compiled_step(self.batched)
         return self._compiled is not None
 

@@ -129,7 +129,7 @@ def resolve_options(config: str | Path | None, flags: dict) -> tuple[str, WorldC
         raise ConfigError(f"share_observations: one team memory needs a fleet, n_uavs >= 2 (got n_uavs = "
                           f"{env.get('n_uavs') or 1})")
     world = make_world(**env, max_slots=cfg.max_slots)
-    if world.n_uavs == 1:
+    if world.n_uavs == 1:  # the config a run of it records ("auto" and the default sizes resolved)
         cfg = cfg.for_world(world)
     if name is None:
         name = Path(config).stem if config is not None else f"{world.topology.name}{world.n_users}_cli_seed{cfg.seed}"
@@ -192,7 +192,7 @@ class DQNAlgorithm:
     def __init__(self, world: WorldConfig, cfg: DQNConfig):
         if world.n_uavs != 1:
             raise ConfigError(f"n_uavs must be 1 for the recurrent DQN (it trains one UAV), got {world.n_uavs}")
-        self.world, self.cfg = world, cfg.for_world(world)
+        self.world, self.cfg = world, cfg.for_world(world)  # "auto" and the default sizes: what the run records
         cfg = self.cfg
         self.online = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
                                activity=(world.activity.p, world.activity.q))
@@ -243,5 +243,5 @@ def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "
     :func:`cw_marl.learners.offpolicy.run` with :class:`DQNAlgorithm`, whose docstring says what each
     argument does. ``reference`` solves the exact optimum for the learning curve (about a minute of CPU at
     N = 4, more at N = 5; ``cw-marl train`` asks for it)."""
-    return offpolicy.run(DQNAlgorithm, world, cfg.for_world(world), run, logs_dir=logs_dir, minutes=minutes,
-                         resume=resume, progress=progress, out=out, force=force, reference=reference, clock=clock)
+    return offpolicy.run(DQNAlgorithm, world, cfg, run, logs_dir=logs_dir, minutes=minutes, resume=resume,
+                         progress=progress, out=out, force=force, reference=reference, clock=clock)

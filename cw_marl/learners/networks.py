@@ -106,9 +106,6 @@ class PerUserQ(nn.Module):
         self.gamma = None if cell else gamma
         if not cell and not (isinstance(gamma, float) and 0.0 < gamma < 1.0):
             raise ConfigError(f"gamma: the belief network needs the discount in (0, 1), got {gamma!r}")
-        if self.gamma is not None:
-            self.register_buffer("q", torch.tensor(np.asarray(activity[1], dtype=np.float32).reshape(-1)),
-                                 persistent=False)
         n_inputs = (N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
                     + (N_DISCOUNT_INPUTS if self.gamma is not None else 0))
         self.n_users = n_users
@@ -170,7 +167,8 @@ class PerUserQ(nn.Module):
             if self.gamma is not None:  # what a slot of the target is worth on arrival, in units of R / (1 - gamma)
                 g = self.gamma
                 flight = torch.pow(torch.tensor(g), slots_to)
-                inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * self.q)]
+                q = self.lam + self.b_h * (1.0 - self.lam)                   # q = p + lambda, p = b_H (1 - lambda)
+                inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * q)]
         return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
 
     def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

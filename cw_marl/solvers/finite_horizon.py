@@ -35,6 +35,7 @@ import numpy as np
 
 from cw_marl.model.validation import check_int, check_real
 from cw_marl.solvers.closed_form import INF, TwoUserProblem
+from cw_marl.solvers.value_iteration import _backup
 
 #: the horizons a backward induction may take (two tables of ``8 T (n + 2T)`` entries: 14 GB at 10^4, so
 #: at most 4,000: 2.3 GB)
@@ -154,55 +155,35 @@ def horizon_for(gamma: float, tolerance: float, reward: float = 1.0) -> int:
 
 
 # --------------------------------------------------------------- any graph the exact solver holds
+#: states per task of a mission layer's parallel loop (one Q buffer each)
+_CHUNK = 256
+
+
 @numba.njit(cache=True, parallel=True)
 def _mission_layer(layers, out, policy, sp_digits, succ, prob_active, arrival_digit, others, frame_stride,
-                   axis_stride, neighbours, degree, travel, p, q, reward, gamma_pow):  # pragma: no cover
+                   axis_stride, neighbours, degree, travel, p, q, reward, gamma, gamma_pow):  # pragma: no cover
     """``V^t`` into ``out [N, S, 2]`` from ``layers[i] = V^{t-1-i}`` (zeros before the mission's start):
-    a stay reads ``V^{t-1}``, a flight of ``n`` slots ``V^{t-n}``, which is zero where it lands after the
-    end. The backup is value_iteration's ``_backup`` with the layer of each action's landing slot; the
-    greedy action goes to ``policy`` (0 = stay, ``1 + a``; ties stay)."""
+    value iteration's ``_backup``, whose stay reads ``V^{t-1}`` and whose flight of ``n`` slots reads
+    ``V^{t-n}`` (zero where it lands after the end), then the best action; it goes to ``policy``
+    (0 = stay, ``1 + a``; ties stay)."""
     N = out.shape[0]
     S = out.shape[1]
-    n_axes = sp_digits.shape[1]
-    gamma = gamma_pow[1]
+    n_chunks = (S + _CHUNK - 1) // _CHUNK
     for z in range(N):
-        for flat in numba.prange(S):
-            s1 = 0
-            for a in range(n_axes):
-                s1 += succ[1, sp_digits[flat, a]] * axis_stride[a]
-            v0 = layers[0, z, s1, 0]
-            v1 = layers[0, z, s1, 1]
-            best0 = gamma * ((1.0 - p[z]) * v0 + p[z] * v1)
-            best1 = reward + gamma * ((1.0 - q[z]) * v0 + q[z] * v1)
-            arg0 = 0
-            arg1 = 0
-            for ai in range(degree[z]):
-                j = neighbours[z, ai]
-                n = travel[z, j]
-                idx = 0
-                b = 0.0
-                for a in range(n_axes):
-                    i = others[z, a]
-                    d = sp_digits[flat, a]
-                    if i == j:
-                        b = prob_active[j, d, n]
-                    else:
-                        idx += succ[n, d] * frame_stride[j, i]
-                g = gamma_pow[n]
-                k0 = idx + arrival_digit[0, n] * frame_stride[j, z]
-                k1 = idx + arrival_digit[1, n] * frame_stride[j, z]
-                m0 = g * ((1.0 - b) * layers[n - 1, j, k0, 0] + b * layers[n - 1, j, k0, 1])
-                m1 = g * ((1.0 - b) * layers[n - 1, j, k1, 0] + b * layers[n - 1, j, k1, 1])
-                if m0 > best0:
-                    best0 = m0
-                    arg0 = 1 + ai
-                if m1 > best1:
-                    best1 = m1
-                    arg1 = 1 + ai
-            out[z, flat, 0] = best0
-            out[z, flat, 1] = best1
-            policy[z, flat, 0] = arg0
-            policy[z, flat, 1] = arg1
+        for c in numba.prange(n_chunks):
+            q_buf = np.empty((2, neighbours.shape[1] + 1))
+            for flat in range(c * _CHUNK, min(S, (c + 1) * _CHUNK)):
+                _backup(layers, z, flat, sp_digits, succ, prob_active, arrival_digit, others, frame_stride,
+                        axis_stride, neighbours, degree, travel, p, q, reward, gamma, gamma_pow, q_buf)
+                for x in range(2):
+                    arg = 0
+                    best = q_buf[x, 0]
+                    for a in range(1, degree[z] + 1):
+                        if q_buf[x, a] > best:
+                            best = q_buf[x, a]
+                            arg = a
+                    out[z, flat, x] = best
+                    policy[z, flat, x] = arg
 
 
 @dataclass(frozen=True)
@@ -258,7 +239,7 @@ def solve_mission(world, gamma: float, horizon: int, memory_cap: int, progress: 
     for t in range(1, horizon + 1):
         _mission_layer(layers, out, policy, space.digits, space.succ, space.prob_active, space.arrival_digit,
                        space.others, space.frame_stride, space.axis_stride, space.neighbours, space.degree,
-                       space.travel, act.p, act.q, float(world.reward), gamma_pow)
+                       space.travel, act.p, act.q, float(world.reward), float(gamma), gamma_pow)
         layers[1:] = layers[:-1]
         layers[0] = out
         start[t] = (1 - b0) * out[z0, f0, 0] + b0 * out[z0, f0, 1]

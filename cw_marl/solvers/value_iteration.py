@@ -27,18 +27,23 @@ from cw_marl.solvers.belief_mdp import BeliefStateSpace, cap_error, check_solvab
 
 
 @numba.njit(inline="always")
-def _backup(V, z, flat, sp_digits, succ, prob_active, arrival_digit, others, frame_stride, axis_stride,
+def _backup(layers, z, flat, sp_digits, succ, prob_active, arrival_digit, others, frame_stride, axis_stride,
             neighbours, degree, travel, p, q, reward, gamma, gamma_pow, q_out):  # pragma: no cover - compiled
     """Fill ``q_out[x, 0]`` (stay) and ``q_out[x, 1 + a]`` (fly to ``neighbours[z, a]``) for both ``x``.
 
-    The reference form of the backup, used for point queries; :func:`_sweep_block` computes the same
-    numbers incrementally over the innermost memory axis (a test checks that they agree)."""
+    ``layers [L, N, S, 2]``: the values a backup reads, ``layers[i]`` those ``i + 1`` slots ahead; a stay
+    reads ``layers[0]`` and a flight of ``n`` slots ``layers[min(n, L) - 1]``. Value iteration passes its one
+    table (``L = 1``); a finite mission (:func:`cw_marl.solvers.finite_horizon.solve_mission`) passes the
+    values of the slots left after each landing. The reference form of the backup, used for point queries
+    and missions; :func:`_sweep_outer` computes the same numbers incrementally over the innermost memory axis
+    (a test checks that they agree)."""
     n_axes = sp_digits.shape[1]
+    n_layers = layers.shape[0]
     s1 = 0
     for a in range(n_axes):
         s1 += succ[1, sp_digits[flat, a]] * axis_stride[a]
-    v0 = V[z, s1, 0]
-    v1 = V[z, s1, 1]
+    v0 = layers[0, z, s1, 0]
+    v1 = layers[0, z, s1, 1]
     q_out[0, 0] = gamma * ((1.0 - p[z]) * v0 + p[z] * v1)
     q_out[1, 0] = reward + gamma * ((1.0 - q[z]) * v0 + q[z] * v1)
     for ai in range(degree[z]):
@@ -54,9 +59,10 @@ def _backup(V, z, flat, sp_digits, succ, prob_active, arrival_digit, others, fra
             else:
                 idx += succ[n, d] * frame_stride[j, i]
         g = gamma_pow[n]
+        li = min(n, n_layers) - 1
         for x in range(2):
             k = idx + arrival_digit[x, n] * frame_stride[j, z]
-            q_out[x, 1 + ai] = g * ((1.0 - b) * V[j, k, 0] + b * V[j, k, 1])
+            q_out[x, 1 + ai] = g * ((1.0 - b) * layers[li, j, k, 0] + b * layers[li, j, k, 1])
 
 
 @numba.njit(inline="always")
@@ -167,12 +173,12 @@ def _sweep(V, policy, fixed, sp_digits, succ, prob_active, arrival_digit, others
 
 
 @numba.njit(cache=True)
-def _q_at(V, zs, xs, flats, sp_digits, succ, prob_active, arrival_digit, others, frame_stride, axis_stride,
+def _q_at(layers, zs, xs, flats, sp_digits, succ, prob_active, arrival_digit, others, frame_stride, axis_stride,
           neighbours, degree, travel, p, q, reward, gamma, gamma_pow, out):  # pragma: no cover - compiled
     q_buf = np.empty((2, neighbours.shape[1] + 1))
     for r in range(zs.shape[0]):
         q_buf[:, :] = -np.inf
-        _backup(V, zs[r], flats[r], sp_digits, succ, prob_active, arrival_digit, others, frame_stride,
+        _backup(layers, zs[r], flats[r], sp_digits, succ, prob_active, arrival_digit, others, frame_stride,
                 axis_stride, neighbours, degree, travel, p, q, reward, gamma, gamma_pow, q_buf)
         out[r, :] = q_buf[xs[r]]
 
@@ -219,7 +225,7 @@ class BeliefMDPSolution:
         xs = np.broadcast_to(np.asarray(x, dtype=np.int64), zs.shape).copy()
         flats = np.broadcast_to(np.asarray(flat, dtype=np.int64), zs.shape).copy()
         out = np.empty((zs.shape[0], self.space.neighbours.shape[1] + 1))
-        _q_at(self.V, zs, xs, flats, *self._args(), out)
+        _q_at(self.V[None], zs, xs, flats, *self._args(), out)
         return out
 
     def action_targets(self, z: np.ndarray, action_index: np.ndarray) -> np.ndarray:
