@@ -54,6 +54,34 @@ def _first_illegal(actions, position, remaining, legal):  # pragma: no cover - c
     return -1
 
 
+@numba.njit(cache=True)
+def _first_illegal_battery(actions, position, remaining, charging, battery, legal, travel, to_base,
+                           base):  # pragma: no cover - compiled
+    """:func:`_first_illegal` on a battery world: charging, only the landing action ``N`` continues; in
+    flight, only the target; hovering, a stay or a move only if the base stays in reach afterwards, and
+    landing only at the base."""
+    B, M = actions.shape
+    N = legal.shape[0]
+    for b in range(B):
+        for m in range(M):
+            a = actions[b, m]
+            z = position[b, m]
+            if charging[b, m] != 0:
+                if a != N:
+                    return b * M + m
+            elif remaining[b, m] > 0:
+                if a != z:
+                    return b * M + m
+            elif a == N:
+                if z != base:
+                    return b * M + m
+            elif a < 0 or a > N or legal[z, a] == 0:
+                return b * M + m
+            elif battery[b, m] - (1 if a == z else travel[z, a]) < to_base[a]:
+                return b * M + m
+    return -1
+
+
 @numba.njit(inline="always")
 def _splitmix64(state):  # pragma: no cover - compiled
     """One SplitMix64 step: returns (new state, 53-bit uniform in [0, 1))."""
@@ -77,15 +105,21 @@ def stable_id(dispatcher, name: str) -> None:
 
 
 stable_id(_splitmix64, "cw_marl.core._splitmix64")
+# referenced by a closure of transition_kernels (first_illegal), so pickled into its kernels' cache keys
+stable_id(_first_illegal, "cw_marl.core._first_illegal")
+stable_id(_first_illegal_battery, "cw_marl.core._first_illegal_battery")
 
 
 @functools.cache
-def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = False) -> SimpleNamespace:
+def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = False,
+                       battery: bool = False) -> SimpleNamespace:
     """The transition rules compiled for ``n_users`` users and ``n_uavs`` UAVs.
 
-    ``N``, ``M`` and ``share_observations`` (one team memory, step 5) are compile-time constants of the
-    returned kernels: numba then unrolls the tiny per-user and per-UAV loops, which measured 2.5x faster
-    than loops with run-time bounds. Each ``(N, M, share)`` compiles once and is cached on disk (its
+    ``N``, ``M``, ``share_observations`` (one team memory, step 5) and ``battery`` (the battery rules,
+    :class:`BatchedCore`) are compile-time constants of the returned kernels: numba then unrolls the tiny
+    per-user and per-UAV loops, which measured 2.5x faster than loops with run-time bounds, and a world
+    without a battery runs none of its code. Each ``(N, M, share, battery)`` compiles once and is cached on
+    disk (its
     dispatchers get fixed ids: :func:`stable_id`). Returns
     ``advance_copy`` (one copy, one slot: *the* rules, also called by the tabular learner's fused kernel),
     ``step`` (validate, then advance every active copy one slot), ``decision`` (one UAV: advance each copy
@@ -94,14 +128,18 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
     N = int(n_users)
     M = int(n_uavs)
     SHARE = bool(share_observations) and M > 1
+    BATTERY = bool(battery)
 
     @numba.njit(inline="always")
     def advance_copy(b, actions, rng_state, user_state, position, origin, remaining, edge_slots, last_seen,
-                     k_since_seen, covered, slot, p, q, travel, reward, uav_reward, user_service):  # pragma: no cover
+                     k_since_seen, covered, slot, p, q, travel, reward, uav_reward, user_service, charging,
+                     battery_left, battery_full, recharge_slots):  # pragma: no cover
         """The transition rules: advance copy ``b`` one slot under legal ``actions[b]``.
 
         ``rng_state`` seeds the copy's SplitMix64 stream for this slot; the advanced state is returned so a
-        caller (the tabular learner's fused kernel) can keep drawing from the same stream.
+        caller (the tabular learner's fused kernel) can keep drawing from the same stream. With the battery
+        rules, landing (action ``N``) is a "flight" of ``recharge_slots`` slots from the base to itself that
+        uses no battery and ends with a full one; every other slot uses one unit.
         """
         for j in range(N):
             user_service[b, j] = 0.0
@@ -117,6 +155,11 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
                 r = reward * served
                 uav_reward[b, m] = r
                 user_service[b, z] += r
+            elif BATTERY and a == N:
+                charging[b, m] = 1
+                origin[b, m] = z
+                remaining[b, m] = recharge_slots
+                edge_slots[b, m] = recharge_slots
             else:
                 n = travel[z, a]
                 origin[b, m] = z
@@ -131,12 +174,17 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
             user_state[b, j] = u < threshold
         # 5: flight progress and memory
         for m in range(M):
+            if BATTERY:
+                battery_left[b, m] -= 1 - charging[b, m]
             flying = remaining[b, m] > 0
             remaining[b, m] -= flying
             for j in range(N):
                 k = k_since_seen[b, m, j]
                 k_since_seen[b, m, j] = k + (k >= 0)
             if remaining[b, m] == 0:
+                if BATTERY and charging[b, m] != 0:
+                    charging[b, m] = 0
+                    battery_left[b, m] = battery_full
                 z = position[b, m]
                 origin[b, m] = z
                 x = user_state[b, z]
@@ -161,43 +209,56 @@ def transition_kernels(n_users: int, n_uavs: int, share_observations: bool = Fal
         slot[b] += 1
         return state
 
-    stable_id(advance_copy, f"cw_marl.core.advance_copy[{N},{M},{SHARE}]")
+    stable_id(advance_copy, f"cw_marl.core.advance_copy[{N},{M},{SHARE},{BATTERY}]")
+
+    @numba.njit(inline="always")
+    def first_illegal(actions, position, remaining, legal, travel, charging, battery_left, to_base,
+                      base):  # pragma: no cover - compiled
+        if BATTERY:
+            return _first_illegal_battery(actions, position, remaining, charging, battery_left, legal, travel,
+                                          to_base, base)
+        return _first_illegal(actions, position, remaining, legal)
+
+    stable_id(first_illegal, f"cw_marl.core.first_illegal[{N},{M},{SHARE},{BATTERY}]")
 
     @numba.njit(cache=True)
     def step_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
                     k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward,
-                    user_service):  # pragma: no cover
+                    user_service, charging, battery_left, to_base, base, battery_full,
+                    recharge_slots, horizon):  # pragma: no cover
         """Validate every action first (returns the flat index of the first illegal one, changing nothing),
         then advance every copy one slot on its own random stream and return -1."""
-        bad = _first_illegal(actions, position, remaining, legal)
+        bad = first_illegal(actions, position, remaining, legal, travel, charging, battery_left, to_base, base)
         if bad >= 0:
             return bad
         for b in range(user_state.shape[0]):
             stream[b] = advance_copy(b, actions, stream[b], user_state, position, origin, remaining, edge_slots,
                                      last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
-                                     user_service)
+                                     user_service, charging, battery_left, battery_full, recharge_slots)
         return -1
 
     @numba.njit(cache=True)
     def decision_kernel(actions, stream, user_state, position, origin, remaining, edge_slots, last_seen,
                         k_since_seen, covered, slot, p, q, travel, legal, reward, uav_reward, user_service,
+                        charging, battery_left, to_base, base, battery_full, recharge_slots, horizon,
                         slots_out):  # pragma: no cover
-        """One decision per copy (one UAV): the slot of the action, then the rest of a flight. Returns the
-        first illegal action's index or -1; ``slots_out[b]`` gets the slots the decision took (1 or n)."""
-        bad = _first_illegal(actions, position, remaining, legal)
+        """One decision per copy (one UAV): the slot of the action, then the rest of a flight or recharge,
+        cut at the mission's end (``horizon`` slots; 0: none). Returns the first illegal action's index or
+        -1; ``slots_out[b]`` gets the slots the decision took (1, n, the recharge, or fewer at the end)."""
+        bad = first_illegal(actions, position, remaining, legal, travel, charging, battery_left, to_base, base)
         if bad >= 0:
             return bad
         for b in range(user_state.shape[0]):
             state = advance_copy(b, actions, stream[b], user_state, position, origin, remaining, edge_slots,
                                  last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
-                                 user_service)
+                                 user_service, charging, battery_left, battery_full, recharge_slots)
             r = uav_reward[b, 0]
             n = 1
-            while remaining[b, 0] > 0:
-                actions[b, 0] = position[b, 0]
+            while remaining[b, 0] > 0 and (horizon == 0 or slot[b] < horizon):
+                actions[b, 0] = N if (BATTERY and charging[b, 0] != 0) else position[b, 0]
                 state = advance_copy(b, actions, state, user_state, position, origin, remaining, edge_slots,
                                      last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
-                                     user_service)
+                                     user_service, charging, battery_left, battery_full, recharge_slots)
                 n += 1
             uav_reward[b, 0] = r
             stream[b] = state
@@ -232,6 +293,44 @@ def _mask_kernel(position, remaining, legal, out):  # pragma: no cover - compile
 
 
 @numba.njit(cache=True)
+def _battery_mask_kernel(position, remaining, charging, battery, legal, travel, to_base, base,
+                         out):  # pragma: no cover - compiled
+    """``out [B, M, N + 1]``: :func:`_first_illegal_battery`'s legal actions."""
+    B, M = position.shape
+    N = legal.shape[0]
+    for b in range(B):
+        for m in range(M):
+            z = position[b, m]
+            hovering = remaining[b, m] == 0
+            for j in range(N):
+                if not hovering:
+                    out[b, m, j] = (j == z) and charging[b, m] == 0
+                else:
+                    cost = 1 if j == z else travel[z, j]
+                    out[b, m, j] = legal[z, j] != 0 and battery[b, m] - cost >= to_base[j]
+            out[b, m, N] = charging[b, m] != 0 or (hovering and z == base)
+
+
+@numba.njit(cache=True)
+def _mission_observe_kernel(charging, remaining, battery, slot, horizon, out, o_flight, o_arrival, o_slots_left,
+                            o_battery, o_recharge):  # pragma: no cover - compiled
+    """The mission block of a finite-mission or battery observation (:class:`ObservationLayout`; offset -1:
+    no such entry). A charging UAV reads as over the base in the local block, not in flight."""
+    B, M = remaining.shape
+    for b in range(B):
+        for m in range(M):
+            if o_slots_left >= 0:
+                out[b, m, o_slots_left] = horizon - slot[b]
+            if o_battery >= 0:
+                c = charging[b, m] != 0
+                out[b, m, o_battery] = battery[b, m]
+                out[b, m, o_recharge] = remaining[b, m] if c else 0.0
+                if c:
+                    out[b, m, o_flight] = 0.0
+                    out[b, m, o_arrival] = 0.0
+
+
+@numba.njit(cache=True)
 def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memory, out, o_flight, o_slots, o_active,
                     o_seen, o_last, o_k):  # pragma: no cover
     """Fill ``out [B, M, D]`` at the offsets of an :class:`ObservationLayout` (the one-hot position at 0)."""
@@ -257,7 +356,8 @@ def _observe_kernel(position, remaining, covered, last_seen, k_since_seen, memor
 
 #: the core's attributes the step and decision kernels take after ``(actions, stream)``, in their order
 _STATE_ARGS = ("user_state", "position", "origin", "remaining", "edge_slots", "last_seen", "k_since_seen", "covered",
-               "slot", "_p", "_q", "_travel", "_legal", "_reward32", "_uav_reward", "_user_service")
+               "slot", "_p", "_q", "_travel", "_legal", "_reward32", "_uav_reward", "_user_service", "charging",
+               "battery", "_to_base", "_base", "_battery_full", "_recharge_slots", "_horizon")
 _KERNEL_ARRAYS = frozenset((*_STATE_ARGS, "stream"))
 
 
@@ -294,7 +394,17 @@ class BatchedCore:
     - ``last_seen [B, M, N]`` int8 and ``k_since_seen [B, M, N]`` int32: each UAV's memory ``(u, k)``
       of each user, ``-1`` = never observed;
     - ``covered [B, M]`` int8: state of the user under each hovering UAV (what it observes), -1 in flight;
-    - ``slot [B]``: slots since reset.
+    - ``slot [B]``: slots since reset;
+    - ``battery [B, M]``: slots of flight or hover left in each UAV's battery (``battery_slots`` at reset;
+      ``battery_slots`` on a world without a battery, where it never changes); ``charging [B, M]`` int8: 1
+      while a UAV recharges at the base, ``remaining`` then counts the recharge's slots left.
+
+    A battery world (``WorldConfig.battery_slots``) follows the rules of docs/model.md, "A battery and a
+    charging base": each slot in the air, hovering or flying, uses one unit; action ``N`` at the base lands
+    for ``recharge_slots`` slots (no service, no observation; then a full battery and the base user
+    observed, as on arrival); while charging the only legal action is ``N``. A hovering UAV's stay or move
+    is legal only if the battery left afterwards reaches the base. A finite mission (``horizon``) changes
+    no rule: adapters end the episode at slot ``horizon`` and the observation shows the slots left.
     """
 
     def __init__(self, world: WorldConfig, batch_size: int, rng: np.random.Generator | None = None):
@@ -308,7 +418,7 @@ class BatchedCore:
         self.rng = rng if rng is not None else np.random.default_rng()
         self._action_shape = (B, M)
         self._action_buffer = np.zeros((B, M), dtype=np.int64)
-        self._kernels = transition_kernels(N, M, world.share_observations)
+        self._kernels = transition_kernels(N, M, world.share_observations, world.has_battery)
         self._reward32 = np.float32(world.reward)
         self._p = np.ascontiguousarray(world.activity.p)
         self._q = np.ascontiguousarray(world.activity.q)
@@ -327,6 +437,13 @@ class BatchedCore:
         self.slot = np.zeros(B, dtype=np.int64)
         self._uav_reward = np.zeros((B, M), dtype=np.float32)
         self._user_service = np.zeros((B, N), dtype=np.float32)
+        self._to_base = np.ascontiguousarray(world.slots_to_base())
+        self._base = int(world.base or 0)
+        self._battery_full = int(world.battery_slots or 0)
+        self._recharge_slots = int(world.recharge_slots or 0)
+        self._horizon = int(world.horizon or 0)
+        self.battery = np.full((B, M), self._battery_full, dtype=np.int64)
+        self.charging = np.zeros((B, M), dtype=np.int8)
         self.reset()
 
     @property
@@ -366,6 +483,9 @@ class BatchedCore:
             start = np.asarray(position).reshape(B, M)
             if not np.issubdtype(start.dtype, np.integer) or start.min() < 0 or start.max() >= N:
                 raise ValueError(f"position must be users 0..{N - 1}, got {position!r}")
+            if self.world.has_battery and (self._to_base[start[sel]] > self._battery_full).any():
+                raise ValueError(f"position: a start farther than battery_slots={self._battery_full} from the base "
+                                 f"(user {self._base}) would strand the UAV")
         st, first = start[sel], drawn[sel]                # [S, M] start users, [S, N] first states
         rows = np.arange(st.shape[0])[:, None]
         seen_states = first[rows, st]                     # [S, M] the covered users' first states
@@ -388,13 +508,27 @@ class BatchedCore:
         self.last_seen[sel] = last
         self.k_since_seen[sel] = k
         self.covered[sel] = seen_states
+        self.battery[sel] = self._battery_full
+        self.charging[sel] = 0
 
     # ------------------------------------------------------------------- step
     def action_mask(self) -> np.ndarray:
-        """``[B, M, N]`` int8: legal targets. Hovering: stay or a neighbour; in flight: only the target."""
-        out = np.empty((self.batch_size, self.world.n_uavs, self.world.n_users), dtype=np.int8)
-        _mask_kernel(self.position, self.remaining, self._legal, out)
+        """``[B, M, A]`` int8: legal actions, ``A = world.n_actions``. Hovering: stay or a neighbour; in
+        flight: only the target. On a battery world (``A = N + 1``) only the stays and moves that keep the
+        base in reach, landing (action ``N``) at the base, and while charging only ``N``."""
+        out = np.empty((self.batch_size, self.world.n_uavs, self.world.n_actions), dtype=np.int8)
+        if self.world.has_battery:
+            _battery_mask_kernel(self.position, self.remaining, self.charging, self.battery, self._legal,
+                                 self._travel, self._to_base, self._base, out)
+        else:
+            _mask_kernel(self.position, self.remaining, self._legal, out)
         return out
+
+    def terminated(self) -> np.ndarray:
+        """``[B]`` bool: the copies whose mission has ended (slot ``horizon`` reached; never without one)."""
+        if not self._horizon:
+            return np.zeros(self.batch_size, dtype=bool)
+        return self.slot >= self._horizon
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Advance every copy one slot. ``actions [B, M]``: the target user of each UAV.
@@ -452,8 +586,9 @@ class BatchedCore:
 
     def step_decision(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One UAV: advance each copy through one whole decision (the action's slot and, for a move, the
-        flight). Returns ``(uav_reward [B], slots [B])``: the decision's reward (only a stay earns one) and
-        the slots it took, 1 or the edge's ``n``, for ``gamma ** slots`` discounting (eq. 12)."""
+        flight; for a landing, the recharge). Returns ``(uav_reward [B], slots [B])``: the decision's reward
+        (only a stay earns one) and the slots it took, 1, the edge's ``n`` or ``recharge_slots``, for
+        ``gamma ** slots`` discounting (eq. 12); a finite mission cuts a decision at its end."""
         if self.world.n_uavs != 1:
             raise ValueError(f"decision-level steps need n_uavs = 1 (got {self.world.n_uavs}): with several "
                              "UAVs decisions fall in different slots")
@@ -473,8 +608,12 @@ class BatchedCore:
             b, m = divmod(int(bad), self.world.n_uavs)
             legal = np.flatnonzero(self.action_mask()[b, m]).tolist()
             where = f"copy {b}, " if self.batch_size > 1 else ""
+            land = ""
+            if self.world.has_battery:
+                land = (f" ({self.world.n_users} = land at the base; battery left {int(self.battery[b, m])}, "
+                        f"{int(self._to_base[self.position[b, m]])} slots from the base)")
             raise ValueError(f"action of uav_{m} ({where}slot {int(self.slot[b])}) is {int(actions[b, m])}, "
-                             f"outside its action mask: allowed targets are {legal}")
+                             f"outside its action mask: allowed targets are {legal}{land}")
 
     # ----------------------------------------------------------- observations
     def covered_state(self) -> np.ndarray:
@@ -488,10 +627,15 @@ class BatchedCore:
         covered user active. ``"memory"`` appends, per user, seen-ever flag, last observed state ``u`` and
         slots since observed ``k`` (0 for never-seen users): the paper's refined state (Section 5.1).
         """
-        size, memory, *offsets = _observe_offsets(self.world.n_users, mode or self.world.obs_mode)
-        out = np.empty((self.batch_size, self.world.n_uavs, size), dtype=np.float32)
+        w = self.world
+        size, memory, *offsets, mission = _observe_offsets(w.n_users, mode or w.obs_mode, bool(w.horizon),
+                                                           w.has_battery)
+        out = np.empty((self.batch_size, w.n_uavs, size), dtype=np.float32)
         _observe_kernel(self.position, self.remaining, self.covered, self.last_seen, self.k_since_seen, memory, out,
                         *offsets)
+        if mission is not None:
+            _mission_observe_kernel(self.charging, self.remaining, self.battery, self.slot, self._horizon, out,
+                                    offsets[0], offsets[1], *mission)
         return out
 
 
@@ -504,10 +648,16 @@ class ObservationLayout:
     slots to arrival ``N + 1``, covered user active ``N + 2``. ``"memory"`` appends per user the seen-ever
     flag, the last observed state ``u`` and the slots since observed ``k`` (0 for never-seen users): the
     paper's refined state (Section 5.1).
+
+    The mission block comes last, only on worlds that have it (so every other layout is unchanged): with
+    a finite mission (``horizon``) the slots left, ``horizon - t``; with a battery the battery left and the
+    recharge's slots left (0 unless charging; a charging UAV shows the base as its position, not in flight).
     """
 
     n_users: int
     mode: str = "local"
+    horizon: bool = False
+    battery: bool = False
 
     def __post_init__(self) -> None:
         from cw_marl.model.config import OBS_MODES
@@ -518,7 +668,7 @@ class ObservationLayout:
 
     @classmethod
     def of(cls, world: WorldConfig, mode: str | None = None) -> ObservationLayout:
-        return cls(world.n_users, mode or world.obs_mode)
+        return cls(world.n_users, mode or world.obs_mode, bool(world.horizon), world.has_battery)
 
     @classmethod
     def from_size(cls, size: int, mode: str) -> ObservationLayout:
@@ -572,8 +722,27 @@ class ObservationLayout:
         return self._block(2)
 
     @property
-    def size(self) -> int:
+    def base_size(self) -> int:
+        """Entries before the mission block: the local block and the memory blocks."""
         return self.local_size + (3 * self.n_users if self.memory else 0)
+
+    @property
+    def slots_left(self) -> int | None:
+        """Index of ``horizon - t`` (None without a finite mission)."""
+        return self.base_size if self.horizon else None
+
+    @property
+    def battery_left(self) -> int | None:
+        """Index of the battery left (None without a battery); the recharge's slots left follow it."""
+        return self.base_size + int(self.horizon) if self.battery else None
+
+    @property
+    def recharge_left(self) -> int | None:
+        return None if self.battery_left is None else self.battery_left + 1
+
+    @property
+    def size(self) -> int:
+        return self.base_size + int(self.horizon) + 2 * int(self.battery)
 
     def slices(self) -> dict[str, slice]:
         """Named slices of the vector (for policies and for docs)."""
@@ -582,6 +751,10 @@ class ObservationLayout:
                "slots_to_arrival": one(self.slots_to_arrival), "covered_active": one(self.covered_active)}
         if self.memory:
             out.update(seen=self.seen, last_seen=self.last_seen, k_since_seen=self.k_since_seen)
+        if self.horizon:
+            out["slots_left"] = one(self.slots_left)
+        if self.battery:
+            out.update(battery_left=one(self.battery_left), recharge_left=one(self.recharge_left))
         return out
 
     def bounds(self, world: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -590,17 +763,27 @@ class ObservationLayout:
         high = np.ones(self.size, dtype=np.float32)
         high[self.slots_to_arrival] = max(1, int(world.topology.travel.max()))
         if self.memory:
-            high[self.k_since_seen] = world.max_slots
+            high[self.k_since_seen] = max(world.max_slots, world.horizon or 0)
+        if self.horizon:
+            high[self.slots_left] = world.horizon
+        if self.battery:
+            high[self.battery_left] = world.battery_slots
+            high[self.recharge_left] = world.recharge_slots
         return low, high
 
 
 @functools.lru_cache(maxsize=256)
-def _observe_offsets(n_users: int, mode: str) -> tuple:
-    """What the observation kernel needs from an :class:`ObservationLayout`, built once per ``(N, mode)``
-    (observations() runs every slot of the PettingZoo env: no layout object and no validation per call)."""
-    L = ObservationLayout(n_users, mode)
+def _observe_offsets(n_users: int, mode: str, horizon: bool = False, battery: bool = False) -> tuple:
+    """What the observation kernels need from an :class:`ObservationLayout`, built once per layout
+    (observations() runs every slot of the PettingZoo env: no layout object and no validation per call).
+    The last entry is the mission kernel's offsets, or None where the layout has no mission block."""
+    L = ObservationLayout(n_users, mode, horizon, battery)
     blocks = (L.seen.start, L.last_seen.start, L.k_since_seen.start) if L.memory else (0, 0, 0)
-    return (L.size, L.memory, L.in_flight, L.slots_to_arrival, L.covered_active, *blocks)
+    mission = None
+    if horizon or battery:
+        mission = (-1 if L.slots_left is None else L.slots_left, -1 if L.battery_left is None else L.battery_left,
+                   -1 if L.recharge_left is None else L.recharge_left)
+    return (L.size, L.memory, L.in_flight, L.slots_to_arrival, L.covered_active, *blocks, mission)
 
 
 def observation_size(n_users: int, mode: str) -> int:
@@ -613,5 +796,5 @@ def observation_layout(n_users: int, mode: str) -> dict[str, slice]:
 
 
 def observation_bounds(world: WorldConfig, mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of every observation entry (for the Box spaces)."""
-    return ObservationLayout(world.n_users, mode).bounds(world)
+    """Lower and upper bounds of every observation entry on ``world`` (for the Box spaces)."""
+    return ObservationLayout.of(world, mode).bounds(world)

@@ -41,6 +41,8 @@ def evaluate(world: WorldConfig, policy: BatchedPolicy, gamma: float, episodes: 
              seed: int = 0, batch_size: int = 4096, horizon: int | None = None) -> Evaluation:
     """Mean discounted return (summed over UAVs) from the standard start, with a 95% normal CI.
 
+    Episodes run ``horizon`` slots (default :func:`horizon_for`), and at most the world's own ``horizon``.
+
     ``hit_rate`` is the mean number of served active users per UAV and slot over the horizon.
     """
     return _evaluate(world, policy, None, gamma, episodes, seed, batch_size, horizon)[0]
@@ -66,6 +68,8 @@ def _evaluate(world: WorldConfig, policy, max_user_copies: int | None, gamma: fl
     check_int("episodes", episodes, 1)
     check_int("batch_size", batch_size, 1)
     T = horizon or horizon_for(gamma)
+    if world.horizon is not None:  # a finite mission: nothing after its end counts
+        T = min(T, world.horizon)
     names = [policy.name] if max_user_copies is None else list(policy.names)
     C = len(names)
     returns = np.empty((C, episodes))

@@ -15,7 +15,8 @@ class ChaseOrWaitGymEnv(gym.Env, EzPickle):
     Takes the keywords of :class:`ChaseOrWaitEnv` (``n_uavs`` must be 1), including ``action_space``:
     ``"neighbour"`` (the default, ``Discrete(1 + max_degree)``, every action legal: what Stable-Baselines3's
     ``PPO``/``DQN`` need) or ``"target"`` (``Discrete(N)``, illegal targets are errors). :meth:`action_masks`
-    returns the current mask for sb3-contrib's ``MaskablePPO``. The episode is truncated at ``max_slots``;
+    returns the current mask for sb3-contrib's ``MaskablePPO``. The episode is truncated at ``max_slots``
+    (terminated at ``horizon`` on a finite mission; a battery world adds the landing action, last);
     ``info["user_service"]`` holds the users' rewards of the slot.
     """
 

@@ -18,6 +18,14 @@ Two action views of one UAV (the core always receives target users):
   stepping any other action is an error. The repository's own policies (``load_policy(...).act``, the
   policy service) emit targets; ``load_policy(...).env_config`` names ``action_space="target"``.
 
+A battery world (``battery_slots``; docs/model.md, "A battery and a charging base") adds one action, the
+last of either view (``N`` in the target view, ``1 + max_degree`` in the neighbour view): land at the base
+and recharge. Its mask keeps only the actions after which the base stays in reach, and stepping one that
+would strand the UAV is an error in both views (the neighbour view's "every index is legal" cannot hold
+there); in flight or while charging any neighbour index continues. A finite mission (``horizon``) ends
+the episode by termination at slot ``horizon``; both add their entries to the end of the observation
+(:class:`~cw_marl.core.ObservationLayout`).
+
 Version history (``metadata["name"]``):
 
 - ``chase_or_wait_v0``: target actions only, users always listed as passive agents.
@@ -25,7 +33,9 @@ Version history (``metadata["name"]``):
   ``passive_users`` option (``True`` keeps v0's agent list); picklable (``EzPickle``, for subprocess vector
   envs); ``metadata["render_fps"]``; spaces cached per instance; ``render_mode="rgb_array"`` (frames for
   ``RecordVideo``), and ``"human"`` prints and returns ``None`` as the render API asks; the world keywords
-  ``edges``, ``graph_seed`` and ``grid`` of ``make_world``; ``travel_slots`` defaults to the topology's own.
+  ``edges``, ``graph_seed`` and ``grid`` of ``make_world``; ``travel_slots`` defaults to the topology's own;
+  the mission keywords ``horizon``, ``battery_slots``, ``base`` and ``recharge_slots`` (worlds without them
+  are unchanged).
 """
 
 from __future__ import annotations
@@ -118,7 +128,8 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     ``"line"``, ``"ring"``, ``"graph"`` with ``edges``, ``"grid"`` with ``grid``, ``"geometric"`` with
     ``graph_seed``, ``"complete"``, or a :class:`~cw_marl.model.Topology`), ``n_users``, ``travel_slots``, ``p``,
     ``q`` (float or per-user sequence), ``reward``, ``n_uavs``, ``obs_mode`` (``"local"`` or ``"memory"``),
-    ``max_slots``, ``share_observations`` (one team memory for a fleet), plus ``action_space``
+    ``max_slots``, ``share_observations`` (one team memory for a fleet), ``horizon``, ``battery_slots``,
+    ``base``, ``recharge_slots`` (a finite mission and a battery), plus ``action_space``
     (``"neighbour"``, the default, or ``"target"``; see the module docstring), ``passive_users`` (list the
     users as passive agents, default True) and ``render_mode``: ``"ansi"`` (``render()`` returns a text line),
     ``"human"`` (every slot prints it) or ``"rgb_array"`` (``render()`` returns a ``uint8[368, 640, 3]``
@@ -126,7 +137,7 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     slot, the reward and the return so far; :mod:`cw_marl.viz.frames`).
 
     A UAV's observation is ``{"observation": float32 Box, "action_mask": int8 Box}``. Episodes end by
-    truncation at ``max_slots``.
+    truncation at ``max_slots``, or by termination at ``horizon`` where that comes first.
 
     What ``reset``/``step`` return is never changed by later steps: every dict is new each call, the UAVs'
     arrays are new each slot (writable), and the passive users' observations are two shared read-only
@@ -141,14 +152,18 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
                  q: float | Sequence[float] = 0.8, reward: float = 1.0, n_uavs: int = 1,
                  obs_mode: str = "local", max_slots: int = 200, action_space: str = DEFAULT_ACTION_SPACE,
                  passive_users: bool = True, render_mode: str | None = None, share_observations: bool = False,
-                 edges=None, graph_seed: int | None = None, grid: str | Sequence[int] | None = None):
+                 edges=None, graph_seed: int | None = None, grid: str | Sequence[int] | None = None,
+                 horizon: int | None = None, battery_slots: int | None = None, base: int | None = None,
+                 recharge_slots: int | None = None):
         EzPickle.__init__(self, topology=topology, n_users=n_users, travel_slots=travel_slots, p=p, q=q,
                           reward=reward, n_uavs=n_uavs, obs_mode=obs_mode, max_slots=max_slots,
                           action_space=action_space, passive_users=passive_users, render_mode=render_mode,
-                          share_observations=share_observations, edges=edges, graph_seed=graph_seed, grid=grid)
+                          share_observations=share_observations, edges=edges, graph_seed=graph_seed, grid=grid,
+                          horizon=horizon, battery_slots=battery_slots, base=base, recharge_slots=recharge_slots)
         self.world: WorldConfig = make_world(topology, n_users, travel_slots, p, q, reward, n_uavs,
                                              obs_mode, max_slots, share_observations, edges=edges,
-                                             graph_seed=graph_seed, grid=grid)
+                                             graph_seed=graph_seed, grid=grid, horizon=horizon,
+                                             battery_slots=battery_slots, base=base, recharge_slots=recharge_slots)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None, 'ansi', 'human' or 'rgb_array', got {render_mode!r}")
         if action_space not in ACTION_SPACES:
@@ -200,12 +215,19 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         # long edges) call the kernel every slot.
         self._span = int(self.world.topology.travel.max()) + 1  # r in 0 .. max travel
         self._states: list[tuple[np.ndarray, np.ndarray]] | None = None
-        if self.world.obs_mode == "local" and 2 * N * self._span * (N + 3) <= _LOCAL_TABLE_ENTRIES:
+        # a finite mission or a battery: observations and masks also depend on the clock and the battery, so
+        # they come from the core every slot
+        self._mission = self.world.horizon is not None or self.world.has_battery
+        self._battery = self.world.has_battery
+        self._horizon = self.world.horizon or 0
+        self._land = self._neighbour.n_actions if action_space == "neighbour" else N  # the landing action
+        if (not self._mission and self.world.obs_mode == "local"
+                and 2 * N * self._span * (N + 3) <= _LOCAL_TABLE_ENTRIES):
             obs_rows = _local_observation_rows(self.world, self._span)
             obs_rows.setflags(write=False)
             self._states = [(obs_rows[i], self._mask_rows[2 * (i // (2 * self._span)) + (i // 2 % self._span > 0)])
                             for i in range(len(obs_rows))]
-        A = self._neighbour.n_actions if action_space == "neighbour" else N
+        A = (self._neighbour.n_actions if action_space == "neighbour" else N) + int(self._battery)
         self.n_actions = A
         low, high = observation_bounds(self.world, self.world.obs_mode)
         uav_obs = spaces.Dict({"observation": spaces.Box(low, high, dtype=np.float32),
@@ -215,7 +237,7 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         if action_space == "neighbour":
             self._act_spaces: dict[str, spaces.Space] = dict.fromkeys(self.uav_agents, spaces.Discrete(A))
         else:
-            self._act_spaces = {a: MaskedDiscrete(N, _LiveMask(self._live, m)) for m, a in enumerate(self.uav_agents)}
+            self._act_spaces = {a: MaskedDiscrete(A, _LiveMask(self._live, m)) for m, a in enumerate(self.uav_agents)}
         if self.passive_users:
             self._obs_spaces.update(dict.fromkeys(self.user_agents, spaces.Box(0.0, 1.0, (1,), dtype=np.float32)))
             self._act_spaces.update(dict.fromkeys(self.user_agents, spaces.Discrete(1)))
@@ -252,6 +274,7 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         # row views of copy 0 of the core's state and slot buffers (updated in place by the core), read every slot
         self._rows = (core.position[0], core.remaining[0], core.covered[0], core.user_state[0],
                       core.last_uav_reward[0], core.last_user_service[0])
+        self._charging = core.charging[0]
         self.agents = list(self.possible_agents)
         self._slot = 0
         self._last_reward = self._return = 0.0
@@ -267,6 +290,8 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         c = self._core
         if self.action_view == "target":
             return int(action)
+        if self._battery and (c.charging[0, m] or (c.remaining[0, m] == 0 and int(action) == self._land)):
+            return self.world.n_users
         return int(self._neighbour.to_target(c.position[0, m], c.remaining[0, m], action))
 
     def step(self, actions: dict):
@@ -285,12 +310,16 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
                 a = None
             if self._neighbour_view:
                 if a is None or not 0 <= a < self.n_actions:
+                    land = f", {self._land} = land at the base" if self._battery else ""
                     raise ValueError(f"action of {agent} must be an integer in [0, {self.n_actions - 1}] (0 = stay, "
-                                     f"i = the i-th neighbour), got {actions[agent]!r}")
-                buf[m] = position[m] if remaining[m] else self._targets[position[m]][a]
+                                     f"i = the i-th neighbour{land}), got {actions[agent]!r}")
+                if self._battery and (self._charging[m] or (not remaining[m] and a == self._land)):
+                    buf[m] = self.world.n_users
+                else:
+                    buf[m] = position[m] if remaining[m] else self._targets[position[m]][a]
             else:
                 if a is None:
-                    raise ValueError(f"action of {agent} must be an integer in [0, {self.world.n_users - 1}], "
+                    raise ValueError(f"action of {agent} must be an integer in [0, {self.n_actions - 1}], "
                                      f"got {actions[agent]!r}")
                 buf[m] = a
         if len(actions) != self._n_uav_agents:
@@ -321,7 +350,12 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
         else:
             rewards = dict(zip(self.uav_agents, rows[4].tolist(), strict=True))
         obs = self._observe()
-        if self._slot >= self._max_slots:
+        terminations = self._false.copy()
+        if self._horizon and self._slot >= self._horizon:  # the mission is over: a true end, not a cut
+            self.agents, agents = [], self.agents
+            terminations = self._true.copy()
+            truncations = self._false.copy()
+        elif self._slot >= self._max_slots:
             self.agents, agents = [], self.agents
             truncations = self._true.copy()
         else:
@@ -332,8 +366,8 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
             self._return += self._last_reward
             if self.render_mode == "human":
                 print(self._text())
-        # terminations: every agent is live until the episode ends; infos: fresh dicts (callers may write to them)
-        return obs, rewards, self._false.copy(), truncations, {a: {} for a in agents}
+        # terminations: only a finite mission's end; infos: fresh dicts (callers may write to them)
+        return obs, rewards, terminations, truncations, {a: {} for a in agents}
 
     def _missing_action(self, agent: str) -> str:
         return (f"actions has no entry for {agent}; every UAV acts every slot "
@@ -385,9 +419,12 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
                 uavs = tuple({"observation": o.copy(), "action_mask": k}
                              for (o, _), k in zip(pairs, mask, strict=True))
         else:
-            rows = self._mask_rows
             vec = self._core.observations()[0]  # a fresh array every slot: handing out row views is safe
-            mask = tuple(rows[2 * z + (f > 0)].copy() for z, f in zip(position, flying, strict=True))
+            if self._mission:
+                mask = self._mission_masks(position)
+            else:
+                rows = self._mask_rows
+                mask = tuple(rows[2 * z + (f > 0)].copy() for z, f in zip(position, flying, strict=True))
             uavs = tuple({"observation": vec[m], "action_mask": mask[m]} for m in range(len(position)))
         self._live[0] = mask
         if not self.passive_users:
@@ -408,10 +445,36 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
             obs.update(zip(self.uav_agents, uavs, strict=True))
         return obs
 
+    def _mission_masks(self, position: list) -> tuple:
+        """Each UAV's mask in this env's action view, from the core's own mask (a finite mission or a battery
+        world: the mask depends on the battery). Neighbour view: index ``i`` is legal where its target is;
+        in flight index 0 and while charging the landing index (any index continues both)."""
+        core_mask = self._core.action_mask()[0]
+        if not self._neighbour_view:
+            return tuple(core_mask)
+        out = []
+        N = self.world.n_users
+        for m, z in enumerate(position):
+            k = np.zeros(self.n_actions, dtype=np.int8)
+            if self._battery and self._charging[m]:
+                k[self._land] = 1
+            elif self._rows[1][m] > 0:
+                k[0] = 1
+            else:
+                k[:self._land] = self._neighbour.mask_rows()[2 * z] & core_mask[m, self._targets[z]]
+                if self._battery:
+                    k[self._land] = core_mask[m, N]
+            out.append(k)
+        return tuple(out)
+
     def state(self) -> np.ndarray:
-        """Global state: every user's activity, then each UAV's position and slots to arrival."""
+        """Global state: every user's activity, then each UAV's position and slots to arrival (and, on a
+        battery world, each UAV's battery left and charging flag)."""
         c = self._core
-        return np.concatenate([c.user_state[0], c.position[0], c.remaining[0]]).astype(np.float32)
+        parts = [c.user_state[0], c.position[0], c.remaining[0]]
+        if self._battery:
+            parts += [c.battery[0], c.charging[0]]
+        return np.concatenate(parts).astype(np.float32)
 
     def render(self) -> str | np.ndarray | None:
         """``"ansi"``: the slot as a text line; ``"rgb_array"``: the frame (``uint8[H, W, 3]``); ``"human"``:
@@ -432,10 +495,15 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
     def _text(self) -> str:
         c = self._core
         users = "".join("#" if s else "." for s in c.user_state[0])
-        uavs = ", ".join(
-            f"uav_{m}@{int(c.position[0, m])}" if c.remaining[0, m] == 0
-            else f"uav_{m} {int(c.origin[0, m])}->{int(c.position[0, m])} ({int(c.remaining[0, m])} left)"
-            for m in range(self.world.n_uavs))
+        def where(m: int) -> str:
+            if c.charging[0, m]:
+                return f"uav_{m} charging at {int(c.position[0, m])} ({int(c.remaining[0, m])} left)"
+            if c.remaining[0, m] == 0:
+                return f"uav_{m}@{int(c.position[0, m])}"
+            return f"uav_{m} {int(c.origin[0, m])}->{int(c.position[0, m])} ({int(c.remaining[0, m])} left)"
+
+        uavs = ", ".join(where(m) + (f" battery {int(c.battery[0, m])}" if self._battery else "")
+                         for m in range(self.world.n_uavs))
         return f"slot {self._slot:4d}  users {users}  {uavs}  reward {self._last_reward:g}  return {self._return:g}"
 
     def close(self) -> None:

@@ -2,9 +2,12 @@
 
 Layout (``M`` UAVs, ``N`` users, ``D`` observation size)::
 
-    ("uav", "observation")  float32 [B, M, D]      ("uav", "action_mask")  bool [B, M, N]
+    ("uav", "observation")  float32 [B, M, D]      ("uav", "action_mask")  bool [B, M, A]
     ("uav", "action")       int64   [B, M]         ("uav", "reward")       float32 [B, M, 1]
-    "done", "terminated", "truncated"  bool [B, 1] (truncation at ``max_slots``; nothing terminates)
+    "done", "terminated", "truncated"  bool [B, 1] (truncation at ``max_slots``; termination at ``horizon``)
+
+``A = N`` targets, and on a battery world ``N + 1``: action ``N`` lands at the base (docs/model.md, "A
+battery and a charging base"; the mask keeps only actions after which the base stays in reach).
 
 The action spec's mask follows the current ``action_mask`` after every reset and step, so ``rand_action``
 and ``check_env_specs`` only draw legal actions. Stepping an illegal action raises ``ValueError``.
@@ -57,7 +60,7 @@ class ChaseOrWaitTorchEnv(EnvBase):
             raise ValueError(f"decision_level needs n_uavs = 1 (got {self.world.n_uavs})")
         self.decision_level = bool(decision_level)
         super().__init__(batch_size=torch.Size([batch_size]), device="cpu")
-        B, M, N = batch_size, self.world.n_uavs, self.world.n_users
+        B, M, N = batch_size, self.world.n_uavs, self.world.n_actions
         self.core = BatchedCore(self.world, B)
         self._set_seed(seed)  # the first reset after seeding makes the first draw, as in the PettingZoo env
         low, high = observation_bounds(self.world, self.world.obs_mode)
@@ -98,7 +101,11 @@ class ChaseOrWaitTorchEnv(EnvBase):
         B, M, N = self.batch_size[0], self.world.n_uavs, self.world.n_users
         position = np.broadcast_to(self.world.start_positions(), (B, M)).copy()
         moved = self._start_rng.random(B) < self.random_start
-        position[moved] = self._start_rng.integers(0, N, size=(int(moved.sum()), M))
+        if self.world.has_battery:  # only starts a full battery can fly back from (the round trip of make_world)
+            users = np.flatnonzero(2 * self.world.slots_to_base() <= self.world.battery_slots)
+        else:
+            users = np.arange(N)
+        position[moved] = users[self._start_rng.integers(0, users.size, size=(int(moved.sum()), M))]
         return position
 
     def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,10 +149,12 @@ class ChaseOrWaitTorchEnv(EnvBase):
         self._last_reward[:] = team
         self._return += team
         obs, mask = self._observe()
-        # a decision under way when max_slots is reached completes first (episodes may run n - 1 slots over)
-        truncated = torch.from_numpy(self.core.slot >= self.world.max_slots).reshape(-1, 1)
-        return TensorDict({"uav": self._uav_td(obs, mask, reward), "done": truncated.clone(),
-                           "terminated": torch.zeros_like(truncated), "truncated": truncated, **extra},
+        # a decision under way when max_slots is reached completes first (episodes may run n - 1 slots over);
+        # a finite mission's end cuts it (the core stops a decision at slot horizon) and terminates
+        terminated = torch.from_numpy(self.core.terminated()).reshape(-1, 1)
+        truncated = torch.from_numpy(self.core.slot >= self.world.max_slots).reshape(-1, 1) & ~terminated
+        return TensorDict({"uav": self._uav_td(obs, mask, reward), "done": truncated | terminated,
+                           "terminated": terminated, "truncated": truncated, **extra},
                           batch_size=self.batch_size)
 
     def render(self, copy: int = 0) -> np.ndarray:

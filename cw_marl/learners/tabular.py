@@ -68,6 +68,9 @@ class TabularConfig:
         check_int("seed", self.seed, 0)
         if world.n_uavs != 1:
             raise ConfigError(f"n_uavs must be 1 for tabular Q-learning (got {world.n_uavs})")
+        if world.horizon is not None or world.has_battery:
+            raise ConfigError("horizon and battery_slots are not supported by tabular Q-learning: its table has "
+                              "no clock and no battery level (use the recurrent DQN, `cw-marl train`)")
         return self
 
 
@@ -126,7 +129,7 @@ def learning_kernel(n_users: int, n_actions: int, robust: bool, lr_exponent: flo
     def _learn(n_updates, Q, Qbar, counts, rng, pending_z, pending_s, pending_x, pending_a, pending_r, pending_n,
                actions, user_state, position, origin, remaining, edge_slots, last_seen, k_since_seen, covered, slot,
                p, q, travel, reward, uav_reward, user_service, others, axis_stride, action_target, action_slots,
-               degree, K, gamma_pow, epsilon):  # pragma: no cover - compiled
+               degree, K, gamma_pow, epsilon, charging, battery_left):  # pragma: no cover - compiled
         """Run the streams until ``n_updates`` Q-updates are done; return (updates done, slots simulated)."""
         B = user_state.shape[0]
         done = 0
@@ -179,14 +182,14 @@ def learning_kernel(n_users: int, n_actions: int, robust: bool, lr_exponent: flo
                 pending_n[b] = action_slots[z, a]
                 state = advance(b, actions, state, user_state, position, origin, remaining, edge_slots,
                                 last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
-                                user_service)
+                                user_service, charging, battery_left, 0, 0)
                 pending_r[b] = uav_reward[b, 0]
                 slots += 1
                 while remaining[b, 0] > 0:  # fly the rest of a move now: no decision until arrival
                     actions[b, 0] = position[b, 0]  # in flight: "continue" is the only legal action
                     state = advance(b, actions, state, user_state, position, origin, remaining, edge_slots,
                                     last_seen, k_since_seen, covered, slot, p, q, travel, reward, uav_reward,
-                                    user_service)
+                                    user_service, charging, battery_left, 0, 0)
                     slots += 1
                 rng[b] = state
         return done, slots
@@ -262,7 +265,7 @@ class TabularQLearner:
                                  c.remaining, c.edge_slots, c.last_seen, c.k_since_seen, c.covered, c.slot,
                                  c._p, c._q, c._travel, c._reward32, c._uav_reward, c._user_service, self.others,
                             self.axis_stride, self.action_target, self.action_slots, self.degree, cfg.memory_cap,
-                            gamma_pow, cfg.epsilon)
+                            gamma_pow, cfg.epsilon, c.charging, c.battery)
             self.train_seconds += time.perf_counter() - t0
             self.updates += done
             self.slots += slots

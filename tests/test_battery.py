@@ -1,0 +1,152 @@
+"""A battery and a finite mission in the one core: never stranded, the recharge's rules, the adapters' views."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cw_marl.core import BatchedCore, ObservationLayout
+from cw_marl.envs.pettingzoo_env import ChaseOrWaitEnv
+from cw_marl.model.config import make_world
+from cw_marl.model.topology import shortest_travel
+from cw_marl.model.validation import ConfigError
+
+TOPOLOGIES = [dict(topology="ring", n_users=5, travel_slots=[1, 2, 3, 1, 2]), dict(topology="line", n_users=4),
+              dict(topology="grid", grid="2x3"), dict(topology="geometric", n_users=7, graph_seed=3),
+              dict(topology="complete", n_users=4, travel_slots=3)]
+
+
+@settings(max_examples=30, deadline=None)
+@given(topo=st.sampled_from(TOPOLOGIES), slack=st.integers(0, 12), base_pick=st.integers(0, 100),
+       recharge=st.integers(1, 6), n_uavs=st.integers(1, 2), seed=st.integers(0, 2**31))
+def test_random_legal_actions_never_strand_a_uav(topo, slack, base_pick, recharge, n_uavs, seed):
+    """Property: under any legal actions the battery never falls below the slots back to the base."""
+    probe = make_world(**topo)
+    base = base_pick % probe.n_users
+    to_base = shortest_travel(probe.topology.travel)[:, base]
+    trip = int(to_base[make_world(**topo, n_uavs=n_uavs).start_positions()].max())
+    world = make_world(**topo, n_uavs=n_uavs, battery_slots=max(1, 2 * trip) + slack, base=base,
+                       recharge_slots=recharge)
+    core = BatchedCore(world, 16, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    for _ in range(120):
+        mask = core.action_mask()
+        assert mask.shape == (16, n_uavs, world.n_users + 1)
+        assert (mask.sum(axis=-1) >= 1).all()  # never stuck: a legal action always exists
+        actions = np.array([[rng.choice(np.flatnonzero(mask[b, m])) for m in range(n_uavs)] for b in range(16)])
+        core.step(actions)
+        flying = (core.remaining > 0) & (core.charging == 0)
+        need = to_base[core.position] + np.where(flying, core.remaining, 0)
+        assert (core.battery >= 0).all()
+        assert (core.battery >= need).all()
+        assert (core.battery <= world.battery_slots).all()
+
+
+def test_stranding_moves_are_refused_with_the_mask_in_the_message():
+    world = make_world("line", n_users=4, travel_slots=2, battery_slots=8)
+    core = BatchedCore(world, 1, np.random.default_rng(0))
+    core.step([[1]])
+    core.step([[1]])  # over user 1 with 6 left
+    core.step([[2]])
+    core.step([[2]])  # over user 2 with 4 left: exactly the trip back
+    assert (core.position[0, 0], core.battery[0, 0]) == (2, 4)
+    assert core.action_mask()[0, 0].tolist() == [0, 1, 0, 0, 0]  # stay or 2 -> 3 would strand it
+    with pytest.raises(ValueError, match=r"outside its action mask: allowed targets are \[1\] \(4 = land"):
+        core.step([[2]])
+    assert (core.position[0, 0], core.battery[0, 0], int(core.slot[0])) == (2, 4, 4)  # nothing changed
+
+
+def test_a_recharge_takes_its_slots_serves_nothing_and_ends_full_with_the_base_observed():
+    world = make_world("ring", n_users=3, travel_slots=1, p=0.9, q=0.95, battery_slots=6, recharge_slots=4)
+    core = BatchedCore(world, 32, np.random.default_rng(1))
+    core.step(np.zeros((32, 1), dtype=np.int64))  # stay: one unit
+    assert (core.battery == 5).all()
+    land = world.land_action
+    core.step(np.full((32, 1), land))
+    assert (core.charging == 1).all() and (core.covered == -1).all()
+    for _ in range(3):  # recharging: only the landing action, no reward, no battery used
+        assert core.action_mask()[:, 0].tolist() == [[0, 0, 0, 1]] * 32
+        with pytest.raises(ValueError, match="outside its action mask"):
+            core.step(np.zeros((32, 1), dtype=np.int64))
+        r = core.step(np.full((32, 1), land)).uav_reward
+        assert not r.any()
+    assert (core.charging == 0).all() and (core.battery == 6).all()
+    assert (core.k_since_seen[:, 0, 0] == 0).all()  # the base user seen on take-off
+    assert (core.k_since_seen[:, 0, 1:] == -1).all()
+    assert (core.slot == 5).all()
+
+
+def test_decision_level_landing_takes_the_recharge_and_the_mission_cuts_the_last_decision():
+    world = make_world("ring", n_users=3, travel_slots=3, battery_slots=6, recharge_slots=5, horizon=7)
+    core = BatchedCore(world, 4, np.random.default_rng(0))
+    r, slots = core.step_decision(np.full((4, 1), world.land_action))
+    assert slots.tolist() == [5] * 4 and not r.any() and (core.battery == 6).all()
+    r, slots = core.step_decision(np.full((4, 1), 1))  # a flight of 3 with 2 slots of the mission left
+    assert slots.tolist() == [2] * 4 and (core.slot == 7).all() and core.terminated().all()
+
+
+def test_observation_gains_the_mission_block_at_the_end():
+    world = make_world("ring", n_users=4, obs_mode="memory", battery_slots=10, recharge_slots=3, horizon=25)
+    plain = ObservationLayout(4, "memory")
+    L = ObservationLayout.of(world)
+    assert L.size == plain.size + 3
+    assert (L.slots_left, L.battery_left, L.recharge_left) == (plain.size, plain.size + 1, plain.size + 2)
+    core = BatchedCore(world, 2, np.random.default_rng(0))
+    core.step([[0], [0]])
+    core.step([[1], [4]])  # copy 0 flying; copy 1 lands
+    o = core.observations()
+    assert o[:, 0, L.slots_left].tolist() == [23, 23]
+    assert o[:, 0, L.battery_left].tolist() == [8, 9]
+    assert o[:, 0, L.recharge_left].tolist() == [0, 2]  # the landing slot was the first of 3
+    assert o[1, 0, L.in_flight] == 0 and o[0, 0, L.in_flight] == 1
+    low, high = L.bounds(world)
+    assert (high[L.slots_left], high[L.battery_left], high[L.recharge_left]) == (25, 10, 3)
+
+
+@pytest.mark.parametrize("view", ["neighbour", "target"])
+def test_pettingzoo_view_lands_terminates_at_the_horizon_and_masks_stranding_moves(view):
+    env = ChaseOrWaitEnv("line", n_users=3, travel_slots=2, battery_slots=4, horizon=12, action_space=view,
+                         passive_users=False)
+    obs, _ = env.reset(seed=0)
+    land = env.n_actions - 1
+    assert env.action_space("uav_0").n == 4  # neighbour view: stay, 2 neighbour slots, land; target: 3 users, land
+    # over user 0 (the base) with 4: a stay, the move to 1 (2 slots, 2 back) and landing are legal
+    assert obs["uav_0"]["action_mask"].tolist() == ([1, 1, 0, 1] if view == "neighbour" else [1, 1, 0, 1])
+    obs, *_ = env.step({"uav_0": 1})
+    obs, *_ = env.step({"uav_0": 0 if view == "neighbour" else 1})  # over user 1 with 2 left: only the way back
+    assert obs["uav_0"]["action_mask"].tolist() == ([0, 1, 0, 0] if view == "neighbour" else [1, 0, 0, 0])
+    with pytest.raises(ValueError, match="outside its action mask"):
+        env.step({"uav_0": 0 if view == "neighbour" else 1})
+    env.step({"uav_0": 1 if view == "neighbour" else 0})
+    env.step({"uav_0": 0})
+    obs, *_ = env.step({"uav_0": land})
+    slots = 5
+    while env.agents:
+        mask = obs["uav_0"]["action_mask"]
+        obs, rewards, terms, truncs, _ = env.step({"uav_0": int(np.flatnonzero(mask)[0])})
+        slots += 1
+    assert slots == 12 and terms["uav_0"] and not truncs["uav_0"]
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(battery_slots=5), "battery_slots must be an integer >= 8"),
+    (dict(battery_slots=20, base=4), r"base must be an integer in \[0, 3\]"),
+    (dict(battery_slots=20, recharge_slots=0), "recharge_slots must be an integer"),
+    (dict(horizon=0), "horizon must be an integer"),
+    (dict(base=1), "base needs battery_slots"),
+    (dict(recharge_slots=3), "recharge_slots needs battery_slots"),
+    (dict(battery_slots=7.5), "battery_slots must be an integer"),
+])
+def test_bad_mission_input_names_the_field(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        make_world("line", n_users=4, n_uavs=2, **kwargs)  # UAV 1 starts at user 2, 4 slots from the base
+
+
+def test_worlds_without_a_mission_keep_their_keywords_and_layout():
+    world = make_world("ring", n_users=4)
+    assert not {"horizon", "battery_slots", "base", "recharge_slots"} & set(world.env_kwargs())
+    assert world.n_actions == 4 and ObservationLayout.of(world).size == 7
+    battery = make_world(**make_world("ring", n_users=4, battery_slots=9, base=2, horizon=30).env_kwargs())
+    assert (battery.battery_slots, battery.base, battery.recharge_slots, battery.horizon) == (9, 2, 5, 30)
