@@ -107,7 +107,30 @@ def optimal_policy(world: WorldConfig, gamma: float, max_users: int = DEFAULT_MA
     return TablePolicy(sol), sol
 
 
+def battery_optimal_policy(world: WorldConfig, gamma: float, max_users: int = DEFAULT_MAX_EXACT_USERS):
+    """The exact optimum of a battery world as a policy: ``(BatteryTablePolicy, BatterySolution)``, battery
+    value iteration to 1e-7 at :func:`optimal_cap` (:mod:`cw_marl.solvers.battery`: at most 4 users)."""
+    from cw_marl.policies.battery import BatteryTablePolicy
+    from cw_marl.solvers.battery import MAX_BATTERY_USERS, solve_battery
+
+    if world.horizon is not None:
+        raise PolicyUnavailableError("not solved as a policy: a finite mission's optimum depends on the slots left "
+                                     "(its value: cw-marl solve --horizon)")
+    if world.n_users > MAX_BATTERY_USERS:
+        raise PolicyUnavailableError(f"not solved: the battery solver holds N <= {MAX_BATTERY_USERS}")
+    sol = solve_battery(world, gamma, optimal_cap(world, max_users), tolerance=1e-7)
+    return BatteryTablePolicy(sol), sol
+
+
 def _optimal(world, gamma, s):
+    if world.has_battery or world.horizon is not None:
+        if world.n_uavs > 1:
+            raise PolicyUnavailableError("not solved: the battery and mission solvers drive one UAV")
+        if not world.has_battery:
+            raise PolicyUnavailableError("not solved as a policy: a finite mission's optimum depends on the slots "
+                                         "left (its value: cw-marl solve --horizon)")
+        pol, sol = battery_optimal_policy(world, gamma, s.max_exact_users)
+        return pol, f"battery value iteration, K={sol.memory_cap}, V={sol.value_stationary():.4f}"
     if world.n_uavs > 1:  # a fleet: the exact team optimum with one shared memory (issue 15)
         from cw_marl.policies.fleet import build_team_optimal
 
@@ -246,6 +269,8 @@ def _planner_dqn(world, gamma, s):
     """The rollout planner whose base is this world's DQN checkpoint (one-step improvement on the learner)."""
     from cw_marl.policies.planner import RolloutPlanner, decision_latency
 
+    if world.has_battery or world.horizon is not None:
+        raise PolicyUnavailableError("the planner does not plan with a battery or a finite mission yet")
     dqn, detail = make_policy("dqn", world, gamma, s)
     planner = RolloutPlanner(world, gamma, dqn, seed=s.seed)
     latency = decision_latency(RolloutPlanner(world, gamma, make_policy("dqn", world, gamma, s)[0], seed=s.seed + 2))
@@ -364,8 +389,16 @@ def check_names(policies, what: str = "policies") -> tuple[str, ...]:
 
 def make_policy(name: str, world: WorldConfig, gamma: float, settings: PolicySettings | None = None):
     """The batched policy called ``name`` on ``world`` and a detail string for the table
-    (:class:`PolicyUnavailableError` where it cannot run there)."""
-    return spec(name).builder()(world, gamma, settings or PolicySettings())
+    (:class:`PolicyUnavailableError` where it cannot run there). On a battery world a policy that does not
+    plan with the battery itself runs inside :class:`~cw_marl.policies.battery.ReturnToBase` (margin 0:
+    home only when its own action would strand the UAV)."""
+    policy, detail = spec(name).builder()(world, gamma, settings or PolicySettings())
+    if world.has_battery and not getattr(policy, "respects_battery", False):
+        from cw_marl.policies.battery import ReturnToBase
+
+        policy = ReturnToBase(policy, world)
+        detail = f"{detail}; returns to base" if detail else "returns to base"
+    return policy, detail
 
 
 def run_policy(name: str, world: WorldConfig, gamma: float, settings: PolicySettings):

@@ -241,6 +241,8 @@ def build_planner(world: WorldConfig, gamma: float, settings) -> tuple[RolloutPl
 
     if world.n_uavs != 1:
         raise PolicyUnavailableError(f"the planner plans one UAV (n_uavs = {world.n_uavs})")
+    if world.has_battery or world.horizon is not None:
+        raise PolicyUnavailableError("the planner does not plan with a battery or a finite mission yet")
     name, base, _ = best_base(world, gamma, settings.search_episodes, settings.seed + 1)
     planner = RolloutPlanner(world, gamma, base, seed=settings.seed)
     latency = decision_latency(RolloutPlanner(world, gamma, base_candidate(name, gamma), seed=settings.seed + 2))

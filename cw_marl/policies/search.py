@@ -120,7 +120,12 @@ def best_round_robin_threshold(world: WorldConfig, gamma: float, k_max: int = 12
     """
     check_int("k_max", k_max, 0)
     rules = [RoundRobin(k_th=k, tie_break=tie) for tie in ("low", "high") for k in range(k_max + 1)]
-    evals = evaluate_candidates(world, RoundRobinBank(rules), gamma, episodes=episodes, seed=seed)
+    bank = RoundRobinBank(rules)
+    if world.has_battery:  # each candidate with the return-to-base rule it will run with
+        from cw_marl.policies.battery import ReturnToBaseBank
+
+        bank = ReturnToBaseBank(bank, world)
+    evals = evaluate_candidates(world, bank, gamma, episodes=episodes, seed=seed)
     values = [ev.mean_return for ev in evals]
     i = int(np.argmax(values))  # the first of equal maxima, as a strict-improvement scan would keep
     best = rules[i]
