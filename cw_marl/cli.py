@@ -79,11 +79,27 @@ def add_world_flags(p: argparse.ArgumentParser, *, default_topology: str = "ring
     else:
         g.add_argument("--n-uavs", type=int, default=1, help="fleet size M (UAVs)")
     g.add_argument("--gamma", type=float, default=0.9, help="discount factor in (0, 1)")
+    m = p.add_argument_group("mission (docs/model.md, 'A battery and a charging base')")
+    m.add_argument("--horizon", type=int, default=None,
+                   help="the mission ends after this many slots (default: never; Remark 2)")
+    if n_users_list:
+        m.add_argument("--battery-slots", type=_int_list, default=None,
+                       help="a full battery in slots in the air, or a comma-separated list (e.g. 20,40,80: the "
+                            "return against the battery); default: no battery")
+    else:
+        m.add_argument("--battery-slots", type=int, default=None,
+                       help="a full battery in slots in the air (default: no battery)")
+    m.add_argument("--base", type=int, default=None, help="the user whose site holds the charging pad (default 0)")
+    m.add_argument("--recharge-slots", type=int, default=None,
+                   help="slots a recharge takes at the base (default 5)")
 
 
 #: the option strings :func:`add_world_flags` defines: every command that takes a world accepts all of them
 WORLD_FLAGS = ("--topology", "--n-users", "--edges", "--graph-seed", "--grid", "--travel-slots", "--p", "--q",
-               "--reward", "--n-uavs", "--gamma")
+               "--reward", "--n-uavs", "--gamma", "--horizon", "--battery-slots", "--base", "--recharge-slots")
+
+#: the mission flags (make_world keywords of the same names; None: not given)
+MISSION_FLAGS = ("horizon", "battery_slots", "base", "recharge_slots")
 
 
 #: the flags that name a general graph (make_world keywords of the same names)
@@ -95,7 +111,7 @@ def world_from_args(args: argparse.Namespace, **overrides):
 
     kw = dict(topology=args.topology, n_users=args.n_users, travel_slots=args.travel_slots, p=args.p, q=args.q,
               reward=args.reward, n_uavs=args.n_uavs)
-    kw.update({k: getattr(args, k) for k in GRAPH_FLAGS if getattr(args, k, None) is not None})
+    kw.update({k: getattr(args, k) for k in GRAPH_FLAGS + MISSION_FLAGS if getattr(args, k, None) is not None})
     kw.update(overrides)
     return make_world(**kw)
 
@@ -225,6 +241,8 @@ def cmd_solve(args: argparse.Namespace) -> None:
     from cw_marl.solvers.api import solve_world, to_builtin
 
     gamma = check_gamma(args.gamma)
+    if args.battery_slots is not None:
+        return solve_battery_mission(args, gamma)
     if args.horizon is not None:
         return solve_finite_mission(args, gamma)
     # a fleet's exact optimum is the team optimum with one shared memory (docs/model.md, "Several UAVs")
@@ -236,6 +254,34 @@ def cmd_solve(args: argparse.Namespace) -> None:
     out = to_builtin(solve_world(world, gamma, method=args.method, memory_cap=args.memory_cap,
                                  tolerance=args.tolerance, progress=not args.json))
     text = "\n".join(f"{k:>17}: {v}" for k, v in out.items())
+    emit(out, args.json, text)
+
+
+def solve_battery_mission(args: argparse.Namespace, gamma: float) -> None:
+    """``cw-marl solve --battery-slots B`` (and ``--horizon T``): the exact optimum with a battery, one UAV and
+    at most four users (:mod:`cw_marl.solvers.battery`; memory cap: ``--memory-cap``, default value iteration's)."""
+    from cw_marl.solvers.api import default_memory_cap
+    from cw_marl.solvers.battery import solve_battery
+
+    world = world_from_args(args)
+    if args.method is not None:
+        raise CliError("--battery-slots: the battery optimum has one method (battery value iteration); "
+                       "--method does not apply")
+    if world.n_uavs != 1:
+        raise CliError(f"--battery-slots: the battery optimum is solved for one UAV, got n_uavs = {world.n_uavs}")
+    K = args.memory_cap if args.memory_cap is not None else default_memory_cap(world)
+    try:
+        sol = solve_battery(world, gamma, K, tolerance=args.tolerance, progress=not args.json)
+    except ValueError as exc:  # the solver's limits (users, memory), named
+        raise CliError(f"--battery-slots: {exc}") from None
+    method = "battery_backward_induction" if sol.horizon is not None else "battery_value_iteration"
+    out = {"method": method, "battery_slots": world.battery_slots, "base": world.base,
+           "recharge_slots": world.recharge_slots, "horizon": sol.horizon, "memory_cap": K,
+           "value_stationary": sol.value_stationary(), "sweeps": sol.sweeps, "error_bound": sol.error_bound,
+           "gamma": gamma, "solve_seconds": sol.solve_seconds}
+    if sol.horizon is not None:
+        out["value_by_slots_left"] = sol.start_values[1:].tolist()
+    text = "\n".join(f"{k:>17}: {v}" for k, v in out.items() if k != "value_by_slots_left")
     emit(out, args.json, text)
 
 
@@ -310,7 +356,8 @@ def cmd_bound(args: argparse.Namespace) -> None:
                        coupled=not args.no_coupled, window=args.window, memory=args.memory)
     text = "\n".join([f"{'upper_bound':>15}: {out['upper_bound']:.6f} ({out['best']})"]
                      + [f"{k:>15}: {v:.6f}" for k, v in out["bounds"].items()]
-                     + [f"{'seconds':>15}: {out['seconds']:.3f}"])
+                     + [f"{'seconds':>15}: {out['seconds']:.3f}"]
+                     + ([f"{'mission':>15}: {out['mission']}"] if "mission" in out else []))
     emit(out, args.json, text)
 
 
@@ -377,7 +424,7 @@ def cmd_tabular(args: argparse.Namespace) -> None:
 
 
 TRAIN_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", "gamma", "seed", "network",
-               "user_model", *GRAPH_FLAGS)
+               "user_model", *GRAPH_FLAGS, *MISSION_FLAGS)
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -458,7 +505,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 #: the env flags of ``cw-marl evaluate`` (default None: not given) that override the checkpoint's world
-EVALUATE_WORLD_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", *GRAPH_FLAGS)
+EVALUATE_WORLD_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", *GRAPH_FLAGS,
+                        *MISSION_FLAGS)
 
 
 def world_override(args: argparse.Namespace, checkpoint_world: dict):
@@ -507,6 +555,8 @@ def cmd_compare(args: argparse.Namespace) -> None:
     fleets = sorted({w.n_uavs for w in worlds})
     title = (f"{w0.topology.name}, N = {', '.join(str(n) for n in dict.fromkeys(w.n_users for w in worlds))}, "
              + (f"M = {', '.join(map(str, fleets))} UAVs, " if fleets != [1] else "")
+             + (f"B = {', '.join(str(b) for b in dict.fromkeys(w.battery_slots for w in worlds))}, "
+                if w0.has_battery else "")
              + f"n = {int(w0.topology.travel.max())}, gamma = {gamma}")
     paths = cmp.write_outputs(result, settings.out, title)
     if args.json:
@@ -716,9 +766,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default: closed_form for two users, value_iteration otherwise")
     p.add_argument("--memory-cap", type=int, default=None, help="K: memory cap of value iteration")
     p.add_argument("--tolerance", type=float, default=1e-9, help="value iteration: bound on |V - V*|")
-    p.add_argument("--horizon", type=int, default=None,
-                   help="a mission of this many slots, by backward induction (two users: exactly; other "
-                        "small graphs: on the capped belief MDP; Remark 2, docs/theory.md section 7)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_solve)
 

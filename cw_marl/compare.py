@@ -15,9 +15,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from cw_marl import registry
 from cw_marl.evaluate import Evaluation, paired_ratio
-from cw_marl.model.config import WorldConfig
+from cw_marl.model.config import WorldConfig, with_mission
 from cw_marl.model.validation import ConfigError
 from cw_marl.model.worlds import RING_PATTERNS, RING_USERS, ring_worlds, worlds_for
 from cw_marl.models import FOLDER as SHIPPED_MODELS
@@ -51,6 +53,10 @@ class CompareSettings(PolicySettings):
     n_uavs: int | tuple[int, ...] = 1             # a fleet size, or a list: one world per (N, M)
     share_observations: bool = False              # a fleet's one team memory (docs/model.md, "Several UAVs")
     repeat: bool = False                          # repeat p / q lists cyclically to each user count
+    horizon: int | None = None                    # a finite mission of this many slots (None: endless)
+    battery_slots: int | tuple[int, ...] | None = None   # a battery, or a list: one world per battery size
+    base: int | None = None                       # the charging pad's user (default 0)
+    recharge_slots: int | None = None             # a recharge's slots (default 5)
     gamma: float = 0.9
     out: Path = Path("logs/compare")
 
@@ -66,7 +72,14 @@ class CompareSettings(PolicySettings):
             raise ConfigError(f"share_observations must be true or false, got {self.share_observations!r}")
         if not isinstance(self.n_uavs, int) and not self.n_uavs:
             raise ConfigError("n_uavs: give one or more fleet sizes, e.g. --n-uavs 1,2,3,4")
+        if isinstance(self.battery_slots, tuple) and not self.battery_slots:
+            raise ConfigError("battery_slots: give one or more battery sizes, e.g. --battery-slots 20,40,80")
         return self
+
+    def battery_sizes(self) -> tuple[int | None, ...]:
+        """The battery sizes asked for (None: no battery)."""
+        b = self.battery_slots
+        return b if isinstance(b, tuple) else (b,)
 
     def fleet_sizes(self) -> tuple[int, ...]:
         """The fleet sizes asked for (one or several)."""
@@ -82,9 +95,11 @@ class CompareSettings(PolicySettings):
             n_users = list(self.n_users)
         if not n_users:
             raise ConfigError("n_users: give one or more user counts, e.g. --n-users 3,4,5")
-        return worlds_for(self.topology, n_users, self.travel_slots, self.p, self.q, self.reward,
-                          repeat=bool(self.repeat), n_uavs=self.n_uavs, share_observations=self.share_observations,
-                          edges=self.edges, graph_seed=self.graph_seed, grid=self.grid)
+        plain = worlds_for(self.topology, n_users, self.travel_slots, self.p, self.q, self.reward,
+                           repeat=bool(self.repeat), n_uavs=self.n_uavs, share_observations=self.share_observations,
+                           edges=self.edges, graph_seed=self.graph_seed, grid=self.grid)
+        return [with_mission(w, self.horizon, b, self.base, self.recharge_slots) for w in plain
+                for b in self.battery_sizes()]
 
 
 @dataclass
@@ -100,6 +115,7 @@ class Row:
     episodes: int = 0
     detail: str = ""                    # k_th of the threshold rule, the checkpoint, or why there is no number
     n_uavs: int = 1                     # the fleet size M of this row's world
+    battery_slots: int | None = None    # this row's world's battery (None: none)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -120,7 +136,7 @@ class CompareResult:
 
 #: the keys a ``--config`` file may set (a ``[compare]`` table, or the file's top level)
 CONFIG_KEYS = ("topology", "n_users", "travel_slots", "edges", "graph_seed", "grid", "p", "q", "reward", "n_uavs",
-               "share_observations", "gamma",
+               "share_observations", "gamma", "horizon", "battery_slots", "base", "recharge_slots",
                "repeat", "episodes",
                "seed", "policies", "train", "train_minutes", "tabular_updates", "max_exact_users", "search_episodes")
 
@@ -152,10 +168,11 @@ def resolve_settings(explicit: dict, config: dict | None = None) -> CompareSetti
         values["n_users"] = tuple(values["n_users"])
     if isinstance(values.get("policies"), str):
         values["policies"] = tuple(p.strip() for p in values["policies"].split(",") if p.strip())
-    if isinstance(values.get("n_uavs"), (list, tuple)):
-        values["n_uavs"] = tuple(values["n_uavs"])
-        if len(values["n_uavs"]) == 1:
-            values["n_uavs"] = values["n_uavs"][0]
+    for key in ("n_uavs", "battery_slots"):  # a list of one is that one
+        if isinstance(values.get(key), (list, tuple)):
+            values[key] = tuple(values[key])
+            if len(values[key]) == 1:
+                values[key] = values[key][0]
     fleets = values.get("n_uavs", 1)
     if "policies" not in values and max(fleets if isinstance(fleets, tuple) else (fleets,), default=1) > 1:
         values["policies"] = registry.FLEET_POLICIES  # a fleet: the fleet table's policies by default
@@ -188,7 +205,8 @@ def compare(worlds: Sequence[WorldConfig], gamma: float, settings: CompareSettin
             for name in s.policies:
                 if bar is not None:
                     bar.set_postfix(N=world.n_users, M=world.n_uavs, policy=name)
-                row = Row(world.topology.name, world.n_users, name, n_uavs=world.n_uavs)
+                row = Row(world.topology.name, world.n_users, name, n_uavs=world.n_uavs,
+                          battery_slots=world.battery_slots)
                 built = registry.version_for(name, world.n_uavs)
                 if built not in runs:
                     runs[built] = registry.run_policy(built, world, gamma, s)
@@ -226,39 +244,46 @@ def _fleet(result: CompareResult) -> bool:
     return any(w.n_uavs != 1 for w in result.worlds)
 
 
+def _battery(result: CompareResult) -> bool:
+    """Whether the tables carry a battery column B (any battery world)."""
+    return any(w.has_battery for w in result.worlds)
+
+
 def markdown_table(result: CompareResult) -> str:
     """One row per world and policy: return ± CI, hit rate, fraction of the optimum, detail (and the fleet
-    size M where any world has several UAVs)."""
-    fleet = _fleet(result)
-    lines = ["| topology | N | " + ("M | " if fleet else "") + "policy | mean discounted return ± 95% CI | "
-             "hit rate / slot | fraction of optimum | detail |", "|---|---|---|---|---|---|---|" + "---|" * fleet]
+    size M where any world has several UAVs, the battery B where any world has one)."""
+    fleet, battery = _fleet(result), _battery(result)
+    lines = ["| topology | N | " + ("M | " if fleet else "") + ("B | " if battery else "")
+             + "policy | mean discounted return ± 95% CI | hit rate / slot | fraction of optimum | detail |",
+             "|---|---|---|---|---|---|---|" + "---|" * (fleet + battery)]
     for r in result.rows:
         frac = "" if math.isnan(r.fraction_of_optimal) else f"{100 * r.fraction_of_optimal:.2f}% ± " \
                                                                f"{100 * r.fraction_ci95:.2f}"
         ret = _pm(r.mean_return, r.ci95) or "n/a"
         hit = "" if math.isnan(r.hit_rate) else f"{r.hit_rate:.3f}"
-        m = f" {r.n_uavs} |" if fleet else ""
+        m = (f" {r.n_uavs} |" if fleet else "") + (f" {r.battery_slots} |" if battery else "")
         lines.append(f"| {r.topology} | {r.n_users} |{m} {r.policy} | {ret} | {hit} | {frac} | {r.detail} |")
     return "\n".join(lines) + "\n"
 
 
 def wide_table(result: CompareResult) -> str:
     """Policies as columns, one row per world (the summary for docs/RESULTS.md); a column M where any world
-    has several UAVs."""
+    has several UAVs, a column B where any world has a battery."""
     names = [p for p in result.settings.policies]
-    fleet = _fleet(result)
-    lines = ["| N | " + ("M | " if fleet else "") + " | ".join(names) + " |",
-             "|---|" + "---|" * (len(names) + fleet)]
-    by = {(r.n_users, r.n_uavs, r.policy): r for r in result.rows}
+    fleet, battery = _fleet(result), _battery(result)
+    lines = ["| N | " + ("M | " if fleet else "") + ("B | " if battery else "") + " | ".join(names) + " |",
+             "|---|" + "---|" * (len(names) + fleet + battery)]
+    by = {(r.n_users, r.n_uavs, r.battery_slots, r.policy): r for r in result.rows}
     for w in result.worlds:
         cells = []
         for p in names:
-            r = by[(w.n_users, w.n_uavs, p)]
+            r = by[(w.n_users, w.n_uavs, w.battery_slots, p)]
             cell = "n/a" if math.isnan(r.mean_return) else f"{r.mean_return:.3f} ± {r.ci95:.3f}"
             if not math.isnan(r.fraction_of_optimal) and p != "optimal":
                 cell += f" ({100 * r.fraction_of_optimal:.1f}%)"
             cells.append(cell)
-        lines.append(f"| {w.n_users} | " + (f"{w.n_uavs} | " if fleet else "") + " | ".join(cells) + " |")
+        lines.append(f"| {w.n_users} | " + (f"{w.n_uavs} | " if fleet else "")
+                     + (f"{w.battery_slots} | " if battery else "") + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -281,7 +306,11 @@ def write_outputs(result: CompareResult, out_dir: Path, title: str = "policies v
     paths["markdown"].write_text(f"# {title}\n\n{wide_table(result)}\n{markdown_table(result)}")
     write_csv(result, paths["csv"])
     paths["json"].write_text(json.dumps(result.to_json(), indent=2))
-    if len({w.n_uavs for w in result.worlds}) > 1:  # several fleet sizes: return against M per policy
+    if len({w.battery_slots for w in result.worlds}) > 1:  # several batteries: return against B per policy
+        from cw_marl.viz.battery_plot import plot_battery_result
+
+        plot_battery_result(result, paths["plot"], title)
+    elif len({w.n_uavs for w in result.worlds}) > 1:  # several fleet sizes: return against M per policy
         from cw_marl.viz.fleet_plot import plot_fleet_result
 
         plot_fleet_result(result, paths["plot"], title)
@@ -301,12 +330,17 @@ def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: i
     from cw_marl.evaluate import evaluate
     from cw_marl.solvers.belief_mdp import MAX_EXACT_USERS
 
-    policy, sol = registry.optimal_policy(world, gamma, max_users=MAX_EXACT_USERS, state_budget=state_budget)
+    if world.has_battery:  # the battery optimum (cw_marl.solvers.battery), the same cap rule
+        policy, sol = registry.battery_optimal_policy(world, gamma, max_users=MAX_EXACT_USERS)
+        cap_error = float(np.max(world.activity.correlation) ** sol.memory_cap)
+    else:
+        policy, sol = registry.optimal_policy(world, gamma, max_users=MAX_EXACT_USERS, state_budget=state_budget)
+        cap_error = sol.cap_error
     opt = evaluate(world, policy, gamma, episodes=episodes, seed=seed)
     ratio, ci = paired_ratio(ev, opt)
     return {"optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,
             "ratio_to_optimal": ratio, "ratio_ci95": float(ci), "memory_cap": sol.memory_cap,
-            "cap_error": sol.cap_error}
+            "cap_error": cap_error}
 
 
 def evaluate_checkpoint(path: Path, episodes: int, seed: int = 0):

@@ -271,7 +271,7 @@ def test_the_final_selection_rescores_the_top_networks_and_the_last_on_new_episo
     assert blob["frames"] == int(chosen[0]["frames"]) and blob["select_episodes"] == 300
     info = json.loads((result.run_dir / "run.json").read_text())
     assert info["selection"]["frames"] == int(chosen[0]["frames"]) and info["selection"]["candidates"] == len(rows)
-    with pytest.raises(ConfigError, match="^select_top must be an integer in >= 0"):
+    with pytest.raises(ConfigError, match="^select_top must be an integer >= 0"):
         FleetDQNConfig(select_top=-1).validated()
 
 

@@ -27,8 +27,19 @@ def upper_bounds(world: WorldConfig, gamma: float, full_max_users: int = DEFAULT
     ``coupled``: also the position-coupled bound (one UAV; :mod:`cw_marl.bounds.coupled`) with ``window``
     and ``memory`` (defaults :data:`~cw_marl.bounds.coupled.DEFAULT_WINDOW`, ``DEFAULT_MEMORY``). A
     program too large for memory is skipped with its estimated size under the defaults, and refused
-    (``ValueError``) when ``window`` or ``memory`` was asked for."""
+    (``ValueError``) when ``window`` or ``memory`` was asked for.
+
+    A finite mission or a battery world gets the bounds of the same world without them, which stay valid
+    (docs/theory.md section 8: rewards are never negative, and hovering over the base in place of a recharge
+    loses nothing), and says so under ``"mission"``; they are loose where the battery binds."""
     gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
+    mission = None
+    if world.horizon is not None or world.has_battery:
+        from dataclasses import replace
+
+        mission = ("the bounds of the same world with no horizon and no battery: valid here (a mission's end or "
+                   "a battery only removes reward), not tight where the battery binds")
+        world = replace(world, horizon=None, battery_slots=None, base=None, recharge_slots=None)
     full_max_users = check_int("full_max_users", full_max_users, 0, MAX_FULL_USERS)
     asked = window is not None or memory is not None
     window = check_int("window", DEFAULT_WINDOW if window is None else window, 1)
@@ -68,5 +79,8 @@ def upper_bounds(world: WorldConfig, gamma: float, full_max_users: int = DEFAULT
                 raise
             details["coupled"] = f"skipped: {exc}"
     best = min(bounds, key=bounds.get)
-    return {"upper_bound": bounds[best], "best": best, "bounds": bounds, "gamma": gamma,
-            "n_users": world.n_users, "seconds": time.perf_counter() - t0, "details": details}
+    out = {"upper_bound": bounds[best], "best": best, "bounds": bounds, "gamma": gamma,
+           "n_users": world.n_users, "seconds": time.perf_counter() - t0, "details": details}
+    if mission is not None:
+        out["mission"] = mission
+    return out

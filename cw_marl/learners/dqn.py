@@ -170,20 +170,33 @@ AUTO_GRU_MAX_TARGETS = 18
 K_SCALE = 50.0
 
 
-def feature_size(n_users: int, obs_mode: str = "local", previous_position: bool = False) -> int:
+def mission_of(world: WorldConfig) -> tuple[float, ...]:
+    """The scales of the observation's mission block (:class:`~cw_marl.core.ObservationLayout`), one per
+    entry, each entry's largest value: ``(battery_slots, recharge_slots)`` on a battery world, ``()`` without
+    one. The network reads the block divided by them (the battery left as a fraction of a full one)."""
+    return (float(world.battery_slots), float(world.recharge_slots)) if world.has_battery else ()
+
+
+def feature_size(n_users: int, obs_mode: str = "local", previous_position: bool = False,
+                 mission: tuple[float, ...] = ()) -> int:
     """The observation at a decision (local: one-hot position, in-flight flag, slots to arrival, covered
-    active; memory adds seen, u and k per user), the slots the previous decision took and, with
-    ``previous_position``, the previous decision's user one-hot."""
-    return ObservationLayout(n_users, obs_mode).size + 1 + (n_users if previous_position else 0)
+    active; memory adds seen, u and k per user; a battery world its mission block), the slots the previous
+    decision took and, with ``previous_position``, the previous decision's user one-hot."""
+    return ObservationLayout(n_users, obs_mode).size + len(mission) + 1 + (n_users if previous_position else 0)
 
 
 def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str = "local",
-             previous: torch.Tensor | None = None) -> torch.Tensor:
+             previous: torch.Tensor | None = None, mission: tuple[float, ...] = ()) -> torch.Tensor:
     """``[..., D]`` observation, ``[...]`` slots of the previous decision and (optionally) ``[..., N]`` the
-    previous decision's user one-hot -> network input."""
-    if obs_mode == "memory":  # the k block in "long ago" units
-        k = ObservationLayout.from_size(obs.shape[-1], obs_mode).k_since_seen
+    previous decision's user one-hot -> network input. ``mission``: the scales of the observation's last
+    ``len(mission)`` entries (:func:`mission_of`)."""
+    if obs_mode == "memory" or mission:
         obs = obs.clone()
+    if mission:
+        tail = obs.shape[-1] - len(mission)
+        obs[..., tail:] = obs[..., tail:] / torch.tensor(mission, dtype=obs.dtype)
+    if obs_mode == "memory":  # the k block in "long ago" units
+        k = ObservationLayout.from_size(obs.shape[-1] - len(mission), obs_mode).k_since_seen
         obs[..., k] = (obs[..., k] / K_SCALE).clamp(max=1.0)
     parts = [obs, (elapsed.float() / n_max).unsqueeze(-1)]
     if previous is not None:
@@ -195,12 +208,18 @@ class QNetwork(nn.Module):
     """The recurrent Q-network as torchrl modules; :meth:`policy` adds the Q-value and exploration heads."""
 
     def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None,
-                 activity: tuple[np.ndarray, np.ndarray] | None = None):
+                 activity: tuple[np.ndarray, np.ndarray] | None = None, mission: tuple[float, ...] = ()):
         super().__init__()
         check_choice("network", cfg.network, NETWORKS)
         cfg = cfg.resolved(travel)  # "auto" and the default sizes, from the world's travel (DQNConfig.for_world)
         self.config = cfg
         self.n_users = n_users
+        # a battery world (mission_of): its mission block is an input and the landing action N an output
+        self.mission = tuple(float(v) for v in mission)
+        self.n_actions = n_users + (1 if self.mission else 0)
+        if self.mission and cfg.network in PER_USER:
+            raise ConfigError(f"network {cfg.network!r} scores users, not the landing action of a battery world: "
+                              "use network = 'gru' (what 'auto' picks up to 18 targets) or 'mlp'")
         self.network = cfg.network
         self.recurrent = cfg.network != "mlp"
         self.previous_position = cfg.previous_position
@@ -210,7 +229,8 @@ class QNetwork(nn.Module):
         if cfg.network in PER_USER:  # cw_marl/learners/networks.py; ``travel``: the world's [N, N] slots
             self._build_per_user(n_users, cfg, obs_mode, travel, activity)
             return
-        self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode, cfg.previous_position),
+        self.encoder = TensorDictModule(MLP(in_features=feature_size(n_users, obs_mode, cfg.previous_position,
+                                                                     self.mission),
                                             out_features=cfg.encoder,
                                             num_cells=[], activate_last_layer=True, activation_class=nn.ReLU),
                                         in_keys=["features"], out_keys=["embed"])
@@ -218,10 +238,10 @@ class QNetwork(nn.Module):
             self.gru = GRUModule(input_size=cfg.encoder, hidden_size=cfg.hidden,
                                  in_keys=["embed", "recurrent_state"], out_keys=["memory", ("next", "recurrent_state")])
         head_in = cfg.hidden if self.recurrent else cfg.encoder
-        self.head = TensorDictModule(MLP(in_features=head_in, out_features=n_users, num_cells=[cfg.head],
+        self.head = TensorDictModule(MLP(in_features=head_in, out_features=self.n_actions, num_cells=[cfg.head],
                                          activation_class=nn.ReLU),
                                      in_keys=["memory" if self.recurrent else "embed"], out_keys=["action_value"])
-        spec = Categorical(n_users)
+        spec = Categorical(self.n_actions)
         self.qvalue = QValueModule(action_value_key="action_value", action_mask_key="action_mask", spec=spec)
         parts = (self.encoder, self.gru, self.head) if self.recurrent else (self.encoder, self.head)
         self.values = TensorDictSequential(*parts)
@@ -271,7 +291,7 @@ class QNetwork(nn.Module):
         return q.argmax(dim=-1), q, state
 
     def exploring(self, cfg: DQNConfig) -> tuple[TensorDictSequential, EGreedyModule]:
-        egreedy = LegalEGreedy(Categorical(self.n_users), eps_init=cfg.eps_start, eps_end=cfg.eps_end,
+        egreedy = LegalEGreedy(Categorical(self.n_actions), eps_init=cfg.eps_start, eps_end=cfg.eps_end,
                                 annealing_num_steps=cfg.eps_frames, action_mask_key="action_mask")
         return TensorDictSequential(self.greedy, egreedy), egreedy
 
@@ -486,7 +506,7 @@ class Collector:
         rows = []
         for _ in range(steps):
             feats = features(self.obs, self.elapsed, self.n_max, self.obs_mode,
-                             self.previous if self.net.previous_position else None)
+                             self.previous if self.net.previous_position else None, self.net.mission)
             action, next_state = self.act(feats)
             step_in = TensorDict({("uav", "action"): action.unsqueeze(-1)}, batch_size=[B])
             out = self.env.step(step_in)["next"]

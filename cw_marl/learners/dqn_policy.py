@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from cw_marl.core import BatchedCore, ObservationLayout
-from cw_marl.learners.dqn import DQNConfig, QNetwork, features, n_max_of
+from cw_marl.learners.dqn import DQNConfig, QNetwork, features, mission_of, n_max_of
 from cw_marl.learners.loaded import LoadedPolicy
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError
@@ -117,7 +117,7 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: 
 
         check_world_override(path, cfg.network, trained, world)
     net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
-                   activity=(world.activity.p, world.activity.q))
+                   activity=(world.activity.p, world.activity.q), mission=mission_of(world))
     try:
         net.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -181,11 +181,16 @@ class GreedyStep(nn.Module):
         # raises, deprecated); a traced step holds the weights as they are (a served checkpoint's never change)
         object.__setattr__(self, "net", net)
         self.n_max, self.obs_mode = n_max, obs_mode
-        self.register_buffer("travel", torch.tensor(np.asarray(travel), dtype=torch.int64), persistent=False)
+        self.register_buffer("travel", torch.tensor(action_slots(travel, net.mission), dtype=torch.int64),
+                             persistent=False)
+        # a battery world: while charging (the observation's last entry, the recharge left, > 0) the one legal
+        # action is landing's N, not the position
+        self.battery = bool(net.mission)
 
     def forward(self, obs, mask, position, deciding, state, elapsed, previous, first):
         net = self.net
-        feats = features(obs, elapsed, self.n_max, self.obs_mode, previous if net.previous_position else None)
+        feats = features(obs, elapsed, self.n_max, self.obs_mode, previous if net.previous_position else None,
+                         net.mission)
         action, q, next_state = net.greedy_step(feats, mask, state, first)
         state = torch.where(deciding[:, None, None], next_state, state)
         took = torch.where(action == position, torch.ones_like(action), self.travel[position, action])
@@ -193,7 +198,20 @@ class GreedyStep(nn.Module):
         here = nn.functional.one_hot(position, net.n_users).to(previous.dtype)
         previous = torch.where(deciding[:, None], here, previous)
         first = first & ~deciding[:, None]
-        return torch.where(deciding, action, position), q, state, elapsed, previous, first
+        keep = position
+        if self.battery:
+            keep = torch.where(obs[:, -1] > 0, torch.full_like(position, net.n_users), position)
+        return torch.where(deciding, action, keep), q, state, elapsed, previous, first
+
+
+def action_slots(travel: np.ndarray, mission: tuple[float, ...] = ()) -> np.ndarray:
+    """``[N, A]`` slots each action takes from each user: the travel of a move (1 for a stay is set by the
+    caller), and on a battery world (``mission`` of :func:`cw_marl.learners.dqn.mission_of`) a last column,
+    the recharge's slots (landing)."""
+    travel = np.asarray(travel, dtype=np.int64)
+    if not mission:
+        return travel
+    return np.concatenate([travel, np.full((travel.shape[0], 1), int(mission[1]), dtype=np.int64)], axis=1)
 
 
 def compiled_step(policy: DQNBatchedPolicy) -> torch.jit.ScriptModule | None:
@@ -208,9 +226,9 @@ def compiled_step(policy: DQNBatchedPolicy) -> torch.jit.ScriptModule | None:
     if net.network not in ("gru", "mlp"):
         return None
     N = net.n_users
-    D = ObservationLayout(N, policy.obs_mode).size
+    D = ObservationLayout.of(policy.world, policy.obs_mode).size
     B = 2
-    example = (torch.zeros(B, D), torch.ones(B, N, dtype=torch.bool), torch.zeros(B, dtype=torch.int64),
+    example = (torch.zeros(B, D), torch.ones(B, net.n_actions, dtype=torch.bool), torch.zeros(B, dtype=torch.int64),
                torch.ones(B, dtype=torch.bool), torch.zeros(B, *policy.state_shape), torch.zeros(B, dtype=torch.int64),
                torch.zeros(B, N), torch.ones(B, 1, dtype=torch.bool))
     example[0][:, 0] = 1.0  # hovering over user 0
@@ -247,6 +265,11 @@ class DQNBatchedPolicy:
         if world.n_users != self.world.n_users or not np.array_equal(world.topology.travel, self.travel):
             raise ValueError(f"the checkpoint was trained on a {self.world.topology.name} of {self.world.n_users} "
                              f"users; this world is a {world.topology.name} of {world.n_users}")
+        mission = ("horizon", "battery_slots", "base", "recharge_slots")
+        if any(getattr(world, k) != getattr(self.world, k) for k in mission):
+            built = ", ".join(f"{k}={getattr(self.world, k)}" for k in mission)
+            raise ValueError(f"this policy was built for another mission ({built}): build it for this world "
+                             "(load_policy(path, world))")
         if self.net.user_model and not (
                 np.array_equal(world.activity.p, self.world.activity.p)
                 and np.array_equal(world.activity.q, self.world.activity.q)):
@@ -275,7 +298,7 @@ class DQNBatchedPolicy:
     def took(self, actions: np.ndarray, position: np.ndarray, deciding: np.ndarray) -> None:
         """Record that the copies ``deciding`` took ``actions`` [B] (not the ones :meth:`act` chose): the
         slots of that decision are the memory's only action-dependent part."""
-        took = np.where(actions == position, 1, self.travel[position, actions])
+        took = np.where(actions == position, 1, action_slots(self.travel, self.net.mission)[position, actions])
         self.memory.elapsed = torch.where(torch.from_numpy(np.asarray(deciding, dtype=bool)),
                                           torch.from_numpy(took.astype(np.int64)), self.memory.elapsed)
 
@@ -367,8 +390,13 @@ class ObservationChecker:
         self.world = world
         self.layout = ObservationLayout.of(world)
         N = world.n_users
-        self._hover_legal = [tuple(bool(v) for v in row) for row in world.topology.stay_or_neighbour]
-        self._flight_legal = [tuple(j == z for j in range(N)) for z in range(N)]
+        self.n_actions = A = world.n_actions
+        # legal actions by position: hovering (stay, a neighbour; on a battery world landing at the base; the
+        # battery's own limits are the core's to enforce), in flight (the target), charging (landing's N)
+        self._hover_legal = [tuple(bool(v) for v in row) + ((z == world.base,) if A > N else ())
+                             for z, row in enumerate(world.topology.stay_or_neighbour)]
+        self._flight_legal = [tuple(j == z for j in range(A)) for z in range(N)]
+        self._charging_legal = tuple(j == N for j in range(A))
         self._mask_values = frozenset((0, 1))
 
     def __call__(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
@@ -381,7 +409,7 @@ class ObservationChecker:
 
     def _lists(self, observation: list, action_mask: list) -> tuple[np.ndarray, np.ndarray, int, bool]:
         layout, N = self.layout, self.world.n_users
-        if len(observation) != layout.size or len(action_mask) != N:
+        if len(observation) != layout.size or len(action_mask) != self.n_actions:
             raise ValueError("shape")
         obs = np.array(observation, dtype=np.float32)
         values = obs.tolist()
@@ -394,10 +422,12 @@ class ObservationChecker:
         flight = values[layout.in_flight]
         if flight != 0.0 and flight != 1.0:
             raise ValueError("in flight")
-        deciding = flight == 0.0
+        charging = layout.recharge_left is not None and values[layout.recharge_left] > 0
+        deciding = flight == 0.0 and not charging
         if not set(action_mask) <= self._mask_values or 1 not in action_mask:
             raise ValueError("mask")
-        legal = self._hover_legal[position] if deciding else self._flight_legal[position]
+        legal = (self._charging_legal if charging else self._hover_legal[position] if deciding
+                 else self._flight_legal[position])
         if any(m and not ok for m, ok in zip(action_mask, legal, strict=True)):
             raise ValueError("reach")
         return obs, np.array(action_mask, dtype=np.int8), position, deciding
@@ -422,14 +452,18 @@ class ObservationChecker:
         position = int(onehot.argmax())
         if obs[layout.in_flight] not in (0.0, 1.0):
             raise ValueError(f"observation[{layout.in_flight}] (in flight) must be 0 or 1")
-        deciding = bool(obs[layout.in_flight] == 0.0)
-        if mask.shape != (N,) or not np.all((mask == 0) | (mask == 1)):
-            raise ValueError(f"action_mask must be {N} values of 0 or 1, got shape {mask.shape}")
+        charging = layout.recharge_left is not None and bool(obs[layout.recharge_left] > 0)
+        deciding = bool(obs[layout.in_flight] == 0.0) and not charging
+        A = self.n_actions
+        if mask.shape != (A,) or not np.all((mask == 0) | (mask == 1)):
+            raise ValueError(f"action_mask must be {A} values of 0 or 1, got shape {mask.shape}")
         mask = mask.astype(np.int8)
         if not mask.any():
             raise ValueError("action_mask must allow at least one action (it has no 1)")
-        legal = world.topology.stay_or_neighbour[position] if deciding else (np.arange(N) == position)
+        legal = np.array(self._charging_legal if charging else self._hover_legal[position] if deciding
+                         else self._flight_legal[position])
         if np.any(mask.astype(bool) & ~legal):
-            raise ValueError(f"action_mask allows a target user {position} cannot reach "
-                             f"({'stay or a neighbour' if deciding else 'in flight only the target'})")
+            what = ("while charging only landing's continue" if charging else "stay or a neighbour" if deciding
+                    else "in flight only the target")
+            raise ValueError(f"action_mask allows a target user {position} cannot reach ({what})")
         return obs, mask, position, deciding

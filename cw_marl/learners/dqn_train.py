@@ -26,6 +26,7 @@ from cw_marl.learners.dqn import (
     epsilon_at,
     make_opening_replay,
     make_replay,
+    mission_of,
     n_max_of,
     td_loss,
     training_batch,
@@ -38,7 +39,7 @@ from cw_marl.model.validation import ConfigError
 
 #: ``edges`` / ``graph_seed`` / ``grid`` name a general graph (docs/model.md, "Topologies")
 ENV_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "obs_mode", "edges", "graph_seed", "grid",
-            "n_uavs", "share_observations")
+            "n_uavs", "share_observations", "horizon", "battery_slots", "base", "recharge_slots")
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,10 @@ class TrainDefaults:
     edges: list | str | None = None      # topology "graph": an edge list, or a file of one
     graph_seed: int | None = None        # topology "geometric"
     grid: str | list[int] | None = None  # topology "grid": "ROWSxCOLS"
+    horizon: int | None = None           # a finite mission (docs/model.md, "A battery and a charging base")
+    battery_slots: int | None = None     # a battery: the landing action and the battery as inputs
+    base: int | None = None
+    recharge_slots: int | None = None
 
     def env(self) -> dict:
         return asdict(self)
@@ -192,10 +197,13 @@ class DQNAlgorithm:
     def __init__(self, world: WorldConfig, cfg: DQNConfig):
         if world.n_uavs != 1:
             raise ConfigError(f"n_uavs must be 1 for the recurrent DQN (it trains one UAV), got {world.n_uavs}")
+        if world.horizon is not None:
+            raise ConfigError("horizon: the recurrent DQN learns the endless mission (its episodes end by truncation, "
+                              "which it bootstraps through); a battery (--battery-slots) it learns")
         self.world, self.cfg = world, cfg.for_world(world)  # "auto" and the default sizes: what the run records
         cfg = self.cfg
         self.online = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
-                               activity=(world.activity.p, world.activity.q))
+                               activity=(world.activity.p, world.activity.q), mission=mission_of(world))
 
     def start(self, env_seed: int, frames: int) -> None:
         cfg = self.cfg

@@ -130,12 +130,18 @@ def reference_line(world: WorldConfig, gamma: float) -> dict | None:
 
     from cw_marl.solvers.api import solve_world
 
-    if world.n_uavs == 1 and world.n_users <= 5:
+    if world.has_battery and world.n_uavs == 1 and world.n_users <= 4 and world.horizon is None:
+        from cw_marl.registry import battery_optimal_policy
+
+        _, sol = battery_optimal_policy(world, gamma)
+        return {"kind": "optimum", "value": sol.value_stationary(), "method": "battery_value_iteration",
+                "memory_cap": sol.memory_cap, "command": "cw-marl solve --battery-slots B (same world, gamma)"}
+    if world.n_uavs == 1 and world.n_users <= 5 and not world.has_battery and world.horizon is None:
         sol = solve_world(world, gamma)
         return {"kind": "optimum", "value": float(sol["value_stationary"]), "method": sol["method"],
                 "memory_cap": sol.get("memory_cap"), "cap_error": sol.get("cap_error"),
                 "command": "cw-marl solve (same world, gamma)"}
-    if world.n_uavs == 2 and world.n_users <= 5:
+    if world.n_uavs == 2 and world.n_users <= 5 and not world.has_battery and world.horizon is None:
         sol = solve_world(replace(world, share_observations=True), gamma)
         return {"kind": "optimum", "value": float(sol["value_stationary"]), "method": sol["method"],
                 "command": "cw-marl solve --n-uavs 2 (same world, gamma)"}

@@ -29,8 +29,8 @@ def check_int(name: str, value: object, low: int, high: int | None = None) -> in
                              + f", got {value!r}")
     value = int(value)
     if value < low or (high is not None and value > high):
-        rng = f"[{low}, {high}]" if high is not None else f">= {low}"
-        raise ConfigError(f"{name} must be an integer in {rng}, got {value}")
+        rng = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise ConfigError(f"{name} must be an integer {rng}, got {value}")
     return value
 
 
