@@ -150,3 +150,72 @@ def test_worlds_without_a_mission_keep_their_keywords_and_layout():
     assert world.n_actions == 4 and ObservationLayout.of(world).size == 7
     battery = make_world(**make_world("ring", n_users=4, battery_slots=9, base=2, horizon=30).env_kwargs())
     assert (battery.battery_slots, battery.base, battery.recharge_slots, battery.horizon) == (9, 2, 5, 30)
+
+
+def test_a_battery_recording_shows_the_battery_and_the_recharges(tmp_path):
+    """The battery series equals the core's battery slot by slot (an independent replay on the same seed),
+    the recharging series marks the recharges, and each landing is a decision line."""
+    from test_compare_inspect import _read, _scalars
+
+    from cw_marl import registry
+    from cw_marl.viz.episode_recording import episode_seeds, record
+
+    world = make_world("ring", n_users=4, battery_slots=9, recharge_slots=3, p=0.2, q=0.8)
+    policy, _ = registry.make_policy("whittle", world, 0.9)
+    out = tmp_path / "b.rrd"
+    record(world, policy, 0.9, out, slots=60, seed=5)
+    core = BatchedCore(world, 1, np.random.default_rng(episode_seeds(5, 1)[0]))
+    policy.reset(core)
+    battery, charging = [], []
+    for _ in range(60):
+        battery.append(int(core.battery[0, 0]))
+        charging.append(int(core.charging[0, 0]))
+        core.step(policy.act(core))
+    r = _read(out)
+    slots, b = _scalars(r, "/battery")
+    assert b[np.argsort(slots)].ravel().tolist() == battery
+    slots, c = _scalars(r, "/recharging")
+    assert c[np.argsort(slots)].ravel().tolist() == charging and sum(charging) >= 3
+    texts = []
+    for chunk in r.stream().filter(content="/decisions", has_timeline="slot"):
+        texts += [t[0] for t in chunk.to_record_batch().column("TextLog:text").to_pylist()]
+    assert any(t.startswith("land at the base") for t in texts)
+
+
+def test_the_dqn_on_a_battery_world_reads_the_battery_scores_landing_and_continues_a_recharge():
+    """An untrained GRU network through the greedy step on the core and through the PettingZoo view: every
+    action it emits is legal (the core raises otherwise), a recharge continues with the landing action,
+    and the battery enters the features as a fraction of a full one."""
+    import torch
+
+    from cw_marl.learners.dqn import DQNConfig, QNetwork, features, mission_of
+    from cw_marl.learners.dqn_policy import DQNBatchedPolicy, ObservationChecker
+
+    world = make_world("line", n_users=4, travel_slots=2, battery_slots=14, recharge_slots=4)
+    assert mission_of(world) == (14.0, 4.0)
+    torch.manual_seed(0)
+    net = QNetwork(4, DQNConfig(network="gru").for_world(world), "local", travel=world.topology.travel,
+                   activity=(world.activity.p, world.activity.q), mission=mission_of(world))
+    assert net.n_actions == 5
+    policy = DQNBatchedPolicy(world, net)
+    core = BatchedCore(world, 64, np.random.default_rng(0))
+    policy.reset(core)
+    seen_charging = 0
+    for _ in range(150):
+        charging = core.charging[:, 0] == 1
+        a = policy.act(core)
+        assert (a[charging, 0] == 4).all()
+        seen_charging += int(charging.sum())
+        core.step(a)
+    assert seen_charging > 0
+    obs = torch.from_numpy(core.observations()[:, 0])
+    f = features(obs, torch.ones(64, dtype=torch.int64), 2, "local", None, mission_of(world))
+    L = ObservationLayout.of(world)
+    assert torch.allclose(f[:, L.battery_left], obs[:, L.battery_left] / 14)
+    check = ObservationChecker(world)
+    o, m = core.observations()[0, 0], core.action_mask()[0, 0]
+    assert check(o.tolist(), m.tolist())[0].shape == (L.size,)
+    charging_obs = o.copy()
+    charging_obs[L.recharge_left] = 2
+    with pytest.raises(ValueError, match="while charging"):
+        check(charging_obs, np.array([1, 0, 0, 0, 0]))

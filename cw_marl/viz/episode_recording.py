@@ -15,7 +15,10 @@ series names static):
 - ``q_values``: the policy's Q-values per action (stay, neighbour 1, neighbour 2 ...) at decision slots,
   for policies that have them (the DQN, the optimum);
 - ``reward``: the reward of each slot; ``return``: the discounted return so far;
-- ``decisions``: a text log line per decision, e.g. ``stay: user 3 idle, k_4 = 5 < k_th = 6``.
+- ``decisions``: a text log line per decision, e.g. ``stay: user 3 idle, k_4 = 5 < k_th = 6``;
+- a battery world: ``battery`` (each UAV's battery left, slots) and ``recharging`` (1 while a UAV recharges
+  at the base); a recharging UAV is drawn in :data:`CHARGING` over the base, and a landing is a decision
+  line (``land at the base (battery 3): recharge 5 slots``).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ from cw_marl.policies.base import belief
 ACTIVE = 0x2CA02CFF
 IDLE = 0x9A9A9AFF
 UAV = 0xD62728FF
+#: a UAV recharging at the base
+CHARGING = 0xFFBF00FF
 #: a fleet's UAV colours (UAV 0 keeps the single UAV's red), cycled past eight UAVs
 FLEET_COLOURS = (UAV, 0x1F77B4FF, 0xFF7F0EFF, 0x9467BDFF, 0x8C564BFF, 0xE377C2FF, 0x17BECFFF, 0xBCBD22FF)
 #: slots of path drawn as a fleet UAV's route
@@ -71,6 +76,8 @@ class EpisodeTrace:
     q_values: np.ndarray       # [T, A] (nan where not deciding / not available)
     decisions: list[tuple[int, str]]
     ret: float
+    battery: np.ndarray | None = None    # [T, M] battery left (a battery world only)
+    charging: np.ndarray | None = None   # [T, M] 1 while recharging
 
 
 def q_values_of(policy, core: BatchedCore) -> np.ndarray | None:
@@ -82,7 +89,7 @@ def q_values_of(policy, core: BatchedCore) -> np.ndarray | None:
     if hasattr(policy, "last_q_values") and policy.last_q_values is not None:  # the DQN: by target user
         q = np.asarray(policy.last_q_values)[0]
         return np.where(legal, q[targets], np.nan)
-    if hasattr(policy, "solution"):  # the optimum (or any table on the belief MDP)
+    if hasattr(policy, "solution") and hasattr(policy.solution, "q_values"):  # the optimum (a belief-MDP table)
         sol = policy.solution
         flat = sol.state_of(core.position[:1, 0], core.covered[:1, 0], core.last_seen[:1, 0],
                             core.k_since_seen[:1, 0])
@@ -99,6 +106,9 @@ def describe(core: BatchedCore, target: int, k_th: int | None, uav: int = 0) -> 
     state = "active" if x == 1 else "idle"
     nbrs = [int(j) for j in core.world.topology.neighbours(z)]
     ks = ", ".join(f"k_{j} = {'never' if k[j] < 0 else int(k[j])}" for j in nbrs)
+    if core.world.has_battery and target == core.world.land_action:
+        return (f"land at the base (battery {int(core.battery[0, uav])}): recharge {core.world.recharge_slots} "
+                f"slots; user {z} {state}")
     if target == z:
         verb = f"stay: user {z} {state}"
     else:
@@ -122,11 +132,15 @@ def run_episode(world: WorldConfig, policy, gamma: float, slots: int, seed: int)
     T = slots
     out = EpisodeTrace(np.empty((T, N), np.int8), np.empty((T, N)), np.empty((T, 2)), np.empty(T),
                        np.full((T, A), np.nan), [], 0.0)
+    if world.has_battery:
+        out.battery, out.charging = np.empty((T, 1)), np.empty((T, 1))
     discount = 1.0
     for t in range(T):
         out.user_state[t] = core.user_state[0]
         out.belief[t] = belief(core)[0, 0]
         out.uav_xy[t] = uav_xy(core, xy)[0]
+        if out.battery is not None:
+            out.battery[t], out.charging[t] = core.battery[0], core.charging[0]
         deciding = core.remaining[0, 0] == 0
         action = policy.act(core)
         if deciding:
@@ -154,11 +168,15 @@ def run_fleet_episode(world: WorldConfig, policy, gamma: float, slots: int, seed
     T = slots
     out = EpisodeTrace(np.empty((T, N), np.int8), np.empty((T, K, N)), np.empty((T, M, 2)), np.empty(T),
                        np.full((T, A), np.nan), [], 0.0)
+    if world.has_battery:
+        out.battery, out.charging = np.empty((T, M)), np.empty((T, M))
     discount = 1.0
     for t in range(T):
         out.user_state[t] = core.user_state[0]
         out.belief[t] = belief(core)[0, :K]
         out.uav_xy[t] = uav_xy(core, xy)
+        if out.battery is not None:
+            out.battery[t], out.charging[t] = core.battery[0], core.charging[0]
         deciding = core.remaining[0] == 0
         action = policy.act(core)
         for m in np.flatnonzero(deciding):
@@ -204,6 +222,11 @@ def blueprint(world: WorldConfig, has_q_values: bool):
     if has_q_values:
         plots.append(rrb.TimeSeriesView(origin="q_values", name="Q-values per action (at decisions)"))
         shares.append(1.5)
+    if world.has_battery:
+        plots.append(rrb.TimeSeriesView(origin="battery", name=f"battery left (of {world.battery_slots} slots; "
+                                        f"recharge at user {world.base})",
+                                        axis_y=rrb.ScalarAxis(range=(0.0, float(world.battery_slots)))))
+        shares.append(1.2)
     plots += [rrb.TimeSeriesView(origin="reward", name="reward", plot_legend=rrb.PlotLegend(visible=False)),
               rrb.TimeSeriesView(origin="return", name="discounted return so far",
                                  plot_legend=rrb.PlotLegend(visible=False))]
@@ -249,9 +272,18 @@ def write_recording(world: WorldConfig, trace: EpisodeTrace, path: Path, recordi
         rec.send_columns("world/users", indexes=[ts],
                          columns=rr.Points2D.columns(colors=colors.reshape(-1)).partition([N] * T))
         if not fleet:
+            colour = np.full(T, UAV, dtype=np.uint32)
+            if trace.charging is not None:
+                colour[trace.charging[:, 0] > 0] = CHARGING
             rec.send_columns("world/uav", indexes=[ts],
                              columns=rr.Points2D.columns(positions=trace.uav_xy, radii=np.full(T, 0.08),
-                                                         colors=np.full(T, UAV, dtype=np.uint32)))
+                                                         colors=colour))
+        if trace.battery is not None:
+            M = trace.battery.shape[1]
+            rec.log("battery", rr.SeriesLines(names=[f"UAV {m}" for m in range(M)]), static=True)
+            rec.send_columns("battery", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.battery))
+            rec.log("recharging", rr.SeriesLines(names=[f"UAV {m}" for m in range(M)]), static=True)
+            rec.send_columns("recharging", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.charging))
             rec.send_columns("belief", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.belief))
         decided = ~np.isnan(trace.q_values).all(axis=1)
         if decided.any():
@@ -315,6 +347,8 @@ def record(world: WorldConfig, policy, gamma: float, out: Path, episodes: int = 
 
     check_int("episodes", episodes, 1, 1000)
     T = check_int("slots", slots if slots is not None else horizon_for(gamma), 1, 1_000_000)
+    if world.horizon is not None:  # a finite mission: nothing after its end
+        T = min(T, world.horizon)
     summaries = []
     seeds = episode_seeds(seed, episodes)
     for i, path in enumerate(episode_paths(out, episodes)):
