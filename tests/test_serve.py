@@ -718,3 +718,56 @@ def test_the_shipped_see_others_fleet_is_served_with_others():
         moves += sum(want[f"uav_{m}"] != where[m] for m in range(4))
         obs, *_ = env.step(want)
     assert moves > 0
+
+
+def test_a_battery_checkpoint_is_served_with_its_battery_state_and_acts_like_load_policy(tmp_path):
+    """A battery DQN (random weights: arbitrary but fixed actions) served by a real uvicorn server: the client
+    sends the PettingZoo observation with its mission block (battery left, recharge left), and the served
+    session answers exactly as load_policy does, landing included, and continues a recharge with landing's
+    action; a recharge observation with a mask that allows a move is refused."""
+    from cw_marl.learners.dqn import DQNConfig, QNetwork, mission_of
+    from cw_marl.learners.dqn_policy import save_checkpoint
+    from cw_marl.model import make_world
+
+    world = make_world("ring", 3, 2, [0.1, 0.3, 0.2], [0.6, 0.7, 0.65], battery_slots=8, recharge_slots=3,
+                       max_slots=60)
+    cfg = DQNConfig(network="gru", encoder=16, hidden=16, head=16).for_world(world)
+    torch.manual_seed(5)
+    net = QNetwork(3, cfg, "local", travel=world.topology.travel, activity=(world.activity.p, world.activity.q),
+                   mission=mission_of(world))
+    save_checkpoint(tmp_path / "battery3.pt", world, cfg, net)
+    local = cw_marl.load_policy(tmp_path / "battery3.pt")
+    env = cw_marl.ChaseOrWaitEnv(**local.env_config)
+    app = create_app(ServeSettings(models_dir=tmp_path))
+    port = free_port()
+    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=srv.run, daemon=True)
+    th.start()
+    try:
+        for _ in range(200):
+            if srv.started:
+                break
+            time.sleep(0.05)
+        with PolicyClient(f"http://127.0.0.1:{port}") as client:
+            remote = client.session("battery3")
+            charging_slots = 0
+            for seed in range(3):
+                obs, _ = env.reset(seed=seed)
+                local.reset()
+                remote.reset()
+                while env.agents:
+                    a_local = local.act(obs)
+                    assert remote.act(obs) == a_local
+                    if env.core.charging[0, 0]:
+                        assert a_local["uav_0"] == 3
+                        charging_slots += 1
+                    obs, *_ = env.step(a_local)
+            assert charging_slots > 0
+            sid = client.create_session("battery3")
+            o = obs["uav_0"]["observation"].copy()
+            o[-1] = 2.0  # recharging ...
+            with pytest.raises(PolicyServiceError, match="while charging"):
+                client.act(sid, o.tolist(), [1, 1, 0, 0])  # ... but the mask allows a stay and a move
+    finally:
+        srv.should_exit = True
+        th.join(timeout=10)
