@@ -103,6 +103,10 @@ def optimal_policy(world: WorldConfig, gamma: float, max_users: int = DEFAULT_MA
     from cw_marl.policies.optimal import TablePolicy
     from cw_marl.solvers.value_iteration import solve
 
+    if world.horizon is not None or world.has_battery:  # value iteration's MDP has neither
+        raise PolicyUnavailableError("not solved: value iteration is the endless mission without a battery (a "
+                                     "battery world: battery_optimal_policy; a finite mission: cw-marl solve "
+                                     "--horizon)")
     sol = solve(world, gamma, optimal_cap(world, max_users, state_budget), tolerance=1e-7)
     return TablePolicy(sol), sol
 

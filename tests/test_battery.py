@@ -219,3 +219,41 @@ def test_the_dqn_on_a_battery_world_reads_the_battery_scores_landing_and_continu
     charging_obs[L.recharge_left] = 2
     with pytest.raises(ValueError, match="while charging"):
         check(charging_obs, np.array([1, 0, 0, 0, 0]))
+
+
+def test_mission_flags_on_the_command_line(capsys, tmp_path):
+    """Every world command takes the mission flags; bad ones exit 2 with one line naming the field; the
+    bound says it is the mission-free one; compare --battery-slots gives one world per battery and its plot."""
+    import json
+
+    from cw_marl.cli import main
+
+    def run(*argv):
+        try:
+            rc = main(list(argv))
+        except SystemExit as exc:
+            rc = exc.code
+        out, err = capsys.readouterr()
+        return rc or 0, out, err
+
+    for argv, field in ((("solve", "--topology", "ring", "--n-users", "3", "--battery-slots", "20", "--base", "3"),
+                         "base must be an integer in [0, 2]"),
+                        (("compare", "--topology", "line", "--n-users", "4", "--n-uavs", "2", "--battery-slots", "3"),
+                         "battery_slots must be an integer >= 8"),
+                        (("bound", "--n-users", "5", "--battery-slots", "20", "--recharge-slots", "0"),
+                         "recharge_slots must be an integer >= 1"),
+                        (("train", "--n-users", "4", "--horizon", "0", "--minutes", "1"), "horizon must be an integer"),
+                        (("train", "--n-users", "4", "--horizon", "50", "--minutes", "1"),
+                         "horizon: the recurrent DQN"),
+                        (("tabular", "--battery-slots", "10"), "not supported by tabular Q-learning")):
+        rc, out, err = run(*argv)
+        assert rc == 2 and field in err and len(err.strip().splitlines()) == 1, (argv, err)
+    rc, out, _ = run("bound", "--n-users", "5", "--battery-slots", "20", "--no-coupled", "--json")
+    assert rc == 0 and "mission" in json.loads(out)
+    rc, out, _ = run("compare", "--topology", "ring", "--n-users", "6", "--battery-slots", "6,12,48", "--episodes",
+                     "300", "--policies", "myopic,always_stay", "--out", str(tmp_path), "--json")
+    d = json.loads(out)
+    assert rc == 0 and [w["battery_slots"] for w in d["worlds"]] == [6, 12, 48]
+    myopic = [r["mean_return"] for r in d["rows"] if r["policy"] == "myopic"]
+    assert myopic[0] < myopic[1] < myopic[2]  # a bigger battery is never worth less, here strictly more
+    assert (tmp_path / "compare.png").stat().st_size > 10_000

@@ -271,6 +271,9 @@ class FleetAlgorithm:
     kind = "fleet"
 
     def __init__(self, world: WorldConfig, cfg: FleetDQNConfig):
+        if world.has_battery or world.horizon is not None:
+            raise ConfigError("battery_slots and horizon are not learned by the fleet DQN yet (one UAV with a "
+                              "battery: cw-marl train --battery-slots B without --n-uavs)")
         self.world, self.cfg = world, cfg
         self.online = FleetLearner(world.n_users, world.n_uavs, cfg, value_scale(world, cfg), world.topology.travel)
         self._eps = epsilon_at(cfg, 0)
