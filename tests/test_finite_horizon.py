@@ -145,7 +145,8 @@ def test_cli_solve_horizon_gives_the_backward_induction_and_refuses_bad_flags(ca
     assert out["value_stationary"] == pytest.approx((1 - bh) * V(12, 0, 0, bh) + bh * V(12, 0, 1, bh), abs=1e-12)
     fh = solve_finite_horizon(0.1, 0.9, 3, 0.95, 12)
     assert out["k_th_by_slots_left"][0] == [None if fh.k_th(t, 0) == INF else fh.k_th(t, 0) for t in range(1, 13)]
-    for argv, field in ((["--method", "closed_form"], "--method"), (["--horizon", "0"], "--horizon"),
+    for argv, field in ((["--method", "closed_form"], "--method"),
+                        (["--horizon", "0"], "horizon must be an integer >= 1"),
                         (["--memory-cap", "5"], "--memory-cap")):
         rc = main(["solve", *(["--horizon", "5"] if "--horizon" not in argv else []), *argv])
         err = capsys.readouterr().err.strip()

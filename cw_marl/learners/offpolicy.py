@@ -131,9 +131,10 @@ def reference_line(world: WorldConfig, gamma: float) -> dict | None:
     from cw_marl.solvers.api import solve_world
 
     if world.has_battery and world.n_uavs == 1 and world.n_users <= 4 and world.horizon is None:
-        from cw_marl.registry import battery_optimal_policy
+        from cw_marl.solvers.api import default_memory_cap
+        from cw_marl.solvers.battery import solve_battery
 
-        _, sol = battery_optimal_policy(world, gamma)
+        sol = solve_battery(world, gamma, default_memory_cap(world))  # what cw-marl solve --battery-slots gives
         return {"kind": "optimum", "value": sol.value_stationary(), "method": "battery_value_iteration",
                 "memory_cap": sol.memory_cap, "command": "cw-marl solve --battery-slots B (same world, gamma)"}
     if world.n_uavs == 1 and world.n_users <= 5 and not world.has_battery and world.horizon is None:
