@@ -273,8 +273,6 @@ def _planner_dqn(world, gamma, s):
     """The rollout planner whose base is this world's DQN checkpoint (one-step improvement on the learner)."""
     from cw_marl.policies.planner import RolloutPlanner, decision_latency
 
-    if world.has_battery or world.horizon is not None:
-        raise PolicyUnavailableError("the planner does not plan with a battery or a finite mission yet")
     dqn, detail = make_policy("dqn", world, gamma, s)
     planner = RolloutPlanner(world, gamma, dqn, seed=s.seed)
     latency = decision_latency(RolloutPlanner(world, gamma, make_policy("dqn", world, gamma, s)[0], seed=s.seed + 2))

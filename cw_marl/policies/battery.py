@@ -53,11 +53,24 @@ class ReturnToBase:
         self._hop = home_hops(world)
         travel = world.topology.travel.astype(np.int64)
         self._cost = np.where(np.eye(world.n_users, dtype=bool), 1, travel)  # slots of battery an action uses
-        self._homeward: np.ndarray | None = None
+        # which copies are on their way home, per core: the episode's core (from reset) and, in a planner's
+        # rollouts, the simulated cores it is also asked to act on (each starts with nobody on the way home)
+        self._homeward: dict[int, np.ndarray] = {}
+        self._episode_core: int | None = None
 
     def reset(self, core: BatchedCore) -> None:
         self.inner.reset(core)
-        self._homeward = np.zeros((core.batch_size, core.world.n_uavs), dtype=bool)
+        self._episode_core = id(core)
+        self._homeward = {id(core): np.zeros((core.batch_size, core.world.n_uavs), dtype=bool)}
+
+    def _homeward_of(self, core: BatchedCore) -> np.ndarray:
+        shape = (core.batch_size, core.world.n_uavs)
+        h = self._homeward.get(id(core))
+        if h is None or h.shape != shape:
+            if len(self._homeward) > 4:  # simulated cores come and go: keep only the episode's
+                self._homeward = {k: v for k, v in self._homeward.items() if k == self._episode_core}
+            h = self._homeward[id(core)] = np.zeros(shape, dtype=bool)
+        return h
 
     def act(self, core: BatchedCore) -> np.ndarray:
         a = np.asarray(self.inner.act(core), dtype=np.int64).reshape(core.batch_size, core.world.n_uavs)
@@ -66,14 +79,15 @@ class ReturnToBase:
         e = core.battery
         charging = core.charging != 0
         hovering = (core.remaining == 0) & ~charging
-        self._homeward &= ~charging  # a recharge ends the way home
+        homeward = self._homeward_of(core)
+        homeward &= ~charging  # a recharge ends the way home
         target = np.clip(a, 0, N - 1)
         landing = (a == N) & (z == self.world.base)
         fits = e - self._cost[z, target] >= self._to_base[target] + self.margin
         ok = landing | ((a >= 0) & (a < N) & fits & self.world.topology.stay_or_neighbour[z, target].astype(bool))
-        self._homeward |= hovering & ~ok
+        homeward |= hovering & ~ok
         home = np.where(z == self.world.base, N, self._hop[z])
-        out = np.where(self._homeward, home, a)
+        out = np.where(homeward, home, a)
         out = np.where(hovering, out, z)
         return np.where(charging, N, out)
 

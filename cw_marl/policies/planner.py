@@ -23,6 +23,12 @@ policy improvement on the learner. Bases searched by :func:`best_base`: :data:`B
 
 Over an active user it stays without planning (Lemma 1; value iteration confirms it on rings and lines,
 ``tests/test_solver_oracle.py``); ``stay_if_active=False`` plans there too.
+
+A battery world (docs/model.md, "A battery and a charging base"): the candidates are the legal actions of
+the core's mask, landing at the base included; the simulated copies carry the UAV's battery; the base runs
+inside the return-to-base rule (:class:`cw_marl.policies.battery.ReturnToBase`) where it does not plan with
+the battery itself, and where the planner does not plan (over an active user, one legal action, a recharge)
+it takes the base's action. A finite mission (``horizon``): no reward after its end counts in a rollout.
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ class RolloutPlanner:
     """One-decision lookahead over a base policy's rollouts (see the module docstring); one UAV."""
 
     name = "planner"
+    respects_battery = True  # its candidates are the core's mask; its base runs inside ReturnToBase
 
     def __init__(self, world: WorldConfig, gamma: float, base: BatchedPolicy, rollouts: int = 64,
                  horizon: int | None = None, seed: int = 0, stay_if_active: bool = True,
@@ -93,6 +100,11 @@ class RolloutPlanner:
         topo = self.world.topology
         pos = core.position[rows, 0]
         targets = topo.action_targets[pos]  # [D, A]
+        illegal = None
+        if self.world.has_battery:  # landing is a candidate; actions the battery forbids are not
+            targets = np.concatenate([targets, np.full((targets.shape[0], 1), self.world.land_action)], axis=1)
+            legal = np.take_along_axis(core.action_mask()[rows, 0], targets, axis=1).astype(bool)
+            illegal = ~legal
         D, A = targets.shape
         R = self.rollouts
         N = self.world.n_users
@@ -115,7 +127,12 @@ class RolloutPlanner:
         sim.k_since_seen[:] = tile(core.k_since_seen[rows])
         sim.covered[:] = tile(core.covered[rows])
         sim.slot[:] = tile(core.slot[rows])
-        first = np.broadcast_to(targets[:, :, None], (D, A, R)).reshape(S, 1)
+        sim.battery[:] = tile(core.battery[rows])
+        end = self.world.horizon if self.world.horizon is not None else np.iinfo(np.int64).max
+        simulated = targets  # an illegal candidate is simulated as the first legal one, and scores -inf
+        if illegal is not None:
+            simulated = np.where(illegal, targets[np.arange(D), np.argmax(~illegal, axis=1)][:, None], targets)
+        first = np.broadcast_to(simulated[:, :, None], (D, A, R)).reshape(S, 1)
         ret = np.zeros(S)
         discount = np.ones(S)
         elapsed = np.zeros(S, dtype=np.int64)
@@ -128,8 +145,9 @@ class RolloutPlanner:
             base.act(sim)
             base.took(first[:, 0], sim.position[:, 0], np.ones(S, dtype=bool))
         while True:
+            before = sim.slot < end  # a finite mission: nothing after its end counts
             r, slots = sim.step_decision(action)
-            live = elapsed < self.horizon
+            live = (elapsed < self.horizon) & before
             ret += np.where(live, discount * r, 0.0)
             discount *= self.gamma ** slots
             elapsed += slots
@@ -138,6 +156,8 @@ class RolloutPlanner:
             action = base.act(sim)
         returns = ret.reshape(D, A, R)
         duplicate = (np.arange(A)[None, :] > 0) & (targets == pos[:, None])
+        if illegal is not None:
+            duplicate |= illegal
         return targets, np.where(duplicate[..., None], -np.inf, returns)
 
     def choose(self, targets: np.ndarray, returns: np.ndarray, base_target: np.ndarray) -> np.ndarray:
@@ -162,7 +182,10 @@ class RolloutPlanner:
         out = core.position.copy()
         hovering = core.remaining[:, 0] == 0
         plan = hovering & ((core.covered[:, 0] == 0) if self.stay_if_active else True)
-        plan &= core.world.topology.stay_or_neighbour[core.position[:, 0]].sum(axis=1) > 1
+        if self.world.has_battery:  # the battery's mask (landing included) decides what there is to plan
+            plan &= core.action_mask()[:, 0].sum(axis=1) > 1
+        else:
+            plan &= core.world.topology.stay_or_neighbour[core.position[:, 0]].sum(axis=1) > 1
         rows = np.flatnonzero(plan)
         A = self.world.topology.action_targets.shape[1]
         per_chunk = max(1, self.max_sim_copies // (A * self.rollouts))
@@ -170,7 +193,10 @@ class RolloutPlanner:
         # a base with memory: fork it for the rollouts before it sees this slot, and let it see every slot
         stateful = _has_memory(self.base)
         forks = [self.base.fork(c, A * self.rollouts) if stateful else self.base for c in chunks]
-        base_action = self.base.act(core)[:, 0] if (rows.size or stateful) else None
+        battery = self.world.has_battery
+        base_action = self.base.act(core)[:, 0] if (rows.size or stateful or battery) else None
+        if battery:  # where it does not plan, the base's (battery-safe) action: a recharge, the way home ...
+            out[:, 0] = base_action
         for chunk, base in zip(chunks, forks, strict=True):
             targets, returns = self.action_values(core, chunk, base)
             out[chunk, 0] = self.choose(targets, returns, base_action[chunk])
@@ -221,13 +247,23 @@ def base_candidate(name: str, gamma: float) -> BatchedPolicy:
     raise ValueError(f"base must be one of {', '.join(BASE_CANDIDATES)}, got {name!r}")
 
 
+def safe_base(world: WorldConfig, base: BatchedPolicy) -> BatchedPolicy:
+    """``base`` inside the return-to-base rule on a battery world (unless it plans with the battery)."""
+    if world.has_battery and not getattr(base, "respects_battery", False):
+        from cw_marl.policies.battery import ReturnToBase
+
+        return ReturnToBase(base, world)
+    return base
+
+
 def best_base(world: WorldConfig, gamma: float, episodes: int, seed: int) -> tuple[str, BatchedPolicy, float]:
-    """The best stateless baseline on ``world`` by Monte Carlo return (common random numbers on ``seed``)."""
+    """The best stateless baseline on ``world`` by Monte Carlo return (common random numbers on ``seed``);
+    on a battery world each inside the return-to-base rule."""
     from cw_marl.evaluate import evaluate
 
     best = None
     for name in BASE_CANDIDATES:
-        pol = base_candidate(name, gamma)
+        pol = safe_base(world, base_candidate(name, gamma))
         v = evaluate(world, pol, gamma, episodes=episodes, seed=seed).mean_return
         if best is None or v > best[2]:
             best = (name, pol, v)
@@ -241,10 +277,9 @@ def build_planner(world: WorldConfig, gamma: float, settings) -> tuple[RolloutPl
 
     if world.n_uavs != 1:
         raise PolicyUnavailableError(f"the planner plans one UAV (n_uavs = {world.n_uavs})")
-    if world.has_battery or world.horizon is not None:
-        raise PolicyUnavailableError("the planner does not plan with a battery or a finite mission yet")
     name, base, _ = best_base(world, gamma, settings.search_episodes, settings.seed + 1)
     planner = RolloutPlanner(world, gamma, base, seed=settings.seed)
-    latency = decision_latency(RolloutPlanner(world, gamma, base_candidate(name, gamma), seed=settings.seed + 2))
+    latency = decision_latency(RolloutPlanner(world, gamma, safe_base(world, base_candidate(name, gamma)),
+                                              seed=settings.seed + 2))
     return planner, (f"rollout of {name}, {planner.rollouts} rollouts x {planner.horizon} slots, "
                      f"{latency * 1e3:.1f} ms/decision (B=1)")
