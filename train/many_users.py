@@ -574,6 +574,23 @@ def _one_thread() -> None:
     import torch
 
     torch.set_num_threads(1)
+    import_everything()
+
+
+def import_everything() -> None:
+    """Import now every module a draw imports lazily (the registry's builders, the bounds, the planner):
+    a study runs for hours, and a module first imported mid-study from a tree edited meanwhile would mix
+    two versions of the code in one process."""
+    import importlib
+
+    for spec in registry.REGISTRY.values():
+        if isinstance(spec.build, str):
+            importlib.import_module(spec.build.partition(":")[0])
+    for module in ("cw_marl.bounds", "cw_marl.bounds.coupled", "cw_marl.policies.planner", "cw_marl.policies.index",
+                   "cw_marl.policies.baselines", "cw_marl.policies.search", "cw_marl.policies.battery",
+                   "cw_marl.policies.optimal", "cw_marl.learners.dqn_train", "cw_marl.learners.dqn_policy",
+                   "cw_marl.checkpoints", "cw_marl.solvers.value_iteration"):
+        importlib.import_module(module)
 
 
 def main() -> None:
