@@ -257,3 +257,20 @@ def test_mission_flags_on_the_command_line(capsys, tmp_path):
     myopic = [r["mean_return"] for r in d["rows"] if r["policy"] == "myopic"]
     assert myopic[0] < myopic[1] < myopic[2]  # a bigger battery is never worth less, here strictly more
     assert (tmp_path / "compare.png").stat().st_size > 10_000
+
+
+def test_gymnasium_make_takes_the_mission_keywords():
+    import gymnasium as gym
+
+    import cw_marl  # noqa: F401  (registers the id)
+
+    env = gym.make("cw_marl/ChaseOrWait-v1", topology="ring", n_users=4, battery_slots=10, horizon=30,
+                   action_space="target")
+    assert env.action_space.n == 5
+    obs, _ = env.reset(seed=0)
+    slots, done = 0, False
+    while not done:
+        obs, _, term, trunc, _ = env.step(int(np.flatnonzero(obs["action_mask"])[-1]))  # lands whenever it can
+        slots += 1
+        done = term or trunc
+    assert (slots, term, trunc) == (30, True, False)
