@@ -199,10 +199,10 @@ def gil_contention(model: str = "ring4_hetero", batch: int = 8, seconds: float =
     N = pol.net.n_users
     from cw_marl.core import ObservationLayout
 
-    D = ObservationLayout(N, pol.obs_mode).size
+    D = ObservationLayout.of(pol.world, pol.obs_mode).size
     obs = torch.zeros(batch, D)
     obs[:, 0] = 1.0
-    args = (obs, torch.ones(batch, N, dtype=torch.bool), torch.zeros(batch, dtype=torch.int64),
+    args = (obs, torch.ones(batch, pol.net.n_actions, dtype=torch.bool), torch.zeros(batch, dtype=torch.int64),
             torch.ones(batch, dtype=torch.bool))
     memory = RecurrentMemory.fresh(batch, pol.hidden_size, N, pol.state_shape)
     args += (memory.state, memory.elapsed, memory.previous, memory.first)
