@@ -192,7 +192,7 @@ def test_the_dqn_on_a_battery_world_reads_the_battery_scores_landing_and_continu
     from cw_marl.learners.dqn_policy import DQNBatchedPolicy, ObservationChecker
 
     world = make_world("line", n_users=4, travel_slots=2, battery_slots=14, recharge_slots=4)
-    assert mission_of(world) == (14.0, 4.0)
+    assert mission_of(world) == (("battery_left", 14.0), ("recharge_left", 4.0))
     torch.manual_seed(0)
     net = QNetwork(4, DQNConfig(network="gru").for_world(world), "local", travel=world.topology.travel,
                    activity=(world.activity.p, world.activity.q), mission=mission_of(world))
@@ -243,8 +243,6 @@ def test_mission_flags_on_the_command_line(capsys, tmp_path):
                         (("bound", "--n-users", "5", "--battery-slots", "20", "--recharge-slots", "0"),
                          "recharge_slots must be an integer >= 1"),
                         (("train", "--n-users", "4", "--horizon", "0", "--minutes", "1"), "horizon must be an integer"),
-                        (("train", "--n-users", "4", "--horizon", "50", "--minutes", "1"),
-                         "horizon: the recurrent DQN"),
                         (("tabular", "--battery-slots", "10"), "not supported by tabular Q-learning")):
         rc, out, err = run(*argv)
         assert rc == 2 and field in err and len(err.strip().splitlines()) == 1, (argv, err)
@@ -274,3 +272,47 @@ def test_gymnasium_make_takes_the_mission_keywords():
         slots += 1
         done = term or trunc
     assert (slots, term, trunc) == (30, True, False)
+
+
+def test_a_slice_that_ends_with_the_mission_trains_its_last_decision_on_its_reward_alone():
+    """td_loss on a finite mission: in a slice whose last decision ends the mission the target of that
+    decision is its reward (nothing after the end), every other target bootstraps as before; a slice cut
+    by truncation does not train its last decision. Checked against a direct loop over the slice."""
+    import torch
+
+    from cw_marl.learners.dqn import DQNConfig, QNetwork, feature_size, mission_of, sequence_q_values, td_loss
+
+    world = make_world("ring", n_users=3, travel_slots=2, horizon=200)
+    cfg = DQNConfig(network="gru", encoder=8, hidden=8, head=8, slice_len=6, burn_in=0, gamma=0.9).for_world(world)
+    torch.manual_seed(0)
+    net = QNetwork(3, cfg, "local", travel=world.topology.travel, mission=mission_of(world))
+    S, L = 2, cfg.slice_len
+    g = torch.Generator().manual_seed(1)
+    batch = TensorDict_like(S, L, feature_size(3, "local", cfg.previous_position, mission_of(world)), g)
+    batch["terminated"][0, L - 1] = True  # slice 0 ends the mission; slice 1 is cut by truncation
+    loss, _ = td_loss(net, net, batch, cfg)
+    q = sequence_q_values(net, batch).detach()
+    errors = []
+    for s in range(S):
+        for t in range(L - 1):
+            nxt = q[s, t + 1].masked_fill(~batch["action_mask"][s, t + 1], -torch.inf)
+            y = batch["reward"][s, t] + 0.9 ** float(batch["slots"][s, t]) * nxt.max()
+            errors.append(q[s, t, batch["action"][s, t]] - y)
+    errors.append(q[0, L - 1, batch["action"][0, L - 1]] - batch["reward"][0, L - 1])
+    expected = torch.stack(errors).pow(2).mean()
+    assert torch.allclose(loss, expected, rtol=1e-5)
+
+
+def TensorDict_like(S, L, D, g):  # noqa: N802 - a batch of replay slices with random contents
+    import torch
+    from tensordict import TensorDict
+
+    mask = torch.ones(S, L, 3, dtype=torch.bool)
+    mask[..., 2] = torch.rand(S, L, generator=g) < 0.5
+    return TensorDict({"features": torch.rand(S, L, D, generator=g), "action_mask": mask,
+                       "action": torch.randint(0, 2, (S, L), generator=g),
+                       "reward": torch.randint(0, 2, (S, L), generator=g).float(),
+                       "slots": torch.randint(1, 3, (S, L), generator=g),
+                       "recurrent_state": torch.zeros(S, L, 1, 8), "episode_start": torch.zeros(S, L, dtype=torch.bool),
+                       "is_init": torch.zeros(S, L, 1, dtype=torch.bool), "traj": torch.zeros(S, L, dtype=torch.int64),
+                       "terminated": torch.zeros(S, L, dtype=torch.bool)}, batch_size=[S, L])

@@ -170,15 +170,22 @@ AUTO_GRU_MAX_TARGETS = 18
 K_SCALE = 50.0
 
 
-def mission_of(world: WorldConfig) -> tuple[float, ...]:
-    """The scales of the observation's mission block (:class:`~cw_marl.core.ObservationLayout`), one per
-    entry, each entry's largest value: ``(battery_slots, recharge_slots)`` on a battery world, ``()`` without
-    one. The network reads the block divided by them (the battery left as a fraction of a full one)."""
-    return (float(world.battery_slots), float(world.recharge_slots)) if world.has_battery else ()
+def mission_of(world: WorldConfig) -> tuple[tuple[str, float], ...]:
+    """The entries of the observation's mission block (:class:`~cw_marl.core.ObservationLayout`), in order,
+    each with its scale, the entry's largest value: ``("slots_left", horizon)`` on a finite mission,
+    ``("battery_left", battery_slots), ("recharge_left", recharge_slots)`` on a battery world; ``()``
+    without either. The network reads each entry divided by its scale (the battery left as a fraction of a
+    full one, the slots left as a fraction of the mission)."""
+    out: list[tuple[str, float]] = []
+    if world.horizon is not None:
+        out.append(("slots_left", float(world.horizon)))
+    if world.has_battery:
+        out += [("battery_left", float(world.battery_slots)), ("recharge_left", float(world.recharge_slots))]
+    return tuple(out)
 
 
 def feature_size(n_users: int, obs_mode: str = "local", previous_position: bool = False,
-                 mission: tuple[float, ...] = ()) -> int:
+                 mission: tuple[tuple[str, float], ...] = ()) -> int:
     """The observation at a decision (local: one-hot position, in-flight flag, slots to arrival, covered
     active; memory adds seen, u and k per user; a battery world its mission block), the slots the previous
     decision took and, with ``previous_position``, the previous decision's user one-hot."""
@@ -186,15 +193,15 @@ def feature_size(n_users: int, obs_mode: str = "local", previous_position: bool 
 
 
 def features(obs: torch.Tensor, elapsed: torch.Tensor, n_max: int, obs_mode: str = "local",
-             previous: torch.Tensor | None = None, mission: tuple[float, ...] = ()) -> torch.Tensor:
+             previous: torch.Tensor | None = None, mission: tuple[tuple[str, float], ...] = ()) -> torch.Tensor:
     """``[..., D]`` observation, ``[...]`` slots of the previous decision and (optionally) ``[..., N]`` the
-    previous decision's user one-hot -> network input. ``mission``: the scales of the observation's last
-    ``len(mission)`` entries (:func:`mission_of`)."""
+    previous decision's user one-hot -> network input. ``mission``: the observation's last ``len(mission)``
+    entries and their scales (:func:`mission_of`)."""
     if obs_mode == "memory" or mission:
         obs = obs.clone()
     if mission:
         tail = obs.shape[-1] - len(mission)
-        obs[..., tail:] = obs[..., tail:] / torch.tensor(mission, dtype=obs.dtype)
+        obs[..., tail:] = obs[..., tail:] / torch.tensor([v for _, v in mission], dtype=obs.dtype)
     if obs_mode == "memory":  # the k block in "long ago" units
         k = ObservationLayout.from_size(obs.shape[-1] - len(mission), obs_mode).k_since_seen
         obs[..., k] = (obs[..., k] / K_SCALE).clamp(max=1.0)
@@ -208,18 +215,22 @@ class QNetwork(nn.Module):
     """The recurrent Q-network as torchrl modules; :meth:`policy` adds the Q-value and exploration heads."""
 
     def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None,
-                 activity: tuple[np.ndarray, np.ndarray] | None = None, mission: tuple[float, ...] = ()):
+                 activity: tuple[np.ndarray, np.ndarray] | None = None,
+                 mission: tuple[tuple[str, float], ...] = ()):
         super().__init__()
         check_choice("network", cfg.network, NETWORKS)
         cfg = cfg.resolved(travel)  # "auto" and the default sizes, from the world's travel (DQNConfig.for_world)
         self.config = cfg
         self.n_users = n_users
-        # a battery world (mission_of): its mission block is an input and the landing action N an output
-        self.mission = tuple(float(v) for v in mission)
-        self.n_actions = n_users + (1 if self.mission else 0)
+        # a finite mission or a battery world (mission_of): its mission block is an input, and on a battery
+        # world the landing action N an output
+        self.mission = tuple((str(k), float(v)) for k, v in mission)
+        self.battery = any(k == "battery_left" for k, _ in self.mission)
+        self.n_actions = n_users + (1 if self.battery else 0)
         if self.mission and cfg.network in PER_USER:
-            raise ConfigError(f"network {cfg.network!r} scores users, not the landing action of a battery world: "
-                              "use network = 'gru' (what 'auto' picks up to 18 targets) or 'mlp'")
+            raise ConfigError(f"network {cfg.network!r} reads no mission block (slots left, battery) and scores "
+                              "users, not the landing action: use network = 'gru' (what 'auto' picks up to 18 "
+                              "targets) or 'mlp'")
         self.network = cfg.network
         self.recurrent = cfg.network != "mlp"
         self.previous_position = cfg.previous_position
@@ -366,6 +377,15 @@ def n_step_return(reward: torch.Tensor, slots: torch.Tensor | None, gamma: float
     return ret, torch.exp(log_g * elapsed)
 
 
+def _last_reward(batch: TensorDict, t: int, gamma: float) -> torch.Tensor:
+    """``[S]``: the discounted reward of a slice's last decision seen from its decision ``t``,
+    ``g^(tau_t + .. + tau_{L-2}) r_{L-1}`` (the part :func:`n_step_return` over ``L - t - 1`` steps leaves
+    out)."""
+    elapsed = batch["slots"][:, t:-1].to(torch.float64).sum(dim=1) if t < batch["reward"].shape[1] - 1 else 0.0
+    return (torch.exp(float(np.log(gamma)) * torch.as_tensor(elapsed)) * batch["reward"][:, -1]).to(
+        batch["reward"].dtype)
+
+
 def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) -> tuple[torch.Tensor, dict]:
     """Double-DQN loss over slices ``[S, L]``, ``n = n_step`` decisions ahead: steps ``burn_in .. L-1-n``
     (each needs the decision ``n`` later inside the slice).
@@ -390,6 +410,19 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
     # (zero) state, and its first decisions, the route out of the standard start, must be trained on
     steps = torch.arange(L - n).expand_as(q_taken)
     trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
+    ends = batch["terminated"][:, L - 1] if "terminated" in batch.keys() else None
+    if ends is not None and bool(ends.any()):
+        # a slice that ends where a finite mission ends: its last n decisions have no bootstrap step, and
+        # need none (nothing is worth anything after the end): targets are their rewards to the end
+        with torch.no_grad():
+            tail_y = torch.stack([n_step_return(batch["reward"][:, t:], batch["slots"][:, t:], cfg.gamma,
+                                                L - t - 1)[0][:, 0] + _last_reward(batch, t, cfg.gamma)
+                                  for t in range(L - n, L)], dim=1)
+        tail_q = q[:, L - n:].gather(-1, batch["action"][:, L - n:].unsqueeze(-1)).squeeze(-1)
+        tail_steps = torch.arange(L - n, L).expand_as(tail_q)
+        tail_trained = ends[:, None] & ((tail_steps >= cfg.burn_in) | batch["episode_start"][:, :1])
+        q_taken, y = torch.cat([q_taken, tail_q], dim=1), torch.cat([y, tail_y], dim=1)
+        trained = torch.cat([trained, tail_trained], dim=1)
     # squared error: its minimiser is the mean target, i.e. Q. The targets here are very noisy (the next
     # observation decides between two values several R apart), and smooth L1 then learns something between
     # the median and the mean, biased differently for stays and moves (docs/dqn.md, "TD loss").
@@ -428,7 +461,8 @@ def make_replay(cfg: DQNConfig) -> ReplayBuffer:
                         sampler=EpisodeSliceSampler(cfg.slice_len), batch_size=cfg.slice_len * cfg.slices_per_batch)
 
 
-SLICE_KEYS = ("features", "action_mask", "action", "reward", "slots", "recurrent_state", "episode_start", "traj")
+SLICE_KEYS = ("features", "action_mask", "action", "reward", "slots", "recurrent_state", "episode_start", "traj",
+              "terminated")
 
 
 def make_opening_replay(cfg: DQNConfig) -> ReplayBuffer:
@@ -513,11 +547,13 @@ class Collector:
             reward = out["uav", "reward"][:, 0, 0]
             slots = out["slots"][:, 0]
             done = out["done"][:, 0]
+            terminated = out["terminated"][:, 0]  # a finite mission's end (no value after it)
             rows.append(TensorDict({"features": feats, "action_mask": self.mask, "action": action,
                                     "reward": reward, "slots": slots, "recurrent_state": self.state,
                                     "episode_start": self.start[:, 0], "traj": self.episode.clone(),
+                                    "terminated": terminated,
                                     ("next", "done"): done.unsqueeze(-1),
-                                    ("next", "truncated"): done.unsqueeze(-1)}, batch_size=[B]))
+                                    ("next", "truncated"): (done & ~terminated).unsqueeze(-1)}, batch_size=[B]))
             if self.opening_len:
                 self._keep_opening(rows[-1])
             self.state = next_state
@@ -526,7 +562,7 @@ class Collector:
             self.mask = out["uav", "action_mask"][:, 0]
             self.elapsed = slots
             self.start = torch.zeros(B, 1, dtype=torch.bool)
-            if done.any():  # truncation: start new episodes in those copies
+            if done.any():  # truncation or the mission's end: start new episodes in those copies
                 reset = self.env.reset(TensorDict({"_reset": done.unsqueeze(-1)}, batch_size=[B]))
                 self.obs = torch.where(done[:, None], reset["uav", "observation"][:, 0], self.obs)
                 self.mask = torch.where(done[:, None], reset["uav", "action_mask"][:, 0], self.mask)

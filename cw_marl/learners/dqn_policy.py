@@ -185,7 +185,7 @@ class GreedyStep(nn.Module):
                              persistent=False)
         # a battery world: while charging (the observation's last entry, the recharge left, > 0) the one legal
         # action is landing's N, not the position
-        self.battery = bool(net.mission)
+        self.battery = net.battery
 
     def forward(self, obs, mask, position, deciding, state, elapsed, previous, first):
         net = self.net
@@ -204,14 +204,15 @@ class GreedyStep(nn.Module):
         return torch.where(deciding, action, keep), q, state, elapsed, previous, first
 
 
-def action_slots(travel: np.ndarray, mission: tuple[float, ...] = ()) -> np.ndarray:
+def action_slots(travel: np.ndarray, mission: tuple[tuple[str, float], ...] = ()) -> np.ndarray:
     """``[N, A]`` slots each action takes from each user: the travel of a move (1 for a stay is set by the
     caller), and on a battery world (``mission`` of :func:`cw_marl.learners.dqn.mission_of`) a last column,
     the recharge's slots (landing)."""
     travel = np.asarray(travel, dtype=np.int64)
-    if not mission:
+    recharge = dict(mission).get("recharge_left")
+    if recharge is None:
         return travel
-    return np.concatenate([travel, np.full((travel.shape[0], 1), int(mission[1]), dtype=np.int64)], axis=1)
+    return np.concatenate([travel, np.full((travel.shape[0], 1), int(recharge), dtype=np.int64)], axis=1)
 
 
 def compiled_step(policy: DQNBatchedPolicy) -> torch.jit.ScriptModule | None:

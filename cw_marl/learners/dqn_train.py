@@ -134,6 +134,11 @@ def resolve_options(config: str | Path | None, flags: dict) -> tuple[str, WorldC
         raise ConfigError(f"share_observations: one team memory needs a fleet, n_uavs >= 2 (got n_uavs = "
                           f"{env.get('n_uavs') or 1})")
     world = make_world(**env, max_slots=cfg.max_slots)
+    if world.horizon is not None and world.horizon > world.max_slots:
+        # a finite mission: training episodes run to its end (its last slots are part of the problem)
+        from dataclasses import replace
+
+        world = replace(world, max_slots=world.horizon)
     if world.n_uavs == 1:  # the config a run of it records ("auto" and the default sizes resolved)
         cfg = cfg.for_world(world)
     if name is None:
@@ -197,11 +202,15 @@ class DQNAlgorithm:
     def __init__(self, world: WorldConfig, cfg: DQNConfig):
         if world.n_uavs != 1:
             raise ConfigError(f"n_uavs must be 1 for the recurrent DQN (it trains one UAV), got {world.n_uavs}")
-        if world.horizon is not None:
-            raise ConfigError("horizon: the recurrent DQN learns the endless mission (its episodes end by truncation, "
-                              "which it bootstraps through); a battery (--battery-slots) it learns")
         self.world, self.cfg = world, cfg.for_world(world)  # "auto" and the default sizes: what the run records
         cfg = self.cfg
+        if world.horizon is not None:  # the replay's slices lie inside one episode: every episode must hold one
+            longest = max(n_max_of(world), world.recharge_slots or 0)
+            if world.horizon < cfg.slice_len * longest:
+                raise ConfigError(f"horizon must be >= slice_len x the longest decision = {cfg.slice_len} x {longest} "
+                                  f"= {cfg.slice_len * longest} slots for the DQN (its replay slices lie inside one "
+                                  f"episode), got {world.horizon}: lengthen the mission or lower --set slice_len "
+                                  "(with burn_in below it)")
         self.online = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
                                activity=(world.activity.p, world.activity.q), mission=mission_of(world))
 
