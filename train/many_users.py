@@ -15,9 +15,10 @@ as a fraction of the bound and of the best per world, each policy's worst world,
 (training speed, parameters, replay bytes, batch-1 decision latency, minutes to 98% of the best evaluation:
 computed when the report is made, from each draw's checkpoint and run folder, also in ``OUT/costs.json``),
 with the figure ``OUT/many_users_bound.png`` (:mod:`cw_marl.viz.many_users_plot`). ``--write-docs`` puts
-all of it into docs/RESULTS.md (section ``many_users``, figure docs/figures/many_users_bound.png); only the
-full study should do that. ``--report-only`` trains and evaluates nothing: it re-renders the report from the
-finished draws of ``--out`` that match the other flags.
+the tables and the figure into docs/RESULTS.md (section ``many_users``, figure
+docs/figures/many_users_bound.png) and the worst worlds and the cost into docs/notes/results_detail.md
+(section ``many_users_detail``); only the full study should do that. ``--report-only`` trains and
+evaluates nothing: it re-renders the report from the finished draws of ``--out`` that match the other flags.
 
     python train/many_users.py --minutes 10 --workers 2              # the study: 15 draws, two at a time
     python train/many_users.py --only 0,3 --minutes 1 --out logs/many_users_smoke   # a smoke run
@@ -47,6 +48,12 @@ from cw_marl.model import draws as world_draws  # noqa: E402
 #: what ``--minutes`` of training counts: one core's CPU minutes (``dqn_train.train(clock="cpu")``), so that
 #: every world gets the same training however busy the shared cores are while the study runs
 TRAIN_CLOCK = "cpu"
+
+#: where ``--write-docs`` puts each policy's worst world and the cost against N (the results page keeps the
+#: tables and the figure), under this heading
+DETAIL_DOC = "notes/results_detail.md"
+DETAIL_TITLE = "Many users: worst worlds and cost against N (issue 14)"
+DETAIL_ANCHOR = "many-users-worst-worlds-and-cost-against-n-issue-14"
 
 #: the planner's episode set starts from seed ``--eval-seed`` + this (its own common random numbers)
 PLANNER_SEED_OFFSET = 1_000_003
@@ -531,8 +538,10 @@ def cost_notes(workers: int) -> str:
         f"{100 * TIME_TO_FRACTION:g}% of the run's best. In full: `cost_notes` in `train/many_users.py`."))
 
 
-def report(results: list[dict], out: Path, figure_link: str | None, workers: int = 1) -> tuple[str, list[dict]]:
-    """The markdown body (the per-world table, fractions, worst worlds, costs, figure) and the costs."""
+def report(results: list[dict], out: Path, figure_link: str | None, workers: int = 1
+           ) -> tuple[str, str, list[dict]]:
+    """The markdown of the results page (the per-world table, the fractions, the figure), of its detail (each
+    policy's worst world, the cost against N), and the costs."""
     costs, missing = [], []
     for r in results:
         c, notes = draw_costs(r, out)
@@ -542,17 +551,17 @@ def report(results: list[dict], out: Path, figure_link: str | None, workers: int
         f"\n![fraction of the bound against N]({figure_link})\n\nEvery policy's mean return over the upper bound "
         f"against N: the mean over each N's worlds (markers) and every world (faint points); dashed: "
         f"{100 * TIME_TO_FRACTION:g}% of the bound.\n")
-    parts = [tables(results, out),
-             "\n### Every policy as a fraction of the bound and of the best\n\n"
-             "Per world, in percent, `fraction of the bound / fraction of the best`: the policy's mean return over "
-             "the upper bound, then over the best of the planner and the baselines (in bold; the planner's ratio is "
-             "paired on its own smaller episode set; the DQN's can exceed 100). Column `bound`: the bound itself. "
-             "95% CIs: `results.csv`.\n\n" + fraction_table(results) + fig,
-             "\n### Each policy's worst world\n\nThe world where the policy's fraction of the best is lowest.\n\n"
-             + worst_worlds(results),
-             "\n### Cost against N\n\n" + cost_table(costs) + "\n" + cost_notes(workers) + "\n"
-             + "".join(f"\n- {n}" for n in missing) + ("\n" if missing else "")]
-    return "".join(parts), costs
+    main = [tables(results, out),
+            "\n### Every policy as a fraction of the bound and of the best\n\n"
+            "Per world, in percent, `fraction of the bound / fraction of the best`: the policy's mean return over "
+            "the upper bound, then over the best of the planner and the baselines (in bold; the planner's ratio is "
+            "paired on its own smaller episode set; the DQN's can exceed 100). Column `bound`: the bound itself. "
+            "95% CIs: `results.csv`.\n\n" + fraction_table(results) + fig]
+    detail = ["\n### Each policy's worst world\n\nThe world where the policy's fraction of the best is lowest.\n\n"
+              + worst_worlds(results),
+              "\n### Cost against N\n\n" + cost_table(costs) + "\n" + cost_notes(workers) + "\n"
+              + "".join(f"\n- {n}" for n in missing) + ("\n" if missing else "")]
+    return "".join(main), "".join(detail), costs
 
 
 def figure(results: list[dict], path: Path) -> Path | None:
@@ -680,16 +689,21 @@ def main() -> None:
             f"per policy, {args.minutes:g} minutes of training per world, default learner settings)"
             + (f"; draws {left_out} had no finished result matching these flags and are left out" if left_out
                else "") + ".\n\n")
-    body, costs = report(results, out, None if fig is None else FIGURE, args.workers)
+    body, detail, costs = report(results, out, None if fig is None else FIGURE, args.workers)
     (out / "costs.json").write_text(json.dumps(costs, indent=2))
-    md = head + body
+    md = head + body + detail
     (out / "results.md").write_text(md)
-    if args.write_docs:
+    if args.write_docs:  # the results page gets the tables and the figure, its detail page the rest
         from cw_marl.viz.results_doc import write_section
 
         docs_body = body if fig is None else body.replace(f"]({FIGURE})", f"](figures/{FIGURE})")
+        link = ("\nEach policy's worst world and the cost against N (training speed, parameters, replay memory, "
+                f"decision latency, minutes to 98% of the best evaluation): [{DETAIL_DOC}]({DETAIL_DOC}"
+                f"#{DETAIL_ANCHOR}).\n")
         write_section(ROOT / "docs" / "RESULTS.md", "many_users",
-                      "## Many users: untuned large worlds (issue 14)\n\n" + head + docs_body)
+                      "## Many users: untuned large worlds (issue 14)\n\n" + head + docs_body + link)
+        write_section(ROOT / "docs" / DETAIL_DOC, "many_users_detail",
+                      f"## {DETAIL_TITLE}\n\n" + head + detail.lstrip("\n"))
     print(md)
     print(f"{len(results)} world(s) in {time.perf_counter() - t0:.0f} s; files in {out}/")
 
