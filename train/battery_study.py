@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -214,16 +215,22 @@ def main() -> None:
     results = [done[k] for k in worlds]
     fig = figure(results, out / "battery_study.png")
     command = "python train/battery_study.py " + " ".join(sys.argv[1:])
-    md = (summary(results, args) + "\n" + table(results)
-          + f"\nMade by `{command}` (gamma {args.gamma}, recharge {args.recharge_slots} slots, {args.episodes} "
-            f"episodes per policy on common random numbers, {args.minutes:g} training CPU-minutes per world, "
-            "default learner settings; baselines inside the return-to-base rule). Figure: "
-            f"`{fig}`.\n")
-    (out / "results.md").write_text(md)
-    print(md)
-    path = write_study_doc(args, md)
-    if path is not None:
-        print(f"wrote section {args.section} of {path}")
+
+    def page(figure_link: str) -> str:
+        return (summary(results, args) + "\n" + table(results)
+                + f"\nMade by `{command}` (gamma {args.gamma}, recharge {args.recharge_slots} slots, "
+                  f"{args.episodes:,} episodes per policy on common random numbers, {args.minutes:g} training "
+                  "CPU-minutes per world, default learner settings; baselines inside the return-to-base rule).\n\n"
+                  f"![each policy's fraction of the battery optimum against the battery]({figure_link})\n")
+
+    (out / "results.md").write_text(page(fig.name))
+    print(page(str(fig)))
+    if args.write_docs:
+        doc = doc_path(args)
+        docs_fig = ROOT / "docs" / "figures" / fig.name
+        docs_fig.write_bytes(fig.read_bytes())
+        path = write_study_doc(args, page(os.path.relpath(docs_fig, doc.parent)))
+        print(f"wrote section {args.section} of {path} and {docs_fig}")
 
 
 if __name__ == "__main__":
