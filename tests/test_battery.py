@@ -316,3 +316,21 @@ def TensorDict_like(S, L, D, g):  # noqa: N802 - a batch of replay slices with r
                        "recurrent_state": torch.zeros(S, L, 1, 8), "episode_start": torch.zeros(S, L, dtype=torch.bool),
                        "is_init": torch.zeros(S, L, 1, dtype=torch.bool), "traj": torch.zeros(S, L, dtype=torch.int64),
                        "terminated": torch.zeros(S, L, dtype=torch.bool)}, batch_size=[S, L])
+
+
+def test_video_frames_of_a_battery_episode_carry_the_battery():
+    """The frames of a battery episode (render_mode rgb_array, cw-marl render) differ from the same state
+    drawn without the battery only in the title line, where the battery is written."""
+    from cw_marl.viz.frames import FrameDrawer
+
+    world = make_world("ring", n_users=4, battery_slots=8)
+    core = BatchedCore(world, 1, np.random.default_rng(0))
+    core.step([[1]])
+    drawer = FrameDrawer(world)
+    with_battery = drawer.draw(core, 1, 0.0, 0.0)
+    from cw_marl.policies.base import belief
+    from cw_marl.viz.episode_recording import layout, uav_xy
+
+    plain = drawer.draw_state(core.user_state[0], uav_xy(core, layout(world)), belief(core)[0, :1], 1, 0.0, 0.0)
+    differ = np.flatnonzero((with_battery != plain).any(axis=(1, 2)))
+    assert differ.size and differ.max() < 0.1 * with_battery.shape[0]  # only the title line at the top

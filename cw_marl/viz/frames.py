@@ -84,13 +84,16 @@ class FrameDrawer:
     def draw(self, core: BatchedCore, slot: int, reward: float, episode_return: float, copy: int = 0) -> np.ndarray:
         """``uint8[H, W, 3]``: copy ``copy`` of ``core`` now, after ``slot`` slots, with the last slot's
         ``reward`` and the ``episode_return`` so far."""
+        battery = (core.battery[copy], core.charging[copy]) if self.world.has_battery else (None, None)
         return self.draw_state(core.user_state[copy], uav_xy(core, self.xy, copy),
-                               belief(core)[copy, : self.memories], slot, reward, episode_return)
+                               belief(core)[copy, : self.memories], slot, reward, episode_return, *battery)
 
     def draw_state(self, user_state: np.ndarray, uavs_xy: np.ndarray, beliefs: np.ndarray, slot: int,
-                   reward: float, episode_return: float) -> np.ndarray:
+                   reward: float, episode_return: float, battery: np.ndarray | None = None,
+                   charging: np.ndarray | None = None) -> np.ndarray:
         """``uint8[H, W, 3]`` from the arrays an episode trace holds: ``user_state [N]``, ``uavs_xy [M, 2]``
-        (drawing coordinates, :func:`~cw_marl.viz.episode_recording.uav_xy`), ``beliefs [memories, N]``."""
+        (drawing coordinates, :func:`~cw_marl.viz.episode_recording.uav_xy`), ``beliefs [memories, N]``;
+        on a battery world each UAV's ``battery [M]`` left and ``charging [M]`` flag (in the title)."""
         N = self.world.n_users
         state = np.asarray(user_state)
         self.users.set_facecolors(np.where(state[:, None] == 1, _hex_rgba(ACTIVE), _hex_rgba(IDLE)))
@@ -99,8 +102,13 @@ class FrameDrawer:
         for k, group in enumerate(self.bars):
             for j, rect in enumerate(group):
                 rect.set_height(float(b[k, j]))
-        self.title.set_text(f"slot {slot:4d}   reward {reward:g}   rewards so far {episode_return:g}   "
-                            f"active users {int(state.sum())}/{N}")
+        text = (f"slot {slot:4d}   reward {reward:g}   rewards so far {episode_return:g}   "
+                f"active users {int(state.sum())}/{N}")
+        if battery is not None:
+            levels = ",".join(f"{int(e)}" + ("+" if c else "") for e, c in
+                              zip(np.ravel(battery), np.ravel(charging), strict=True))
+            text += f"   battery {levels}/{self.world.battery_slots}" + (" (+ charging)" if np.any(charging) else "")
+        self.title.set_text(text)
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
 
@@ -125,6 +133,7 @@ def episode_frames(world: WorldConfig, trace, size: tuple[int, int] = DEFAULT_SI
             last = float(trace.reward[t - 1]) if t else 0.0
             total += last
             beliefs = trace.belief[t] if fleet else trace.belief[t][None]
-            yield drawer.draw_state(trace.user_state[t], trace.uav_xy[t], beliefs, t, last, total)
+            battery = (None, None) if trace.battery is None else (trace.battery[t], trace.charging[t])
+            yield drawer.draw_state(trace.user_state[t], trace.uav_xy[t], beliefs, t, last, total, *battery)
     finally:
         drawer.close()
