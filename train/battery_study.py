@@ -12,7 +12,8 @@ the paired 95% CI of each fraction of the optimum.
 
 Writes ``OUT/<world>.json`` per finished world (a rerun with the same settings skips it: resumable),
 ``OUT/results.md`` and the figure ``OUT/battery_study.png`` (each policy's fraction of the optimum against
-the battery); ``--write-docs`` puts the table into ``--doc`` (section ``battery_study``).
+the battery); ``--write-docs`` puts the summary and the figure into ``--doc`` (section ``battery_study``) and
+the table into docs/notes/results_detail.md (section ``battery_study_detail``).
 
     python train/battery_study.py --minutes 10 --workers 2                        # the study: 12 worlds
     python train/battery_study.py --only ring3-b2 --minutes 0.5 --out logs/battery_smoke   # a smoke run
@@ -36,11 +37,15 @@ sys.path.insert(0, str(ROOT))
 from cw_marl import registry  # noqa: E402
 from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
 from cw_marl.model.config import make_world  # noqa: E402
-from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_study_doc  # noqa: E402
+from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_section, write_study_doc  # noqa: E402
 
 #: the baselines: compare's default table less the policies that need a solver, a table or a checkpoint
 BASELINES = tuple(n for n in registry.compare_defaults() if n not in ("optimal", "tabular_q", "dqn"))
 LAYOUTS = (("ring", 3), ("ring", 4), ("line", 3), ("line", 4))
+#: where --write-docs puts the table of every world and policy (the doc keeps the summary and the figure)
+DETAIL_DOC = "notes/results_detail.md"
+DETAIL_TITLE = "A battery: every world and policy (issue 33)"
+DETAIL_ANCHOR = "a-battery-every-world-and-policy-issue-33"
 TRAVEL_SLOTS = 2
 
 
@@ -131,10 +136,12 @@ def table(results: list[dict]) -> str:
 def summary(results: list[dict], args: argparse.Namespace) -> str:
     dqn = [r["policies"]["dqn"]["fraction_of_optimal"] for r in results]
     worst = min(results, key=lambda r: r["policies"]["dqn"]["fraction_of_optimal"])
-    best_base = max(max(r["policies"][b]["fraction_of_optimal"] for b in BASELINES) for r in results)
+    best = [max(r["policies"][b]["fraction_of_optimal"] for b in BASELINES) for r in results]
+    above = sum(r["policies"]["dqn"]["fraction_of_optimal"] > b for r, b in zip(results, best, strict=True))
     return (f"The DQN reaches {100 * min(dqn):.2f}-{100 * max(dqn):.2f}% of the exact battery optimum on "
             f"{len(results)} worlds (worst: {worst['world']}); {sum(v >= 0.98 for v in dqn)} of {len(results)} are at "
-            f"or above 98%. The best safe baseline on any world reaches {100 * best_base:.2f}%.\n")
+            f"or above 98%. The best safe baseline of each world reaches {100 * min(best):.2f}-{100 * max(best):.2f}%, "
+            f"below the DQN on {above} of {len(results)}.\n")
 
 
 def figure(results: list[dict], path: Path) -> Path:
@@ -216,21 +223,26 @@ def main() -> None:
     fig = figure(results, out / "battery_study.png")
     command = "python train/battery_study.py " + " ".join(sys.argv[1:])
 
-    def page(figure_link: str) -> str:
-        return (summary(results, args) + "\n" + table(results)
-                + f"\nMade by `{command}` (gamma {args.gamma}, recharge {args.recharge_slots} slots, "
-                  f"{args.episodes:,} episodes per policy on common random numbers, {args.minutes:g} training "
-                  "CPU-minutes per world, default learner settings; baselines inside the return-to-base rule).\n\n"
-                  f"![each policy's fraction of the battery optimum against the battery]({figure_link})\n")
+    made = (f"Made by `{command}` (gamma {args.gamma}, recharge {args.recharge_slots} slots, {args.episodes:,} "
+            f"episodes per policy on common random numbers, {args.minutes:g} training CPU-minutes per world, default "
+            "learner settings; baselines inside the return-to-base rule).\n")
+
+    def page(figure_link: str, table_link: str | None = None) -> str:
+        shown = table(results) if table_link is None else f"Every world and policy: {table_link}.\n"
+        return (summary(results, args) + "\n" + shown + "\n" + made + "\n"
+                + f"![each policy's fraction of the battery optimum against the battery]({figure_link})\n")
 
     (out / "results.md").write_text(page(fig.name))
     print(page(str(fig)))
-    if args.write_docs:
+    if args.write_docs:  # the doc gets the summary and the figure, the notes page the table
         doc = doc_path(args)
         docs_fig = ROOT / "docs" / "figures" / fig.name
         docs_fig.write_bytes(fig.read_bytes())
-        path = write_study_doc(args, page(os.path.relpath(docs_fig, doc.parent)))
-        print(f"wrote section {args.section} of {path} and {docs_fig}")
+        detail = ROOT / "docs" / DETAIL_DOC
+        link = f"[{os.path.relpath(detail, doc.parent)}]({os.path.relpath(detail, doc.parent)}#{DETAIL_ANCHOR})"
+        path = write_study_doc(args, page(os.path.relpath(docs_fig, doc.parent), link))
+        write_section(detail, "battery_study_detail", f"## {DETAIL_TITLE}\n\n" + table(results) + "\n" + made)
+        print(f"wrote section {args.section} of {path}, its table into {detail} and {docs_fig}")
 
 
 if __name__ == "__main__":
