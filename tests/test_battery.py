@@ -334,3 +334,42 @@ def test_video_frames_of_a_battery_episode_carry_the_battery():
     plain = drawer.draw_state(core.user_state[0], uav_xy(core, layout(world)), belief(core)[0, :1], 1, 0.0, 0.0)
     differ = np.flatnonzero((with_battery != plain).any(axis=(1, 2)))
     assert differ.size and differ.max() < 0.1 * with_battery.shape[0]  # only the title line at the top
+
+
+def test_a_learned_fleet_reads_the_battery_lands_and_runs_in_the_envs(tmp_path):
+    """An untrained fleet network (M = 2) on a battery world: the flat head scores landing, the batched
+    policy and the PettingZoo-facing loaded policy (the service's form) fly it legally, charging UAVs
+    continue with the landing action, and the per-target head is refused in one line."""
+    import torch
+
+    import cw_marl
+    from cw_marl.learners.dqn import mission_of
+    from cw_marl.learners.fleet_dqn import FleetDQNConfig, FleetLearner
+    from cw_marl.learners.fleet_train import FleetBatchedPolicy, LoadedFleetPolicy, save_fleet_checkpoint
+
+    world = make_world("ring", n_users=4, n_uavs=2, battery_slots=10, recharge_slots=3, obs_mode="memory",
+                       max_slots=80)
+    cfg = FleetDQNConfig(encoder=16, hidden=16, head=16)
+    torch.manual_seed(2)
+    learner = FleetLearner(4, 2, cfg, travel=world.topology.travel, mission=mission_of(world))
+    assert learner.net.n_actions == 5
+    policy = FleetBatchedPolicy(world, learner.net)
+    core = BatchedCore(world, 32, np.random.default_rng(0))
+    policy.reset(core)
+    charging = 0
+    for _ in range(80):
+        a = policy.act(core)
+        assert (a[core.charging == 1] == 4).all()
+        charging += int(core.charging.sum())
+        core.step(a)
+    assert charging > 0
+    save_fleet_checkpoint(tmp_path / "f.pt", world, cfg, learner)
+    loaded = LoadedFleetPolicy(tmp_path / "f.pt")
+    env = cw_marl.ChaseOrWaitEnv(**loaded.env_config)
+    obs, _ = env.reset(seed=1)
+    loaded.reset()
+    while env.agents:
+        obs, *_ = env.step(loaded.act(obs))  # the env raises on any action outside the mask
+    with pytest.raises(ConfigError, match="per_target"):
+        FleetLearner(4, 2, FleetDQNConfig(q_head="per_target"), travel=world.topology.travel,
+                     mission=mission_of(world))

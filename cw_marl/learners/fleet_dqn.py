@@ -140,11 +140,13 @@ def training_world(world: WorldConfig, max_slots: int) -> WorldConfig:
     return replace(world, obs_mode="memory", max_slots=max_slots)
 
 
-def feature_blocks(n_users: int, n_uavs: int, see_others: bool = False, previous_position: bool = False
-                   ) -> dict[str, slice]:
+def feature_blocks(n_users: int, n_uavs: int, see_others: bool = False, previous_position: bool = False,
+                   mission: tuple[tuple[str, float], ...] = ()) -> dict[str, slice]:
     """Where each part of a UAV's network input lies, in the order :func:`network_features` builds it: the
-    memory-mode ``observation``, the UAV's ``index`` one-hot, then, if on, ``others`` and ``previous``."""
-    sizes = {"observation": ObservationLayout(n_users, "memory").size, "index": n_uavs}
+    memory-mode ``observation`` (with a battery world's mission block at its end,
+    :func:`cw_marl.learners.dqn.mission_of`), the UAV's ``index`` one-hot, then, if on, ``others`` and
+    ``previous``."""
+    sizes = {"observation": ObservationLayout(n_users, "memory").size + len(mission), "index": n_uavs}
     if see_others:
         sizes["others"] = n_users
     if previous_position:
@@ -156,8 +158,9 @@ def feature_blocks(n_users: int, n_uavs: int, see_others: bool = False, previous
     return out
 
 
-def feature_size(n_users: int, n_uavs: int, see_others: bool = False, previous_position: bool = False) -> int:
-    return list(feature_blocks(n_users, n_uavs, see_others, previous_position).values())[-1].stop
+def feature_size(n_users: int, n_uavs: int, see_others: bool = False, previous_position: bool = False,
+                 mission: tuple[tuple[str, float], ...] = ()) -> int:
+    return list(feature_blocks(n_users, n_uavs, see_others, previous_position, mission).values())[-1].stop
 
 
 class PreviousPosition:
@@ -169,8 +172,8 @@ class PreviousPosition:
     ``update(obs)`` every slot with the new observations (idempotent for the same ones), ``clear(rows)``
     where episodes restart (after ``update`` with their first observations)."""
 
-    def __init__(self, obs: torch.Tensor):
-        self._position = ObservationLayout.from_size(obs.shape[-1], "memory").position
+    def __init__(self, obs: torch.Tensor, mission: int = 0):
+        self._position = ObservationLayout.from_size(obs.shape[-1] - mission, "memory").position
         self.last = obs[..., self._position].clone()
         self.prev = torch.zeros_like(self.last)
 
@@ -187,7 +190,7 @@ class PreviousPosition:
 
 def network_features(net: FleetQNetwork, obs: torch.Tensor, previous: PreviousPosition) -> torch.Tensor:
     """What ``net`` reads: :func:`fleet_features` then :func:`with_previous`."""
-    return with_previous(net, fleet_features(obs, net.see_others), previous)
+    return with_previous(net, fleet_features(obs, net.see_others, net.mission), previous)
 
 
 def with_previous(net: FleetQNetwork, feats: torch.Tensor, previous: PreviousPosition) -> torch.Tensor:
@@ -196,25 +199,30 @@ def with_previous(net: FleetQNetwork, feats: torch.Tensor, previous: PreviousPos
     return torch.cat([feats, previous.prev], dim=-1) if net.previous_position else feats
 
 
-def uav_features(obs: torch.Tensor, uav: torch.Tensor, n_uavs: int) -> torch.Tensor:
+def uav_features(obs: torch.Tensor, uav: torch.Tensor, n_uavs: int,
+                 mission: tuple[tuple[str, float], ...] = ()) -> torch.Tensor:
     """``[..., D]`` memory-mode observations of single UAVs with indices ``uav [...]`` (of a fleet of
-    ``n_uavs``) -> ``[..., D + n_uavs]`` network inputs: the observation (``k`` in "long ago" units) and the
-    UAV's index one-hot. What one UAV needs to act alone (the policy service's per-UAV sessions)."""
-    lay = ObservationLayout.from_size(obs.shape[-1], "memory")
+    ``n_uavs``) -> ``[..., D + n_uavs]`` network inputs: the observation (``k`` in "long ago" units; a
+    battery world's mission block divided by its scales, ``mission``) and the UAV's index one-hot. What one
+    UAV needs to act alone (the policy service's per-UAV sessions)."""
+    lay = ObservationLayout.from_size(obs.shape[-1] - len(mission), "memory")
     obs = obs.clone()
     obs[..., lay.k_since_seen] = (obs[..., lay.k_since_seen] / K_SCALE).clamp(max=1.0)
+    if mission:
+        obs[..., lay.size:] = obs[..., lay.size:] / torch.tensor([v for _, v in mission], dtype=obs.dtype)
     return torch.cat([obs, torch.nn.functional.one_hot(uav, n_uavs).to(obs.dtype)], dim=-1)
 
 
-def fleet_features(obs: torch.Tensor, see_others: bool = False) -> torch.Tensor:
+def fleet_features(obs: torch.Tensor, see_others: bool = False,
+                   mission: tuple[tuple[str, float], ...] = ()) -> torch.Tensor:
     """``[..., M, D]`` memory-mode observations of the ``M`` UAVs -> ``[..., M, F]`` network inputs: each
     UAV's :func:`uav_features` and, with ``see_others``, how many *other* UAVs hover over or head for each
     user."""
     M, D = obs.shape[-2:]
-    feats = uav_features(obs, torch.arange(M).expand(obs.shape[:-1]), M)
+    feats = uav_features(obs, torch.arange(M).expand(obs.shape[:-1]), M, mission)
     if not see_others:
         return feats
-    pos = obs[..., ObservationLayout.from_size(D, "memory").position]  # [..., M, N]
+    pos = obs[..., ObservationLayout.from_size(D - len(mission), "memory").position]  # [..., M, N]
     return torch.cat([feats, pos.sum(dim=-2, keepdim=True) - pos], dim=-1)
 
 
@@ -224,9 +232,17 @@ class FleetQNetwork(nn.Module):
     ``[..., M, H]``; the weights are shared, the states are not."""
 
     def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0,
-                 travel: np.ndarray | None = None):
+                 travel: np.ndarray | None = None, mission: tuple[tuple[str, float], ...] = ()):
         super().__init__()
         self.n_users, self.n_uavs, self.hidden = n_users, n_uavs, cfg.hidden
+        # a battery world (cw_marl.learners.dqn.mission_of): the mission block is an input, landing (action N)
+        # one more output of the flat head
+        self.mission = tuple((str(k), float(v)) for k, v in mission)
+        self.battery = any(k == "battery_left" for k, _ in self.mission)
+        self.n_actions = n_users + (1 if self.battery else 0)
+        if self.mission and cfg.q_head == "per_target":
+            raise ConfigError("q_head = 'per_target' scores users, not the landing action of a battery world: use "
+                              "q_head = 'flat'")
         # Q = value_scale x the head's output. Adam moves each weight by about lr per step whatever the
         # gradient's size, so an unscaled head needs thousands of steps just to reach values near
         # R / (1 - gamma) (10 at gamma 0.9); in those units the head's outputs are O(1) (a persistent buffer:
@@ -234,7 +250,8 @@ class FleetQNetwork(nn.Module):
         self.register_buffer("value_scale", torch.tensor(float(value_scale)))
         self.see_others = cfg.see_others
         self.previous_position = cfg.previous_position
-        self.encoder = MLP(in_features=feature_size(n_users, n_uavs, cfg.see_others, cfg.previous_position),
+        self.encoder = MLP(in_features=feature_size(n_users, n_uavs, cfg.see_others, cfg.previous_position,
+                                                    self.mission),
                            out_features=cfg.encoder,
                            num_cells=[], activate_last_layer=True, activation_class=nn.ReLU)
         self.gru = nn.GRU(cfg.encoder, cfg.hidden, batch_first=True)
@@ -263,7 +280,7 @@ class FleetQNetwork(nn.Module):
                                        "target": nn.Linear(n_in, cfg.head, bias=False),
                                        "out": nn.Linear(cfg.head, 1)})
         else:
-            self.head = MLP(in_features=cfg.hidden, out_features=n_users + (1 if cfg.dueling else 0),
+            self.head = MLP(in_features=cfg.hidden, out_features=self.n_actions + (1 if cfg.dueling else 0),
                             num_cells=[cfg.head], activation_class=nn.ReLU)
 
     def initial_state(self, batch: int) -> torch.Tensor:
@@ -357,11 +374,11 @@ class FleetLearner(nn.Module):
     per-UAV values unchanged, ``[..., M, 1]``)."""
 
     def __init__(self, n_users: int, n_uavs: int, cfg: FleetDQNConfig, value_scale: float = 1.0,
-                 travel: np.ndarray | None = None):
+                 travel: np.ndarray | None = None, mission: tuple[tuple[str, float], ...] = ()):
         super().__init__()
-        self.net = FleetQNetwork(n_users, n_uavs, cfg, value_scale, travel)
+        self.net = FleetQNetwork(n_users, n_uavs, cfg, value_scale, travel, mission)
         self.kind = cfg.mixer
-        F = feature_size(n_users, n_uavs, cfg.see_others, cfg.previous_position)
+        F = feature_size(n_users, n_uavs, cfg.see_others, cfg.previous_position, mission)
         if cfg.mixer == "vdn":
             self.mixer = VDNMixer(n_agents=n_uavs, device="cpu")
         elif cfg.mixer == "qmix":
@@ -415,7 +432,7 @@ class FleetCollector:
         self.obs = td["uav", "observation"]                   # [B, M, D]
         self.mask = td["uav", "action_mask"]                  # [B, M, N]
         self.state = self.net.initial_state(B)
-        self.previous = PreviousPosition(self.obs)
+        self.previous = PreviousPosition(self.obs, len(self.net.mission))
         self.start = torch.ones(B, dtype=torch.bool)
         self.episode = torch.arange(B, dtype=torch.int64)
         self.next_episode = B

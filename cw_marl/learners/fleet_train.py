@@ -26,7 +26,7 @@ import torch
 from cw_marl.core import BatchedCore
 from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
 from cw_marl.learners import offpolicy
-from cw_marl.learners.dqn import epsilon_at
+from cw_marl.learners.dqn import epsilon_at, mission_of
 from cw_marl.learners.dqn_policy import FORMAT as SINGLE_FORMAT
 from cw_marl.learners.dqn_policy import load_blob, save_checkpoint
 from cw_marl.learners.fleet_dqn import (
@@ -67,6 +67,10 @@ def demonstration(world: WorldConfig, cfg: FleetDQNConfig) -> tuple[object | Non
         rule, _ = getattr(fleet_rules, f"build_{cfg.demonstrator}")(world, cfg.gamma, PolicySettings())
     except PolicyUnavailableError as exc:
         raise ConfigError(f"demonstrator {cfg.demonstrator!r} cannot fly this world: {exc}") from None
+    if world.has_battery:  # a fleet rule knows no battery: it flies inside the return-to-base rule
+        from cw_marl.policies.battery import ReturnToBase
+
+        rule = ReturnToBase(rule, world)
     return rule, round(cfg.demo_share * cfg.batch_envs)
 
 
@@ -85,7 +89,7 @@ class FleetBatchedPolicy:
     def reset(self, core: BatchedCore) -> None:
         check_fleet_world(core.world, self.net.n_users, self.net.n_uavs, "the fleet network")
         self.state = self.net.initial_state(core.batch_size)
-        self.previous = PreviousPosition(torch.from_numpy(core.observations("memory")))
+        self.previous = PreviousPosition(torch.from_numpy(core.observations("memory")), len(self.net.mission))
 
     @torch.no_grad()
     def act(self, core: BatchedCore) -> np.ndarray:
@@ -144,7 +148,8 @@ def load_fleet(path: str | Path, world: WorldConfig | None = None
     if world is None:
         world = trained
     check_fleet_world(world, trained.n_users, int(blob["n_uavs"]), path)
-    learner = FleetLearner(trained.n_users, trained.n_uavs, cfg, value_scale(trained, cfg), world.topology.travel)
+    learner = FleetLearner(trained.n_users, trained.n_uavs, cfg, value_scale(trained, cfg), world.topology.travel,
+                           mission_of(world))
     try:
         learner.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -208,7 +213,7 @@ class LoadedFleetPolicy(LoadedPolicy):
             masks.append(k)
         obs = torch.from_numpy(np.stack(obs))[None]
         if self.previous is None:
-            self.previous = PreviousPosition(obs)
+            self.previous = PreviousPosition(obs, len(self.net.mission))
         self.previous.update(obs)
         q, self.state = self.net.step(network_features(self.net, obs, self.previous), self.state)
         action = greedy(q, torch.from_numpy(np.stack(masks).astype(bool))[None])[0]
@@ -240,12 +245,12 @@ class LoadedFleetPolicy(LoadedPolicy):
             raise ValueError("others: this fleet network (see_others) reads the users the other UAVs hover over "
                              "or fly to; give them per row")
         obs_t = torch.from_numpy(obs)
-        feats = uav_features(obs_t, torch.from_numpy(np.asarray(uav, dtype=np.int64)), self.n_uavs)
+        feats = uav_features(obs_t, torch.from_numpy(np.asarray(uav, dtype=np.int64)), self.n_uavs, self.net.mission)
         if self.net.see_others:  # how many other UAVs hover over or head for each user, as fleet_features
             users = torch.from_numpy(np.stack([np.asarray(u, dtype=np.int64) for u in others]))  # [B, M - 1]
             counts = torch.nn.functional.one_hot(users, self.world.n_users).sum(dim=-2).to(feats.dtype)
             feats = torch.cat([feats, counts], dim=-1)
-        previous = PreviousPosition(obs_t)  # rows without a past: their first slot
+        previous = PreviousPosition(obs_t, len(self.net.mission))  # rows without a past: their first slot
         for i, m in enumerate(memories):
             if m["last"] is not None:
                 previous.last[i], previous.prev[i] = m["last"], m["prev"]
@@ -271,11 +276,12 @@ class FleetAlgorithm:
     kind = "fleet"
 
     def __init__(self, world: WorldConfig, cfg: FleetDQNConfig):
-        if world.has_battery or world.horizon is not None:
-            raise ConfigError("battery_slots and horizon are not learned by the fleet DQN yet (one UAV with a "
-                              "battery: cw-marl train --battery-slots B without --n-uavs)")
+        if world.horizon is not None:
+            raise ConfigError("horizon is not learned by the fleet DQN yet (its slot-level targets bootstrap through "
+                              "every episode end); one UAV learns it: cw-marl train --horizon T without --n-uavs")
         self.world, self.cfg = world, cfg
-        self.online = FleetLearner(world.n_users, world.n_uavs, cfg, value_scale(world, cfg), world.topology.travel)
+        self.online = FleetLearner(world.n_users, world.n_uavs, cfg, value_scale(world, cfg), world.topology.travel,
+                                   mission_of(world))
         self._eps = epsilon_at(cfg, 0)
 
     def start(self, env_seed: int, frames: int) -> None:

@@ -102,11 +102,17 @@ def belief(core: BatchedCore) -> np.ndarray:
     return np.where(seen, b, act.b_H)
 
 
+def target_mask(core: BatchedCore) -> np.ndarray:
+    """``[B, M, N]`` bool: the legal target users (the core's mask without a battery world's landing action,
+    which a target-scoring rule does not score; :class:`~cw_marl.policies.battery.ReturnToBase` lands)."""
+    return core.action_mask()[..., :core.world.n_users].astype(bool)
+
+
 def arrival_slots(core: BatchedCore) -> np.ndarray:
     """``[B, M, N]`` slots from now until a hovering UAV would first collect at each user: 1 to stay,
     the edge's travel slots to fly to a neighbour (0 where the target is not a legal action)."""
     travel = core.world.topology.travel[core.position]  # [B, M, N]
-    mask = core.action_mask().astype(bool)
+    mask = target_mask(core)
     d = np.where(mask, travel, 0)
     b, m = np.indices(core.position.shape)
     d[b, m, core.position] = 1

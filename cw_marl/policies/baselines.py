@@ -6,7 +6,7 @@ import numba
 import numpy as np
 
 from cw_marl.core import BatchedCore
-from cw_marl.policies.base import covered_idle, memory_age
+from cw_marl.policies.base import covered_idle, memory_age, target_mask
 
 
 class AlwaysStay:
@@ -129,7 +129,7 @@ class RoundRobin:
 
     def act_reference(self, core: BatchedCore) -> np.ndarray:
         """:meth:`act` on ``[B, M, N]`` arrays (the readable form of the compiled rule, for tests)."""
-        mask = core.action_mask().astype(bool)
+        mask = target_mask(core)
         age = memory_age(core)
         N = core.world.n_users
         neighbour = mask.copy()

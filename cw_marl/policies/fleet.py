@@ -32,7 +32,7 @@ import numpy as np
 
 from cw_marl.core import BatchedCore
 from cw_marl.model.topology import shortest_travel
-from cw_marl.policies.base import covered_idle, memory_age
+from cw_marl.policies.base import covered_idle, memory_age, target_mask
 
 RULES = ("round_robin", "myopic", "whittle")
 #: stand-in for "never seen" ages in round-robin scores (finite so that ties can be broken by index)
@@ -59,7 +59,7 @@ def round_robin_scores(core: BatchedCore, k_th: int = 0, tie_break: str = "low")
     least ``k_th`` (ages are integers), the threshold rule of eqs. (46)-(47). ``-inf`` where illegal."""
     if tie_break not in ("low", "high"):
         raise ValueError(f"tie_break must be 'low' or 'high', got {tie_break!r}")
-    mask = core.action_mask().astype(bool)
+    mask = target_mask(core)
     N = core.world.n_users
     age = np.minimum(memory_age(core), _NEVER_AGE)
     idx = np.arange(N) * 1e-3

@@ -33,7 +33,7 @@ import numpy as np
 
 from cw_marl.core import BatchedCore
 from cw_marl.model.activity import correlation, forward, stationary_belief
-from cw_marl.policies.base import arrival_slots, belief
+from cw_marl.policies.base import arrival_slots, belief, target_mask
 
 #: beliefs T^k(x) closer than this to b_H are treated as b_H (the index table's last column)
 INDEX_TAIL = 1e-9
@@ -318,7 +318,7 @@ class _IndexPolicy:
         # the covered user: collectable now if active (d = 0), else next slot
         d[b, m, core.position] = 1 - x
         score = self.gamma ** d * self.index_ahead(core, d)
-        mask = core.action_mask().astype(bool)
+        mask = target_mask(core)
         return np.where(mask, score, -np.inf)
 
     def act_from_scores(self, core: BatchedCore) -> np.ndarray:
