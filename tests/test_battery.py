@@ -176,6 +176,8 @@ def test_a_battery_recording_shows_the_battery_and_the_recharges(tmp_path):
     assert b[np.argsort(slots)].ravel().tolist() == battery
     slots, c = _scalars(r, "/recharging")
     assert c[np.argsort(slots)].ravel().tolist() == charging and sum(charging) >= 3
+    slots, b = _scalars(r, "/belief")  # the other series are still there
+    assert np.array_equal(np.sort(slots), np.arange(60)) and b.shape == (60, 4)
     texts = []
     for chunk in r.stream().filter(content="/decisions", has_timeline="slot"):
         texts += [t[0] for t in chunk.to_record_batch().column("TextLog:text").to_pylist()]

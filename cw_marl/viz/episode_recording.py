@@ -278,13 +278,13 @@ def write_recording(world: WorldConfig, trace: EpisodeTrace, path: Path, recordi
             rec.send_columns("world/uav", indexes=[ts],
                              columns=rr.Points2D.columns(positions=trace.uav_xy, radii=np.full(T, 0.08),
                                                          colors=colour))
+            rec.send_columns("belief", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.belief))
         if trace.battery is not None:
             M = trace.battery.shape[1]
             rec.log("battery", rr.SeriesLines(names=[f"UAV {m}" for m in range(M)]), static=True)
             rec.send_columns("battery", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.battery))
             rec.log("recharging", rr.SeriesLines(names=[f"UAV {m}" for m in range(M)]), static=True)
             rec.send_columns("recharging", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.charging))
-            rec.send_columns("belief", indexes=[ts], columns=rr.Scalars.columns(scalars=trace.belief))
         decided = ~np.isnan(trace.q_values).all(axis=1)
         if decided.any():
             rec.send_columns("q_values", indexes=[rr.TimeColumn("slot", sequence=np.flatnonzero(decided))],
