@@ -15,8 +15,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from cw_marl import registry
 from cw_marl.evaluate import Evaluation, paired_ratio
 from cw_marl.model.config import WorldConfig, with_mission
@@ -332,15 +330,13 @@ def versus_optimal(world: WorldConfig, gamma: float, ev: Evaluation, episodes: i
 
     if world.has_battery:  # the battery optimum (cw_marl.solvers.battery), the same cap rule
         policy, sol = registry.battery_optimal_policy(world, gamma, max_users=MAX_EXACT_USERS)
-        cap_error = float(np.max(world.activity.correlation) ** sol.memory_cap)
     else:
         policy, sol = registry.optimal_policy(world, gamma, max_users=MAX_EXACT_USERS, state_budget=state_budget)
-        cap_error = sol.cap_error
     opt = evaluate(world, policy, gamma, episodes=episodes, seed=seed)
     ratio, ci = paired_ratio(ev, opt)
     return {"optimal_value_exact": sol.value_stationary(), "optimal_mean_return": opt.mean_return,
             "ratio_to_optimal": ratio, "ratio_ci95": float(ci), "memory_cap": sol.memory_cap,
-            "cap_error": cap_error}
+            "cap_error": sol.cap_error}
 
 
 def evaluate_checkpoint(path: Path, episodes: int, seed: int = 0):

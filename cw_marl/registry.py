@@ -394,11 +394,11 @@ def make_policy(name: str, world: WorldConfig, gamma: float, settings: PolicySet
     (:class:`PolicyUnavailableError` where it cannot run there). On a battery world a policy that does not
     plan with the battery itself runs inside :class:`~cw_marl.policies.battery.ReturnToBase` (margin 0:
     home only when its own action would strand the UAV)."""
-    policy, detail = spec(name).builder()(world, gamma, settings or PolicySettings())
-    if world.has_battery and not getattr(policy, "respects_battery", False):
-        from cw_marl.policies.battery import ReturnToBase
+    from cw_marl.policies.battery import battery_safe
 
-        policy = ReturnToBase(policy, world)
+    built, detail = spec(name).builder()(world, gamma, settings or PolicySettings())
+    policy = battery_safe(world, built)
+    if policy is not built:
         detail = f"{detail}; returns to base" if detail else "returns to base"
     return policy, detail
 

@@ -80,17 +80,18 @@ def test_the_solver_refuses_worlds_it_cannot_hold_with_the_size():
         solve_battery(make_world("ring", n_users=3), 0.9, 8)
 
 
-def test_the_planner_plans_with_the_battery_and_improves_on_its_safe_base():
+def test_the_planner_plans_with_the_battery_and_improves_on_its_battery_safe():
     """On a battery world the planner's candidates are the mask's (landing included) and its rollouts carry
     the battery: it never strands the UAV, and it beats the return-to-base whittle rule it may plan over."""
+    from cw_marl.policies.battery import battery_safe
     from cw_marl.policies.index import Whittle
-    from cw_marl.policies.planner import RolloutPlanner, safe_base
+    from cw_marl.policies.planner import RolloutPlanner
 
     g = 0.9
     world = make_world("ring", n_users=3, travel_slots=2, battery_slots=8, recharge_slots=3, **USERS)
-    base = safe_base(world, Whittle(g))
+    base = battery_safe(world, Whittle(g))
     planner = RolloutPlanner(world, g, base, rollouts=32, seed=1)
-    ev_base = evaluate(world, safe_base(world, Whittle(g)), g, episodes=600, seed=4)
+    ev_base = evaluate(world, battery_safe(world, Whittle(g)), g, episodes=600, seed=4)
     ev_plan = evaluate(world, planner, g, episodes=600, seed=4)  # raises if an action strands the UAV
     diff, ci = paired_diff(ev_plan, ev_base)
     assert diff > ci

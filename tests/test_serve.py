@@ -2,6 +2,7 @@
 micro-batching (no spinning, the forward pass off the loop)."""
 
 import asyncio
+import contextlib
 import json
 import threading
 import time
@@ -43,21 +44,31 @@ def call(app, method: str, path: str, **kw) -> httpx.Response:
     return asyncio.run(go())
 
 
-@pytest.fixture(scope="module")
-def server():
-    """A real uvicorn server on loopback in a thread (the client speaks HTTP to it)."""
-    app = create_app(ServeSettings(models_dir=MODELS))
+@contextlib.contextmanager
+def running(app):
+    """``app`` served by a real uvicorn server on loopback in a thread (the client speaks HTTP to it); yields
+    its base URL and stops it on exit."""
     port = free_port()
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     th = threading.Thread(target=srv.run, daemon=True)
     th.start()
-    for _ in range(200):
-        if srv.started:
-            break
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}", app
-    srv.should_exit = True
-    th.join(timeout=10)
+    try:
+        for _ in range(200):
+            if srv.started:
+                break
+            time.sleep(0.05)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        srv.should_exit = True
+        th.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def server():
+    """The shipped checkpoints served on loopback (:func:`running`)."""
+    app = create_app(ServeSettings(models_dir=MODELS))
+    with running(app) as url:
+        yield url, app
 
 
 def _first_obs(model: str):
@@ -632,39 +643,27 @@ def test_a_fleet_is_served_one_session_per_uav_and_acts_like_the_evaluators(tmp_
                         ({"model": "fleet2", "uav": -1}, "uav")):
         r = call(app, "POST", "/v1/sessions", json=body)
         assert r.status_code == 422 and field in json.dumps(r.json()), r.text
-    port = free_port()
-    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=srv.run, daemon=True)
-    th.start()
-    try:
-        for _ in range(200):
-            if srv.started:
-                break
-            time.sleep(0.05)
-        with PolicyClient(f"http://127.0.0.1:{port}") as client:
-            remote = client.fleet("fleet2", 2)
-            assert isinstance(remote, RemoteFleet)
-            moves = 0
-            for seed in range(3):
-                obs, _ = env.reset(seed=seed)
-                local.reset()
-                remote.reset()
-                slot = 0
-                while env.agents:
-                    a_local = local.act(obs)
-                    assert remote.act(obs) == a_local, f"seed {seed} slot {slot}"
-                    for m, agent in enumerate(local.agents):
-                        legal = np.asarray(obs[agent]["action_mask"], dtype=bool)
-                        q = np.array([np.nan if v is None else v for v in remote.last_q_values[m]])
-                        assert np.allclose(q[legal], local.last_q_values[m][legal], rtol=0, atol=1e-5)
-                    moves += sum(a != int(np.argmax(obs[a_]["observation"][:4])) for a_, a in a_local.items())
-                    obs, *_ = env.step(a_local)
-                    slot += 1
-            remote.close()
-        assert moves > 0  # the random network flies: the comparison covers flights, not only stays
-    finally:
-        srv.should_exit = True
-        th.join(timeout=10)
+    with running(app) as url, PolicyClient(url) as client:
+        remote = client.fleet("fleet2", 2)
+        assert isinstance(remote, RemoteFleet)
+        moves = 0
+        for seed in range(3):
+            obs, _ = env.reset(seed=seed)
+            local.reset()
+            remote.reset()
+            slot = 0
+            while env.agents:
+                a_local = local.act(obs)
+                assert remote.act(obs) == a_local, f"seed {seed} slot {slot}"
+                for m, agent in enumerate(local.agents):
+                    legal = np.asarray(obs[agent]["action_mask"], dtype=bool)
+                    q = np.array([np.nan if v is None else v for v in remote.last_q_values[m]])
+                    assert np.allclose(q[legal], local.last_q_values[m][legal], rtol=0, atol=1e-5)
+                moves += sum(a != int(np.argmax(obs[a_]["observation"][:4])) for a_, a in a_local.items())
+                obs, *_ = env.step(a_local)
+                slot += 1
+        remote.close()
+    assert moves > 0  # the random network flies: the comparison covers flights, not only stays
     # the evaluators' form, slot by slot on the batched core, fed the same observations
     core_world = make_world(**{k: v for k, v in local.env_config.items() if k != "action_space"})
     core = BatchedCore(core_world, 1, np.random.default_rng(11))
@@ -739,35 +738,23 @@ def test_a_battery_checkpoint_is_served_with_its_battery_state_and_acts_like_loa
     local = cw_marl.load_policy(tmp_path / "battery3.pt")
     env = cw_marl.ChaseOrWaitEnv(**local.env_config)
     app = create_app(ServeSettings(models_dir=tmp_path))
-    port = free_port()
-    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=srv.run, daemon=True)
-    th.start()
-    try:
-        for _ in range(200):
-            if srv.started:
-                break
-            time.sleep(0.05)
-        with PolicyClient(f"http://127.0.0.1:{port}") as client:
-            remote = client.session("battery3")
-            charging_slots = 0
-            for seed in range(3):
-                obs, _ = env.reset(seed=seed)
-                local.reset()
-                remote.reset()
-                while env.agents:
-                    a_local = local.act(obs)
-                    assert remote.act(obs) == a_local
-                    if env.core.charging[0, 0]:
-                        assert a_local["uav_0"] == 3
-                        charging_slots += 1
-                    obs, *_ = env.step(a_local)
-            assert charging_slots > 0
-            sid = client.create_session("battery3")
-            o = obs["uav_0"]["observation"].copy()
-            o[-1] = 2.0  # recharging ...
-            with pytest.raises(PolicyServiceError, match="while charging"):
-                client.act(sid, o.tolist(), [1, 1, 0, 0])  # ... but the mask allows a stay and a move
-    finally:
-        srv.should_exit = True
-        th.join(timeout=10)
+    with running(app) as url, PolicyClient(url) as client:
+        remote = client.session("battery3")
+        charging_slots = 0
+        for seed in range(3):
+            obs, _ = env.reset(seed=seed)
+            local.reset()
+            remote.reset()
+            while env.agents:
+                a_local = local.act(obs)
+                assert remote.act(obs) == a_local
+                if env.core.charging[0, 0]:
+                    assert a_local["uav_0"] == 3
+                    charging_slots += 1
+                obs, *_ = env.step(a_local)
+        assert charging_slots > 0
+        sid = client.create_session("battery3")
+        o = obs["uav_0"]["observation"].copy()
+        o[-1] = 2.0  # recharging ...
+        with pytest.raises(PolicyServiceError, match="while charging"):
+            client.act(sid, o.tolist(), [1, 1, 0, 0])  # ... but the mask allows a stay and a move

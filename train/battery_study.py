@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 from cw_marl import registry  # noqa: E402
 from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
 from cw_marl.model.config import make_world  # noqa: E402
+from cw_marl.model.topology import shortest_travel  # noqa: E402
 from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_section, write_study_doc  # noqa: E402
 
 #: the baselines: compare's default table less the policies that need a solver, a table or a checkpoint
@@ -58,8 +59,8 @@ def study_worlds(args: argparse.Namespace) -> dict[str, dict]:
         p = rng.uniform(0.05, 0.35, N)
         q = p + rng.uniform(0.25, 0.6, N)
         q = np.minimum(q, 0.95)
-        probe = make_world(topology, n_users=N, travel_slots=TRAVEL_SLOTS, battery_slots=10**6)
-        trip = int(probe.slots_to_base().max())
+        travel = make_world(topology, n_users=N, travel_slots=TRAVEL_SLOTS).topology.travel
+        trip = int(shortest_travel(travel)[:, 0].max())  # the longest trip to the base, user 0
         for m in args.multiples:
             out[f"{topology}{N}-b{m}"] = dict(topology=topology, n_users=N, travel_slots=TRAVEL_SLOTS,
                                               p=[round(float(v), 3) for v in p], q=[round(float(v), 3) for v in q],

@@ -461,7 +461,7 @@ class ChaseOrWaitEnv(ParallelEnv, EzPickle):
             elif self._rows[1][m] > 0:
                 k[0] = 1
             else:
-                k[:self._land] = self._neighbour.mask_rows()[2 * z] & core_mask[m, self._targets[z]]
+                k[:self._land] = self._mask_rows[2 * z] & core_mask[m, self._targets[z]]
                 if self._battery:
                     k[self._land] = core_mask[m, N]
             out.append(k)

@@ -377,13 +377,15 @@ def n_step_return(reward: torch.Tensor, slots: torch.Tensor | None, gamma: float
     return ret, torch.exp(log_g * elapsed)
 
 
-def _last_reward(batch: TensorDict, t: int, gamma: float) -> torch.Tensor:
-    """``[S]``: the discounted reward of a slice's last decision seen from its decision ``t``,
-    ``g^(tau_t + .. + tau_{L-2}) r_{L-1}`` (the part :func:`n_step_return` over ``L - t - 1`` steps leaves
-    out)."""
-    elapsed = batch["slots"][:, t:-1].to(torch.float64).sum(dim=1) if t < batch["reward"].shape[1] - 1 else 0.0
-    return (torch.exp(float(np.log(gamma)) * torch.as_tensor(elapsed)) * batch["reward"][:, -1]).to(
-        batch["reward"].dtype)
+def returns_to_end(reward: torch.Tensor, slots: torch.Tensor, gamma: float) -> torch.Tensor:
+    """``[S, L]``: each step's discounted rewards to the end of its slice, eq. 12,
+    ``G_t = r_t + g^tau_t G_{t+1}`` with ``G_{L-1} = r_{L-1}`` (the targets where the slice ends the mission)."""
+    out = torch.empty_like(reward)
+    acc = torch.zeros_like(reward[:, 0])
+    for t in range(reward.shape[1] - 1, -1, -1):
+        acc = reward[:, t] + gamma ** slots[:, t].to(reward.dtype) * acc
+        out[:, t] = acc
+    return out
 
 
 def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) -> tuple[torch.Tensor, dict]:
@@ -415,9 +417,7 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
         # a slice that ends where a finite mission ends: its last n decisions have no bootstrap step, and
         # need none (nothing is worth anything after the end): targets are their rewards to the end
         with torch.no_grad():
-            tail_y = torch.stack([n_step_return(batch["reward"][:, t:], batch["slots"][:, t:], cfg.gamma,
-                                                L - t - 1)[0][:, 0] + _last_reward(batch, t, cfg.gamma)
-                                  for t in range(L - n, L)], dim=1)
+            tail_y = returns_to_end(batch["reward"][:, L - n:], batch["slots"][:, L - n:], cfg.gamma)
         tail_q = q[:, L - n:].gather(-1, batch["action"][:, L - n:].unsqueeze(-1)).squeeze(-1)
         tail_steps = torch.arange(L - n, L).expand_as(tail_q)
         tail_trained = ends[:, None] & ((tail_steps >= cfg.burn_in) | batch["episode_start"][:, :1])

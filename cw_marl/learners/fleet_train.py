@@ -67,10 +67,9 @@ def demonstration(world: WorldConfig, cfg: FleetDQNConfig) -> tuple[object | Non
         rule, _ = getattr(fleet_rules, f"build_{cfg.demonstrator}")(world, cfg.gamma, PolicySettings())
     except PolicyUnavailableError as exc:
         raise ConfigError(f"demonstrator {cfg.demonstrator!r} cannot fly this world: {exc}") from None
-    if world.has_battery:  # a fleet rule knows no battery: it flies inside the return-to-base rule
-        from cw_marl.policies.battery import ReturnToBase
+    from cw_marl.policies.battery import battery_safe
 
-        rule = ReturnToBase(rule, world)
+    rule = battery_safe(world, rule)  # a fleet rule knows no battery: on a battery world it returns to base
     return rule, round(cfg.demo_share * cfg.batch_envs)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -131,8 +131,6 @@ def make_world(topology: str | Topology | dict = "ring", n_users: int | None = N
 def with_mission(world: WorldConfig, horizon: int | None = None, battery_slots: int | None = None,
                  base: int | None = None, recharge_slots: int | None = None) -> WorldConfig:
     """``world`` with a finite mission and/or a battery (validated; the Nones leave a field off)."""
-    from dataclasses import replace
-
     N = world.n_users
     if horizon is not None:
         horizon = check_int("horizon", horizon, 1)

@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-from cw_marl.models import FOLDER as SHIPPED_MODELS
 
 from cw_marl.core import BatchedCore
 from cw_marl.model.activity import forward
 from cw_marl.model.validation import ConfigError, check_int, check_real
+from cw_marl.models import FOLDER as SHIPPED_MODELS
 
 #: The exact optimum is solved on the spot up to this many users by default (ring N = 6 takes ~1 min and
 #: ~1 GiB here); ``max_exact_users`` raises it up to the solver's limit of 8.

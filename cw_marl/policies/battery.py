@@ -92,6 +92,14 @@ class ReturnToBase:
         return np.where(charging, N, out)
 
 
+def battery_safe(world: WorldConfig, policy):
+    """``policy`` inside :class:`ReturnToBase` on a battery world, unless it plans with the battery itself
+    (``respects_battery``); ``policy`` unchanged elsewhere."""
+    if world.has_battery and not getattr(policy, "respects_battery", False):
+        return ReturnToBase(policy, world)
+    return policy
+
+
 class ReturnToBaseBank:
     """A :class:`~cw_marl.policies.base.CandidateBank` whose candidates each run inside :class:`ReturnToBase`
     (a search on a battery world scores the rules as they will run)."""

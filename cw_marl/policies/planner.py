@@ -42,6 +42,7 @@ from cw_marl.core import BatchedCore
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import check_int, check_real
 from cw_marl.policies.base import BatchedPolicy, belief
+from cw_marl.policies.battery import battery_safe
 
 
 def _has_memory(base) -> bool:
@@ -247,15 +248,6 @@ def base_candidate(name: str, gamma: float) -> BatchedPolicy:
     raise ValueError(f"base must be one of {', '.join(BASE_CANDIDATES)}, got {name!r}")
 
 
-def safe_base(world: WorldConfig, base: BatchedPolicy) -> BatchedPolicy:
-    """``base`` inside the return-to-base rule on a battery world (unless it plans with the battery)."""
-    if world.has_battery and not getattr(base, "respects_battery", False):
-        from cw_marl.policies.battery import ReturnToBase
-
-        return ReturnToBase(base, world)
-    return base
-
-
 def best_base(world: WorldConfig, gamma: float, episodes: int, seed: int) -> tuple[str, BatchedPolicy, float]:
     """The best stateless baseline on ``world`` by Monte Carlo return (common random numbers on ``seed``);
     on a battery world each inside the return-to-base rule."""
@@ -263,7 +255,7 @@ def best_base(world: WorldConfig, gamma: float, episodes: int, seed: int) -> tup
 
     best = None
     for name in BASE_CANDIDATES:
-        pol = safe_base(world, base_candidate(name, gamma))
+        pol = battery_safe(world, base_candidate(name, gamma))
         v = evaluate(world, pol, gamma, episodes=episodes, seed=seed).mean_return
         if best is None or v > best[2]:
             best = (name, pol, v)
@@ -279,7 +271,7 @@ def build_planner(world: WorldConfig, gamma: float, settings) -> tuple[RolloutPl
         raise PolicyUnavailableError(f"the planner plans one UAV (n_uavs = {world.n_uavs})")
     name, base, _ = best_base(world, gamma, settings.search_episodes, settings.seed + 1)
     planner = RolloutPlanner(world, gamma, base, seed=settings.seed)
-    latency = decision_latency(RolloutPlanner(world, gamma, safe_base(world, base_candidate(name, gamma)),
+    latency = decision_latency(RolloutPlanner(world, gamma, battery_safe(world, base_candidate(name, gamma)),
                                               seed=settings.seed + 2))
     return planner, (f"rollout of {name}, {planner.rollouts} rollouts x {planner.horizon} slots, "
                      f"{latency * 1e3:.1f} ms/decision (B=1)")

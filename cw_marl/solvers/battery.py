@@ -30,8 +30,8 @@ import numpy as np
 
 from cw_marl.model.config import WorldConfig
 from cw_marl.model.validation import ConfigError, check_int, check_real
-from cw_marl.solvers.belief_mdp import BeliefStateSpace, check_solvable, digit_of
-from cw_marl.solvers.value_iteration import _backup
+from cw_marl.solvers.belief_mdp import BeliefStateSpace, cap_error, check_solvable, digit_of
+from cw_marl.solvers.value_iteration import _backup, sweep_to_tolerance
 
 #: the battery solver's worlds: at most this many users (the issue's N <= 4; the tables grow as E (2K-1)^(N-1))
 MAX_BATTERY_USERS = 4
@@ -113,6 +113,10 @@ class BatterySolution:
     @property
     def memory_cap(self) -> int:
         return self.space.K
+
+    @property
+    def cap_error(self) -> float:
+        return cap_error(self.world, self.space.K)
 
     def value_stationary(self, t: int | None = None) -> float:
         """From the standard start: a full battery, the UAV over its start user, ``x ~ b_H``; with a finite
@@ -219,14 +223,8 @@ def solve_battery(world: WorldConfig, gamma: float, memory_cap: int, horizon: in
     W = np.zeros((E + 1 + pad, N, S, 2))
     policy = np.full((E + 1, N, S, 2), -1, dtype=np.int8)
     out = np.empty((N, S, 2))
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(desc="battery value iteration", unit="sweep", leave=False, disable=None)
-    factor = gamma / (1.0 - gamma)
-    sweeps, bound = 0, np.inf
-    while sweeps < max_sweeps:
+    def sweep() -> float:
         full = W[E + pad].copy()
         delta = 0.0
         for e in range(E + 1):
@@ -234,16 +232,10 @@ def solve_battery(world: WorldConfig, gamma: float, memory_cap: int, horizon: in
             tab.layer(layers, full, out, policy[e], e)
             delta = max(delta, float(np.abs(out - W[e + pad]).max()))
             W[e + pad] = out
-        sweeps += 1
-        bound = factor * delta
-        if bar is not None:
-            bar.set_postfix(bound=f"{bound:.2e}")
-            bar.update()
-        if bound < tolerance:
-            break
-    if bar is not None:
-        bar.close()
-    return BatterySolution(s, float(gamma), W[pad:].copy(), policy, sweeps, float(bound), time.perf_counter() - t0)
+        return delta
+
+    sweeps, bound = sweep_to_tolerance(sweep, gamma, tolerance, max_sweeps, progress, "battery value iteration")
+    return BatterySolution(s, float(gamma), W[pad:].copy(), policy, sweeps, bound, time.perf_counter() - t0)
 
 
 def _backward(world: WorldConfig, tab: _Tables, gamma: float, horizon: int, progress: bool,

@@ -245,6 +245,31 @@ class BeliefMDPSolution:
         return out
 
 
+def sweep_to_tolerance(sweep, gamma: float, tolerance: float, max_sweeps: int, progress: bool = False,
+                       desc: str = "value iteration") -> tuple[int, float]:
+    """Call ``sweep()`` (one sweep, returning the largest change of the values) until the contraction bound
+    ``gamma / (1 - gamma) x change`` on the distance to the fixed point is below ``tolerance`` or
+    ``max_sweeps`` ran, with a progress bar where asked; returns ``(sweeps, bound)``."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc=desc, unit="sweep", leave=False, disable=None)
+    factor = gamma / (1.0 - gamma)
+    sweeps, bound = 0, np.inf
+    while sweeps < max_sweeps:
+        bound = factor * sweep()
+        sweeps += 1
+        if bar is not None:
+            bar.set_postfix(bound=f"{bound:.2e}")
+            bar.update()
+        if bound < tolerance:
+            break
+    if bar is not None:
+        bar.close()
+    return sweeps, float(bound)
+
+
 def solve(world: WorldConfig, gamma: float, memory_cap: int, tolerance: float = 1e-9,
           max_sweeps: int = 100_000, memory_limit_bytes: float = 8 * 2**30,
           policy: np.ndarray | None = None, progress: bool = False) -> BeliefMDPSolution:
@@ -268,25 +293,8 @@ def solve(world: WorldConfig, gamma: float, memory_cap: int, tolerance: float = 
             raise ValueError("policy holds action indices outside [0, degree of the position]")
     sol = BeliefMDPSolution(space, gamma, V, pol, 0, np.inf, 0.0, "policy_evaluation" if fixed else "value_iteration")
     args = sol._args()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(desc="value iteration", unit="sweep", leave=False, disable=None)
-    factor = gamma / (1.0 - gamma)
-    sweeps = 0
-    bound = np.inf
-    while sweeps < max_sweeps:
-        delta = _sweep(V, pol, fixed, *args[:-2], args[-1])
-        sweeps += 1
-        bound = factor * delta
-        if bar is not None:
-            bar.set_postfix(bound=f"{bound:.2e}")
-            bar.update()
-        if bound < tolerance:
-            break
-    if bar is not None:
-        bar.close()
+    sweeps, bound = sweep_to_tolerance(lambda: _sweep(V, pol, fixed, *args[:-2], args[-1]), gamma, tolerance,
+                                       max_sweeps, progress, "value iteration")
     sol.sweeps = sweeps
     sol.error_bound = float(bound)
     sol.solve_seconds = time.perf_counter() - t0
