@@ -101,6 +101,9 @@ class DQNConfig(OffPolicyConfig):
     head: int | None = None               # None: the network's own (64, the belief network 32)
     user_model: bool = False              # per_user only: each user's belief now and on arrival, b_H and
                                           # lambda = q - p as inputs (the model the planner knows; networks.py)
+    value_unit: bool = False              # belief only: the head learns Q in units of R / (1 - gamma) and the
+                                          # loss is measured in them, so worlds of every gamma and reward train
+                                          # one network on one scale (the universal network, learners/universal.py)
 
     def __post_init__(self) -> None:
         # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
@@ -137,6 +140,11 @@ class DQNConfig(OffPolicyConfig):
         if self.user_model and self.network == "belief":
             raise ConfigError("user_model: the belief network always has the users' model as inputs; leave "
                               "user_model out (false)")
+        if not isinstance(self.value_unit, bool):
+            raise ConfigError(f"value_unit must be true or false, got {self.value_unit!r}")
+        if self.value_unit and self.network not in ("belief", "auto"):
+            raise ConfigError(f"value_unit = true needs network = 'belief' (its head is the one that reads the "
+                              f"discount), got network = {self.network!r}")
         if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
@@ -216,10 +224,14 @@ class QNetwork(nn.Module):
 
     def __init__(self, n_users: int, cfg: DQNConfig, obs_mode: str = "local", travel: np.ndarray | None = None,
                  activity: tuple[np.ndarray, np.ndarray] | None = None,
-                 mission: tuple[tuple[str, float], ...] = ()):
+                 mission: tuple[tuple[str, float], ...] = (), reward: float = 1.0):
         super().__init__()
         check_choice("network", cfg.network, NETWORKS)
-        cfg = cfg.resolved(travel)  # "auto" and the default sizes, from the world's travel (DQNConfig.for_world)
+        cfg = cfg.resolved(travel)
+        if cfg.value_unit and cfg.network != "belief":
+            raise ConfigError(f"value_unit = true needs network = 'belief', and this world resolves "
+                              f"network = 'auto' to {cfg.network!r}: give network = 'belief'")
+        self.reward = float(reward)  # "auto" and the default sizes, from the world's travel (DQNConfig.for_world)
         self.config = cfg
         self.n_users = n_users
         # a finite mission or a battery world (mission_of): its mission block is an input, and on a battery
@@ -270,7 +282,8 @@ class QNetwork(nn.Module):
                               "(QNetwork(..., activity=(p, q)))")
         self.per_user = PerUserQ(n_users, obs_mode, travel, cfg.encoder, cfg.hidden, cfg.head, cfg.previous_position,
                                  activity if self.user_model else None, cell=cfg.network == "per_user",
-                                 gamma=float(cfg.gamma))
+                                 gamma=float(cfg.gamma),
+                                 value_scale=self.reward / (1.0 - cfg.gamma) if cfg.value_unit else 1.0)
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(
@@ -279,6 +292,19 @@ class QNetwork(nn.Module):
         self.qvalue = QValueModule(action_value_key="action_value", action_mask_key="action_mask",
                                    spec=Categorical(n_users))
         self.greedy = TensorDictSequential(self.values, self.qvalue)
+
+    def on_world(self, world: WorldConfig, gamma: float) -> QNetwork:
+        """This network's layers (shared, not copied: :meth:`PerUserQ.share_layers`) on ``world`` at
+        discount ``gamma``: the world's travel, users and reward and the discount are its inputs. Only the
+        per-user networks run on another world; ``gru`` and ``mlp`` are sized by theirs."""
+        if self.network not in PER_USER:
+            raise ConfigError(f"network {self.network!r} is sized by its world's N; only per_user and belief run "
+                              "on another world")
+        view = QNetwork(world.n_users, replace(self.config, gamma=float(gamma)), world.obs_mode,
+                        travel=world.topology.travel, activity=(world.activity.p, world.activity.q),
+                        mission=mission_of(world), reward=world.reward)
+        view.per_user.share_layers(self.per_user)
+        return view
 
     def greedy_step(self, features: torch.Tensor, action_mask: torch.Tensor, state: torch.Tensor,
                     is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -427,6 +453,9 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
     # observation decides between two values several R apart), and smooth L1 then learns something between
     # the median and the mean, biased differently for stays and moves (docs/dqn.md, "TD loss").
     loss_fn = nn.functional.mse_loss if cfg.loss == "mse" else nn.functional.smooth_l1_loss
+    if cfg.value_unit:  # measured in units of R / (1 - gamma): a world's loss does not grow with its horizon
+        scale = net.per_user.value_scale
+        q_taken, y = q_taken / scale, y / scale
     loss = loss_fn(q_taken[trained], y[trained])
     return loss, {"q_mean": float(q_taken[trained].detach().mean())}
 

@@ -19,6 +19,7 @@ from torch import nn
 
 from cw_marl.core import BatchedCore, ObservationLayout
 from cw_marl.learners.dqn import DQNConfig, QNetwork, features, mission_of, n_max_of
+from cw_marl.learners.networks import PER_USER
 from cw_marl.learners.loaded import LoadedPolicy
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError
@@ -97,17 +98,23 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("n_step", 1)  # and with one-step targets
     learner.setdefault("random_start", 0.0)  # and from the standard start only
     learner.setdefault("user_model", False)  # and without the users' model as inputs
+    learner.setdefault("value_unit", False)  # and with Q-values in reward units
     learner.setdefault("network", "gru")  # and, from before "auto" and the other networks, with the GRU
     learner.setdefault("select_top", 0)  # and without the final selection
     learner.setdefault("select_episodes", 4_000)
     return learner
 
 
-def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: WorldConfig | None = None
-                            ) -> tuple[WorldConfig, DQNConfig, QNetwork]:
+def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: WorldConfig | None = None,
+                            gamma: float | None = None) -> tuple[WorldConfig, DQNConfig, QNetwork]:
     """The checkpoint's world, learner config and network; with ``world``, the network built for that world
     instead (refused in one line where the checkpoint's network cannot run there:
-    :func:`cw_marl.learners.networks.check_world_override`)."""
+    :func:`cw_marl.learners.networks.check_world_override`).
+
+    ``gamma``: the discount the policy acts for. Only a universal checkpoint (a ``universal`` entry,
+    :mod:`cw_marl.learners.universal`) reads it, its network taking the discount as an input (default: its
+    ``learner.gamma``), with a one-line warning where the world or ``gamma`` lies outside its trained range;
+    any other network acts as it was trained, whatever discount it is scored at."""
     trained = make_world(**blob["world"])
     cfg = DQNConfig.from_dict(learner_as_trained(blob["learner"])).for_world(trained)
     if world is None:
@@ -116,8 +123,17 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: 
         from cw_marl.learners.networks import check_world_override
 
         check_world_override(path, cfg.network, trained, world)
+    if "universal" in blob:
+        from dataclasses import replace
+
+        from cw_marl.learners.universal import warn_outside_range
+        from cw_marl.model.validation import check_real
+
+        if gamma is not None:
+            cfg = replace(cfg, gamma=check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True))
+        warn_outside_range(path, blob["universal"], world, cfg.gamma)
     net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
-                   activity=(world.activity.p, world.activity.q), mission=mission_of(world))
+                   activity=(world.activity.p, world.activity.q), mission=mission_of(world), reward=world.reward)
     try:
         net.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
@@ -191,7 +207,10 @@ class GreedyStep(nn.Module):
         net = self.net
         feats = features(obs, elapsed, self.n_max, self.obs_mode, previous if net.previous_position else None,
                          net.mission)
-        action, q, next_state = net.greedy_step(feats, mask, state, first)
+        if net.network in PER_USER:
+            action, q, next_state = self._per_user_step(feats, mask, position, deciding, state, first)
+        else:
+            action, q, next_state = net.greedy_step(feats, mask, state, first)
         state = torch.where(deciding[:, None, None], next_state, state)
         took = torch.where(action == position, torch.ones_like(action), self.travel[position, action])
         elapsed = torch.where(deciding, took, elapsed)
@@ -202,6 +221,23 @@ class GreedyStep(nn.Module):
         if self.battery:
             keep = torch.where(obs[:, -1] > 0, torch.full_like(position, net.n_users), position)
         return torch.where(deciding, action, keep), q, state, elapsed, previous, first
+
+
+    def _per_user_step(self, feats, mask, position, deciding, state, first):
+        """``net.greedy_step`` of a per-user network in chunks of about :data:`PER_USER_CHUNK_ROWS` (copy,
+        user) rows: the same numbers per copy, and faster at large ``N`` and batch, since a chunk's tensors
+        stay in cache (1,000 copies of N = 128 in one pass took 2.6 times as long a row as 250)."""
+        net = self.net
+        step = max(1, PER_USER_CHUNK_ROWS // net.n_users)
+        if feats.shape[0] <= step:
+            return net.greedy_step(feats, mask, state, first)
+        parts = [net.greedy_step(*args) for args in zip(feats.split(step), mask.split(step), state.split(step),
+                                                          first.split(step), strict=True)]
+        return tuple(torch.cat(x) for x in zip(*parts, strict=True))
+
+
+#: (copy, user) rows of one chunk of a per-user network's batched step (:meth:`GreedyStep._per_user_step`)
+PER_USER_CHUNK_ROWS = 32_768
 
 
 def action_slots(travel: np.ndarray, mission: tuple[tuple[str, float], ...] = ()) -> np.ndarray:
@@ -328,11 +364,13 @@ class LoadedDQNPolicy(LoadedPolicy):
     kind = "dqn"
     format_version = FORMAT_VERSION
 
-    def __init__(self, path: str | Path, world: WorldConfig | None = None):
+    def __init__(self, path: str | Path, world: WorldConfig | None = None, gamma: float | None = None):
         blob = read_checkpoint(path)
         self.path = Path(path)
-        # ``world``: run on another world than the checkpoint's own (per_user checkpoints: any N, any graph)
-        self.world, self.config, self.net = network_from_checkpoint(blob, path, world)
+        # ``world``: run on another world than the checkpoint's own (per_user checkpoints: any N, any graph);
+        # ``gamma``: the discount a universal network acts for (network_from_checkpoint)
+        self.world, self.config, self.net = network_from_checkpoint(blob, path, world, gamma)
+        self.universal = "universal" in blob
         self.uav_world = self.world
         self.env_config = {**self.world.env_kwargs(), "action_space": "target"}
         self.metadata = {k: blob[k] for k in blob if k not in ("model", "target", "optimizer", "rng", "candidates")}

@@ -116,9 +116,32 @@ def load_config(path: str | Path) -> tuple[str, WorldConfig, DQNConfig]:
     return resolve_options(path, {})
 
 
-def resolve_options(config: str | Path | None, flags: dict) -> tuple[str, WorldConfig, DQNConfig]:
+#: the network fields a run started from a checkpoint (``--init``) takes from it: its weights fit only them
+INIT_NETWORK_KEYS = ("network", "encoder", "hidden", "head", "previous_position", "user_model", "value_unit")
+#: what a fine-tuning run (``--init``) changes from the defaults where the [learner] table does not set them:
+#: it starts from a network that already acts well, so little exploration, a lower rate and an early start
+FINE_TUNE = {"eps_start": 0.1, "eps_end": 0.02, "eps_frames": 100_000, "lr": 3e-4, "lr_end": 5e-5,
+             "learning_starts": 10_000}
+
+
+def init_learner(path: str | Path) -> dict:
+    """The learner settings of a run started from ``path``'s weights (:data:`INIT_NETWORK_KEYS` from the
+    checkpoint, :data:`FINE_TUNE`), or a one-line ConfigError where it is not a one-UAV DQN checkpoint."""
+    from cw_marl import checkpoints
+
+    blob = checkpoints.read(path)
+    if checkpoints.FORMATS[blob["format"]].kind != "dqn":
+        raise ConfigError(f"--init: {path} is not a one-UAV DQN checkpoint (cw-marl-dqn)")
+    learner = learner_as_trained(blob["learner"])
+    return {**FINE_TUNE, **{k: learner[k] for k in INIT_NETWORK_KEYS if k in learner}}
+
+
+def resolve_options(config: str | Path | None, flags: dict, init: str | Path | None = None
+                    ) -> tuple[str, WorldConfig, DQNConfig]:
     """The run name, world and learner config of ``cw-marl train``: :class:`TrainDefaults`, then the TOML
-    file ``config``, then ``flags`` (world keywords plus ``gamma`` / ``seed``; ``None`` = not given)."""
+    file ``config``, then ``flags`` (world keywords plus ``gamma`` / ``seed``; ``None`` = not given).
+    ``init``: a checkpoint whose weights the run starts from: its network fields and :data:`FINE_TUNE`
+    come first (a network flag or [learner] key that contradicts them is refused in one line)."""
     defaults = TrainDefaults()
     env = defaults.env()
     learner: dict = {}
@@ -126,6 +149,13 @@ def resolve_options(config: str | Path | None, flags: dict) -> tuple[str, WorldC
     if config is not None:
         name, env_t, learner = read_config(config)
         env.update(env_t)
+    if init is not None:
+        start = init_learner(init)
+        for key in INIT_NETWORK_KEYS:
+            given = flags.get(key) if flags.get(key) is not None else learner.get(key)
+            if given is not None and key in start and given != start[key]:
+                raise ConfigError(f"{key}: --init {init} holds a {key} = {start[key]!r} network, got {given!r}")
+        learner = {**start, **learner}
     given = {k: v for k, v in flags.items() if v is not None}
     for k, v in given.items():  # world keywords of make_world, or learner fields
         (learner if k in LEARNER_FLAGS else env)[k] = v
@@ -147,7 +177,8 @@ def resolve_options(config: str | Path | None, flags: dict) -> tuple[str, WorldC
 
 
 def resolve_training(config: str | Path | None, flags: dict, mixer: str | None = None,
-                     share_observations: bool = False) -> tuple[str, WorldConfig, OffPolicyConfig]:
+                     share_observations: bool = False, init: str | Path | None = None
+                     ) -> tuple[str, WorldConfig, OffPolicyConfig]:
     """What ``cw-marl train`` trains: the run name, the world and the learner config, one UAV's
     (:class:`DQNConfig`, :func:`resolve_options`) or, where the world has ``n_uavs > 1`` or a fleet
     option is given (``mixer``, ``share_observations``), the fleet's (:class:`FleetDQNConfig`).
@@ -160,9 +191,12 @@ def resolve_training(config: str | Path | None, flags: dict, mixer: str | None =
 
     from cw_marl.learners.fleet_dqn import FleetDQNConfig
 
-    name, world, cfg = resolve_options(config, flags)
+    name, world, cfg = resolve_options(config, flags, init)
     if world.n_uavs == 1 and mixer is None and not share_observations:
         return name, world, cfg
+    if init is not None:
+        raise ConfigError(f"--init starts the one-UAV DQN from a checkpoint; this run trains a fleet "
+                          f"(n_uavs = {world.n_uavs})")
     if world.n_uavs < 2:
         raise ConfigError(f"n_uavs: --mixer and --share-observations train a fleet, give --n-uavs >= 2 (got "
                           f"{world.n_uavs})")
@@ -212,7 +246,8 @@ class DQNAlgorithm:
                                   f"episode), got {world.horizon}: lengthen the mission or lower --set slice_len "
                                   "(with burn_in below it)")
         self.online = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
-                               activity=(world.activity.p, world.activity.q), mission=mission_of(world))
+                               activity=(world.activity.p, world.activity.q), mission=mission_of(world),
+                               reward=world.reward)
 
     def start(self, env_seed: int, frames: int) -> None:
         cfg = self.cfg
@@ -255,10 +290,11 @@ class DQNAlgorithm:
 
 def train(world: WorldConfig, cfg: DQNConfig, run: str, logs_dir: str | Path = "logs", minutes: float | None = None,
           resume: bool | str | Path = False, progress: bool = True, out: str | Path | None = None,
-          force: bool = False, reference: bool = False, clock: str = "wall") -> TrainResult:
+          force: bool = False, reference: bool = False, clock: str = "wall", init: str | Path | None = None
+          ) -> TrainResult:
     """Train one UAV in a new run folder ``<logs_dir>/runs/<run>-<time>/`` (or continue one with ``resume``):
     :func:`cw_marl.learners.offpolicy.run` with :class:`DQNAlgorithm`, whose docstring says what each
     argument does. ``reference`` solves the exact optimum for the learning curve (about a minute of CPU at
     N = 4, more at N = 5; ``cw-marl train`` asks for it)."""
     return offpolicy.run(DQNAlgorithm, world, cfg, run, logs_dir=logs_dir, minutes=minutes, resume=resume,
-                         progress=progress, out=out, force=force, reference=reference, clock=clock)
+                         progress=progress, out=out, force=force, reference=reference, clock=clock, init=init)

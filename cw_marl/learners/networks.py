@@ -86,7 +86,7 @@ class PerUserQ(nn.Module):
 
     def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
                  previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None,
-                 cell: bool = True, gamma: float | None = None):
+                 cell: bool = True, gamma: float | None = None, value_scale: float = 1.0):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
@@ -109,6 +109,9 @@ class PerUserQ(nn.Module):
         n_inputs = (N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
                     + (N_DISCOUNT_INPUTS if self.gamma is not None else 0))
         self.n_users = n_users
+        # what the head's output is multiplied by: 1, or R / (1 - gamma) for a network whose head learns
+        # values in units of the largest return (DQNConfig.value_unit: one output scale for every gamma)
+        self.value_scale = float(value_scale)
         self.layout = ObservationLayout(n_users, obs_mode)
         self.n_max = max(1, int(travel.max()))  # features() divides the previous decision's slots by it
         self.previous_position = previous_position
@@ -146,7 +149,7 @@ class PerUserQ(nn.Module):
         seen = torch.where(here, 1.0, seen)
         u = torch.where(here, covered[:, None], u)
         k = torch.where(here, 0.0, k)
-        slots_to = pos @ self.travel                                   # [B, N] from the current position
+        slots_to = self.travel[pos.argmax(dim=-1)]                     # [B, N] from the current position
         travel = slots_to / TRAVEL_SCALE
         inputs = [
             pos,
@@ -184,6 +187,15 @@ class PerUserQ(nn.Module):
             z = layer(z)
         return z.squeeze(-1)
 
+    def share_layers(self, other: PerUserQ) -> None:
+        """Use ``other``'s layers (the same parameter objects, not copies): this network then computes
+        ``other``'s function on its own world (travel, users, discount), and a gradient through either
+        trains both. The universal learner runs one such view per world it trains on."""
+        if self.has_cell != other.has_cell:
+            raise ConfigError("share_layers: both networks must be of the same kind (with or without the cell)")
+        for name in ("encoder", "head") + (("cell",) if self.has_cell else ("embed",)):
+            setattr(self, name, getattr(other, name))
+
     def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """``T^k(b) = lambda^k (b - b_H) + b_H`` (eqs. 2-3) per user, ``k >= 0`` slots (``0 < lambda < 1``:
         the model has ``q > p``): :func:`cw_marl.model.activity.forward` on tensors, inside the network."""
@@ -219,7 +231,7 @@ class PerUserQ(nn.Module):
         else:  # the belief (an input) is the user's sufficient statistic: no recurrence to learn
             h_all = self.embed(embed)                                  # [S, L, N, E]
         pooled = torch.cat([h_all.mean(dim=2), h_all.amax(dim=2)], dim=-1)  # [S, L, 2H]
-        q = self.score(h_all, pooled, x)                               # [S, L, N]
+        q = self.score(h_all, pooled, x) * self.value_scale            # [S, L, N]
         mems = torch.stack(mems, dim=1)
         next_state = torch.cat([h_all, mems], dim=-1) if self.has_cell else mems
         if single:

@@ -164,12 +164,16 @@ def check_minutes(minutes: float | None) -> None:
 def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir: str | Path = "logs",
         minutes: float | None = None, resume: bool | str | Path = False, progress: bool = True,
         out: str | Path | None = None, force: bool = False, reference: bool = False,
-        clock: str = "wall") -> TrainResult:
+        clock: str = "wall", init: str | Path | None = None) -> TrainResult:
     """Train ``algo_cls(world, cfg)`` in a run folder (module docstring) and return what it did.
 
     ``resume``: ``True`` continues the latest run called ``name``; a path or folder name continues that run.
     ``out``: publish ``best.pt`` there at the end (refused up front where it exists, unless ``force``).
     ``reference``: compute the learning curve's reference line (:func:`reference_line`).
+    ``init``: start from this checkpoint's weights (fine-tuning, ``cw-marl train --init``; its network must
+    be the one ``cfg`` builds, e.g. the universal network's belief network on any world). The run evaluates
+    them before its first update, so its ``best.pt`` is never worse than where it started (on the
+    evaluation episodes).
     """
     from cw_marl.learners.runs import check_publish_target
 
@@ -192,6 +196,11 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
     frames = slots = updates = 0
     best = -math.inf
     candidates: list[dict] = []  # the select_top best-evaluated networks so far, best first (remember)
+    if init is not None:
+        if resume:
+            raise ConfigError("--init starts a new run from a checkpoint's weights; --resume continues a run: "
+                              "give one of them")
+        load_init(algo, target, init)
     if resume:
         run_dir = find_run(name if resume is True else resume, logs_dir)
         last_path = run_dir / "last.pt"
@@ -254,11 +263,10 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         nonlocal eval_return, eval_ci, best, seconds_per_episode, evaluated_at
         algo.online.eval()
         c = now()
-        ev = evaluate(world, algo.greedy_policy(algo.online), cfg.gamma, episodes=cfg.eval_episodes,
-                      seed=EVAL_SEED, batch_size=min(cfg.eval_episodes, 4096))
+        mean, ci = score(algo, algo.online, cfg.eval_episodes, EVAL_SEED)
         seconds_per_episode = (now() - c) / cfg.eval_episodes
         algo.online.train()
-        eval_return, eval_ci, evaluated_at = ev.mean_return, ev.ci95, frames
+        eval_return, eval_ci, evaluated_at = mean, ci, frames
         if cfg.select_top:
             remember(candidates, cfg.select_top, algo.online, eval_return, frames, updates)
         if eval_return > best or not best_path.exists():
@@ -276,6 +284,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
 
     stopped: BaseException | None = None
     try:
+        if init is not None:  # where the weights start: best.pt is at least this
+            evaluation()
         try:
             while frames < cfg.total_frames:
                 # --- the budget: stop while the final evaluation and the selection still fit
@@ -362,7 +372,38 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
                        curve, ref, info["cpu_seconds"])
 
 
+def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
+    """``algo.online`` and ``target`` from the checkpoint ``path``'s weights (``cw-marl train --init``), or a
+    one-line :class:`ConfigError`: not a checkpoint of this learner, or weights of another network."""
+    from cw_marl import checkpoints
+
+    blob = checkpoints.read(path)
+    fmt = checkpoints.FORMATS[blob["format"]]
+    if fmt.kind != "dqn" or algo.kind != "dqn":
+        raise ConfigError(f"--init: {path} is a {fmt.kind} checkpoint; --init starts the one-UAV DQN from a "
+                          f"cw-marl-dqn checkpoint (this run trains {algo.kind!r})")
+    try:
+        algo.online.load_state_dict(blob["model"], strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ConfigError(f"--init: {path}'s weights do not fit this run's network ({first}); a gru or mlp "
+                          "network fits only its own N, the per_user and belief networks any world") from None
+    target.load_state_dict(algo.online.state_dict())
+
+
 # --------------------------------------------------------------------------------- the final selection
+def score(algo: Algorithm, module: nn.Module, episodes: int, seed: int) -> tuple[float, float]:
+    """``module``'s evaluation: ``(mean, ci95)`` of its greedy policy's return on ``algo.world`` (common
+    random numbers from ``seed``), or the algorithm's own ``score`` where it has one (the universal learner
+    scores a set of worlds in units of ``R / (1 - gamma)``)."""
+    own = getattr(algo, "score", None)
+    if own is not None:
+        return own(module, episodes, seed)
+    ev = evaluate(algo.world, algo.greedy_policy(module), algo.cfg.gamma, episodes=episodes, seed=seed,
+                  batch_size=min(episodes, 4096))
+    return ev.mean_return, ev.ci95
+
+
 def weights_of(module: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
@@ -391,16 +432,15 @@ def select_best(algo: Algorithm, candidates: list[dict], run_dir: Path, name: st
     favours a network that was lucky on those, and on more episodes the order changes (docs/dqn.md,
     "The final selection"). The candidates are re-scored on new episodes, so the choice is not scored on
     the episodes that made it."""
-    cfg, world = algo.cfg, algo.world
+    cfg = algo.cfg
     scratch = copy_network(algo.online)
     scratch.eval()
     rows = []
     for c in candidates:
         scratch.load_state_dict(c["weights"])
-        ev = evaluate(world, algo.greedy_policy(scratch), cfg.gamma, episodes=cfg.select_episodes,
-                      seed=SELECT_SEED, batch_size=min(cfg.select_episodes, 4096))
+        mean, ci = score(algo, scratch, cfg.select_episodes, SELECT_SEED)
         rows.append({"frames": c["frames"], "updates": c["updates"], "eval_return": c["eval_return"],
-                     "select_return": ev.mean_return, "select_ci95": ev.ci95})
+                     "select_return": mean, "select_ci95": ci})
     best = max(range(len(rows)), key=lambda i: rows[i]["select_return"])
     scratch.load_state_dict(candidates[best]["weights"])
     chosen = rows[best]
