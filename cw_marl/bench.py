@@ -549,3 +549,85 @@ def bench_bound(draw_ids: tuple[int, ...] = BOUND_DRAWS) -> dict:
     out["setup"] = ("cw_marl.bounds.api.upper_bounds with its defaults (coupled: window 8, memory 48) on the "
                     "many-users draws; seconds: wall clock per bound (the machine may be shared)")
     return out
+
+
+def replay_bytes(world, cfg) -> dict:
+    """What the one-UAV DQN's replay holds at ``world`` with ``cfg`` when full: bytes per stored decision
+    (measured on a collected row: features, mask, recurrent state and the rest), times ``replay_frames``,
+    plus the episode openings (``opening_replay`` slices of ``slice_len``)."""
+    from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
+    from cw_marl.learners.dqn import SLICE_KEYS, Collector, QNetwork, n_max_of
+
+    net = QNetwork(world.n_users, cfg, world.obs_mode, travel=world.topology.travel,
+                   activity=(world.activity.p, world.activity.q), reward=world.reward)
+    policy, _ = net.exploring(cfg)
+    env = ChaseOrWaitTorchEnv(batch_size=4, seed=0, world=world, decision_level=True)
+    rows = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode).collect(2)
+    per_row = rows.bytes() / rows.numel()
+    per_opening_row = rows.select(*SLICE_KEYS).bytes() / rows.numel()
+    total = per_row * cfg.replay_frames + per_opening_row * cfg.slice_len * cfg.opening_replay * bool(cfg.opening_slices)
+    return {"bytes_per_decision": round(per_row), "replay_gib": round(total / 2**30, 2),
+            "replay_frames": cfg.replay_frames, "opening_replay": cfg.opening_replay if cfg.opening_slices else 0}
+
+
+def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
+    """The universal network at N = 128 (issue 32): ``episodes`` evaluation episodes of a line of 128 users
+    at gamma 0.99 (the horizon :func:`cw_marl.evaluate.horizon_for` gives, all copies in one batch), one
+    batch-1 greedy slot (the median of ``repeats`` at a decision, through the same step the evaluator and
+    the service run), and the replay's size at N = 128 with the universal recipe and with the belief
+    network's default settings. It times models/universal.pt where it is shipped, else the same network
+    untrained (the time does not depend on the weights; ``model`` says which)."""
+    import tempfile
+    import warnings
+
+    import torch
+
+    from cw_marl import checkpoints
+    from cw_marl.evaluate import evaluate, horizon_for
+    from cw_marl.learners.dqn import DQNConfig
+    from cw_marl.learners.dqn_policy import DQNBatchedPolicy, RecurrentMemory, greedy_step
+    from cw_marl.learners.universal import UniversalAlgorithm, UniversalConfig, representative_world
+    from cw_marl.model.config import make_world
+    from cw_marl.registry import UNIVERSAL_MODEL
+
+    torch.set_num_threads(1)
+    gamma = 0.99
+    world = make_world("line", 128, travel_slots=2, p=0.2, q=0.8)
+    shipped = checkpoints.shipped_models() / UNIVERSAL_MODEL
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        if shipped.is_file():
+            policy, model = checkpoints.load(shipped, world, gamma).batched, str(shipped)
+        else:
+            cfg = UniversalConfig()
+            with tempfile.TemporaryDirectory():
+                net = UniversalAlgorithm(representative_world(cfg), cfg).online.on_world(world, gamma)
+            policy, model = DQNBatchedPolicy(world, net), "untrained (no models/universal.pt)"
+    t0 = time.perf_counter()
+    ev = evaluate(world, policy, gamma, episodes=episodes, seed=0, batch_size=episodes)
+    seconds = time.perf_counter() - t0
+    obs = np.zeros((1, policy.net.per_user.layout.size), dtype=np.float32)
+    obs[0, 0] = 1.0
+    mask = np.zeros((1, world.n_users), dtype=bool)
+    mask[0, :2] = True
+    pos, deciding = np.zeros(1, dtype=np.int64), np.ones(1, dtype=bool)
+    memory = RecurrentMemory.fresh(1, policy.hidden_size, world.n_users, policy.state_shape)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        greedy_step(policy.step, obs, mask, pos, deciding, memory)
+        times.append(time.perf_counter() - t)
+    universal_cfg = UniversalConfig(slice_len=16, burn_in=0, slices_per_batch=96)
+    per_world = DQNConfig(**{**universal_cfg.dqn_config().to_dict(),
+                             "replay_frames": universal_cfg.replay_frames // universal_cfg.pool_worlds,
+                             "opening_replay": universal_cfg.opening_replay // universal_cfg.pool_worlds})
+    pool = replay_bytes(world, per_world)
+    return {"model": model,
+            "evaluation": {"world": "line of 128 users, 2 travel slots, p = 0.2, q = 0.8", "gamma": gamma,
+                           "episodes": episodes, "slots": horizon_for(gamma), "seconds": round(seconds, 1),
+                           "mean_return": round(ev.mean_return, 4)},
+            "batch1_decision_ms": round(1e3 * float(np.median(times)), 3),
+            "batch1_decision_p99_ms": round(1e3 * float(np.quantile(times, 0.99)), 3),
+            "replay_n128_belief_defaults": replay_bytes(world, DQNConfig(gamma=gamma, network="belief").for_world(world)),
+            "replay_n128_universal_pool": {**pool, "replay_gib": round(pool["replay_gib"] * universal_cfg.pool_worlds, 2),
+                                           "note": f"{universal_cfg.pool_worlds} worlds of N = 128 at once, the worst case"}}

@@ -1,0 +1,241 @@
+"""The universal network (issue 32): trained over a range of worlds, run on any world at any discount."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import cw_marl
+from cw_marl import checkpoints, registry
+from cw_marl.cli import main
+from cw_marl.evaluate import evaluate
+from cw_marl.learners import dqn_policy
+from cw_marl.learners.dqn import DQNConfig, QNetwork
+from cw_marl.learners.dqn_policy import RecurrentMemory, greedy_step, save_checkpoint
+from cw_marl.learners.universal import (
+    UniversalConfig,
+    WorldRange,
+    outside_range,
+    train_universal,
+    validation_set,
+)
+from cw_marl.model import make_world
+from cw_marl.model.validation import ConfigError
+
+#: a universal run small enough for a test: 4 worlds of 3-12 users at once, 8 copies each
+TINY = UniversalConfig(batch_envs=32, pool_worlds=4, steps_per_collect=8, slice_len=16, burn_in=0,
+                       slices_per_batch=8, opening_slices=4, opening_replay=64, replay_frames=8192,
+                       learning_starts=768, world_frames=1024, total_frames=3072, eval_every_frames=3072,
+                       eval_episodes=16, validation_worlds=2, validation_max_users=6, n_max=12, max_slots=40,
+                       eps_frames=2000)
+
+
+@pytest.fixture(scope="module")
+def universal_ckpt(tmp_path_factory):
+    res = train_universal(TINY, run="u", logs_dir=tmp_path_factory.mktemp("ulogs"), progress=False)
+    return res.model_path
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_world_range_draws_stay_inside_the_range(seed):
+    r = WorldRange(n_min=3, n_max=40, travel_max=3, gammas=(0.9, 0.99))
+    world, gamma, about = r.draw(np.random.default_rng(seed))
+    assert 3 <= world.n_users <= 40 and about["n_users"] == world.n_users
+    assert 1 <= world.topology.travel.max() <= 3
+    assert gamma in (0.9, 0.99) and about["topology"] in r.topologies
+    assert (world.activity.q > world.activity.p).all()
+    assert outside_range({"n_min": 3, "n_max": 40, "travel_max": 3, "gammas": [0.9, 0.99]}, world, gamma) == []
+
+
+def test_bad_universal_settings_are_refused_naming_the_field():
+    for change, field in (({"batch_envs": 30}, "batch_envs"), ({"learning_starts": 10}, "learning_starts"),
+                          ({"topologies": ("torus",)}, "topologies"), ({"network": "gru"}, "belief"),
+                          ({"n_max": 2}, "n_max"), ({"gammas": (1.0,)}, "gammas")):
+        with pytest.raises(ConfigError, match=field):
+            UniversalConfig(**{**TINY.to_dict(), **change}).validated()
+
+
+def test_a_view_on_another_world_shares_the_layers_and_reads_that_world():
+    cfg = DQNConfig(network="belief", value_unit=True)
+    a = make_world("ring", 5, 2)
+    base = QNetwork(5, cfg, travel=a.topology.travel, activity=(a.activity.p, a.activity.q))
+    b = make_world("complete", 9, 3, reward=2.0)
+    view = base.on_world(b, 0.99)
+    assert {id(p) for p in view.parameters()} == {id(p) for p in base.parameters()}
+    assert view.per_user.gamma == 0.99 and view.per_user.value_scale == pytest.approx(2.0 / 0.01)
+    assert view.per_user.travel.shape == (9, 9)
+    with pytest.raises(ConfigError, match="sized by its world"):
+        QNetwork(5, DQNConfig(network="gru")).on_world(b, 0.9)
+
+
+def test_value_unit_q_values_scale_with_the_reward_and_keep_the_greedy_action(universal_ckpt):
+    # a reward R multiplies every return by R, so the value of every action too; the greedy policy is the same
+    w1 = make_world("line", 12, 2, p=0.1, q=0.9)
+    w2 = make_world("line", 12, 2, p=0.1, q=0.9, reward=3.0)
+    ev = [evaluate(w, cw_marl.load_policy(universal_ckpt, world=w, gamma=0.95).batched, 0.95, episodes=64, seed=3)
+          for w in (w1, w2)]
+    assert ev[1].mean_return == pytest.approx(3.0 * ev[0].mean_return, rel=1e-6)
+
+
+def test_zero_shot_on_any_world_acts_for_the_given_discount(universal_ckpt):
+    world = make_world("geometric", 11, graph_seed=4)
+    pol = cw_marl.load_policy(universal_ckpt, world=world, gamma=0.99)
+    assert pol.gamma == 0.99 and pol.world.n_users == 11
+    assert pol.net.per_user.gamma == 0.99
+    ev = evaluate(world, pol.batched, 0.99, episodes=32, seed=0)
+    assert 0 < ev.mean_return <= 1 / (1 - 0.99)
+    # the default discount is the checkpoint's own learner gamma
+    assert cw_marl.load_policy(universal_ckpt, world=world).gamma == TINY.gamma
+
+
+def test_outside_the_trained_range_it_runs_with_one_warning_per_field(universal_ckpt):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cw_marl.load_policy(universal_ckpt, world=make_world("ring", 20, 6), gamma=0.5)
+    notes = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    assert len(notes) == 3 and all("\n" not in n for n in notes)
+    for field in ("n_users: 20 outside the trained range [3, 12]", "travel_slots: 6", "gamma: 0.5"):
+        assert any(field in n for n in notes), (field, notes)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cw_marl.load_policy(universal_ckpt, world=make_world("ring", 8, 2), gamma=0.95)  # inside: silent
+    with pytest.raises(ConfigError, match="gamma"):
+        cw_marl.load_policy(universal_ckpt, world=make_world("ring", 8, 2), gamma=1.5)
+
+
+def test_chunked_per_user_step_equals_one_pass(universal_ckpt, monkeypatch):
+    world = make_world("ring", 12, 2)
+    pol = cw_marl.load_policy(universal_ckpt, world=world, gamma=0.9).batched
+    B = 37
+    rng = np.random.default_rng(0)
+    pos = rng.integers(0, 12, B)
+    obs = np.zeros((B, pol.net.per_user.layout.size), np.float32)
+    obs[np.arange(B), pos] = 1.0
+    mask = np.zeros((B, 12), bool)
+    mask[np.arange(B), pos] = True
+    mask[np.arange(B), (pos + 1) % 12] = True
+    mask[np.arange(B), (pos - 1) % 12] = True
+    deciding = rng.random(B) < 0.7
+    memory = RecurrentMemory.fresh(B, pol.hidden_size, 12, pol.state_shape)
+    monkeypatch.setattr(dqn_policy, "PER_USER_CHUNK_ROWS", 12 * 5)  # chunks of 5 copies
+    action, q, _ = greedy_step(pol.step, obs, mask, pos, deciding, memory)
+    feats = dqn_policy.features(torch.from_numpy(obs), memory.elapsed, pol.n_max, "local", memory.previous)
+    with torch.no_grad():
+        a_ref, q_ref, _ = pol.net.greedy_step(feats, torch.from_numpy(mask), memory.state, memory.first)
+    assert (action[deciding] == a_ref.numpy()[deciding]).all()
+    assert np.allclose(q, q_ref.numpy(), atol=1e-6)
+
+
+def test_registry_universal_is_the_shipped_model_or_unavailable(universal_ckpt, tmp_path, monkeypatch):
+    world = make_world("line", 10, 1)
+    monkeypatch.setattr(checkpoints, "shipped_models", lambda: tmp_path)
+    with pytest.raises(registry.PolicyUnavailableError, match="universal.pt"):
+        registry.make_policy("universal", world, 0.9, registry.PolicySettings())
+    (tmp_path / registry.UNIVERSAL_MODEL).write_bytes(universal_ckpt.read_bytes())
+    policy, detail = registry.make_policy("universal", world, 0.95, registry.PolicySettings())
+    assert "zero-shot" in detail and policy.net.per_user.gamma == 0.95
+    with pytest.raises(registry.PolicyUnavailableError, match="one UAV"):
+        registry.make_policy("universal", make_world("ring", 6, n_uavs=2), 0.9, registry.PolicySettings())
+
+
+def test_evaluate_and_inspect_fly_the_checkpoint_on_the_given_world(universal_ckpt, tmp_path, capsys):
+    rc = main(["evaluate", "--model", str(universal_ckpt), "--topology", "grid", "--grid", "3x4",
+               "--gamma", "0.95", "--episodes", "64", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["gamma"] == 0.95
+    rc = main(["inspect", "--model", str(universal_ckpt), "--topology", "line", "--n-users", "9", "--gamma", "0.9",
+               "--slots", "20", "--out", str(tmp_path / "u.rrd"), "--json"])
+    assert rc == 0 and (tmp_path / "u.rrd").is_file()
+    rc = main(["evaluate", "--model", str(universal_ckpt), "--topology", "ring", "--n-users", "1", "--json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "n_users" in err[0]
+
+
+def test_train_init_fine_tunes_from_the_weights_and_refuses_what_cannot(universal_ckpt, tmp_path, capsys):
+    from cw_marl.learners.dqn_train import resolve_options, train
+
+    logs = tmp_path / "logs"
+
+    name, world, cfg = resolve_options(None, {"topology": "ring", "n_users": 7, "gamma": 0.95}, init=universal_ckpt)
+    assert cfg.network == "belief" and cfg.value_unit and cfg.eps_start == 0.1
+    small = DQNConfig(**{**cfg.to_dict(), "batch_envs": 16, "learning_starts": 256, "replay_frames": 4096,
+                         "slice_len": 16, "burn_in": 0, "slices_per_batch": 8, "total_frames": 1024,
+                         "eval_every_frames": 512, "eval_episodes": 32, "opening_replay": 64})
+    res = train(world, small, "ft", logs_dir=logs, progress=False, init=universal_ckpt)
+    rows = (res.run_dir / "evaluations.csv").read_text().splitlines()
+    assert rows[1].startswith("0,")  # the starting weights are evaluated before the first update
+    start = float(rows[1].split(",")[4])
+    assert res.best_eval >= start
+    with pytest.raises(ConfigError, match="network"):
+        resolve_options(None, {"topology": "ring", "n_users": 7, "network": "gru"}, init=universal_ckpt)
+    gru_world = make_world("ring", 4, 2)
+    gru = save_checkpoint(tmp_path / "gru.pt", gru_world, DQNConfig(network="gru"), QNetwork(4, DQNConfig()))
+    rc = main(["train", "--init", str(gru), "--topology", "ring", "--n-users", "6", "--minutes", "0.1",
+               "--no-optimum", "--json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--init" in err[0] and "do not fit" in err[0]
+    rc = main(["train", "--init", str(universal_ckpt), "--resume", "--topology", "ring", "--n-users", "6",
+               "--json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "--resume" in err[0]
+
+
+def test_a_universal_run_resumes_where_it_stopped(tmp_path):
+    cfg = UniversalConfig(**{**TINY.to_dict(), "total_frames": 1536, "eval_every_frames": 1536})
+    first = train_universal(cfg, run="r", logs_dir=tmp_path, progress=False)
+    more = UniversalConfig(**{**cfg.to_dict(), "total_frames": 3072})
+    with pytest.raises(ConfigError, match="another env or learner config"):
+        train_universal(more, run="r", logs_dir=tmp_path, progress=False, resume=True)
+    again = train_universal(cfg, run="r", logs_dir=tmp_path, progress=False, resume=True)
+    assert again.run_dir == first.run_dir and again.frames == first.frames  # nothing left to train
+    blob = checkpoints.read(first.model_path)
+    assert blob["universal"]["n_max"] == 12 and blob["world"] == validation_set(cfg)[0][0].env_kwargs()
+
+
+def test_validation_worlds_cover_the_topologies_and_discounts():
+    cfg = UniversalConfig(validation_worlds=6)
+    got = validation_set(cfg)
+    assert {a["topology"] for _, _, a in got} == set(cfg.topologies)
+    assert {g for _, g, _ in got} == set(cfg.gammas)
+    assert all(w.n_users <= cfg.validation_max_users for w, _, _ in got)
+
+
+def test_a_served_universal_session_names_its_world_and_acts_like_load_policy(universal_ckpt, tmp_path):
+    import shutil
+
+    from cw_marl.client import PolicyClient, PolicyServiceError
+    from cw_marl.serve.app import ServeSettings, create_app
+    from tests.test_serve import running
+
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(universal_ckpt, models / "universal.pt")
+    shutil.copy(checkpoints.resolve("ring4_hetero"), models / "ring4_hetero.pt")
+    spec = {"topology": "line", "n_users": 9, "travel_slots": 2, "p": 0.15, "q": 0.85, "gamma": 0.95}
+    local = cw_marl.load_policy(universal_ckpt, world=make_world("line", 9, 2, p=0.15, q=0.85), gamma=0.95)
+    env = cw_marl.ChaseOrWaitEnv(**local.env_config)
+    with running(create_app(ServeSettings(models_dir=models))) as url, PolicyClient(url) as client:
+        assert {m["name"]: m["universal"] for m in client.models()} == {"ring4_hetero": False, "universal": True}
+        remote = client.session("universal", world=spec)
+        obs, _ = env.reset(seed=1)
+        local.reset()
+        for _ in range(30):
+            a = local.act(obs)
+            assert remote.act(obs) == a
+            obs, *_ = env.step(a)
+        for body, field in (({"model": "universal"}, "world"),
+                            ({"model": "universal", "world": {**spec, "n_users": 1}}, "n_users"),
+                            ({"model": "universal", "world": {**spec, "n_users": 600}}, "n_users must be <= 512"),
+                            ({"model": "universal", "world": {**spec, "colour": 1}}, "colour"),
+                            ({"model": "universal", "world": {**spec, "gamma": 1.2}}, "gamma"),
+                            ({"model": "ring4_hetero", "world": spec}, "world")):
+            with pytest.raises(PolicyServiceError) as err:
+                client.request("POST", "/v1/sessions", body)
+            assert err.value.status == 422 and field in str(err.value), (body, str(err.value))
+        out = client.request("POST", "/v1/sessions", {"model": "universal", "world": {**spec, "n_users": 20}})
+        assert len(out["warnings"]) == 1 and out["warnings"][0].startswith("n_users: 20 outside")

@@ -1,0 +1,295 @@
+"""One pretrained network for any world (issue 32): train it, and measure it on worlds it never saw.
+
+    python train/universal.py train --minutes 60              # a run into logs/universal/runs/ (resumable)
+    python train/universal.py train --minutes 60 --resume     # continue the latest run where it stopped
+    python train/universal.py publish                         # its best.pt to models/universal.pt
+    python train/universal.py study --write-docs              # zero-shot on 24 fresh worlds (table, worst world)
+    python train/universal.py versus --write-docs             # against the many-users study's 10-minute DQNs
+
+``train`` runs :func:`cw_marl.learners.universal.train_universal` (:class:`UniversalConfig`'s defaults plus
+``--set KEY=VALUE``) on the wall clock; the training budget of the shipped model is the sum of its runs'
+``seconds`` in ``run.json`` (``publish`` records it in the manifest entry).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from cw_marl import checkpoints, registry  # noqa: E402
+from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
+from cw_marl.learners.universal import (  # noqa: E402
+    RECIPES,
+    TOPOLOGIES,
+    ZERO_SHOT_SEED,
+    UniversalConfig,
+    WorldRange,
+    train_universal,
+)
+from cw_marl.model.validation import parse_settings  # noqa: E402
+from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_study_doc  # noqa: E402
+
+OUT = ROOT / "logs" / "universal"
+#: the recipe of the shipped model: UniversalConfig's defaults with shorter slices (the belief network's
+#: memory is exact, so a slice needs no burn-in) and more of them
+RECIPE = {"slice_len": 16, "burn_in": 0, "slices_per_batch": 96}
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    cfg = UniversalConfig.from_dict({**RECIPE, **parse_settings(args.set)})
+    res = train_universal(cfg, run="universal", logs_dir=args.out, minutes=args.minutes,
+                          resume=args.resume, progress=not args.quiet)
+    print(json.dumps({"run_dir": str(res.run_dir), "frames": res.frames, "updates": res.updates,
+                      "best_eval": res.best_eval, "seconds": res.seconds, "stopped_by": res.stopped_by}))
+
+
+# ------------------------------------------------------------------------------------------- the study
+#: the zero-shot worlds' user counts: 8 with N <= 5 (measured against the exact optimum), 16 up to 128
+ZERO_SHOT_USERS = (3, 4, 5, 3, 4, 5, 4, 5, 8, 12, 16, 24, 32, 48, 64, 96, 128, 128, 20, 40, 80, 100, 64, 10)
+GAMMAS = (0.9, 0.95, 0.99)
+#: the baselines of the many-users study (compare's default table less optimal, tabular_q and dqn) and the
+#: planner's own base
+BASELINES = tuple(n for n in registry.compare_defaults() if n not in ("optimal", "tabular_q", "dqn")) + (
+    "head_for_best",)
+MODEL = ROOT / "models" / "universal.pt"
+
+
+def zero_shot_worlds(seed: int = ZERO_SHOT_SEED) -> list[dict]:
+    """The 24 worlds of the zero-shot study: world ``i`` has ``ZERO_SHOT_USERS[i]`` users (a grid rounds
+    it to rows x cols), topology ``i mod 5``, discount ``i mod 3`` and recipe ``(i // 5) mod 2``, drawn
+    from ``numpy.random.default_rng([seed, i])`` (a seed the training never uses)."""
+    out = []
+    for i, n in enumerate(ZERO_SHOT_USERS):
+        r = WorldRange(n_min=n, n_max=n, topologies=(TOPOLOGIES[i % 5],), gammas=(GAMMAS[i % 3],),
+                       recipes=(RECIPES[(i // 5) % 2],))
+        world, gamma, about = r.draw(np.random.default_rng([seed, i]))
+        out.append({"id": i, "world": world, "gamma": gamma, **about})
+    return out
+
+
+def evaluate_world(w: dict, model: Path, episodes: int, planner_seconds: float, out: Path) -> dict:
+    """The universal network and every baseline and the planner on world ``w``, on common random numbers:
+    the universal network against the best of them (paired CI); with N <= 5 also against the optimum."""
+    path = out / f"world{w['id']}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    world, gamma = w["world"], w["gamma"]
+    settings = registry.PolicySettings(episodes=episodes, seed=0, progress=False).validated()
+    t = time.perf_counter()
+    universal = checkpoints.load(model, world, gamma).batched
+    evals = {"universal": evaluate(world, universal, gamma, episodes=episodes, seed=0)}
+    seconds = {"universal": time.perf_counter() - t}
+    names = list(BASELINES) + (["optimal"] if world.n_users <= 5 else [])
+    for name in names:
+        t = time.perf_counter()
+        policy, _ = registry.make_policy(name, world, gamma, settings)
+        evals[name] = evaluate(world, policy, gamma, episodes=episodes, seed=0)
+        seconds[name] = time.perf_counter() - t
+    # the planner: a time-budgeted set of episodes of its own, every policy again on the same set
+    planner, _ = registry.make_policy("planner", world, gamma, settings)
+    t = time.process_time()
+    first = evaluate(world, planner, gamma, episodes=16, seed=1_000_003, batch_size=16)
+    k = max(1, min(episodes // 16, int(planner_seconds // max(time.process_time() - t, 1e-9))))
+    small = {"planner": first if k == 1 else evaluate(world, planner, gamma, episodes=16 * k, seed=1_000_003,
+                                                      batch_size=16)}
+    small["universal"] = evaluate(world, universal, gamma, episodes=16 * k, seed=1_000_003, batch_size=16)
+    refs = {n: evals[n].mean_return for n in BASELINES}
+    best = max(refs, key=refs.get)
+    r_best, ci_best = paired_ratio(evals["universal"], evals[best])
+    r_plan, ci_plan = paired_ratio(small["universal"], small["planner"])
+    row = {k: v for k, v in w.items() if k != "world"}
+    row.update(world_kwargs=world.env_kwargs(), episodes=episodes, planner_episodes=16 * k,
+               returns={n: [e.mean_return, e.ci95] for n, e in evals.items()},
+               planner=[small["planner"].mean_return, small["planner"].ci95],
+               best_baseline=best, vs_best=[r_best, ci_best], vs_planner=[r_plan, ci_plan],
+               seconds={k: round(v, 2) for k, v in seconds.items()})
+    # the reference: the best of the planner and every baseline (each ratio on its own paired set)
+    row["vs_reference"] = min([r_best, ci_best], [r_plan, ci_plan])
+    if "optimal" in evals:
+        row["vs_optimal"] = list(paired_ratio(evals["universal"], evals["optimal"]))
+    path.write_text(json.dumps(row, indent=1))
+    return row
+
+
+def study_table(rows: list[dict]) -> str:
+    head = ("| world | topology | N | travel | users | gamma | universal | best baseline | universal / best "
+            "| universal / planner | universal / optimum |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for r in rows:
+        u = r["returns"]["universal"]
+        b = r["returns"][r["best_baseline"]]
+        opt = f"{100 * r['vs_optimal'][0]:.2f}% ± {100 * r['vs_optimal'][1]:.2f}" if "vs_optimal" in r else ""
+        lines.append(f"| {r['id']} | {r['topology']} | {r['n_users']} | 1-{r['travel_max']} | {r['recipe']} | "
+                     f"{r['gamma']} | {u[0]:.4f} ± {u[1]:.4f} | {r['best_baseline']} {b[0]:.4f} | "
+                     f"{100 * r['vs_best'][0]:.2f}% ± {100 * r['vs_best'][1]:.2f} | "
+                     f"{100 * r['vs_planner'][0]:.2f}% ± {100 * r['vs_planner'][1]:.2f} | {opt} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def study_summary(rows: list[dict]) -> str:
+    small = [r for r in rows if "vs_optimal" in r]
+    large = [r for r in rows if "vs_optimal" not in r]
+    worst_small = min(small, key=lambda r: r["vs_optimal"][0]) if small else None
+    worst_large = min(large, key=lambda r: r["vs_reference"][0]) if large else None
+    at_best = sum(r["vs_best"][0] + r["vs_best"][1] >= 1.0 and r["vs_planner"][0] + r["vs_planner"][1] >= 1.0
+                  for r in rows)
+    lines = []
+    if small:
+        ok = sum(r["vs_optimal"][0] >= 0.98 for r in small)
+        lines.append(f"- N <= 5: {ok} of {len(small)} worlds at or above 98% of the exact optimum; worst world "
+                     f"{worst_small['id']} ({worst_small['topology']} {worst_small['n_users']}, gamma "
+                     f"{worst_small['gamma']}) at {100 * worst_small['vs_optimal'][0]:.2f}% ± "
+                     f"{100 * worst_small['vs_optimal'][1]:.2f}.")
+    if large:
+        ok = sum(r["vs_reference"][0] >= 0.97 for r in large)
+        lines.append(f"- N > 5: {ok} of {len(large)} worlds at or above 97% of the best of the planner and every "
+                     f"baseline; worst world {worst_large['id']} ({worst_large['topology']} {worst_large['n_users']}, "
+                     f"gamma {worst_large['gamma']}) at {100 * worst_large['vs_reference'][0]:.2f}% ± "
+                     f"{100 * worst_large['vs_reference'][1]:.2f}.")
+    lines.append(f"- At or above the best of the planner and every baseline (within the paired CI): {at_best} of "
+                 f"{len(rows)} worlds.")
+    return "\n".join(lines) + "\n"
+
+
+def cmd_study(args: argparse.Namespace) -> None:
+    if args.write_docs:
+        doc_path(args)
+    out = args.out / "zero_shot"
+    out.mkdir(parents=True, exist_ok=True)
+    worlds = zero_shot_worlds()
+    if args.only:
+        keep = {int(v) for v in args.only.split(",")}
+        worlds = [w for w in worlds if w["id"] in keep]
+    from tqdm import tqdm
+
+    rows = []
+    for w in tqdm(worlds, desc="zero-shot worlds", disable=None):
+        rows.append(evaluate_world(w, args.model, args.episodes, args.planner_seconds, out))
+    md = (study_summary(rows) + "\n" + study_table(rows) + "\n"
+          + f"Command: `python train/universal.py study --write-docs` ({args.episodes:,} episodes a world, seed 0; the "
+          "planner on its own set of 16 x K episodes, K from a CPU budget, every ratio paired on common random "
+          "numbers). Worlds from `zero_shot_worlds()` (seed 4242, never used in training).\n")
+    (out / "results.md").write_text(md)
+    print(md)
+    write_study_doc(args, md)
+
+
+# ------------------------------------------------------------------ against the many-users study's DQNs
+#: the many-users study's worlds (train/many_users.py) with a trained 10-minute DQN
+MANY_USERS = ROOT / "logs" / "many_users"
+VERSUS_DRAWS = (0, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14)
+
+
+def versus_draw(i: int, model: Path, episodes: int, minutes: float, out: Path) -> dict:
+    """Draw ``i`` of the many-users study: the universal network zero-shot, and after ``minutes`` CPU
+    minutes of ``--init`` fine-tuning with the default settings, each against the study's own 10-minute DQN
+    on the same ``episodes`` (seed 0, paired)."""
+    from cw_marl.learners.dqn_train import resolve_options, train
+    from cw_marl.model import draws
+
+    path = out / f"draw{i}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    trained = json.loads((MANY_USERS / f"draw{i}.train.json").read_text())
+    d = draws.draw(i)
+    world, gamma = draws.world(d), d["gamma"]
+    dqn = checkpoints.load(trained["model"]).batched
+    zero = checkpoints.load(model, world, gamma).batched
+    ev_dqn = evaluate(world, dqn, gamma, episodes=episodes, seed=0)
+    ev_zero = evaluate(world, zero, gamma, episodes=episodes, seed=0)
+    flags = {"p": d["p"], "q": d["q"], "gamma": gamma, "topology": d["topology"], "n_users": d["n_users"]}
+    flags.update({"graph_seed": d["graph_seed"]} if d["topology"] == "geometric" else
+                 {"travel_slots": d["travel_slots"]})
+    _, train_world, cfg = resolve_options(None, flags, init=model)
+    res = train(train_world, cfg, f"finetune_draw{i}", logs_dir=out, minutes=minutes, progress=False, init=model,
+                clock="cpu")
+    ev_tuned = evaluate(world, checkpoints.load(res.model_path).batched, gamma, episodes=episodes, seed=0)
+    row = {"draw": i, "topology": d["topology"], "n_users": d["n_users"], "gamma": gamma, "episodes": episodes,
+           "dqn": [ev_dqn.mean_return, ev_dqn.ci95], "zero_shot": [ev_zero.mean_return, ev_zero.ci95],
+           "fine_tuned": [ev_tuned.mean_return, ev_tuned.ci95], "zero_vs_dqn": list(paired_ratio(ev_zero, ev_dqn)),
+           "tuned_vs_dqn": list(paired_ratio(ev_tuned, ev_dqn)), "fine_tune_minutes": minutes,
+           "fine_tune_frames": res.frames, "fine_tune_run": str(res.run_dir)}
+    path.write_text(json.dumps(row, indent=1))
+    return row
+
+
+def versus_report(rows: list[dict], minutes: float) -> str:
+    head = ("| draw | world | gamma | study DQN (10 min) | zero-shot | zero-shot / DQN | after "
+            f"{minutes:g} min --init | fine-tuned / DQN |\n|---|---|---|---|---|---|---|---|\n")
+    lines = [f"| {r['draw']} | {r['topology']} {r['n_users']} | {r['gamma']} | {r['dqn'][0]:.4f} | "
+             f"{r['zero_shot'][0]:.4f} | {100 * r['zero_vs_dqn'][0]:.2f}% ± {100 * r['zero_vs_dqn'][1]:.2f} | "
+             f"{r['fine_tuned'][0]:.4f} | {100 * r['tuned_vs_dqn'][0]:.2f}% ± {100 * r['tuned_vs_dqn'][1]:.2f} |"
+             for r in rows]
+    zero_ok = sum(r["zero_vs_dqn"][0] >= 0.97 for r in rows)
+    tuned_ok = sum(r["tuned_vs_dqn"][0] + r["tuned_vs_dqn"][1] >= 1.0 for r in rows)
+    worst = min(rows, key=lambda r: r["zero_vs_dqn"][0])
+    summary = (f"- Zero-shot at or above 97% of the study's 10-minute DQN on {zero_ok} of {len(rows)} worlds; worst "
+               f"draw {worst['draw']} ({worst['topology']} {worst['n_users']}) at "
+               f"{100 * worst['zero_vs_dqn'][0]:.2f}%.\n"
+               f"- After {minutes:g} CPU minutes of `cw-marl train --init models/universal.pt`: at or above the DQN "
+               f"within the paired CI on {tuned_ok} of {len(rows)} worlds.\n")
+    return summary + "\n" + head + "\n".join(lines) + "\n"
+
+
+def cmd_versus(args: argparse.Namespace) -> None:
+    if args.write_docs:
+        doc_path(args)
+    out = args.out / "versus"
+    out.mkdir(parents=True, exist_ok=True)
+    draws_ = VERSUS_DRAWS if not args.only else tuple(int(v) for v in args.only.split(","))
+    from tqdm import tqdm
+
+    rows = [versus_draw(i, args.model, args.episodes, args.minutes, out)
+            for i in tqdm(draws_, desc="many-users worlds", disable=None)]
+    md = (versus_report(rows, args.minutes) + "\n"
+          + f"Command: `python train/universal.py versus --write-docs` ({args.episodes:,} episodes a world, seed 0, "
+          "paired; the DQNs of `python train/many_users.py`, their checkpoints in logs/many_users/; fine-tuning on "
+          "the CPU clock with the default --init settings).\n")
+    (out / "results.md").write_text(md)
+    print(md)
+    write_study_doc(args, md)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("train", help="train (or --resume) the universal network")
+    p.add_argument("--minutes", type=float, default=60.0)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
+    p = sub.add_parser("study", help="zero-shot on the 24 worlds of zero_shot_worlds()")
+    p.add_argument("--model", type=Path, default=MODEL)
+    p.add_argument("--episodes", type=int, default=2_000)
+    p.add_argument("--planner-seconds", type=float, default=20.0, help="CPU seconds of the planner a world")
+    p.add_argument("--only", default=None, help="comma-separated world ids")
+    p.add_argument("--out", type=Path, default=OUT)
+    add_doc_arguments(p, "universal_zero_shot", "One network for any world: zero-shot on 24 new worlds (issue 32)",
+                      doc="notes/results_detail.md")
+    p.set_defaults(func=cmd_study)
+    p = sub.add_parser("versus", help="zero-shot and fine-tuned against the many-users study's 10-minute DQNs")
+    p.add_argument("--model", type=Path, default=MODEL)
+    p.add_argument("--episodes", type=int, default=4_000)
+    p.add_argument("--minutes", type=float, default=2.0, help="CPU minutes of --init fine-tuning a world")
+    p.add_argument("--only", default=None, help="comma-separated draw ids")
+    p.add_argument("--out", type=Path, default=OUT)
+    add_doc_arguments(p, "universal_versus", "One network for any world: against the many-users DQNs (issue 32)",
+                      doc="notes/results_detail.md")
+    p.set_defaults(func=cmd_versus)
+    args = parser.parse_args(argv)
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()
