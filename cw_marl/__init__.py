@@ -24,14 +24,15 @@ _LAZY = {"ChaseOrWaitEnv": "cw_marl.envs.pettingzoo_env", "make_world": "cw_marl
 _gymnasium_ids.register_when_gymnasium_loads()
 
 
-def load_policy(path, world=None) -> LoadedPolicy:
+def load_policy(path, world=None, gamma=None) -> LoadedPolicy:
     """Load any cw-marl checkpoint, one UAV or a fleet (:func:`cw_marl.checkpoints.load`), from a path or by
     the name of a shipped checkpoint (``load_policy("ring4_hetero")``; models/README.md lists them); ``world`` (a
     ``make_world(...)``) flies it on another world than its own where its network can (a per_user DQN on any
-    N and graph)."""
+    N and graph); ``gamma`` is the discount a universal network acts for (``load_policy("universal",
+    world=make_world("line", 128), gamma=0.99)``: one network for any world, docs/dqn.md)."""
     from cw_marl.checkpoints import load
 
-    return load(path, world)
+    return load(path, world, gamma)
 
 
 def __getattr__(name: str) -> Any:

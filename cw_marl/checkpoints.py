@@ -38,17 +38,20 @@ class Format:
     kind: str        # the registry name of the policy it holds
     loader: str      # "module:Class": (path, world=None) -> LoadedPolicy
     keys: tuple[str, ...] = ("world", "learner", "model")
+    reads_gamma: bool = False  # the loader takes the discount to act for (a universal network reads it)
 
-    def load(self, path: str | Path, world: WorldConfig | None = None) -> LoadedPolicy:
+    def load(self, path: str | Path, world: WorldConfig | None = None, gamma: float | None = None) -> LoadedPolicy:
         module, _, name = self.loader.partition(":")
-        return getattr(importlib.import_module(module), name)(path, world)
+        loader = getattr(importlib.import_module(module), name)
+        return loader(path, world, gamma) if self.reads_gamma else loader(path, world)
 
 
 def _formats() -> dict[str, Format]:
     from cw_marl.learners import dqn_policy, fleet_train
 
     return {f.name: f for f in (
-        Format(dqn_policy.FORMAT, dqn_policy.FORMAT_VERSION, "dqn", "cw_marl.learners.dqn_policy:LoadedDQNPolicy"),
+        Format(dqn_policy.FORMAT, dqn_policy.FORMAT_VERSION, "dqn", "cw_marl.learners.dqn_policy:LoadedDQNPolicy",
+               reads_gamma=True),
         Format(fleet_train.FORMAT, fleet_train.FORMAT_VERSION, "fleet_dqn",
                "cw_marl.learners.fleet_train:LoadedFleetPolicy", ("world", "learner", "model", "n_uavs")),
     )}
@@ -104,12 +107,14 @@ def format_of(path: str | Path) -> Format:
     return FORMATS[read(path)["format"]]
 
 
-def load(path: str | Path, world: WorldConfig | None = None) -> LoadedPolicy:
+def load(path: str | Path, world: WorldConfig | None = None, gamma: float | None = None) -> LoadedPolicy:
     """Any checkpoint as a :class:`~cw_marl.learners.loaded.LoadedPolicy`; ``world`` flies it on another
     world than its own where its network can (a per_user DQN on any N and graph; otherwise refused in one
-    line naming the field). ``path`` may name a shipped checkpoint (:func:`resolve`)."""
+    line naming the field). ``gamma``: the discount to act for, read by a universal network
+    (``models/universal.pt``: the discount is one of its inputs); every other checkpoint acts as trained.
+    ``path`` may name a shipped checkpoint (:func:`resolve`)."""
     path = resolve(path)
-    return format_of(path).load(path, world)
+    return format_of(path).load(path, world, gamma)
 
 
 def world_of(blob: dict) -> WorldConfig:

@@ -175,6 +175,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         out = bench.bench_compare(episodes=2_000 if args.quick else 20_000)
     elif args.target == "bound":
         out = bench.bench_bound(bench.BOUND_DRAWS[:1] if args.quick else bench.BOUND_DRAWS)
+    elif args.target == "universal":
+        out = bench.bench_universal()
     elif args.target == "serve":
         from cw_marl.serve.loadgen import bench_serve
 
@@ -434,11 +436,12 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     # defaults < --config file < explicit flags (the train parser's flags default to None: "not given")
     run, world, cfg = resolve_training(args.config, {k: getattr(args, k) for k in TRAIN_FLAGS}, args.mixer,
-                                       args.share_observations)
+                                       args.share_observations, init=args.init)
     check_minutes(args.minutes)
     try:
         res = fit(world, cfg, args.run or run, minutes=args.minutes, resume=args.resume, out=args.out,
-                  force=args.force, reference=not args.no_optimum, progress=not args.json)
+                  force=args.force, reference=not args.no_optimum, progress=not args.json,
+                  **({} if args.init is None else {"init": args.init}))
     except TrainingError as exc:
         raise CliError(str(exc)) from None
     out = {"run": res.run, "run_dir": str(res.run_dir), "model": str(res.published or res.model_path),
@@ -485,9 +488,10 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
     blob = checkpoints.read(args.model)
     refuse_fleet_checkpoint(args.model, blob["world"], args.n_uavs)
-    policy = checkpoints.load(args.model, world_override(args, blob["world"]))
+    given_gamma = None if args.gamma is None else check_gamma(args.gamma)
+    policy = checkpoints.load(args.model, world_override(args, blob["world"], "universal" in blob), gamma=given_gamma)
     world, batched = policy.world, policy.batched
-    gamma = policy.gamma if args.gamma is None else check_gamma(args.gamma)
+    gamma = policy.gamma if given_gamma is None else given_gamma
     ev = evaluate(world, batched, gamma, episodes=args.episodes, seed=args.seed)
     out = {"model": args.model, "mean_return": ev.mean_return, "ci95": ev.ci95, "episodes": ev.episodes,
            "horizon_slots": ev.horizon, "gamma": gamma, "hit_rate": ev.hit_rate}
@@ -504,24 +508,30 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     emit(out, args.json)
 
 
+#: the world flags' defaults where a command leaves them at None so that a checkpoint's own world shows
+#: through (``inspect`` and ``render`` with ``--model``); with ``--policy`` these apply
+WORLD_DEFAULTS = {"topology": "ring", "p": 0.2, "q": 0.8, "reward": 1.0, "gamma": 0.9}
+
 #: the env flags of ``cw-marl evaluate`` (default None: not given) that override the checkpoint's world
 EVALUATE_WORLD_FLAGS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "n_uavs", *GRAPH_FLAGS,
                         *MISSION_FLAGS)
 
 
-def world_override(args: argparse.Namespace, checkpoint_world: dict):
+def world_override(args: argparse.Namespace, checkpoint_world: dict, universal: bool = False):
     """``cw-marl evaluate --model M [env flags]``: the checkpoint's world with the given flags over it (None
-    where none is given). A new ``--topology`` drops the checkpoint's graph; the world is checked by
-    ``make_world`` (errors name the field) and the network by its loader (a gru/mlp one runs only on
-    its own N)."""
+    where none is given). A new ``--topology`` drops the checkpoint's graph and user count; the world is
+    checked by ``make_world`` (errors name the field) and the network by its loader (a gru/mlp one runs
+    only on its own N). ``universal``: a universal network's own world is only one of its range, so the
+    given flags start from make_world's defaults instead (p = 0.2, q = 0.8 unless given)."""
     from cw_marl.model.config import make_world
 
     given = {k: getattr(args, k) for k in EVALUATE_WORLD_FLAGS if getattr(args, k, None) is not None}
     if not given:
         return None
-    base = dict(checkpoint_world)
-    if "topology" in given:  # another topology: its own default travel slots unless --travel-slots says
-        base.pop("travel_slots", None)
+    base = {} if universal else dict(checkpoint_world)
+    if "topology" in given:  # another topology: its own graph, user count and travel unless the flags say
+        for key in ("travel_slots", "n_users", "edges", "graph_seed", "grid"):
+            base.pop(key, None)
     if "n_users" in given:  # per-user p and q of another N would not fit: scalars stay, lists must be given
         for k in ("p", "q"):
             if k not in given and isinstance(base.get(k), list) and len(set(base[k])) == 1:
@@ -577,9 +587,18 @@ def policy_of(args: argparse.Namespace):
         from cw_marl import checkpoints
         from cw_marl.model.worlds import refuse_fleet_checkpoint
 
-        refuse_fleet_checkpoint(args.model, checkpoints.read(args.model)["world"], args.n_uavs)
-        loaded = checkpoints.load(args.model)  # a learned fleet: every UAV, its route and its memory
-        return loaded.world, loaded.gamma, loaded.batched, Path(args.model).stem
+        blob = checkpoints.read(args.model)
+        refuse_fleet_checkpoint(args.model, blob["world"], args.n_uavs)
+        # a learned fleet: every UAV, its route and its memory; given world flags fly it on that world
+        # where its network can (per_user, belief and the universal network)
+        given_gamma = None if args.gamma is None else check_gamma(args.gamma)
+        loaded = checkpoints.load(args.model, world_override(args, blob["world"], "universal" in blob),
+                                  gamma=given_gamma)
+        gamma = loaded.gamma if given_gamma is None else given_gamma
+        return loaded.world, gamma, loaded.batched, Path(args.model).stem
+    for key, value in WORLD_DEFAULTS.items():  # the flags left unset (None: a --model keeps its own world)
+        if getattr(args, key) is None:
+            setattr(args, key, value)
     from cw_marl import registry
 
     allowed = registry.by_name()
@@ -722,7 +741,8 @@ def cmd_serve(args: argparse.Namespace) -> None:
                 server_header=False)
 
 
-BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo", "compare", "bound")
+BENCH_TARGETS = ("env", "solve", "tabular", "train", "inspect", "serve", "sweep", "ppo", "compare", "bound",
+                 "universal")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -823,6 +843,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per_user only: feed each cell its user's belief, b_H and lambda from p and q "
                         "([learner] user_model; docs/dqn.md)")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="start from a checkpoint's weights (fine-tuning: e.g. models/universal.pt on this world; "
+                        "its network, less exploration and a lower learning rate)")
     p.add_argument("--out", default=None, help="also publish the best checkpoint here at the end (refused if the "
                    "file exists, unless --force); without it the run writes only to logs/runs/<run>-<time>/")
     p.add_argument("--force", action="store_true", help="let --out replace an existing file")
@@ -914,7 +937,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a fleet (--n-uavs > 1) with one team memory (recorded once); default: one memory per UAV")
     p.add_argument("--out", default=None, help="logs/NAME.rrd (several episodes: NAME_ep0.rrd, NAME_ep1.rrd ...)")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_inspect, n_uavs=None)  # None: not given (a checkpoint flies its own fleet size)
+    # None: not given (a checkpoint flies its own world and fleet size; --policy takes WORLD_DEFAULTS)
+    p.set_defaults(func=cmd_inspect, n_uavs=None, topology=None, p=None, q=None, reward=None, gamma=None)
 
     p = sub.add_parser("render", help="one episode of a policy as video frames: an MP4 (or GIF), or the PNG of "
                        "one slot (the frames of render_mode='rgb_array')")
@@ -929,7 +953,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--share-observations", action="store_true",
                    help="a fleet (--n-uavs > 1) with one team memory; default: one memory per UAV")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_render, n_uavs=None)
+    p.set_defaults(func=cmd_render, n_uavs=None, topology=None, p=None, q=None, reward=None, gamma=None)
 
     p = sub.add_parser("sweep", help="a grid of solve/train/evaluate jobs on Ray (or a process pool): one table")
     p.add_argument("--config", required=True, help="sweeps/NAME.toml")

@@ -111,10 +111,15 @@ class PolicyClient:
     def models(self) -> list[dict]:
         return self.request("GET", "/v1/models")
 
-    def create_session(self, model: str, uav: int | None = None) -> str:
-        """A new session of ``model``; ``uav``: which UAV of a fleet model it flies (one session per UAV)."""
+    def create_session(self, model: str, uav: int | None = None, world: dict | None = None) -> str:
+        """A new session of ``model``; ``uav``: which UAV of a fleet model it flies (one session per UAV);
+        ``world``: the world of a universal model's session (make_world's keywords and ``gamma``)."""
         # safe to resend: a lost answer leaves at most an unused session, which expires when idle
-        body = {"model": model} if uav is None else {"model": model, "uav": uav}
+        body: dict = {"model": model}
+        if uav is not None:
+            body["uav"] = uav
+        if world is not None:
+            body["world"] = world
         sid = self.request("POST", "/v1/sessions", body, retry=True)["session_id"]
         self._next_slot[sid] = 0
         return sid
@@ -166,8 +171,9 @@ class PolicyClient:
         self._next_slot.pop(session_id, None)
         self.request("DELETE", f"/v1/sessions/{session_id}")
 
-    def session(self, model: str, agent: str = "uav_0") -> RemotePolicy:
-        return RemotePolicy(self, model, agent)
+    def session(self, model: str, agent: str = "uav_0", world: dict | None = None) -> RemotePolicy:
+        """A served one-UAV model as a policy; ``world`` names a universal model's world (and ``gamma``)."""
+        return RemotePolicy(self, model, agent, world)
 
     def fleet(self, model: str, n_uavs: int) -> RemoteFleet:
         """A served fleet model as one policy for all its UAVs (a session per UAV, one request per slot)."""
@@ -178,15 +184,15 @@ class RemotePolicy:
     """A served policy with the interface of ``cw_marl.load_policy``: ``reset()`` and
     ``act(observations) -> {agent: action}`` on PettingZoo observations."""
 
-    def __init__(self, client: PolicyClient, model: str, agent: str = "uav_0"):
-        self.client, self.model, self.agent = client, model, agent
-        self.session_id: str | None = client.create_session(model)
+    def __init__(self, client: PolicyClient, model: str, agent: str = "uav_0", world: dict | None = None):
+        self.client, self.model, self.agent, self.world = client, model, agent, world
+        self.session_id: str | None = client.create_session(model, world=world)
         self.last_q_values: list | None = None
 
     def reset(self, seed: int | None = None) -> None:
         """A new episode: a fresh session (fresh memory)."""
         self.close()
-        self.session_id = self.client.create_session(self.model)
+        self.session_id = self.client.create_session(self.model, world=self.world)
 
     def act(self, observations: dict) -> dict:
         o = observations[self.agent]

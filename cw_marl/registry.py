@@ -280,6 +280,25 @@ def _planner_dqn(world, gamma, s):
                      f"{latency * 1e3:.1f} ms/decision (B=1)")
 
 
+#: the shipped universal network (``train/universal.py``): one belief network for any world
+UNIVERSAL_MODEL = "universal.pt"
+
+
+def _universal(world, gamma, s):
+    """The shipped universal network (models/universal.pt) on this world, acting for ``gamma``, untrained
+    here; a one-line warning where the world lies outside its trained range."""
+    from cw_marl import checkpoints
+
+    if world.n_uavs != 1:
+        raise PolicyUnavailableError(f"the universal network drives one UAV (n_uavs = {world.n_uavs})")
+    if world.has_battery or world.horizon is not None:
+        raise PolicyUnavailableError("the universal network reads no battery or mission (the belief network)")
+    path = checkpoints.shipped_models() / UNIVERSAL_MODEL
+    if not path.is_file():
+        raise PolicyUnavailableError(f"no {path} (train it: python train/universal.py train, then publish)")
+    return checkpoints.load(path, world, gamma).batched, f"{UNIVERSAL_MODEL}, zero-shot"
+
+
 def _random(world, gamma, s):
     from cw_marl.policies.baselines import RandomPolicy
 
@@ -309,6 +328,8 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
                "rollouts of the best baseline from the exact belief, one-decision lookahead (issue 14)"),
     PolicySpec("planner_dqn", _planner_dqn, ("load",),
                "the planner with this world's DQN checkpoint as its base: one-step improvement on the learner"),
+    PolicySpec("universal", _universal, ("load",),
+               "the shipped universal network (models/universal.pt): any world, no training (issue 32)"),
     PolicySpec("head_for_best", _simple(_head_for_best), (),
                "fly to the user where staying for ever is worth most, and stay (a planner base)"),
     # fleets (issue 15; cw_marl/policies/fleet.py): on a world with n_uavs > 1 the rules above are the

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MODELS = ROOT / "models"
 # the shipped checkpoints the service serves: every one-UAV DQN (compared with load_policy) and the fleets
 # (fleet_ring32_m4 reads the other UAVs' positions: test_the_shipped_see_others_fleet_is_served_with_others)
-SHIPPED = sorted(p.stem for p in MODELS.glob("*.pt") if not p.stem.startswith("fleet_"))
+SHIPPED = sorted(p.stem for p in MODELS.glob("*.pt") if not p.stem.startswith(("fleet_", "universal")))
 SHIPPED_FLEETS = sorted(p.stem for p in MODELS.glob("fleet_*.pt"))
 TOKEN = "s3cret-token-for-tests-0123456789"
 

@@ -24,7 +24,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -55,6 +55,10 @@ class CreateSession(_Body):
     uav: Annotated[int | None, Field(ge=0, le=1023, description=(
         "which UAV of a fleet model this session flies (required for a fleet: one session per UAV); a "
         "single-UAV model takes none or 0"))] = None
+    world: Annotated[dict[str, Any] | None, Field(description=(
+        "a universal model's session (universal in GET /v1/models): the world it flies, make_world's keywords "
+        "(topology or edges, n_users, travel_slots, p, q, reward, graph_seed, grid) and gamma; required there, "
+        "refused elsewhere"))] = None
 
 
 class ActRequest(_Body):
@@ -90,6 +94,8 @@ class SessionCreated(BaseModel):
     model: str
     uav: int
     env_config: dict
+    warnings: list[str] = Field(default_factory=list, description=(
+        "a universal model's session: each field of its world outside the range the model was trained on"))
 
 
 class ModelInfo(BaseModel):
@@ -102,6 +108,9 @@ class ModelInfo(BaseModel):
     n_actions: int
     gamma: float
     reads_others: bool = Field(description="a fleet network with see_others: each act gives 'others'")
+    universal: bool = Field(default=False, description=(
+        "a universal network: a session names its world (POST /v1/sessions 'world'), and env_config, "
+        "observation_size, n_actions and gamma here are those of its own example world"))
 
 
 class Health(BaseModel):
@@ -338,9 +347,9 @@ def create_app(settings: ServeSettings | None = None) -> FastAPI:
     @app.post(f"/{API_VERSION}/sessions", response_model=SessionCreated, status_code=201,
               responses={404: {"description": "unknown model"}, 429: {"description": "session limit reached"}})
     async def create_session(body: CreateSession):
-        sess = store.create(body.model, body.uav)
-        return {"session_id": sess.id, "model": sess.model, "uav": sess.uav,
-                "env_config": store.models[sess.model].env_config}
+        sess = store.create(body.model, body.uav, body.world)
+        return {"session_id": sess.id, "model": body.model, "uav": sess.uav,
+                "env_config": store.models[sess.model].env_config, "warnings": store.last_warnings}
 
     @app.delete(f"/{API_VERSION}/sessions/{{session_id}}", response_model=Deleted,
                 responses={404: {"description": "session expired or unknown"}})

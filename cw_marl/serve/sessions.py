@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import json
 import operator
 import re
 import secrets
@@ -71,6 +72,8 @@ class Served:
         self._check = ObservationChecker(self.world)  # one per model: its layout and legal targets once
         # a DQN's greedy step traced with TorchScript: one GIL release per forward pass, not one per torch call
         self.compiled = bool(getattr(policy, "compile_for_serving", lambda: False)())
+        self.universal = bool(getattr(policy, "universal", False))  # sessions name their world (for_world)
+        self.warnings: list[str] = []  # a universal model's per-world variant: where it lies outside the range
 
     def check(self, observation, action_mask) -> tuple[np.ndarray, np.ndarray, int, bool]:
         return self._check(observation, action_mask)
@@ -306,6 +309,39 @@ class ModelBatcher:
                 p.future.set_result(out)
 
 
+#: separates a universal model's name from the world of its per-world variant in the store's model names
+WORLD_SEP = "@"
+#: the most distinct worlds the universal models of one service hold at once
+MAX_WORLDS = 64
+#: the largest N a universal model's session may name (its evaluation cost grows with N)
+MAX_SERVED_USERS = 512
+#: what a universal model's session may name: make_world's keywords of one UAV's world, and the discount
+WORLD_KEYS = ("topology", "n_users", "travel_slots", "p", "q", "reward", "edges", "graph_seed", "grid", "gamma")
+
+
+def world_of_request(world: dict):
+    """The world and discount a universal model's session names, checked like the command line's
+    (``make_world``: a 422 naming the field), with ``n_users <= MAX_SERVED_USERS`` and one UAV."""
+    from cw_marl.model.config import make_world
+    from cw_marl.model.validation import check_real
+
+    unknown = sorted(set(world) - set(WORLD_KEYS))
+    if unknown:
+        raise ServiceError(422, f"world: unknown key(s) {unknown}; allowed: {list(WORLD_KEYS)}")
+    kw = {k: v for k, v in world.items() if k != "gamma"}
+    try:
+        gamma = check_real("gamma", world.get("gamma", 0.9), 0.0, 1.0, low_open=True, high_open=True)
+        if isinstance(kw.get("edges"), str):
+            raise ValueError("edges: a list of [i, j, travel_slots] edges (no file names)")
+        built = make_world(**kw)
+    except (ValueError, TypeError) as exc:
+        raise ServiceError(422, f"world: {exc}") from None
+    if built.n_users > MAX_SERVED_USERS:
+        raise ServiceError(422, f"world: n_users must be <= {MAX_SERVED_USERS} for a served universal model, "
+                                f"got {built.n_users}")
+    return built, gamma
+
+
 class SessionStore:
     """Sessions with a maximum count and idle expiry."""
 
@@ -315,6 +351,7 @@ class SessionStore:
         self.max_sessions = max_sessions
         self.idle_seconds = idle_seconds
         self.sessions: dict[str, Session] = {}
+        self.last_warnings: list[str] = []  # of the latest create(): a universal model's world outside its range
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._threads = _torch_threads()  # what torch.set_num_threads asked for before the service was made
         run_on = self.executor if forward_thread else None
@@ -323,8 +360,43 @@ class SessionStore:
     def describe_models(self) -> list[dict]:
         return [{"name": name, "kind": p.kind, "n_uavs": p.n_uavs, "env_config": p.env_config,
                  "format_version": p.format_version, "observation_size": p.observation_size,
-                 "n_actions": p.world.n_users, "gamma": p.gamma, "reads_others": p.reads_others}
-                for name, p in self.models.items()]
+                 "n_actions": p.world.n_users, "gamma": p.gamma, "reads_others": p.reads_others,
+                 "universal": p.universal}
+                for name, p in self.models.items() if WORLD_SEP not in name]
+
+    def for_world(self, model: str, world: dict | None) -> tuple[str, list[str]]:
+        """The served name a session of ``model`` runs on, and its warnings. A universal model's session
+        names its world (:func:`world_of_request`): it runs on a model of its own for that world and
+        discount, made once per distinct world (at most :data:`MAX_WORLDS` of them) and batched apart. Any
+        other model flies its own world, and a ``world`` for it is refused (never ignored)."""
+        served = self.models[model]
+        if not served.universal:
+            if world is not None:
+                raise ServiceError(422, f"world: model {model!r} flies the world it was trained on; omit world "
+                                        "(only a universal model's session names its world)")
+            return model, []
+        if world is None:
+            raise ServiceError(422, f"world: model {model!r} is a universal network: name the world of the "
+                                    "session (topology or edges, n_users, travel_slots, p, q, gamma)")
+        world_cfg, gamma = world_of_request(world)
+        name = f"{model}{WORLD_SEP}{json.dumps({**world_cfg.env_kwargs(), 'gamma': gamma}, sort_keys=True)}"
+        if name in self.models:
+            return name, self.models[name].warnings
+        if sum(WORLD_SEP in n for n in self.models) >= MAX_WORLDS:
+            raise ServiceError(429, f"world: this service holds {MAX_WORLDS} worlds of universal models already; "
+                                    "restart it, or reuse a world")
+        import warnings
+
+        from cw_marl.checkpoints import load
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            variant = Served(load(served.policy.path, world_cfg, gamma))
+        variant.warnings = [str(w.message).split(": ", 1)[-1] for w in caught if issubclass(w.category, UserWarning)]
+        self.models[name] = variant
+        self.batchers[name] = ModelBatcher(variant, self.batchers[model].max_batch, self.batchers[model].max_wait_s,
+                                           self.batchers[model].executor)
+        return name, variant.warnings
 
     def expire(self) -> int:
         now = time.monotonic()
@@ -333,12 +405,14 @@ class SessionStore:
             del self.sessions[sid]
         return len(old)
 
-    def create(self, model: str, uav: int | None = None) -> Session:
+    def create(self, model: str, uav: int | None = None, world: dict | None = None) -> Session:
         """A new session of ``model``; ``uav``: which UAV of a fleet model it flies (required there, one
-        session per UAV; a single-UAV model takes none or 0)."""
+        session per UAV; a single-UAV model takes none or 0); ``world``: the world of a universal model's
+        session (:meth:`for_world`; refused for any other model)."""
         check_model_name(model)
-        if model not in self.models:
+        if model not in self.models or WORLD_SEP in model:
             raise ServiceError(404, f"model: unknown model {model!r}; GET /v1/models lists the served ones")
+        model, self.last_warnings = self.for_world(model, world)
         served = self.models[model]
         if served.n_uavs > 1 and (uav is None or not 0 <= uav < served.n_uavs):
             raise ServiceError(422, f"uav: model {model!r} is a fleet of {served.n_uavs} UAVs, one session per UAV: "
