@@ -565,9 +565,14 @@ def replay_bytes(world, cfg) -> dict:
     rows = Collector(env, net, policy, cfg.hidden, n_max_of(world), world.obs_mode).collect(2)
     per_row = rows.bytes() / rows.numel()
     per_opening_row = rows.select(*SLICE_KEYS).bytes() / rows.numel()
-    total = per_row * cfg.replay_frames + per_opening_row * cfg.slice_len * cfg.opening_replay * bool(cfg.opening_slices)
+    openings = cfg.slice_len * cfg.opening_replay if cfg.opening_slices else 0
+    total = per_row * cfg.replay_frames + per_opening_row * openings
     return {"bytes_per_decision": round(per_row), "replay_gib": round(total / 2**30, 2),
             "replay_frames": cfg.replay_frames, "opening_replay": cfg.opening_replay if cfg.opening_slices else 0}
+
+
+#: the recipe of the shipped universal network (train/universal.py's RECIPE)
+UNIVERSAL_RECIPE = {"slice_len": 16, "burn_in": 0, "slices_per_batch": 96}
 
 
 def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
@@ -617,7 +622,7 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
         t = time.perf_counter()
         greedy_step(policy.step, obs, mask, pos, deciding, memory)
         times.append(time.perf_counter() - t)
-    universal_cfg = UniversalConfig(slice_len=16, burn_in=0, slices_per_batch=96)
+    universal_cfg = UniversalConfig.from_dict(UNIVERSAL_RECIPE)
     per_world = DQNConfig(**{**universal_cfg.dqn_config().to_dict(),
                              "replay_frames": universal_cfg.replay_frames // universal_cfg.pool_worlds,
                              "opening_replay": universal_cfg.opening_replay // universal_cfg.pool_worlds})
@@ -628,6 +633,7 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
                            "mean_return": round(ev.mean_return, 4)},
             "batch1_decision_ms": round(1e3 * float(np.median(times)), 3),
             "batch1_decision_p99_ms": round(1e3 * float(np.quantile(times, 0.99)), 3),
-            "replay_n128_belief_defaults": replay_bytes(world, DQNConfig(gamma=gamma, network="belief").for_world(world)),
-            "replay_n128_universal_pool": {**pool, "replay_gib": round(pool["replay_gib"] * universal_cfg.pool_worlds, 2),
-                                           "note": f"{universal_cfg.pool_worlds} worlds of N = 128 at once, the worst case"}}
+            "replay_n128_belief_defaults": replay_bytes(world, DQNConfig(gamma=gamma, network="belief")),
+            "replay_n128_universal_pool": {
+                **pool, "replay_gib": round(pool["replay_gib"] * universal_cfg.pool_worlds, 2),
+                "note": f"{universal_cfg.pool_worlds} worlds of N = 128 at once, the worst case"}}

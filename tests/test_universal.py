@@ -239,3 +239,35 @@ def test_a_served_universal_session_names_its_world_and_acts_like_load_policy(un
             assert err.value.status == 422 and field in str(err.value), (body, str(err.value))
         out = client.request("POST", "/v1/sessions", {"model": "universal", "world": {**spec, "n_users": 20}})
         assert len(out["warnings"]) == 1 and out["warnings"][0].startswith("n_users: 20 outside")
+
+
+@pytest.mark.slow
+def test_ray_collectors_two_actors_and_a_killed_one_is_replaced(tmp_path):
+    ray = pytest.importorskip("ray")
+    from cw_marl.learners import offpolicy
+    from cw_marl.learners.universal import UniversalAlgorithm, representative_world
+
+    made = []
+
+    class KillsAnActor(UniversalAlgorithm):
+        calls = 0
+
+        def collect(self, frames):
+            KillsAnActor.calls += 1
+            if KillsAnActor.calls == 3:
+                ray.kill(self.actors[0])
+            return super().collect(frames)
+
+    def algorithm(world, cfg):
+        made.append(KillsAnActor(world, cfg, collectors=2))
+        return made[-1]
+
+    try:
+        res = offpolicy.run(algorithm, representative_world(TINY), TINY, "ray", logs_dir=tmp_path, progress=False)
+    finally:
+        for a in made:
+            a.close()
+        ray.shutdown()
+    assert made[0].replaced_actors == 1 and res.frames >= TINY.total_frames and res.updates > 0
+    assert {k.split(".")[0] for k in made[0].replays} == {"actor0", "actor1"}  # the new actor's worlds train too
+    assert np.isfinite(res.best_eval)

@@ -26,6 +26,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cw_marl import checkpoints, registry  # noqa: E402
+from cw_marl.bench import UNIVERSAL_RECIPE  # noqa: E402
 from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
 from cw_marl.learners.universal import (  # noqa: E402
     RECIPES,
@@ -40,14 +41,15 @@ from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_study_doc
 
 OUT = ROOT / "logs" / "universal"
 #: the recipe of the shipped model: UniversalConfig's defaults with shorter slices (the belief network's
-#: memory is exact, so a slice needs no burn-in) and more of them
-RECIPE = {"slice_len": 16, "burn_in": 0, "slices_per_batch": 96}
+#: memory is exact, so a slice needs no burn-in) and more of them (one definition, cw_marl/bench.py's)
+RECIPE = UNIVERSAL_RECIPE
 
 
 def cmd_train(args: argparse.Namespace) -> None:
     cfg = UniversalConfig.from_dict({**RECIPE, **parse_settings(args.set)})
     res = train_universal(cfg, run="universal", logs_dir=args.out, minutes=args.minutes,
-                          resume=args.resume, progress=not args.quiet)
+                          resume=args.resume, progress=not args.quiet, collectors=args.collectors,
+                          address=args.address)
     print(json.dumps({"run_dir": str(res.run_dir), "frames": res.frames, "updates": res.updates,
                       "best_eval": res.best_eval, "seconds": res.seconds, "stopped_by": res.stopped_by}))
 
@@ -259,6 +261,25 @@ def cmd_versus(args: argparse.Namespace) -> None:
     write_study_doc(args, md)
 
 
+def cmd_ray_check(args: argparse.Namespace) -> None:
+    """``--frames`` decisions of the recipe collected in this process, then by two local Ray actors: the best
+    evaluation of each with its CI (validation worlds, value units)."""
+    cfg = UniversalConfig.from_dict({**RECIPE, "total_frames": args.frames,
+                                     "eval_every_frames": max(args.frames // 4, 1)})
+    out = {}
+    for name, collectors in (("local", 0), ("ray2", 2)):
+        res = train_universal(cfg, run=f"ray_check_{name}", logs_dir=args.out, progress=False, collectors=collectors)
+        rows = (res.run_dir / "evaluations.csv").read_text().splitlines()[1:]
+        last = rows[-1].split(",")
+        out[name] = {"frames": res.frames, "seconds": round(res.seconds, 1), "best_eval": res.best_eval,
+                     "final_eval": float(last[4]), "final_ci95": float(last[5])}
+    a, b = out["local"], out["ray2"]
+    out["final_difference"] = b["final_eval"] - a["final_eval"]
+    out["within_ci"] = abs(out["final_difference"]) <= a["final_ci95"] + b["final_ci95"]
+    (args.out / "results.json").write_text(json.dumps(out, indent=1))
+    print(json.dumps(out, indent=1))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -268,7 +289,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--collectors", type=int, default=0,
+                   help="Ray actors collecting the pool's worlds (0: in this process, the default)")
+    p.add_argument("--address", default=None, help="a Ray cluster: auto or HOST:PORT (default: a local instance)")
     p.set_defaults(func=cmd_train)
+    p = sub.add_parser("ray-check", help="the same run in this process and on two Ray actors: their evaluations")
+    p.add_argument("--frames", type=int, default=600_000)
+    p.add_argument("--out", type=Path, default=OUT / "ray_check")
+    p.set_defaults(func=cmd_ray_check)
     p = sub.add_parser("study", help="zero-shot on the 24 worlds of zero_shot_worlds()")
     p.add_argument("--model", type=Path, default=MODEL)
     p.add_argument("--episodes", type=int, default=2_000)

@@ -19,8 +19,8 @@ from torch import nn
 
 from cw_marl.core import BatchedCore, ObservationLayout
 from cw_marl.learners.dqn import DQNConfig, QNetwork, features, mission_of, n_max_of
-from cw_marl.learners.networks import PER_USER
 from cw_marl.learners.loaded import LoadedPolicy
+from cw_marl.learners.networks import PER_USER
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError
 

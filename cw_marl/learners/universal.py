@@ -224,103 +224,244 @@ def validation_set(cfg: UniversalConfig, seed: int = VALIDATION_SEED) -> list[tu
     return out
 
 
+def world_config(cfg: UniversalConfig, gamma: float) -> DQNConfig:
+    """The learner of one pool world: ``batch_envs / pool_worlds`` copies, its share of the replay and of
+    the episode openings, at the world's own discount."""
+    copies = cfg.batch_envs // cfg.pool_worlds
+    return replace(cfg.dqn_config(gamma), batch_envs=copies,
+                   replay_frames=max(cfg.replay_frames // cfg.pool_worlds, copies * cfg.slice_len * 4),
+                   opening_replay=max(1, cfg.opening_replay // cfg.pool_worlds))
+
+
 @dataclass
-class PoolWorld:
-    """One world of the training pool: its env copies, collector, replay and the network's view of it."""
+class CollectedWorld:
+    """The collection side of one pool world: its env copies and collector (the exploring policy on a view
+    of the collecting network)."""
+
+    key: str
+    world: WorldConfig
+    gamma: float
+    about: dict
+    egreedy: object
+    collector: Collector
+    frames: int = 0         # decisions collected here
+    announced: bool = False  # the learner was told of this world (``new`` in a collection)
+
+
+class WorldCollector:
+    """The collection side of (part of) the pool: ``n_worlds`` worlds drawn from the range with ``seed``,
+    each replaced by a fresh draw after ``world_frames`` decisions, collected with ``network``'s exploring
+    policy. ``network`` is the learner's own (the local path: no copy of the weights) or a Ray actor's copy
+    (:class:`RayWorldCollector`). :meth:`collect` hands back what the learner's replays need."""
+
+    def __init__(self, cfg: UniversalConfig, network: QNetwork, seed: tuple[int, ...], n_worlds: int,
+                 name: str = "local", stagger: int = 0):
+        logging.getLogger("torchrl").setLevel(logging.WARNING)  # a line per new world's replay otherwise
+        self.cfg, self.network, self.name = cfg, network, name
+        self.rng = np.random.default_rng(list(seed))
+        self.count = 0
+        self.worlds = []
+        for i in range(n_worlds):
+            w = self._new_world(0)
+            # staggered: one world of the whole pool at a time is replaced
+            w.frames = (stagger + i) * cfg.world_frames // cfg.pool_worlds
+            self.worlds.append(w)
+
+    def _new_world(self, frames: int) -> CollectedWorld:
+        cfg = self.cfg
+        world, gamma, about = cfg.world_range().draw(self.rng, cfg.max_slots)
+        dcfg = world_config(cfg, gamma)
+        view = self.network.on_world(world, gamma)
+        env = ChaseOrWaitTorchEnv(batch_size=dcfg.batch_envs, seed=int(self.rng.integers(0, 2**31 - 1)),
+                                  world=world, decision_level=True, random_start=cfg.random_start)
+        policy, egreedy = view.exploring(dcfg)
+        egreedy.eps.fill_(epsilon_at(cfg, frames))
+        collector = Collector(env, view, policy, cfg.hidden, n_max_of(world), world.obs_mode,
+                              opening_len=cfg.slice_len if cfg.opening_slices else 0)
+        self.count += 1
+        return CollectedWorld(f"{self.name}:{self.count}", world, gamma, about, egreedy, collector)
+
+    def collect(self, frames: int) -> list[dict]:
+        """One collection of ``steps_per_collect`` decisions a copy in every world, exploring as at
+        ``frames``: per world its ``key``, the rows (``batch``), the completed episode openings, and where
+        the world is new, ``new = (env keywords, gamma, about)`` and the key it replaced (``retired``)."""
+        cfg = self.cfg
+        out = []
+        for i, w in enumerate(self.worlds):
+            new = retired = None
+            if w.frames >= cfg.world_frames:
+                retired = w.key
+                w = self.worlds[i] = self._new_world(frames)
+            if not w.announced:
+                new, w.announced = (w.world.env_kwargs(), w.gamma, w.about), True
+            w.egreedy.eps.fill_(epsilon_at(cfg, frames))
+            batch = w.collector.collect(cfg.steps_per_collect)
+            w.frames += batch.numel()
+            out.append({"key": w.key, "batch": batch, "openings": w.collector.take_openings(), "new": new,
+                        "retired": retired, "frames": batch.numel(), "slots": int(batch["slots"].sum())})
+        return out
+
+    def keys(self) -> list[str]:
+        return [w.key for w in self.worlds]
+
+
+class RayWorldCollector:
+    """A :class:`WorldCollector` in a Ray actor (``ray.remote(RayWorldCollector)``): its own copy of the
+    network, whose weights the learner sends with every collection."""
+
+    def __init__(self, cfg_dict: dict, world_kwargs: dict, seed: tuple[int, ...], n_worlds: int, name: str,
+                 stagger: int):
+        torch.set_num_threads(1)
+        cfg = UniversalConfig.from_dict(cfg_dict)
+        world = make_world(**world_kwargs)
+        self.network = QNetwork(world.n_users, cfg.dqn_config(), world.obs_mode, travel=world.topology.travel,
+                                activity=(world.activity.p, world.activity.q), reward=world.reward)
+        self.inner = WorldCollector(cfg, self.network, seed, n_worlds, name, stagger)
+
+    def collect(self, weights: dict, frames: int) -> list[dict]:
+        self.network.load_state_dict(weights)
+        with torch.no_grad():
+            return self.inner.collect(frames)
+
+    def keys(self) -> list[str]:
+        return self.inner.keys()
+
+
+@dataclass
+class ReplayWorld:
+    """The learning side of one pool world: its replay and the online and target networks' views of it."""
 
     world: WorldConfig
     gamma: float
     about: dict
     cfg: DQNConfig          # the learner at this world's gamma
     online: QNetwork        # the online network's layers on this world
-    egreedy: object
-    collector: Collector
     replay: object
     openings: object
-    frames: int = 0         # decisions collected here
-    steps: int = 0          # decisions per copy
+    steps: int = 0          # decisions per copy in the replay
     target: QNetwork | None = None
     target_of: object = None
 
 
 class UniversalAlgorithm:
     """The universal learner as an :class:`~cw_marl.learners.offpolicy.Algorithm` (module docstring).
-    ``world`` is the checkpoint's own world (the first validation world; :func:`representative_world`)."""
+    ``world`` is the checkpoint's own world (the first validation world; :func:`representative_world`).
+
+    ``collectors``: 0 collects in this process (the default); ``k >= 1`` runs the pool's worlds on ``k``
+    Ray actors (:class:`RayWorldCollector`, each ``pool_worlds / k`` of them), at ``address`` (``"auto"``,
+    ``HOST:PORT``, or None: a local Ray instance), the learner and its replays staying in this process. An
+    actor that dies is replaced by a fresh one (new worlds), its worlds' replays dropped, and the run goes
+    on (``replaced_actors``)."""
 
     kind = "universal"
 
-    def __init__(self, world: WorldConfig, cfg: UniversalConfig):
+    def __init__(self, world: WorldConfig, cfg: UniversalConfig, collectors: int = 0, address: str | None = None):
         self.cfg = cfg.validated()
         self.world = world
         self.validation = validation_set(self.cfg)
         self.online = QNetwork(world.n_users, self.cfg.dqn_config(), world.obs_mode, travel=world.topology.travel,
                                activity=(world.activity.p, world.activity.q), reward=world.reward)
-        self.pool: list[PoolWorld] = []
-        self.drawn: list[dict] = []  # every world trained on, in order (run.json's "worlds": the run's record)
+        self.collectors = check_int("collectors", collectors, 0, self.cfg.pool_worlds)
+        self.address = address
+        self.replays: dict[str, ReplayWorld] = {}
+        self.drawn: list[dict] = []  # every world trained on, in order
+        self.replaced_actors = 0
+        self.actors: list = []
 
     # --------------------------------------------------------------------------------- the pool
     def start(self, env_seed: int, frames: int) -> None:
         cfg = self.cfg
-        logging.getLogger("torchrl").setLevel(logging.WARNING)  # a line per new world's replay otherwise
-        self.rng = np.random.default_rng([cfg.seed, frames])      # a resumed run draws worlds of its own
-        self.gen = torch.Generator().manual_seed(int(self.rng.integers(0, 2**62)))
-        self.env_seed = env_seed
-        self.pool = []
-        for i in range(cfg.pool_worlds):
-            slot = self._new_world(frames)
-            slot.frames = i * cfg.world_frames // cfg.pool_worlds  # staggered: one world at a time is replaced
-            self.pool.append(slot)
+        self.gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, frames, 1]).integers(0, 2**62)))
+        self.frames_at_start = frames
+        self.replays = {}
+        if self.collectors == 0:
+            self.local = WorldCollector(cfg, self.online, (cfg.seed, frames), cfg.pool_worlds)
+            self.actors = []
+        else:
+            import ray
 
-    def _new_world(self, frames: int) -> PoolWorld:
+            if not ray.is_initialized():
+                kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+                if self.address is None:
+                    kw.update(num_cpus=self.collectors, object_store_memory=256 * 2**20)
+                ray.init(address=self.address, **kw)
+            self.remote = ray.remote(num_cpus=1, max_restarts=0)(RayWorldCollector)
+            self.actors = [self._actor(i, frames, 0) for i in range(self.collectors)]
+
+    def _share(self, i: int) -> int:
+        """Pool worlds of actor ``i`` (the pool split as evenly as it goes)."""
+        return len(range(i, self.cfg.pool_worlds, self.collectors))
+
+    def _actor(self, i: int, frames: int, generation: int):
         cfg = self.cfg
-        world, gamma, about = cfg.world_range().draw(self.rng, cfg.max_slots)
-        self.drawn.append(about)
-        copies = cfg.batch_envs // cfg.pool_worlds
-        dcfg = replace(cfg.dqn_config(gamma), batch_envs=copies,
-                       replay_frames=max(cfg.replay_frames // cfg.pool_worlds, copies * cfg.slice_len * 4),
-                       opening_replay=max(1, cfg.opening_replay // cfg.pool_worlds))
-        view = self.online.on_world(world, gamma)
-        env = ChaseOrWaitTorchEnv(batch_size=copies, seed=int(self.rng.integers(0, 2**31 - 1)), world=world,
-                                  decision_level=True, random_start=cfg.random_start)
-        policy, egreedy = view.exploring(dcfg)
-        egreedy.eps.fill_(epsilon_at(cfg, frames))
-        collector = Collector(env, view, policy, cfg.hidden, n_max_of(world), world.obs_mode,
-                              opening_len=cfg.slice_len if cfg.opening_slices else 0)
-        return PoolWorld(world, gamma, about, dcfg, view, egreedy, collector, make_replay(dcfg),
-                         make_opening_replay(dcfg) if cfg.opening_slices else None)
+        return self.remote.remote(cfg.to_dict(), self.world.env_kwargs(), (cfg.seed, frames, i, generation),
+                                  self._share(i), f"actor{i}.{generation}", i)
 
     def collect(self, frames: int) -> tuple[int, int]:
-        cfg = self.cfg
+        if not self.actors:
+            parts = self.local.collect(frames)
+        else:
+            parts = self._collect_remote(frames)
         got = slots = 0
-        for i, slot in enumerate(self.pool):
-            if slot.frames >= cfg.world_frames:
-                slot = self.pool[i] = self._new_world(frames)
-            slot.egreedy.eps.fill_(epsilon_at(cfg, frames))
-            batch = slot.collector.collect(cfg.steps_per_collect)
-            slot.replay.extend(batch)
-            opening = slot.collector.take_openings()
-            if slot.openings is not None and opening is not None:
-                slot.openings.extend(opening)
-            n = slot.cfg.batch_envs * cfg.steps_per_collect
-            slot.frames += n
-            slot.steps += cfg.steps_per_collect
-            got += n
-            slots += int(batch["slots"].sum())
-        self._epsilon = epsilon_at(cfg, frames + got)
+        for part in parts:
+            if part["retired"] is not None:
+                self.replays.pop(part["retired"], None)
+            if part["new"] is not None:
+                self._add_world(part["key"], *part["new"])
+            rw = self.replays[part["key"]]
+            rw.replay.extend(part["batch"])
+            if rw.openings is not None and part["openings"] is not None:
+                rw.openings.extend(part["openings"])
+            rw.steps += self.cfg.steps_per_collect
+            got += part["frames"]
+            slots += part["slots"]
+        self._epsilon = epsilon_at(self.cfg, frames + got)
         return got, slots
+
+    def _add_world(self, key: str, world_kwargs: dict, gamma: float, about: dict) -> None:
+        world = make_world(**world_kwargs)
+        dcfg = world_config(self.cfg, gamma)
+        self.drawn.append(about)
+        self.replays[key] = ReplayWorld(world, gamma, about, dcfg, self.online.on_world(world, gamma),
+                                        make_replay(dcfg), make_opening_replay(dcfg) if dcfg.opening_slices else None)
+
+    def _collect_remote(self, frames: int) -> list[dict]:
+        import ray
+
+        weights = ray.put({k: v.detach().clone() for k, v in self.online.state_dict().items()})
+        refs = [a.collect.remote(weights, frames) for a in self.actors]
+        parts = []
+        for i, ref in enumerate(refs):
+            try:
+                parts += ray.get(ref)
+            except ray.exceptions.RayError:  # the actor died (or its node): a fresh one takes its place
+                self.replaced_actors += 1
+                for key in [k for k in self.replays if k.startswith(f"actor{i}.")]:
+                    del self.replays[key]
+                self.actors[i] = self._actor(i, frames, self.replaced_actors)
+        return parts
+
+    def close(self) -> None:
+        """Stop the Ray actors (the local path holds nothing to stop)."""
+        if self.actors:
+            import ray
+
+            for a in self.actors:
+                ray.kill(a)
+            self.actors = []
 
     @property
     def epsilon(self) -> float:
         return float(getattr(self, "_epsilon", self.cfg.eps_start))
 
     def loss(self, target: QNetwork) -> tuple[torch.Tensor, dict]:
-        ready = [s for s in self.pool if s.steps >= self.cfg.slice_len + self.cfg.steps_per_collect]
+        ready = [r for r in self.replays.values() if r.steps >= self.cfg.slice_len + self.cfg.steps_per_collect]
         if not ready:
             raise ConfigError("no world of the pool holds a slice yet: raise learning_starts")
-        slot = ready[int(torch.randint(len(ready), (1,), generator=self.gen))]
-        if slot.target_of is not target:
-            slot.target, slot.target_of = target.on_world(slot.world, slot.gamma), target
-        return td_loss(slot.online, slot.target, training_batch(slot.replay, slot.openings, slot.cfg), slot.cfg)
+        rw = ready[int(torch.randint(len(ready), (1,), generator=self.gen))]
+        if rw.target_of is not target:
+            rw.target, rw.target_of = target.on_world(rw.world, rw.gamma), target
+        return td_loss(rw.online, rw.target, training_batch(rw.replay, rw.openings, rw.cfg), rw.cfg)
 
     # ---------------------------------------------------------------------------- evaluation, files
     def score(self, module: QNetwork, episodes: int, seed: int) -> tuple[float, float]:
@@ -357,10 +498,22 @@ def representative_world(cfg: UniversalConfig) -> WorldConfig:
 
 def train_universal(cfg: UniversalConfig, run: str = "universal", logs_dir: str | Path = "logs",
                     minutes: float | None = None, resume: bool | str | Path = False, progress: bool = True,
-                    out: str | Path | None = None, force: bool = False, clock: str = "wall"):
-    """Train the universal network (:func:`cw_marl.learners.offpolicy.run` with :class:`UniversalAlgorithm`)."""
+                    out: str | Path | None = None, force: bool = False, clock: str = "wall", collectors: int = 0,
+                    address: str | None = None):
+    """Train the universal network (:func:`cw_marl.learners.offpolicy.run` with :class:`UniversalAlgorithm`);
+    ``collectors`` and ``address``: its collectors as Ray actors (:class:`UniversalAlgorithm`)."""
     from cw_marl.learners import offpolicy
 
     cfg = cfg.validated()
-    return offpolicy.run(UniversalAlgorithm, representative_world(cfg), cfg, run, logs_dir=logs_dir, minutes=minutes,
-                         resume=resume, progress=progress, out=out, force=force, clock=clock)
+    built: list[UniversalAlgorithm] = []
+
+    def algorithm(world: WorldConfig, c: UniversalConfig) -> UniversalAlgorithm:
+        built.append(UniversalAlgorithm(world, c, collectors=collectors, address=address))
+        return built[-1]
+
+    try:
+        return offpolicy.run(algorithm, representative_world(cfg), cfg, run, logs_dir=logs_dir, minutes=minutes,
+                             resume=resume, progress=progress, out=out, force=force, clock=clock)
+    finally:
+        for algo in built:
+            algo.close()
