@@ -577,11 +577,12 @@ UNIVERSAL_RECIPE = {"slice_len": 16, "burn_in": 0, "slices_per_batch": 96}
 
 def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
     """The universal network at N = 128 (issue 32): ``episodes`` evaluation episodes of a line of 128 users
-    at gamma 0.99 (the horizon :func:`cw_marl.evaluate.horizon_for` gives, all copies in one batch), one
-    batch-1 greedy slot (the median of ``repeats`` at a decision, through the same step the evaluator and
-    the service run), and the replay's size at N = 128 with the universal recipe and with the belief
-    network's default settings. It times models/universal.pt where it is shipped, else the same network
-    untrained (the time does not depend on the weights; ``model`` says which)."""
+    at gamma 0.99 (the horizon :func:`cw_marl.evaluate.horizon_for` gives, all copies in one batch, torch's
+    default threads), one batch-1 greedy slot (the median of ``repeats`` at a decision, through the same
+    step the evaluator and the service run, on one torch thread as the service runs it), and the replay's
+    size at N = 128 with the universal recipe and with the belief network's default settings. It times
+    models/universal.pt where it is shipped, else the same network untrained (the time does not depend on
+    the weights; ``model`` says which)."""
     import tempfile
     import warnings
 
@@ -595,7 +596,6 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
     from cw_marl.model.config import make_world
     from cw_marl.registry import UNIVERSAL_MODEL
 
-    torch.set_num_threads(1)
     gamma = 0.99
     world = make_world("line", 128, travel_slots=2, p=0.2, q=0.8)
     shipped = checkpoints.shipped_models() / UNIVERSAL_MODEL
@@ -608,9 +608,11 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
             with tempfile.TemporaryDirectory():
                 net = UniversalAlgorithm(representative_world(cfg), cfg).online.on_world(world, gamma)
             policy, model = DQNBatchedPolicy(world, net), "untrained (no models/universal.pt)"
+    threads = torch.get_num_threads()  # the evaluation as a user runs it: torch's default threads
     t0 = time.perf_counter()
     ev = evaluate(world, policy, gamma, episodes=episodes, seed=0, batch_size=episodes)
     seconds = time.perf_counter() - t0
+    torch.set_num_threads(1)  # a decision as the service takes it (cw-marl serve runs torch on one thread)
     obs = np.zeros((1, policy.net.per_user.layout.size), dtype=np.float32)
     obs[0, 0] = 1.0
     mask = np.zeros((1, world.n_users), dtype=bool)
@@ -630,6 +632,7 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
     return {"model": model,
             "evaluation": {"world": "line of 128 users, 2 travel slots, p = 0.2, q = 0.8", "gamma": gamma,
                            "episodes": episodes, "slots": horizon_for(gamma), "seconds": round(seconds, 1),
+                           "torch_threads": threads,
                            "mean_return": round(ev.mean_return, 4)},
             "batch1_decision_ms": round(1e3 * float(np.median(times)), 3),
             "batch1_decision_p99_ms": round(1e3 * float(np.quantile(times, 0.99)), 3),

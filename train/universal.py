@@ -55,26 +55,40 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------------- the study
-#: the zero-shot worlds' user counts: 8 with N <= 5 (measured against the exact optimum), 16 up to 128
-ZERO_SHOT_USERS = (3, 4, 5, 3, 4, 5, 4, 5, 8, 12, 16, 24, 32, 48, 64, 96, 128, 128, 20, 40, 80, 100, 64, 10)
+#: the zero-shot worlds' user counts: 8 with N <= 5 (measured against the exact optimum; a grid of 4 is 2 x 2, and
+#: the mixture has two sticky users at N = 5, too long a memory for the exact solver), 16 up to 128
+ZERO_SHOT_USERS = (3, 4, 4, 3, 4, 5, 5, 4, 8, 12, 16, 24, 32, 48, 64, 96, 128, 128, 20, 40, 80, 100, 64, 10)
 GAMMAS = (0.9, 0.95, 0.99)
 #: the baselines of the many-users study (compare's default table less optimal, tabular_q and dqn) and the
 #: planner's own base
 BASELINES = tuple(n for n in registry.compare_defaults() if n not in ("optimal", "tabular_q", "dqn")) + (
     "head_for_best",)
 MODEL = ROOT / "models" / "universal.pt"
+#: the planner's episodes are run in chunks of this many (a quarter of it above 32 users)
+PLANNER_CHUNK = 16
 
 
 def zero_shot_worlds(seed: int = ZERO_SHOT_SEED) -> list[dict]:
     """The 24 worlds of the zero-shot study: world ``i`` has ``ZERO_SHOT_USERS[i]`` users (a grid rounds
     it to rows x cols), topology ``i mod 5``, discount ``i mod 3`` and recipe ``(i // 5) mod 2``, drawn
-    from ``numpy.random.default_rng([seed, i])`` (a seed the training never uses)."""
+    from ``numpy.random.default_rng([seed, i])`` (a seed the training never uses). A world of N <= 5 whose
+    exact optimum the solver cannot hold (over its 3e7 belief states at the cap error of
+    :func:`cw_marl.registry.optimal_cap`: sticky users need long memories) is drawn again from
+    ``[seed, i, a]``, ``a = 1, 2, ...`` (``redraws``), so that every small world has its optimum."""
     out = []
     for i, n in enumerate(ZERO_SHOT_USERS):
         r = WorldRange(n_min=n, n_max=n, topologies=(TOPOLOGIES[i % 5],), gammas=(GAMMAS[i % 3],),
                        recipes=(RECIPES[(i // 5) % 2],))
-        world, gamma, about = r.draw(np.random.default_rng([seed, i]))
-        out.append({"id": i, "world": world, "gamma": gamma, **about})
+        for a in range(200):
+            world, gamma, about = r.draw(np.random.default_rng([seed, i] + ([a] if a else [])))
+            if world.n_users > 5:
+                break
+            try:
+                registry.optimal_cap(world)
+                break
+            except registry.PolicyUnavailableError:
+                continue
+        out.append({"id": i, "world": world, "gamma": gamma, "redraws": a, **about})
     return out
 
 
@@ -96,20 +110,22 @@ def evaluate_world(w: dict, model: Path, episodes: int, planner_seconds: float, 
         policy, _ = registry.make_policy(name, world, gamma, settings)
         evals[name] = evaluate(world, policy, gamma, episodes=episodes, seed=0)
         seconds[name] = time.perf_counter() - t
-    # the planner: a time-budgeted set of episodes of its own, every policy again on the same set
+    # the planner: a time-budgeted set of episodes of its own (chunks of PLANNER_CHUNK, fewer at large N,
+    # where one chunk takes minutes), the universal network again on the same set
+    chunk = PLANNER_CHUNK if world.n_users <= 32 else PLANNER_CHUNK // 4
     planner, _ = registry.make_policy("planner", world, gamma, settings)
     t = time.process_time()
-    first = evaluate(world, planner, gamma, episodes=16, seed=1_000_003, batch_size=16)
-    k = max(1, min(episodes // 16, int(planner_seconds // max(time.process_time() - t, 1e-9))))
-    small = {"planner": first if k == 1 else evaluate(world, planner, gamma, episodes=16 * k, seed=1_000_003,
-                                                      batch_size=16)}
-    small["universal"] = evaluate(world, universal, gamma, episodes=16 * k, seed=1_000_003, batch_size=16)
+    first = evaluate(world, planner, gamma, episodes=chunk, seed=1_000_003, batch_size=chunk)
+    k = max(1, min(episodes // chunk, int(planner_seconds // max(time.process_time() - t, 1e-9))))
+    small = {"planner": first if k == 1 else evaluate(world, planner, gamma, episodes=chunk * k, seed=1_000_003,
+                                                      batch_size=chunk)}
+    small["universal"] = evaluate(world, universal, gamma, episodes=chunk * k, seed=1_000_003, batch_size=chunk)
     refs = {n: evals[n].mean_return for n in BASELINES}
     best = max(refs, key=refs.get)
     r_best, ci_best = paired_ratio(evals["universal"], evals[best])
     r_plan, ci_plan = paired_ratio(small["universal"], small["planner"])
     row = {k: v for k, v in w.items() if k != "world"}
-    row.update(world_kwargs=world.env_kwargs(), episodes=episodes, planner_episodes=16 * k,
+    row.update(world_kwargs=world.env_kwargs(), episodes=episodes, planner_episodes=chunk * k,
                returns={n: [e.mean_return, e.ci95] for n, e in evals.items()},
                planner=[small["planner"].mean_return, small["planner"].ci95],
                best_baseline=best, vs_best=[r_best, ci_best], vs_planner=[r_plan, ci_plan],
@@ -120,6 +136,19 @@ def evaluate_world(w: dict, model: Path, episodes: int, planner_seconds: float, 
         row["vs_optimal"] = list(paired_ratio(evals["universal"], evals["optimal"]))
     path.write_text(json.dumps(row, indent=1))
     return row
+
+
+def torch_one_thread() -> None:
+    """A worker's torch on one thread (the workers share the machine's cores)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def study_world(i: int, model: Path, episodes: int, planner_seconds: float, out: Path) -> dict:
+    """:func:`evaluate_world` of zero-shot world ``i`` (in a worker: the world is rebuilt from its id)."""
+    w = next(w for w in zero_shot_worlds() if w["id"] == i)
+    return evaluate_world(w, model, episodes, planner_seconds, out)
 
 
 def study_table(rows: list[dict]) -> str:
@@ -171,15 +200,19 @@ def cmd_study(args: argparse.Namespace) -> None:
     if args.only:
         keep = {int(v) for v in args.only.split(",")}
         worlds = [w for w in worlds if w["id"] in keep]
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm import tqdm
 
-    rows = []
-    for w in tqdm(worlds, desc="zero-shot worlds", disable=None):
-        rows.append(evaluate_world(w, args.model, args.episodes, args.planner_seconds, out))
+    ids = [w["id"] for w in worlds]
+    with ProcessPoolExecutor(args.workers, initializer=torch_one_thread) as pool:
+        jobs = [pool.submit(study_world, i, args.model, args.episodes, args.planner_seconds, out) for i in ids]
+        rows = [j.result() for j in tqdm(jobs, desc="zero-shot worlds", disable=None)]
     md = (study_summary(rows) + "\n" + study_table(rows) + "\n"
-          + f"Command: `python train/universal.py study --write-docs` ({args.episodes:,} episodes a world, seed 0; the "
-          "planner on its own set of 16 x K episodes, K from a CPU budget, every ratio paired on common random "
-          "numbers). Worlds from `zero_shot_worlds()` (seed 4242, never used in training).\n")
+          + f"Command: `python train/universal.py study --workers 2 --write-docs` ({args.episodes:,} episodes a world, "
+          f"seed 0; the planner on its own set of {PLANNER_CHUNK} x K episodes ({PLANNER_CHUNK // 4} x K above 32 "
+          f"users), K from {args.planner_seconds:g} CPU seconds, every ratio paired on common random numbers). "
+          "Worlds from `zero_shot_worlds()` in train/universal.py (seed 4242, never used in training).\n")
     (out / "results.md").write_text(md)
     print(md)
     write_study_doc(args, md)
@@ -248,14 +281,17 @@ def cmd_versus(args: argparse.Namespace) -> None:
     out = args.out / "versus"
     out.mkdir(parents=True, exist_ok=True)
     draws_ = VERSUS_DRAWS if not args.only else tuple(int(v) for v in args.only.split(","))
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm import tqdm
 
-    rows = [versus_draw(i, args.model, args.episodes, args.minutes, out)
-            for i in tqdm(draws_, desc="many-users worlds", disable=None)]
+    with ProcessPoolExecutor(args.workers, initializer=torch_one_thread) as pool:
+        jobs = [pool.submit(versus_draw, i, args.model, args.episodes, args.minutes, out) for i in draws_]
+        rows = [j.result() for j in tqdm(jobs, desc="many-users worlds", disable=None)]
     md = (versus_report(rows, args.minutes) + "\n"
-          + f"Command: `python train/universal.py versus --write-docs` ({args.episodes:,} episodes a world, seed 0, "
-          "paired; the DQNs of `python train/many_users.py`, their checkpoints in logs/many_users/; fine-tuning on "
-          "the CPU clock with the default --init settings).\n")
+          + "Command: `python train/universal.py versus --workers 2 --write-docs` "
+          f"({args.episodes:,} episodes a world, seed 0, paired; the DQNs of `python train/many_users.py`, their "
+          "checkpoints in logs/many_users/; fine-tuning on the CPU clock with the default --init settings).\n")
     (out / "results.md").write_text(md)
     print(md)
     write_study_doc(args, md)
@@ -301,6 +337,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--model", type=Path, default=MODEL)
     p.add_argument("--episodes", type=int, default=2_000)
     p.add_argument("--planner-seconds", type=float, default=20.0, help="CPU seconds of the planner a world")
+    p.add_argument("--workers", type=int, default=1, help="worlds evaluated at once (processes)")
     p.add_argument("--only", default=None, help="comma-separated world ids")
     p.add_argument("--out", type=Path, default=OUT)
     add_doc_arguments(p, "universal_zero_shot", "One network for any world: zero-shot on 24 new worlds (issue 32)",
@@ -310,6 +347,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--model", type=Path, default=MODEL)
     p.add_argument("--episodes", type=int, default=4_000)
     p.add_argument("--minutes", type=float, default=2.0, help="CPU minutes of --init fine-tuning a world")
+    p.add_argument("--workers", type=int, default=1, help="worlds at once (processes)")
     p.add_argument("--only", default=None, help="comma-separated draw ids")
     p.add_argument("--out", type=Path, default=OUT)
     add_doc_arguments(p, "universal_versus", "One network for any world: against the many-users DQNs (issue 32)",
