@@ -271,3 +271,25 @@ def test_ray_collectors_two_actors_and_a_killed_one_is_replaced(tmp_path):
     assert made[0].replaced_actors == 1 and res.frames >= TINY.total_frames and res.updates > 0
     assert {k.split(".")[0] for k in made[0].replays} == {"actor0", "actor1"}  # the new actor's worlds train too
     assert np.isfinite(res.best_eval)
+
+
+def test_the_zero_shot_worlds_cover_the_design_and_small_ones_are_solvable():
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "train" / "universal.py"
+    spec = importlib.util.spec_from_file_location("universal_study", script)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    worlds = study.zero_shot_worlds()
+    assert len(worlds) == 24
+    assert min(w["n_users"] for w in worlds) == 3 and max(w["n_users"] for w in worlds) == 128
+    assert {w["topology"] for w in worlds} == set(UniversalConfig().topologies)
+    assert {w["gamma"] for w in worlds} == {0.9, 0.95, 0.99} and {w["recipe"] for w in worlds} == {"mixture", "uniform"}
+    small = [w for w in worlds if w["n_users"] <= 5]
+    assert len(small) == 8
+    for w in small:  # each has an exact optimum within the solver's budget
+        registry.optimal_cap(w["world"])
+    # never a validation world
+    val = {json.dumps(w.env_kwargs(), sort_keys=True) for w, _, _ in validation_set(UniversalConfig())}
+    assert not val & {json.dumps(w["world"].env_kwargs(), sort_keys=True) for w in worlds}

@@ -316,6 +316,43 @@ def cmd_ray_check(args: argparse.Namespace) -> None:
     print(json.dumps(out, indent=1))
 
 
+def cmd_publish(args: argparse.Namespace) -> None:
+    """The latest run's ``best.pt`` to ``models/universal.pt`` with its manifest entry: what it was trained
+    on, the commands, the run's training time (``run.json``: the last invocation's seconds) and its measured
+    quality (its own world, and where the zero-shot study has run, where its table is)."""
+    from cw_marl import models_manifest
+    from cw_marl.learners.runs import find_run, read_run
+
+    run_dir = find_run(args.run, args.out)
+    info = read_run(run_dir)
+    blob = checkpoints.read(run_dir / "best.pt")
+    checkpoints.publish(run_dir / "best.pt", MODEL, force=True)
+    entries = [e for e in models_manifest.read() if e["file"] != MODEL.name]
+    pol = checkpoints.load(MODEL)
+    check = evaluate(pol.world, pol.batched, pol.gamma, episodes=200, seed=0)
+    u = blob["universal"]
+    entry = {"file": MODEL.name,
+             "world": (f"any world of one UAV: N {u['n_min']}-{u['n_max']}, {', '.join(u['topologies'])}, travel 1-"
+                       f"{u['travel_max']} slots an edge, gamma {min(u['gammas'])}-{max(u['gammas'])} (its own "
+                       f"example: {models_manifest.describe(blob)})"),
+             "purpose": "zero-shot on a new world (load_policy(..., world=, gamma=), cw-marl compare --policies "
+                        "universal), or a start for cw-marl train --init",
+             "made_by": "python train/universal.py train --minutes 65, then python train/universal.py publish",
+             "trained": {"run": str(run_dir.relative_to(ROOT)) if run_dir.is_relative_to(ROOT) else str(run_dir),
+                         "seconds": info.get("seconds"), "frames": blob.get("frames"),
+                         "worlds_trained": blob.get("worlds_trained"), "best_eval": blob.get("best_eval")},
+             "check": {"episodes": 200, "seed": 0, "mean_return": check.mean_return, "ci95": check.ci95,
+                       "made_at": "python train/universal.py publish"}}
+    entry["measured"] = models_manifest.measure(entry)
+    summary = args.out / "zero_shot" / "results.md"
+    if summary.is_file():
+        entry["zero_shot"] = ("docs/notes/results_detail.md, 'One network for any world' "
+                              "(python train/universal.py study --workers 2 --write-docs)")
+    models_manifest.write(sorted(entries + [entry], key=lambda e: e["file"]))
+    models_manifest.README.write_text(models_manifest.render(models_manifest.read()))
+    print(json.dumps({k: entry[k] for k in ("file", "trained", "measured")}, indent=1))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -333,6 +370,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames", type=int, default=600_000)
     p.add_argument("--out", type=Path, default=OUT / "ray_check")
     p.set_defaults(func=cmd_ray_check)
+    p = sub.add_parser("publish", help="the latest run's best.pt to models/universal.pt, with its manifest entry")
+    p.add_argument("--run", default="universal", help="a run folder or name (default: the latest universal run)")
+    p.add_argument("--out", type=Path, default=OUT)
+    p.set_defaults(func=cmd_publish)
     p = sub.add_parser("study", help="zero-shot on the 24 worlds of zero_shot_worlds()")
     p.add_argument("--model", type=Path, default=MODEL)
     p.add_argument("--episodes", type=int, default=2_000)
