@@ -328,7 +328,7 @@ REGISTRY: dict[str, PolicySpec] = {spec.name: spec for spec in (
                "rollouts of the best baseline from the exact belief, one-decision lookahead (issue 14)"),
     PolicySpec("planner_dqn", _planner_dqn, ("load",),
                "the planner with this world's DQN checkpoint as its base: one-step improvement on the learner"),
-    PolicySpec("universal", _universal, ("load",),
+    PolicySpec("universal", _universal, (),
                "the shipped universal network (models/universal.pt): any world, no training (issue 32)"),
     PolicySpec("head_for_best", _simple(_head_for_best), (),
                "fly to the user where staying for ever is worth most, and stay (a planner base)"),

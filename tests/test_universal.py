@@ -141,6 +141,13 @@ def test_registry_universal_is_the_shipped_model_or_unavailable(universal_ckpt, 
     assert "zero-shot" in detail and policy.net.per_user.gamma == 0.95
     with pytest.raises(registry.PolicyUnavailableError, match="one UAV"):
         registry.make_policy("universal", make_world("ring", 6, n_uavs=2), 0.9, registry.PolicySettings())
+    # by name in the commands: a compare row and an inspect recording
+    rc = main(["compare", "--topology", "line", "--n-users", "6", "--policies", "universal,myopic", "--episodes", "64",
+               "--out", str(tmp_path / "cmp"), "--json"])
+    assert rc == 0
+    rc = main(["inspect", "--policy", "universal", "--topology", "ring", "--n-users", "5", "--slots", "10",
+               "--out", str(tmp_path / "u.rrd"), "--json"])
+    assert rc == 0 and (tmp_path / "u.rrd").is_file()
 
 
 def test_evaluate_and_inspect_fly_the_checkpoint_on_the_given_world(universal_ckpt, tmp_path, capsys):
