@@ -993,6 +993,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import warnings
+
+    def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        """cw-marl's own warnings (a universal network outside its trained range) as one line each."""
+        if issubclass(category, UserWarning) and "cw_marl" in str(filename):
+            print(f"cw-marl {args.command}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    shown = warnings.showwarning
+    warnings.showwarning = one_line
     try:
         args.func(args)
     except ConfigError as exc:  # bad input: one line naming the field, exit 2
@@ -1009,6 +1020,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"cw-marl {args.command}: internal error (a bug in cw-marl, not in your input); please report it "
               "with the command line and the traceback above", file=sys.stderr)
         return 1
+    finally:
+        warnings.showwarning = shown
     return 0
 
 

@@ -158,6 +158,10 @@ def test_evaluate_and_inspect_fly_the_checkpoint_on_the_given_world(universal_ck
     rc = main(["inspect", "--model", str(universal_ckpt), "--topology", "line", "--n-users", "9", "--gamma", "0.9",
                "--slots", "20", "--out", str(tmp_path / "u.rrd"), "--json"])
     assert rc == 0 and (tmp_path / "u.rrd").is_file()
+    rc = main(["evaluate", "--model", str(universal_ckpt), "--topology", "ring", "--n-users", "20", "--episodes", "16",
+               "--json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 0 and len(err) == 1 and err[0].startswith("cw-marl evaluate: warning: ") and "n_users: 20" in err[0]
     rc = main(["evaluate", "--model", str(universal_ckpt), "--topology", "ring", "--n-users", "1", "--json"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "n_users" in err[0]
