@@ -191,6 +191,16 @@ def study_summary(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def command_options(args: argparse.Namespace) -> str:
+    """The options of a study's command line that change what it measures: another model, a subset."""
+    out = ""
+    if args.model != MODEL:
+        out += f" --model {args.model.relative_to(ROOT) if args.model.is_relative_to(ROOT) else args.model}"
+    if args.only:
+        out += f" --only {args.only}"
+    return out
+
+
 def cmd_study(args: argparse.Namespace) -> None:
     if args.write_docs:
         doc_path(args)
@@ -209,7 +219,8 @@ def cmd_study(args: argparse.Namespace) -> None:
         jobs = [pool.submit(study_world, i, args.model, args.episodes, args.planner_seconds, out) for i in ids]
         rows = [j.result() for j in tqdm(jobs, desc="zero-shot worlds", disable=None)]
     md = (study_summary(rows) + "\n" + study_table(rows) + "\n"
-          + f"Command: `python train/universal.py study --workers 2 --write-docs` ({args.episodes:,} episodes a world, "
+          + f"Command: `python train/universal.py study{command_options(args)} --workers 2 --write-docs` "
+          f"({args.episodes:,} episodes a world, "
           f"seed 0; the planner on its own set of {PLANNER_CHUNK} x K episodes ({PLANNER_CHUNK // 4} x K above 32 "
           f"users), K from {args.planner_seconds:g} CPU seconds, every ratio paired on common random numbers). "
           "Worlds from `zero_shot_worlds()` in train/universal.py (seed 4242, never used in training).\n")
@@ -270,7 +281,7 @@ def versus_report(rows: list[dict], minutes: float) -> str:
     summary = (f"- Zero-shot at or above 97% of the study's 10-minute DQN on {zero_ok} of {len(rows)} worlds; worst "
                f"draw {worst['draw']} ({worst['topology']} {worst['n_users']}) at "
                f"{100 * worst['zero_vs_dqn'][0]:.2f}%.\n"
-               f"- After {minutes:g} CPU minutes of `cw-marl train --init models/universal.pt`: at or above the DQN "
+               f"- After {minutes:g} CPU minutes of `cw-marl train --init MODEL`: at or above the DQN "
                f"within the paired CI on {tuned_ok} of {len(rows)} worlds.\n")
     return summary + "\n" + head + "\n".join(lines) + "\n"
 
@@ -289,7 +300,7 @@ def cmd_versus(args: argparse.Namespace) -> None:
         jobs = [pool.submit(versus_draw, i, args.model, args.episodes, args.minutes, out) for i in draws_]
         rows = [j.result() for j in tqdm(jobs, desc="many-users worlds", disable=None)]
     md = (versus_report(rows, args.minutes) + "\n"
-          + "Command: `python train/universal.py versus --workers 2 --write-docs` "
+          + f"Command: `python train/universal.py versus{command_options(args)} --workers 2 --write-docs` "
           f"({args.episodes:,} episodes a world, seed 0, paired; the DQNs of `python train/many_users.py`, their "
           "checkpoints in logs/many_users/; fine-tuning on the CPU clock with the default --init settings).\n")
     (out / "results.md").write_text(md)
@@ -382,7 +393,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--only", default=None, help="comma-separated world ids")
     p.add_argument("--out", type=Path, default=OUT)
     add_doc_arguments(p, "universal_zero_shot", "One network for any world: zero-shot on 24 new worlds (issue 32)",
-                      doc="notes/results_detail.md")
+                      doc="docs/notes/results_detail.md")
     p.set_defaults(func=cmd_study)
     p = sub.add_parser("versus", help="zero-shot and fine-tuned against the many-users study's 10-minute DQNs")
     p.add_argument("--model", type=Path, default=MODEL)
@@ -392,7 +403,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--only", default=None, help="comma-separated draw ids")
     p.add_argument("--out", type=Path, default=OUT)
     add_doc_arguments(p, "universal_versus", "One network for any world: against the many-users DQNs (issue 32)",
-                      doc="notes/results_detail.md")
+                      doc="docs/notes/results_detail.md")
     p.set_defaults(func=cmd_versus)
     args = parser.parse_args(argv)
     args.func(args)
