@@ -605,6 +605,7 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
             policy, model = checkpoints.load(shipped, world, gamma).batched, str(shipped)
         else:
             cfg = UniversalConfig()
+            torch.manual_seed(0)  # the same untrained weights every run
             with tempfile.TemporaryDirectory():
                 net = UniversalAlgorithm(representative_world(cfg), cfg).online.on_world(world, gamma)
             policy, model = DQNBatchedPolicy(world, net), "untrained (no models/universal.pt)"
