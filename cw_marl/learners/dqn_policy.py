@@ -126,7 +126,7 @@ def network_from_checkpoint(blob: dict, path: str | Path = "checkpoint", world: 
     if "universal" in blob:
         from dataclasses import replace
 
-        from cw_marl.learners.universal import warn_outside_range
+        from cw_marl.learners.world_range import warn_outside_range
         from cw_marl.model.validation import check_real
 
         if gamma is not None:

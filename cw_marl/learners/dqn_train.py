@@ -127,11 +127,10 @@ FINE_TUNE = {"eps_start": 0.1, "eps_end": 0.02, "eps_frames": 100_000, "lr": 3e-
 def init_learner(path: str | Path) -> dict:
     """The learner settings of a run started from ``path``'s weights (:data:`INIT_NETWORK_KEYS` from the
     checkpoint, :data:`FINE_TUNE`), or a one-line ConfigError where it is not a one-UAV DQN checkpoint."""
-    from cw_marl import checkpoints
-
-    blob = checkpoints.read(path)
-    if checkpoints.FORMATS[blob["format"]].kind != "dqn":
-        raise ConfigError(f"--init: {path} is not a one-UAV DQN checkpoint (cw-marl-dqn)")
+    try:
+        blob = read_checkpoint(path)
+    except ConfigError as exc:
+        raise ConfigError(f"--init: {exc}") from None
     learner = learner_as_trained(blob["learner"])
     return {**FINE_TUNE, **{k: learner[k] for k in INIT_NETWORK_KEYS if k in learner}}
 

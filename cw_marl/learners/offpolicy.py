@@ -375,13 +375,11 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
 def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
     """``algo.online`` and ``target`` from the checkpoint ``path``'s weights (``cw-marl train --init``), or a
     one-line :class:`ConfigError`: not a checkpoint of this learner, or weights of another network."""
-    from cw_marl import checkpoints
+    from cw_marl.learners.dqn_policy import FORMAT, read_checkpoint
 
-    blob = checkpoints.read(path)
-    fmt = checkpoints.FORMATS[blob["format"]]
-    if fmt.kind != "dqn" or algo.kind != "dqn":
-        raise ConfigError(f"--init: {path} is a {fmt.kind} checkpoint; --init starts the one-UAV DQN from a "
-                          f"cw-marl-dqn checkpoint (this run trains {algo.kind!r})")
+    if algo.kind != "dqn":
+        raise ConfigError(f"--init starts the one-UAV DQN from a {FORMAT} checkpoint; this run trains {algo.kind!r}")
+    blob = read_checkpoint(path)  # a one-line refusal for anything but a cw-marl-dqn checkpoint
     try:
         algo.online.load_state_dict(blob["model"], strict=True)
     except RuntimeError as exc:
