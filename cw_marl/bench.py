@@ -583,7 +583,6 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
     size at N = 128 with the universal recipe and with the belief network's default settings. It times
     models/universal.pt where it is shipped, else the same network untrained (the time does not depend on
     the weights; ``model`` says which)."""
-    import tempfile
     import warnings
 
     import torch
@@ -606,8 +605,7 @@ def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:
         else:
             cfg = UniversalConfig()
             torch.manual_seed(0)  # the same untrained weights every run
-            with tempfile.TemporaryDirectory():
-                net = UniversalAlgorithm(representative_world(cfg), cfg).online.on_world(world, gamma)
+            net = UniversalAlgorithm(representative_world(cfg), cfg).online.on_world(world, gamma)
             policy, model = DQNBatchedPolicy(world, net), "untrained (no models/universal.pt)"
     threads = torch.get_num_threads()  # the evaluation as a user runs it: torch's default threads
     t0 = time.perf_counter()

@@ -364,6 +364,19 @@ def cmd_publish(args: argparse.Namespace) -> None:
     print(json.dumps({k: entry[k] for k in ("file", "trained", "measured")}, indent=1))
 
 
+def study_parser(sub, name: str, help_text: str, episodes: int, ids: str, section: str, title: str):
+    """A study's subcommand with the options ``study`` and ``versus`` share (the model, episodes, worker
+    processes, a subset, the output folder and where --write-docs writes)."""
+    p = sub.add_parser(name, help=help_text)
+    p.add_argument("--model", type=Path, default=MODEL)
+    p.add_argument("--episodes", type=int, default=episodes)
+    p.add_argument("--workers", type=int, default=1, help="worlds at once (processes)")
+    p.add_argument("--only", default=None, help=f"comma-separated {ids} ids")
+    p.add_argument("--out", type=Path, default=OUT)
+    add_doc_arguments(p, section, title, doc="docs/notes/results_detail.md")
+    return p
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -385,25 +398,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--run", default="universal", help="a run folder or name (default: the latest universal run)")
     p.add_argument("--out", type=Path, default=OUT)
     p.set_defaults(func=cmd_publish)
-    p = sub.add_parser("study", help="zero-shot on the 24 worlds of zero_shot_worlds()")
-    p.add_argument("--model", type=Path, default=MODEL)
-    p.add_argument("--episodes", type=int, default=2_000)
+    p = study_parser(sub, "study", "zero-shot on the 24 worlds of zero_shot_worlds()", 2_000, "world",
+                     "universal_zero_shot", "One network for any world: zero-shot on 24 new worlds (issue 32)")
     p.add_argument("--planner-seconds", type=float, default=20.0, help="CPU seconds of the planner a world")
-    p.add_argument("--workers", type=int, default=1, help="worlds evaluated at once (processes)")
-    p.add_argument("--only", default=None, help="comma-separated world ids")
-    p.add_argument("--out", type=Path, default=OUT)
-    add_doc_arguments(p, "universal_zero_shot", "One network for any world: zero-shot on 24 new worlds (issue 32)",
-                      doc="docs/notes/results_detail.md")
     p.set_defaults(func=cmd_study)
-    p = sub.add_parser("versus", help="zero-shot and fine-tuned against the many-users study's 10-minute DQNs")
-    p.add_argument("--model", type=Path, default=MODEL)
-    p.add_argument("--episodes", type=int, default=4_000)
+    p = study_parser(sub, "versus", "zero-shot and fine-tuned against the many-users study's 10-minute DQNs", 4_000,
+                     "draw", "universal_versus", "One network for any world: against the many-users DQNs (issue 32)")
     p.add_argument("--minutes", type=float, default=2.0, help="CPU minutes of --init fine-tuning a world")
-    p.add_argument("--workers", type=int, default=1, help="worlds at once (processes)")
-    p.add_argument("--only", default=None, help="comma-separated draw ids")
-    p.add_argument("--out", type=Path, default=OUT)
-    add_doc_arguments(p, "universal_versus", "One network for any world: against the many-users DQNs (issue 32)",
-                      doc="docs/notes/results_detail.md")
     p.set_defaults(func=cmd_versus)
     args = parser.parse_args(argv)
     args.func(args)

@@ -208,7 +208,7 @@ class GreedyStep(nn.Module):
         feats = features(obs, elapsed, self.n_max, self.obs_mode, previous if net.previous_position else None,
                          net.mission)
         if net.network in PER_USER:
-            action, q, next_state = self._per_user_step(feats, mask, position, deciding, state, first)
+            action, q, next_state = self._per_user_step(feats, mask, state, first)
         else:
             action, q, next_state = net.greedy_step(feats, mask, state, first)
         state = torch.where(deciding[:, None, None], next_state, state)
@@ -223,7 +223,7 @@ class GreedyStep(nn.Module):
         return torch.where(deciding, action, keep), q, state, elapsed, previous, first
 
 
-    def _per_user_step(self, feats, mask, position, deciding, state, first):
+    def _per_user_step(self, feats, mask, state, first):
         """``net.greedy_step`` of a per-user network in chunks of about :data:`PER_USER_CHUNK_ROWS` (copy,
         user) rows: the same numbers per copy, and faster at large ``N`` and batch, since a chunk's tensors
         stay in cache (1,000 copies of N = 128 in one pass took 2.6 times as long a row as 250)."""

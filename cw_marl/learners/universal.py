@@ -77,12 +77,13 @@ class UniversalConfig(DQNConfig):
     world_frames: int = 60_000              # decisions of one world before a fresh draw replaces it
     validation_worlds: int = 6
     validation_max_users: int = 32          # the validation worlds' N is at most this (evaluations stay cheap)
-    n_min: int = 3
-    n_max: int = 128
-    topologies: tuple[str, ...] = TOPOLOGIES
-    travel_max: int = 4
-    gammas: tuple[float, ...] = (0.9, 0.95, 0.99)
-    recipes: tuple[str, ...] = RECIPES
+    # the range of worlds (WorldRange's fields, its defaults)
+    n_min: int = WorldRange.n_min
+    n_max: int = WorldRange.n_max
+    topologies: tuple[str, ...] = WorldRange.topologies
+    travel_max: int = WorldRange.travel_max
+    gammas: tuple[float, ...] = WorldRange.gammas
+    recipes: tuple[str, ...] = WorldRange.recipes
 
     def validated(self) -> UniversalConfig:
         super().validated()
@@ -103,8 +104,7 @@ class UniversalConfig(DQNConfig):
         return self
 
     def world_range(self) -> WorldRange:
-        return WorldRange(self.n_min, self.n_max, tuple(self.topologies), self.travel_max, tuple(self.gammas),
-                          tuple(self.recipes))
+        return WorldRange(**{f.name: getattr(self, f.name) for f in fields(WorldRange)})
 
     def dqn_config(self, gamma: float | None = None) -> DQNConfig:
         """The :class:`DQNConfig` part (what a checkpoint's ``learner`` holds), at ``gamma`` if given."""
@@ -211,9 +211,6 @@ class WorldCollector:
                         "retired": retired, "frames": batch.numel(), "slots": int(batch["slots"].sum())})
         return out
 
-    def keys(self) -> list[str]:
-        return [w.key for w in self.worlds]
-
 
 class RayWorldCollector:
     """A :class:`WorldCollector` in a Ray actor (``ray.remote(RayWorldCollector)``): its own copy of the
@@ -232,9 +229,6 @@ class RayWorldCollector:
         self.network.load_state_dict(weights)
         with torch.no_grad():
             return self.inner.collect(frames)
-
-    def keys(self) -> list[str]:
-        return self.inner.keys()
 
 
 @dataclass
@@ -282,7 +276,6 @@ class UniversalAlgorithm:
     def start(self, env_seed: int, frames: int) -> None:
         cfg = self.cfg
         self.gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, frames, 1]).integers(0, 2**62)))
-        self.frames_at_start = frames
         self.replays = {}
         if self.collectors == 0:
             self.local = WorldCollector(cfg, self.online, (cfg.seed, frames), cfg.pool_worlds)
