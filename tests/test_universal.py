@@ -73,6 +73,58 @@ def test_a_view_on_another_world_shares_the_layers_and_reads_that_world():
         QNetwork(5, DQNConfig(network="gru")).on_world(b, 0.9)
 
 
+def test_dueling_head_value_on_the_return_scale_advantages_on_the_reward_scale():
+    # Q_i = R / (1 - gamma) v + R (a_i - mean of the legal a): the legal targets' mean Q is the value on the
+    # scale of a return, and the gaps between targets do not grow with the horizon
+    w = make_world("ring", 6, 2, p=0.2, q=0.8, reward=2.0)
+    torch.manual_seed(0)
+    net = QNetwork(6, DQNConfig(network="belief", value_unit=True, dueling=True, gamma=0.99), travel=w.topology.travel,
+                   activity=(w.activity.p, w.activity.q), reward=2.0)
+    pu = net.per_user
+    assert pu.value_scale == pytest.approx(2.0 / 0.01) and pu.advantage_scale == pytest.approx(2.0)
+    feats = torch.zeros(3, pu.layout.size + 1 + 6)
+    feats[:, 0] = 1.0
+    mask = torch.tensor([[True, True, False, False, False, True]] * 3)
+    state, init = torch.zeros(3, *pu.state_shape), torch.ones(3, 1, dtype=torch.bool)
+    with torch.no_grad():
+        pu.value[-1].weight.zero_()
+        pu.value[-1].bias.fill_(0.5)
+        q, _ = pu(feats, mask, state, init)
+        assert q[mask].reshape(3, 3).mean(-1) == pytest.approx(torch.full((3,), 0.5 * 200.0), rel=1e-5)
+        gaps = q[:, 0] - q[:, 1]
+        pu.head[-1].weight.mul_(2.0)
+        pu.head[-1].bias.mul_(2.0)
+        assert (pu(feats, mask, state, init)[0][:, 0] - pu(feats, mask, state, init)[0][:, 1]) == pytest.approx(
+            2.0 * gaps, rel=1e-4, abs=1e-5)
+    with pytest.raises(ConfigError, match="dueling"):
+        QNetwork(6, DQNConfig(network="gru", dueling=True))
+    other = QNetwork(6, DQNConfig(network="belief", value_unit=True), travel=w.topology.travel,
+                     activity=(w.activity.p, w.activity.q))
+    with pytest.raises(ConfigError, match="dueling"):
+        other.per_user.share_layers(pu)
+
+
+def test_balanced_loss_divides_each_discount_by_its_own_running_mean(tmp_path):
+    from cw_marl.learners.universal import UniversalAlgorithm, representative_world
+
+    cfg = TINY.validated()
+    algo = UniversalAlgorithm(representative_world(cfg), cfg)
+    algo.start(env_seed=0, frames=0)
+    target = QNetwork(algo.world.n_users, cfg.dqn_config(), travel=algo.world.topology.travel,
+                      activity=(algo.world.activity.p, algo.world.activity.q))
+    while min((r.steps for r in algo.replays.values()), default=0) < cfg.slice_len + cfg.steps_per_collect:
+        algo.collect(0)
+    level = {}  # kept here from the unbalanced losses: the first batch of a discount sets it, then a running mean
+    for _ in range(12):
+        before = dict(algo.loss_level)
+        loss, info = algo.loss(target)
+        (gamma,) = [g for g in algo.loss_level if algo.loss_level[g] != before.get(g)]
+        now = info["loss_unbalanced"]
+        level[gamma] = now if gamma not in level else 0.99 * level[gamma] + 0.01 * now
+        assert float(loss.detach()) == pytest.approx(now / level[gamma], rel=1e-5)
+    assert set(level) <= set(cfg.gammas)
+
+
 def test_value_unit_q_values_scale_with_the_reward_and_keep_the_greedy_action(universal_ckpt):
     # a reward R multiplies every return by R, so the value of every action too; the greedy policy is the same
     w1 = make_world("line", 12, 2, p=0.1, q=0.9)

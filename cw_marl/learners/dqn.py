@@ -104,6 +104,9 @@ class DQNConfig(OffPolicyConfig):
     value_unit: bool = False              # belief only: the head learns Q in units of R / (1 - gamma) and the
                                           # loss is measured in them, so worlds of every gamma and reward train
                                           # one network on one scale (the universal network, learners/universal.py)
+    dueling: bool = False                 # per_user and belief: Q = value of the state (pooled users) + each
+                                          # target's advantage, the advantage on the scale of one reward R
+                                          # (networks.py): the action gap keeps its size at any gamma
 
     def __post_init__(self) -> None:
         # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
@@ -145,6 +148,11 @@ class DQNConfig(OffPolicyConfig):
         if self.value_unit and self.network not in ("belief", "auto"):
             raise ConfigError(f"value_unit = true needs network = 'belief' (its head is the one that reads the "
                               f"discount), got network = {self.network!r}")
+        if not isinstance(self.dueling, bool):
+            raise ConfigError(f"dueling must be true or false, got {self.dueling!r}")
+        if self.dueling and self.network not in ("per_user", "belief", "auto"):
+            raise ConfigError(f"dueling = true needs network = 'per_user' or 'belief' (the per-user head), got "
+                              f"network = {self.network!r}")
         if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
@@ -231,6 +239,9 @@ class QNetwork(nn.Module):
         if cfg.value_unit and cfg.network != "belief":
             raise ConfigError(f"value_unit = true needs network = 'belief', and this world resolves "
                               f"network = 'auto' to {cfg.network!r}: give network = 'belief'")
+        if cfg.dueling and cfg.network not in PER_USER:
+            raise ConfigError(f"dueling = true needs a per-user network, and this world resolves network = 'auto' "
+                              f"to {cfg.network!r}: give network = 'belief' or 'per_user'")
         self.reward = float(reward)  # "auto" and the default sizes, from the world's travel (DQNConfig.for_world)
         self.config = cfg
         self.n_users = n_users
@@ -283,7 +294,8 @@ class QNetwork(nn.Module):
         self.per_user = PerUserQ(n_users, obs_mode, travel, cfg.encoder, cfg.hidden, cfg.head, cfg.previous_position,
                                  activity if self.user_model else None, cell=cfg.network == "per_user",
                                  gamma=float(cfg.gamma),
-                                 value_scale=self.reward / (1.0 - cfg.gamma) if cfg.value_unit else 1.0)
+                                 value_scale=self.reward / (1.0 - cfg.gamma) if cfg.value_unit else 1.0,
+                                 dueling=cfg.dueling, advantage_scale=self.reward if cfg.value_unit else 1.0)
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(

@@ -99,6 +99,7 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("random_start", 0.0)  # and from the standard start only
     learner.setdefault("user_model", False)  # and without the users' model as inputs
     learner.setdefault("value_unit", False)  # and with Q-values in reward units
+    learner.setdefault("dueling", False)  # and with one output per target
     learner.setdefault("network", "gru")  # and, from before "auto" and the other networks, with the GRU
     learner.setdefault("select_top", 0)  # and without the final selection
     learner.setdefault("select_episodes", 4_000)

@@ -86,7 +86,8 @@ class PerUserQ(nn.Module):
 
     def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
                  previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None,
-                 cell: bool = True, gamma: float | None = None, value_scale: float = 1.0):
+                 cell: bool = True, gamma: float | None = None, value_scale: float = 1.0,
+                 dueling: bool = False, advantage_scale: float = 1.0):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
@@ -112,6 +113,13 @@ class PerUserQ(nn.Module):
         # what the head's output is multiplied by: 1, or R / (1 - gamma) for a network whose head learns
         # values in units of the largest return (DQNConfig.value_unit: one output scale for every gamma)
         self.value_scale = float(value_scale)
+        # dueling: Q_i = value_scale * v(pooled) + advantage_scale * (a_i - mean of the legal a), the state's
+        # value on the scale of a return and each target's advantage on the scale of one reward. Between
+        # two targets Q differs by O(R) while Q itself is O(R / (1 - gamma)): on one output, at gamma 0.99
+        # the gap that decides between staying and leaving is 1% of the output's range, below the head's
+        # error (docs/dqn.md, "The universal network")
+        self.dueling = bool(dueling)
+        self.advantage_scale = float(advantage_scale)
         self.layout = ObservationLayout(n_users, obs_mode)
         self.n_max = max(1, int(travel.max()))  # features() divides the previous decision's slots by it
         self.previous_position = previous_position
@@ -128,6 +136,8 @@ class PerUserQ(nn.Module):
             self.embed = nn.Sequential(nn.Linear(encoder, encoder), nn.ReLU())
         self.head = MLP(in_features=3 * width + n_inputs, out_features=1, num_cells=[head],
                         activation_class=nn.ReLU)
+        if self.dueling:  # the state's value, from the pooled summary of all users
+            self.value = MLP(in_features=2 * width, out_features=1, num_cells=[head], activation_class=nn.ReLU)
 
     # ---------------------------------------------------------------------------------------- inputs
     def _memory_step(self, feats: torch.Tensor, mask: torch.Tensor, memory: torch.Tensor
@@ -193,7 +203,10 @@ class PerUserQ(nn.Module):
         trains both. The universal learner runs one such view per world it trains on."""
         if self.has_cell != other.has_cell:
             raise ConfigError("share_layers: both networks must be of the same kind (with or without the cell)")
-        for name in ("encoder", "head") + (("cell",) if self.has_cell else ("embed",)):
+        if self.dueling != other.dueling:
+            raise ConfigError("share_layers: both networks must be dueling or neither")
+        for name in ("encoder", "head") + (("cell",) if self.has_cell else ("embed",)) + (
+                ("value",) if self.dueling else ()):
             setattr(self, name, getattr(other, name))
 
     def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -231,7 +244,13 @@ class PerUserQ(nn.Module):
         else:  # the belief (an input) is the user's sufficient statistic: no recurrence to learn
             h_all = self.embed(embed)                                  # [S, L, N, E]
         pooled = torch.cat([h_all.mean(dim=2), h_all.amax(dim=2)], dim=-1)  # [S, L, 2H]
-        q = self.score(h_all, pooled, x) * self.value_scale            # [S, L, N]
+        if self.dueling:
+            a = self.score(h_all, pooled, x)                           # [S, L, N] advantages, reward units
+            legal = action_mask.float()
+            a_mean = (a * legal).sum(-1, keepdim=True) / legal.sum(-1, keepdim=True).clamp(min=1.0)
+            q = self.value(pooled) * self.value_scale + (a - a_mean) * self.advantage_scale
+        else:
+            q = self.score(h_all, pooled, x) * self.value_scale        # [S, L, N]
         mems = torch.stack(mems, dim=1)
         next_state = torch.cat([h_all, mems], dim=-1) if self.has_cell else mems
         if single:

@@ -60,6 +60,9 @@ from cw_marl.learners.world_range import (  # noqa: F401 - the range's names, re
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_int
 
+#: balance_gammas: the weight of a new batch in its discount's running mean loss is 1 - this
+LOSS_LEVEL_DECAY = 0.99
+
 
 @dataclass(frozen=True)
 class UniversalConfig(DQNConfig):
@@ -69,6 +72,8 @@ class UniversalConfig(DQNConfig):
 
     network: str = "belief"
     value_unit: bool = True
+    dueling: bool = True
+    balance_gammas: bool = True             # each discount's TD loss divided by its own running mean
     updates_per_collect: int | None = 4     # gradient steps per collection of the whole pool
     eval_every_frames: int = 500_000
     eval_episodes: int = 500                # per validation world
@@ -87,6 +92,8 @@ class UniversalConfig(DQNConfig):
 
     def validated(self) -> UniversalConfig:
         super().validated()
+        if not isinstance(self.balance_gammas, bool):
+            raise ConfigError(f"balance_gammas must be true or false, got {self.balance_gammas!r}")
         if self.network != "belief" or not self.value_unit:
             raise ConfigError("the universal learner trains network = 'belief' with value_unit = true")
         check_int("pool_worlds", self.pool_worlds, 1, self.batch_envs)
@@ -271,6 +278,7 @@ class UniversalAlgorithm:
         self.drawn: list[dict] = []  # every world trained on, in order
         self.replaced_actors = 0
         self.actors: list = []
+        self.loss_level: dict[float, float] = {}  # balance_gammas: a running mean of each discount's loss
 
     # --------------------------------------------------------------------------------- the pool
     def start(self, env_seed: int, frames: int) -> None:
@@ -364,7 +372,19 @@ class UniversalAlgorithm:
         rw = ready[int(torch.randint(len(ready), (1,), generator=self.gen))]
         if rw.target_of is not target:
             rw.target, rw.target_of = target.on_world(rw.world, rw.gamma), target
-        return td_loss(rw.online, rw.target, training_batch(rw.replay, rw.openings, rw.cfg), rw.cfg)
+        loss, info = td_loss(rw.online, rw.target, training_batch(rw.replay, rw.openings, rw.cfg), rw.cfg)
+        if self.cfg.balance_gammas:
+            # in units of R / (1 - gamma) the TD error of one slot's reward is about (1 - gamma) R: a batch of a
+            # gamma-0.9 world weighs 100 times one of gamma 0.99 in the squared loss, and the shared layers
+            # learn the short horizons only. Divided by its discount's running mean, every discount's loss
+            # is O(1), and the gradient a target's advantage gets is in units of R at every gamma
+            level = self.loss_level.get(rw.gamma)
+            now = float(loss.detach())
+            level = now if level is None else LOSS_LEVEL_DECAY * level + (1.0 - LOSS_LEVEL_DECAY) * now
+            self.loss_level[rw.gamma] = level
+            info["loss_unbalanced"] = now
+            loss = loss / max(level, 1e-12)
+        return loss, info
 
     # ---------------------------------------------------------------------------- evaluation, files
     def score(self, module: QNetwork, episodes: int, seed: int) -> tuple[float, float]:
