@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from cw_marl import checkpoints, registry  # noqa: E402
 from cw_marl.bench import UNIVERSAL_RECIPE  # noqa: E402
-from cw_marl.evaluate import evaluate, paired_ratio  # noqa: E402
+from cw_marl.evaluate import Evaluation, evaluate, paired_ratio  # noqa: E402
 from cw_marl.learners.universal import (  # noqa: E402
     RECIPES,
     TOPOLOGIES,
@@ -64,8 +64,9 @@ GAMMAS = (0.9, 0.95, 0.99)
 BASELINES = tuple(n for n in registry.compare_defaults() if n not in ("optimal", "tabular_q", "dqn")) + (
     "head_for_best",)
 MODEL = ROOT / "models" / "universal.pt"
-#: the planner's episodes are run in chunks of this many (a quarter of it above 32 users)
+#: the planner's episodes are run in chunks of this many (a quarter of it above 32 users), from this seed
 PLANNER_CHUNK = 16
+PLANNER_SEED = 1_000_003
 
 
 def zero_shot_worlds(seed: int = ZERO_SHOT_SEED) -> list[dict]:
@@ -92,44 +93,72 @@ def zero_shot_worlds(seed: int = ZERO_SHOT_SEED) -> list[dict]:
     return out
 
 
-def evaluate_world(w: dict, model: Path, episodes: int, planner_seconds: float, out: Path) -> dict:
-    """The universal network and every baseline and the planner on world ``w``, on common random numbers:
-    the universal network against the best of them (paired CI); with N <= 5 also against the optimum."""
-    path = out / f"world{w['id']}.json"
+def references(w: dict, episodes: int, planner_seconds: float, out: Path) -> dict:
+    """What the universal network is measured against on world ``w``, which does not depend on the model:
+    every baseline (and with N <= 5 the optimum) on ``episodes`` episodes of seed 0, and the planner on a
+    time-budgeted set of its own (chunks of PLANNER_CHUNK, fewer at large N, where one chunk takes minutes).
+    Kept per episode in ``out/world{id}.refs.npz``, so a new model is measured on the same episodes."""
+    path = out / f"world{w['id']}.refs.npz"
     if path.is_file():
-        return json.loads(path.read_text())
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
     world, gamma = w["world"], w["gamma"]
     settings = registry.PolicySettings(episodes=episodes, seed=0, progress=False).validated()
-    t = time.perf_counter()
-    universal = checkpoints.load(model, world, gamma).batched
-    evals = {"universal": evaluate(world, universal, gamma, episodes=episodes, seed=0)}
-    seconds = {"universal": time.perf_counter() - t}
-    names = list(BASELINES) + (["optimal"] if world.n_users <= 5 else [])
-    for name in names:
+    refs, seconds = {}, {}
+    for name in list(BASELINES) + (["optimal"] if world.n_users <= 5 else []):
         t = time.perf_counter()
         policy, _ = registry.make_policy(name, world, gamma, settings)
-        evals[name] = evaluate(world, policy, gamma, episodes=episodes, seed=0)
+        refs[name] = evaluate(world, policy, gamma, episodes=episodes, seed=0).returns
         seconds[name] = time.perf_counter() - t
-    # the planner: a time-budgeted set of episodes of its own (chunks of PLANNER_CHUNK, fewer at large N,
-    # where one chunk takes minutes), the universal network again on the same set
     chunk = PLANNER_CHUNK if world.n_users <= 32 else PLANNER_CHUNK // 4
     planner, _ = registry.make_policy("planner", world, gamma, settings)
     t = time.process_time()
-    first = evaluate(world, planner, gamma, episodes=chunk, seed=1_000_003, batch_size=chunk)
+    first = evaluate(world, planner, gamma, episodes=chunk, seed=PLANNER_SEED, batch_size=chunk)
     k = max(1, min(episodes // chunk, int(planner_seconds // max(time.process_time() - t, 1e-9))))
-    small = {"planner": first if k == 1 else evaluate(world, planner, gamma, episodes=chunk * k, seed=1_000_003,
-                                                      batch_size=chunk)}
-    small["universal"] = evaluate(world, universal, gamma, episodes=chunk * k, seed=1_000_003, batch_size=chunk)
-    refs = {n: evals[n].mean_return for n in BASELINES}
-    best = max(refs, key=refs.get)
+    refs["planner"] = (first if k == 1 else evaluate(world, planner, gamma, episodes=chunk * k, seed=PLANNER_SEED,
+                                                     batch_size=chunk)).returns
+    refs["seconds"] = np.array([seconds.get(n, np.nan) for n in BASELINES])
+    np.savez(path, **refs)
+    return refs
+
+
+def as_evaluation(name: str, returns: np.ndarray) -> Evaluation:
+    """Per-episode returns as an :class:`Evaluation` (the mean and its 95% CI), for :func:`paired_ratio`."""
+    r = np.asarray(returns, dtype=np.float64)
+    return Evaluation(name, float(r.mean()), float(1.96 * r.std(ddof=1) / np.sqrt(len(r))), float("nan"), len(r),
+                      0, r)
+
+
+def evaluate_world(w: dict, model: Path, episodes: int, planner_seconds: float, out: Path) -> dict:
+    """The universal network on world ``w`` against the best of every baseline and the planner
+    (:func:`references`), on common random numbers (paired CI); with N <= 5 also against the optimum.
+    ``out/world{id}.json`` keeps the row of ``model`` (a row of another model is measured again)."""
+    path = out / f"world{w['id']}.json"
+    if path.is_file():
+        row = json.loads(path.read_text())
+        if row.get("model") == str(model):
+            return row
+    world, gamma = w["world"], w["gamma"]
+    refs = {k: as_evaluation(k, v) for k, v in references(w, episodes, planner_seconds, out).items()
+            if k != "seconds"}
+    t = time.perf_counter()
+    universal = checkpoints.load(model, world, gamma).batched
+    evals = {"universal": evaluate(world, universal, gamma, episodes=episodes, seed=0)}
+    seconds = time.perf_counter() - t
+    planner = refs.pop("planner")
+    chunk = PLANNER_CHUNK if world.n_users <= 32 else PLANNER_CHUNK // 4
+    on_planner_set = evaluate(world, universal, gamma, episodes=planner.episodes, seed=PLANNER_SEED,
+                              batch_size=chunk)
+    evals.update(refs)
+    means = {n: evals[n].mean_return for n in BASELINES}
+    best = max(means, key=means.get)
     r_best, ci_best = paired_ratio(evals["universal"], evals[best])
-    r_plan, ci_plan = paired_ratio(small["universal"], small["planner"])
+    r_plan, ci_plan = paired_ratio(on_planner_set, planner)
     row = {k: v for k, v in w.items() if k != "world"}
-    row.update(world_kwargs=world.env_kwargs(), episodes=episodes, planner_episodes=chunk * k,
-               returns={n: [e.mean_return, e.ci95] for n, e in evals.items()},
-               planner=[small["planner"].mean_return, small["planner"].ci95],
-               best_baseline=best, vs_best=[r_best, ci_best], vs_planner=[r_plan, ci_plan],
-               seconds={k: round(v, 2) for k, v in seconds.items()})
+    row.update(model=str(model), world_kwargs=world.env_kwargs(), episodes=episodes,
+               planner_episodes=planner.episodes, returns={n: [e.mean_return, e.ci95] for n, e in evals.items()},
+               planner=[planner.mean_return, planner.ci95], best_baseline=best, vs_best=[r_best, ci_best],
+               vs_planner=[r_plan, ci_plan], universal_seconds=round(seconds, 2))
     # the reference: the best of the planner and every baseline (each ratio on its own paired set)
     row["vs_reference"] = min([r_best, ci_best], [r_plan, ci_plan])
     if "optimal" in evals:
@@ -145,9 +174,13 @@ def torch_one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def study_world(i: int, model: Path, episodes: int, planner_seconds: float, out: Path) -> dict:
-    """:func:`evaluate_world` of zero-shot world ``i`` (in a worker: the world is rebuilt from its id)."""
+def study_world(i: int, model: Path | None, episodes: int, planner_seconds: float, out: Path) -> dict | None:
+    """:func:`evaluate_world` of zero-shot world ``i`` (in a worker: the world is rebuilt from its id); with
+    no model only its :func:`references`."""
     w = next(w for w in zero_shot_worlds() if w["id"] == i)
+    if model is None:
+        references(w, episodes, planner_seconds, out)
+        return None
     return evaluate_world(w, model, episodes, planner_seconds, out)
 
 
@@ -216,8 +249,12 @@ def cmd_study(args: argparse.Namespace) -> None:
 
     ids = [w["id"] for w in worlds]
     with ProcessPoolExecutor(args.workers, initializer=torch_one_thread) as pool:
-        jobs = [pool.submit(study_world, i, args.model, args.episodes, args.planner_seconds, out) for i in ids]
+        model = None if args.references_only else args.model
+        jobs = [pool.submit(study_world, i, model, args.episodes, args.planner_seconds, out) for i in ids]
         rows = [j.result() for j in tqdm(jobs, desc="zero-shot worlds", disable=None)]
+    if model is None:
+        print(f"references of {len(ids)} worlds in {out}")
+        return
     md = (study_summary(rows) + "\n" + study_table(rows) + "\n"
           + f"Command: `python train/universal.py study{command_options(args)} --workers 2 --write-docs` "
           f"({args.episodes:,} episodes a world, "
@@ -235,22 +272,41 @@ MANY_USERS = ROOT / "logs" / "many_users"
 VERSUS_DRAWS = (0, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14)
 
 
-def versus_draw(i: int, model: Path, episodes: int, minutes: float, out: Path) -> dict:
+def study_dqn_returns(i: int, episodes: int, out: Path) -> np.ndarray:
+    """The many-users study's 10-minute DQN of draw ``i`` on ``episodes`` episodes of seed 0, per episode
+    (kept in ``out/draw{i}.dqn.npy``: it does not depend on the universal model)."""
+    from cw_marl.model import draws
+
+    path = out / f"draw{i}.dqn.{episodes}.npy"
+    if path.is_file():
+        return np.load(path)
+    trained = json.loads((MANY_USERS / f"draw{i}.train.json").read_text())
+    d = draws.draw(i)
+    world = draws.world(d)
+    returns = evaluate(world, checkpoints.load(trained["model"]).batched, d["gamma"], episodes=episodes, seed=0).returns
+    np.save(path, returns)
+    return returns
+
+
+def versus_draw(i: int, model: Path | None, episodes: int, minutes: float, out: Path) -> dict | None:
     """Draw ``i`` of the many-users study: the universal network zero-shot, and after ``minutes`` CPU
     minutes of ``--init`` fine-tuning with the default settings, each against the study's own 10-minute DQN
-    on the same ``episodes`` (seed 0, paired)."""
+    on the same ``episodes`` (seed 0, paired). With no model only the DQN's returns
+    (:func:`study_dqn_returns`)."""
     from cw_marl.learners.dqn_train import resolve_options, train
     from cw_marl.model import draws
 
     path = out / f"draw{i}.json"
     if path.is_file():
-        return json.loads(path.read_text())
-    trained = json.loads((MANY_USERS / f"draw{i}.train.json").read_text())
+        row = json.loads(path.read_text())
+        if row.get("model") == str(model):
+            return row
     d = draws.draw(i)
     world, gamma = draws.world(d), d["gamma"]
-    dqn = checkpoints.load(trained["model"]).batched
+    ev_dqn = as_evaluation("dqn", study_dqn_returns(i, episodes, out))
+    if model is None:
+        return None
     zero = checkpoints.load(model, world, gamma).batched
-    ev_dqn = evaluate(world, dqn, gamma, episodes=episodes, seed=0)
     ev_zero = evaluate(world, zero, gamma, episodes=episodes, seed=0)
     flags = {"p": d["p"], "q": d["q"], "gamma": gamma, "topology": d["topology"], "n_users": d["n_users"]}
     flags.update({"graph_seed": d["graph_seed"]} if d["topology"] == "geometric" else
@@ -259,7 +315,8 @@ def versus_draw(i: int, model: Path, episodes: int, minutes: float, out: Path) -
     res = train(train_world, cfg, f"finetune_draw{i}", logs_dir=out, minutes=minutes, progress=False, init=model,
                 clock="cpu")
     ev_tuned = evaluate(world, checkpoints.load(res.model_path).batched, gamma, episodes=episodes, seed=0)
-    row = {"draw": i, "topology": d["topology"], "n_users": d["n_users"], "gamma": gamma, "episodes": episodes,
+    row = {"draw": i, "model": str(model), "topology": d["topology"], "n_users": d["n_users"], "gamma": gamma,
+           "episodes": episodes,
            "dqn": [ev_dqn.mean_return, ev_dqn.ci95], "zero_shot": [ev_zero.mean_return, ev_zero.ci95],
            "fine_tuned": [ev_tuned.mean_return, ev_tuned.ci95], "zero_vs_dqn": list(paired_ratio(ev_zero, ev_dqn)),
            "tuned_vs_dqn": list(paired_ratio(ev_tuned, ev_dqn)), "fine_tune_minutes": minutes,
@@ -297,8 +354,12 @@ def cmd_versus(args: argparse.Namespace) -> None:
     from tqdm import tqdm
 
     with ProcessPoolExecutor(args.workers, initializer=torch_one_thread) as pool:
-        jobs = [pool.submit(versus_draw, i, args.model, args.episodes, args.minutes, out) for i in draws_]
+        model = None if args.references_only else args.model
+        jobs = [pool.submit(versus_draw, i, model, args.episodes, args.minutes, out) for i in draws_]
         rows = [j.result() for j in tqdm(jobs, desc="many-users worlds", disable=None)]
+    if model is None:
+        print(f"the study DQNs' returns on {len(draws_)} draws in {out}")
+        return
     md = (versus_report(rows, args.minutes) + "\n"
           + f"Command: `python train/universal.py versus{command_options(args)} --workers 2 --write-docs` "
           f"({args.episodes:,} episodes a world, seed 0, paired; the DQNs of `python train/many_users.py`, their "
@@ -401,10 +462,14 @@ def main(argv: list[str] | None = None) -> None:
     p = study_parser(sub, "study", "zero-shot on the 24 worlds of zero_shot_worlds()", 2_000, "world",
                      "universal_zero_shot", "One network for any world: zero-shot on 24 new worlds (issue 32)")
     p.add_argument("--planner-seconds", type=float, default=20.0, help="CPU seconds of the planner a world")
+    p.add_argument("--references-only", action="store_true",
+                   help="only what the model is measured against (cached per world; needs no model)")
     p.set_defaults(func=cmd_study)
     p = study_parser(sub, "versus", "zero-shot and fine-tuned against the many-users study's 10-minute DQNs", 4_000,
                      "draw", "universal_versus", "One network for any world: against the many-users DQNs (issue 32)")
     p.add_argument("--minutes", type=float, default=2.0, help="CPU minutes of --init fine-tuning a world")
+    p.add_argument("--references-only", action="store_true",
+                   help="only the study DQNs' returns (cached per draw; needs no model)")
     p.set_defaults(func=cmd_versus)
     args = parser.parse_args(argv)
     args.func(args)
