@@ -356,7 +356,11 @@ def test_the_split_head_is_the_head_on_the_concatenated_inputs(network):
     F = net.head[0].in_features - 3 * W
     h, pooled, x = torch.randn(3, 5, 6, W), torch.randn(3, 5, 2 * W), torch.randn(3, 5, 6, F)
     whole = net.head(torch.cat([h, pooled[:, :, None].expand(-1, -1, 6, -1), x], dim=-1)).squeeze(-1)
-    torch.testing.assert_close(net.score(h, pooled, x), whole, rtol=1e-5, atol=1e-5)
+    # the dense path (most targets legal) and the gathered one (few): the head's value where legal, 0 elsewhere
+    for density in (0.9, 0.2):
+        legal = torch.rand(3, 5, 6) < density
+        torch.testing.assert_close(net.score(h, pooled, x, legal), whole.masked_fill(~legal, 0.0),
+                                   rtol=1e-5, atol=1e-5)
 
 
 def test_belief_network_refusals_name_the_field():

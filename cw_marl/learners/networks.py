@@ -81,7 +81,8 @@ class PerUserQ(nn.Module):
     ``action_mask [B, N]``, ``recurrent_state [B, N, H + 3]``, ``is_init [B, 1]``) or a sequence
     (``[S, L, D]``, ``[S, L, N]``, ``[S, L, N, H + 3]``, ``[S, L, 1]``; it starts from the first step's
     stored state and resets to zero where ``is_init``), like ``GRUModule`` in recurrent mode. It returns
-    the Q-values ``[..., N]`` (unmasked) and the next recurrent state ``[..., N, H + 3]``.
+    the Q-values ``[..., N]`` of the legal targets (0 where ``action_mask`` is false: not scored, :meth:`score`)
+    and the next recurrent state ``[..., N, H + 3]``.
     """
 
     def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
@@ -184,18 +185,36 @@ class PerUserQ(nn.Module):
                 inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * q)]
         return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
 
-    def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """``head([h_i, pooled, x_i])`` for every user ``i``: ``h [S, L, N, W]``, ``pooled [S, L, 2W]``,
-        ``x [S, L, N, F]`` -> ``[S, L, N]``. The head's first layer is applied to its three parts apart, the
-        pooled part once per copy and step instead of once per user (the same weights and the same sum; at
-        N = 128 the concatenated ``[S, L, N, 3W + F]`` input was the largest tensor of an update)."""
+    def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:
+        """``head([h_i, pooled, x_i])`` for every legal target ``i`` (``legal [S, L, N]``), 0 elsewhere:
+        ``h [S, L, N, W]``, ``pooled [S, L, 2W]``, ``x [S, L, N, F]`` -> ``[S, L, N]``. No caller reads an
+        illegal target's value (greedy and bootstrap choices are masked, a TD loss reads the action taken),
+        and on a line or ring 3 of 128 targets are legal, so the head runs on those rows alone.
+
+        Where most targets are legal (complete graphs) every row is scored, the head's first layer applied to
+        its three parts apart, the pooled part once per copy and step instead of once per user (the same
+        weights and the same sum, without the ``[S, L, N, 3W + F]`` concatenation, which was the largest tensor
+        of an update at N = 128), each part accumulated into one buffer by a fused multiply-add."""
         first = self.head[0]
-        W = h.shape[-1]
-        w_h, w_pool, w_x = first.weight.split([W, 2 * W, x.shape[-1]], dim=1)
-        z = h @ w_h.T + (pooled @ w_pool.T + first.bias).unsqueeze(-2) + x @ w_x.T
-        for layer in list(self.head)[1:]:
+        rest = list(self.head)[1:]
+        *lead, N, W = h.shape
+        F, out = x.shape[-1], first.out_features
+        legal = legal.bool()
+        k = int(legal.sum())
+        if 2 * k < legal.numel():
+            rows = torch.cat([h[legal], pooled.unsqueeze(-2).expand(*lead, N, 2 * W)[legal], x[legal]], dim=-1)
+            z = first(rows)
+            for layer in rest:
+                z = layer(z)
+            return torch.zeros(legal.shape, dtype=z.dtype).masked_scatter(legal, z.squeeze(-1))
+        M = math.prod(lead)
+        w_h, w_pool, w_x = first.weight.split([W, 2 * W, F], dim=1)
+        z = torch.addmm(first.bias, pooled.reshape(M, 2 * W), w_pool.T)                 # [M, head]
+        z = torch.baddbmm(z.unsqueeze(1).expand(M, N, out), h.reshape(M, N, W), w_h.T.expand(M, W, out))
+        z = torch.addmm(z.reshape(M * N, out), x.reshape(M * N, F), w_x.T).reshape(*lead, N, out)
+        for layer in rest:
             z = layer(z)
-        return z.squeeze(-1)
+        return z.squeeze(-1).masked_fill(~legal, 0.0)
 
     def share_layers(self, other: PerUserQ) -> None:
         """Use ``other``'s layers (the same parameter objects, not copies): this network then computes
@@ -243,14 +262,16 @@ class PerUserQ(nn.Module):
             h_all = torch.stack(hs, dim=1)                             # [S, L, N, H]
         else:  # the belief (an input) is the user's sufficient statistic: no recurrence to learn
             h_all = self.embed(embed)                                  # [S, L, N, E]
-        pooled = torch.cat([h_all.mean(dim=2), h_all.amax(dim=2)], dim=-1)  # [S, L, 2H]
+        # (max().values: half the time of amax() over a strided dimension, the same maximum)
+        pooled = torch.cat([h_all.mean(dim=2), h_all.max(dim=2).values], dim=-1)  # [S, L, 2H]
         if self.dueling:
-            a = self.score(h_all, pooled, x)                           # [S, L, N] advantages, reward units
+            a = self.score(h_all, pooled, x, action_mask)              # [S, L, N] advantages, reward units
             legal = action_mask.float()
             a_mean = (a * legal).sum(-1, keepdim=True) / legal.sum(-1, keepdim=True).clamp(min=1.0)
-            q = self.value(pooled) * self.value_scale + (a - a_mean) * self.advantage_scale
+            q = (self.value(pooled) * self.value_scale + (a - a_mean) * self.advantage_scale).masked_fill(
+                ~action_mask.bool(), 0.0)
         else:
-            q = self.score(h_all, pooled, x) * self.value_scale        # [S, L, N]
+            q = self.score(h_all, pooled, x, action_mask) * self.value_scale  # [S, L, N]
         mems = torch.stack(mems, dim=1)
         next_state = torch.cat([h_all, mems], dim=-1) if self.has_cell else mems
         if single:
