@@ -260,6 +260,21 @@ def test_a_universal_run_resumes_where_it_stopped(tmp_path):
     assert blob["universal"]["n_max"] == 12 and blob["world"] == validation_set(cfg)[0][0].env_kwargs()
 
 
+def test_a_run_resumed_under_another_score_starts_its_best_afresh(tmp_path):
+    # a checkpoint scored as a mean return (an older run) and resumed by the universal learner, whose score is
+    # a fraction of the best baseline: the two scales are not compared, the first new evaluation is the best
+    cfg = UniversalConfig(**{**TINY.to_dict(), "eval_every_frames": 1536})
+    first = train_universal(cfg, run="s", logs_dir=tmp_path, progress=False)
+    assert checkpoints.read(first.model_path)["score"] == "fraction_of_best_baseline"
+    last = first.run_dir / "last.pt"
+    blob = torch.load(last, weights_only=False)
+    blob.update(score="return", best_eval=1e9, frames=1536)
+    torch.save(blob, last)
+    again = train_universal(cfg, run="s", logs_dir=tmp_path, progress=False, resume=True)
+    best = checkpoints.read(again.model_path)
+    assert best["best_eval"] < 1e9 and best["frames"] == 3072 and best["score"] == "fraction_of_best_baseline"
+
+
 def test_validation_worlds_cover_the_topologies_and_discounts():
     cfg = UniversalConfig(validation_worlds=6)
     got = validation_set(cfg)

@@ -103,6 +103,9 @@ class Algorithm(Protocol):
     def read_last(self, path: Path) -> dict:
         """A ``last.pt`` of this algorithm, checked; the learner config in it as it was trained."""
 
+    # optional: ``ready() -> bool`` (updates wait until it holds: the universal learner's pool after a resume),
+    # ``score(module, episodes, seed)`` and ``score_name`` (:func:`score`)
+
 
 @dataclass
 class TrainResult:
@@ -219,6 +222,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         frames, slots, updates, best = (int(blob["frames"]), int(blob["slots"]), int(blob["updates"]),
                                         float(blob["best_eval"]))
         candidates = list(blob.get("candidates", []))
+        if blob.get("score", "return") != score_name(algo):  # evaluations on another scale: not comparable
+            best, candidates = -math.inf, []
         torch.set_rng_state(blob["rng"])
         info = read_run(run_dir)
         name = info["name"]
@@ -272,7 +277,7 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         if eval_return > best or not best_path.exists():
             best = max(best, eval_return)
             algo.save(best_path, algo.online, frames=frames, slots=slots, updates=updates, best_eval=best,
-                      eval_ci95=eval_ci, run=name)
+                      eval_ci95=eval_ci, run=name, score=score_name(algo))
         eval_writer.writerow([frames, slots, updates, round(time.perf_counter() - t0, 2), eval_return, eval_ci, best])
         evals.flush()
         logger.log({"eval_return": eval_return, "eval_ci95": eval_ci, "best_eval": best}, step=frames)
@@ -280,7 +285,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
 
     def checkpoint_last() -> None:
         algo.save(last_path, algo.online, target=target.state_dict(), optimizer=optim.state_dict(), frames=frames,
-                  slots=slots, updates=updates, best_eval=best, rng=torch.get_rng_state(), candidates=candidates)
+                  slots=slots, updates=updates, best_eval=best, rng=torch.get_rng_state(), candidates=candidates,
+                  score=score_name(algo))
 
     stopped: BaseException | None = None
     try:
@@ -303,7 +309,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
                     done = max(done, (now() - c0) / (60.0 * minutes))
                 lr_now = learning_rate_at(cfg, done)
                 # --- updates, once the replay holds enough (after a resume it refills first: a slice per copy)
-                if frames >= cfg.learning_starts and frames - start_frames >= cfg.slice_len * cfg.batch_envs:
+                if (frames >= cfg.learning_starts and frames - start_frames >= cfg.slice_len * cfg.batch_envs
+                        and getattr(algo, "ready", lambda: True)()):
                     for _ in range(cfg.updates_per_collect):
                         loss, stats = algo.loss(target)
                         loss_value, q_mean = float(loss.detach()), stats.get("q_mean", float("nan"))
@@ -390,10 +397,16 @@ def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
 
 
 # --------------------------------------------------------------------------------- the final selection
+def score_name(algo: Algorithm) -> str:
+    """What :func:`score` measures (``"return"``, or the algorithm's ``score_name``): kept in its checkpoints,
+    so that a run resumed with another score starts its best evaluation afresh instead of comparing scales."""
+    return str(getattr(algo, "score_name", "return"))
+
+
 def score(algo: Algorithm, module: nn.Module, episodes: int, seed: int) -> tuple[float, float]:
     """``module``'s evaluation: ``(mean, ci95)`` of its greedy policy's return on ``algo.world`` (common
     random numbers from ``seed``), or the algorithm's own ``score`` where it has one (the universal learner
-    scores a set of worlds in units of ``R / (1 - gamma)``)."""
+    scores a set of worlds by the fraction of the best baseline's return)."""
     own = getattr(algo, "score", None)
     if own is not None:
         return own(module, episodes, seed)

@@ -14,7 +14,7 @@ on a **pool** of ``pool_worlds`` worlds drawn from :class:`WorldRange`, each wit
 is trained on for ``world_frames`` decisions, then replaced by a fresh draw; the pool starts staggered, so
 one world at a time is new. Each gradient step takes its batch from one world of the pool with enough
 data, drawn uniformly. The training-time evaluation is the mean, over ``validation_worlds`` worlds of
-the range drawn with a seed the training never uses, of the return in units of ``R / (1 - gamma)``.
+the range drawn with a seed the training never uses, of the return as a fraction of the best baseline's.
 
 The checkpoint is an ordinary ``cw-marl-dqn`` one (:func:`cw_marl.learners.dqn_policy.save_checkpoint`):
 its ``world`` is the first validation world (what it flies where no world is given), its ``learner`` the
@@ -365,8 +365,16 @@ class UniversalAlgorithm:
     def epsilon(self) -> float:
         return float(getattr(self, "_epsilon", self.cfg.eps_start))
 
+    def _ready(self) -> list[ReplayWorld]:
+        return [r for r in self.replays.values() if r.steps >= self.cfg.slice_len + self.cfg.steps_per_collect]
+
+    def ready(self) -> bool:
+        """Whether a world of the pool holds a slice (the loop's updates wait for one: after a resume every
+        world starts empty)."""
+        return bool(self._ready())
+
     def loss(self, target: QNetwork) -> tuple[torch.Tensor, dict]:
-        ready = [r for r in self.replays.values() if r.steps >= self.cfg.slice_len + self.cfg.steps_per_collect]
+        ready = self._ready()
         if not ready:
             raise ConfigError("no world of the pool holds a slice yet: raise learning_starts")
         rw = ready[int(torch.randint(len(ready), (1,), generator=self.gen))]
@@ -387,18 +395,29 @@ class UniversalAlgorithm:
         return loss, info
 
     # ---------------------------------------------------------------------------- evaluation, files
+    #: what :meth:`score` measures (kept in the checkpoints: :func:`cw_marl.learners.offpolicy.score_name`)
+    score_name = "fraction_of_best_baseline"
+
     def score(self, module: QNetwork, episodes: int, seed: int) -> tuple[float, float]:
-        """Mean return over the validation worlds, in units of ``R / (1 - gamma)`` (each world's return
-        times ``(1 - gamma) / R``), and its 95% CI (the worlds' CIs, independent, combined)."""
+        """Mean over the validation worlds of the return as a fraction of the best baseline's there
+        (:func:`reference_returns`, on the same episodes), and its 95% CI (the worlds' CIs, independent,
+        combined). What the zero-shot study asks of the network, unlike a mean return in value units, in which
+        one world where every policy scores high outweighs a world where the network fails."""
         means, cis = [], []
-        for world, gamma, _ in self.validation:
+        for (world, gamma, _), ref in zip(self.validation, self.references(episodes, seed), strict=True):
             ev = evaluate(world, DQNBatchedPolicy(world, module.on_world(world, gamma)), gamma, episodes=episodes,
                           seed=seed, batch_size=min(episodes, 4096))
-            unit = (1.0 - gamma) / world.reward
-            means.append(ev.mean_return * unit)
-            cis.append(ev.ci95 * unit)
+            means.append(ev.mean_return / ref)
+            cis.append(ev.ci95 / ref)
         k = len(means)
         return float(np.mean(means)), float(math.sqrt(sum(c * c for c in cis)) / k)
+
+    def references(self, episodes: int, seed: int) -> list[float]:
+        """The best baseline's mean return on each validation world (computed once per ``episodes, seed``)."""
+        key = (episodes, seed)
+        if getattr(self, "_references", (None,))[0] != key:
+            self._references = (key, [reference_return(w, g, episodes, seed) for w, g, _ in self.validation])
+        return self._references[1]
 
     def greedy_policy(self, module: QNetwork) -> DQNBatchedPolicy:
         return DQNBatchedPolicy(self.world, module)
@@ -412,6 +431,18 @@ class UniversalAlgorithm:
         if "universal" not in blob:
             raise ConfigError(f"--resume: {path} is not a universal network's checkpoint")
         return {**blob, "learner": dict(blob["universal"])}
+
+
+def reference_return(world: WorldConfig, gamma: float, episodes: int, seed: int) -> float:
+    """The best mean return of the index and rule baselines (myopic, Whittle, head-for-best, always stay,
+    always move) on ``world`` over ``episodes`` episodes of ``seed``: what a validation world's return is
+    measured against."""
+    from cw_marl.policies.baselines import AlwaysMove, AlwaysStay, HeadForBest
+    from cw_marl.policies.index import Myopic, Whittle
+
+    baselines = (Myopic(gamma), Whittle(gamma), HeadForBest(gamma), AlwaysStay(), AlwaysMove())
+    return max(evaluate(world, b, gamma, episodes=episodes, seed=seed, batch_size=min(episodes, 4096)).mean_return
+               for b in baselines)
 
 
 def representative_world(cfg: UniversalConfig) -> WorldConfig:
