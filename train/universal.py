@@ -370,20 +370,31 @@ def cmd_versus(args: argparse.Namespace) -> None:
 
 
 def cmd_ray_check(args: argparse.Namespace) -> None:
-    """``--frames`` decisions of the recipe collected in this process, then by two local Ray actors: the best
-    evaluation of each with its CI (validation worlds, value units)."""
-    cfg = UniversalConfig.from_dict({**RECIPE, "total_frames": args.frames,
-                                     "eval_every_frames": max(args.frames // 4, 1)})
-    out = {}
-    for name, collectors in (("local", 0), ("ray2", 2)):
-        res = train_universal(cfg, run=f"ray_check_{name}", logs_dir=args.out, progress=False, collectors=collectors)
-        rows = (res.run_dir / "evaluations.csv").read_text().splitlines()[1:]
-        last = rows[-1].split(",")
-        out[name] = {"frames": res.frames, "seconds": round(res.seconds, 1), "best_eval": res.best_eval,
-                     "final_eval": float(last[4]), "final_ci95": float(last[5])}
-    a, b = out["local"], out["ray2"]
-    out["final_difference"] = b["final_eval"] - a["final_eval"]
-    out["within_ci"] = abs(out["final_difference"]) <= a["final_ci95"] + b["final_ci95"]
+    """``--frames`` decisions of the recipe collected in this process, then by two local Ray actors, for each
+    of ``--seeds`` seeds: the final evaluation of every run (validation worlds, fraction of the best
+    baseline), and the two paths' mean over the seeds with the 95% CI of their difference (Welch, t with
+    the seeds' degrees of freedom). One run's evaluation moves with its seed more than with how it
+    collects, so one seed a path cannot tell the paths apart."""
+    from scipy import stats
+
+    out = {"frames": args.frames, "seeds": args.seeds, "runs": {"local": [], "ray2": []}}
+    for seed in range(args.seeds):
+        cfg = UniversalConfig.from_dict({**RECIPE, "total_frames": args.frames, "seed": seed,
+                                         "eval_every_frames": max(args.frames // 4, 1)})
+        for name, collectors in (("local", 0), ("ray2", 2)):
+            res = train_universal(cfg, run=f"ray_check_{name}_seed{seed}", logs_dir=args.out, progress=False,
+                                  collectors=collectors)
+            last = (res.run_dir / "evaluations.csv").read_text().splitlines()[-1].split(",")
+            out["runs"][name].append({"seed": seed, "frames": res.frames, "seconds": round(res.seconds, 1),
+                                      "final_eval": float(last[4]), "final_ci95": float(last[5])})
+    a, b = (np.array([r["final_eval"] for r in out["runs"][k]]) for k in ("local", "ray2"))
+    out["mean"] = {"local": float(a.mean()), "ray2": float(b.mean())}
+    out["final_difference"] = float(b.mean() - a.mean())
+    if args.seeds >= 2:
+        va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+        dof = (va + vb) ** 2 / max(va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1), 1e-300)
+        out["difference_ci95"] = float(stats.t.ppf(0.975, dof) * np.sqrt(va + vb))
+        out["within_ci"] = bool(abs(out["final_difference"]) <= out["difference_ci95"])
     (args.out / "results.json").write_text(json.dumps(out, indent=1))
     print(json.dumps(out, indent=1))
 
@@ -453,6 +464,7 @@ def main(argv: list[str] | None = None) -> None:
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("ray-check", help="the same run in this process and on two Ray actors: their evaluations")
     p.add_argument("--frames", type=int, default=600_000)
+    p.add_argument("--seeds", type=int, default=3, help="runs a path (seeds 0, 1, ...)")
     p.add_argument("--out", type=Path, default=OUT / "ray_check")
     p.set_defaults(func=cmd_ray_check)
     p = sub.add_parser("publish", help="the latest run's best.pt to models/universal.pt, with its manifest entry")
