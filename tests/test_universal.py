@@ -104,6 +104,24 @@ def test_dueling_head_value_on_the_return_scale_advantages_on_the_reward_scale()
         other.per_user.share_layers(pu)
 
 
+def test_route_values_are_head_for_best_scores_by_first_hop():
+    # line 0-1-2-3-4-5, 2 slots an edge, UAV over user 2: target 1 leads to users 0 and 1, target 3 to 3, 4, 5;
+    # each user's value of flying there and staying for ever (HeadForBest's, in units of R / (1 - gamma))
+    w = make_world("line", 6, 2, p=0.1, q=0.8)
+    g = 0.95
+    net = QNetwork(6, DQNConfig(network="belief", value_unit=True, route_value=True, gamma=g),
+                   travel=w.topology.travel, activity=(w.activity.p, w.activity.q))
+    b = np.array([0.1, 0.2, 0.9, 0.3, 0.5, 0.6])
+    b_h, lam = 0.1 / 0.3, 0.7
+    d = 2.0 * np.abs(np.arange(6) - 2)
+    v = g ** d * (b_h + (1 - g) * (lam ** d * (b - b_h)) / (1 - g * lam))
+    want = np.array([0.0, v[:2].max(), v[2], v[3:].max(), 0.0, 0.0])
+    got = net.per_user._route_values(torch.tensor([2]), torch.tensor(b[None], dtype=torch.float32), g)
+    np.testing.assert_allclose(got[0].numpy(), want, rtol=1e-5)
+    with pytest.raises(ConfigError, match="route_value"):
+        DQNConfig(network="gru", route_value=True).validated()
+
+
 def test_balanced_loss_divides_each_discount_by_its_own_running_mean(tmp_path):
     from cw_marl.learners.universal import UniversalAlgorithm, representative_world
 

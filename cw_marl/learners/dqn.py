@@ -107,6 +107,8 @@ class DQNConfig(OffPolicyConfig):
     dueling: bool = False                 # per_user and belief: Q = value of the state (pooled users) + each
                                           # target's advantage, the advantage on the scale of one reward R
                                           # (networks.py): the action gap keeps its size at any gamma
+    route_value: bool = False             # belief only: each target's best head-for-best value among the users a
+                                          # shortest route through it reaches, as an input (networks.py)
 
     def __post_init__(self) -> None:
         # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
@@ -153,6 +155,11 @@ class DQNConfig(OffPolicyConfig):
         if self.dueling and self.network not in ("per_user", "belief", "auto"):
             raise ConfigError(f"dueling = true needs network = 'per_user' or 'belief' (the per-user head), got "
                               f"network = {self.network!r}")
+        if not isinstance(self.route_value, bool):
+            raise ConfigError(f"route_value must be true or false, got {self.route_value!r}")
+        if self.route_value and self.network not in ("belief", "auto"):
+            raise ConfigError(f"route_value = true needs network = 'belief' (it reads the discount), got network = "
+                              f"{self.network!r}")
         if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
@@ -239,6 +246,9 @@ class QNetwork(nn.Module):
         if cfg.value_unit and cfg.network != "belief":
             raise ConfigError(f"value_unit = true needs network = 'belief', and this world resolves "
                               f"network = 'auto' to {cfg.network!r}: give network = 'belief'")
+        if cfg.route_value and cfg.network != "belief":
+            raise ConfigError(f"route_value = true needs network = 'belief', and this world resolves network = "
+                              f"'auto' to {cfg.network!r}: give network = 'belief'")
         if cfg.dueling and cfg.network not in PER_USER:
             raise ConfigError(f"dueling = true needs a per-user network, and this world resolves network = 'auto' "
                               f"to {cfg.network!r}: give network = 'belief' or 'per_user'")
@@ -295,7 +305,8 @@ class QNetwork(nn.Module):
                                  activity if self.user_model else None, cell=cfg.network == "per_user",
                                  gamma=float(cfg.gamma),
                                  value_scale=self.reward / (1.0 - cfg.gamma) if cfg.value_unit else 1.0,
-                                 dueling=cfg.dueling, advantage_scale=self.reward if cfg.value_unit else 1.0)
+                                 dueling=cfg.dueling, advantage_scale=self.reward if cfg.value_unit else 1.0,
+                                 route_value=cfg.route_value)
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(

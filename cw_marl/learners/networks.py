@@ -88,7 +88,7 @@ class PerUserQ(nn.Module):
     def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
                  previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None,
                  cell: bool = True, gamma: float | None = None, value_scale: float = 1.0,
-                 dueling: bool = False, advantage_scale: float = 1.0):
+                 dueling: bool = False, advantage_scale: float = 1.0, route_value: bool = False):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
@@ -108,8 +108,13 @@ class PerUserQ(nn.Module):
         self.gamma = None if cell else gamma
         if not cell and not (isinstance(gamma, float) and 0.0 < gamma < 1.0):
             raise ConfigError(f"gamma: the belief network needs the discount in (0, 1), got {gamma!r}")
+        # route_value: each target's best head-for-best value among the users a shortest route through it
+        # reaches (_route_values): on a sparse graph a neighbour's own inputs say nothing of the users beyond it
+        self.route_value = bool(route_value)
+        if self.route_value and self.gamma is None:
+            raise ConfigError("route_value needs the belief network (it reads the discount)")
         n_inputs = (N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
-                    + (N_DISCOUNT_INPUTS if self.gamma is not None else 0))
+                    + (N_DISCOUNT_INPUTS if self.gamma is not None else 0) + (1 if self.route_value else 0))
         self.n_users = n_users
         # what the head's output is multiplied by: 1, or R / (1 - gamma) for a network whose head learns
         # values in units of the largest return (DQNConfig.value_unit: one output scale for every gamma)
@@ -129,6 +134,12 @@ class PerUserQ(nn.Module):
         self.state_shape = (n_users, self.hidden + MEMORY)
         # [N, N] travel slots of each edge, 0 where there is none: the world, not a weight
         self.register_buffer("travel", torch.tensor(np.array(travel, dtype=np.float32)), persistent=False)
+        if self.route_value:  # shortest slots and first hops between users: the world, not weights
+            from cw_marl.policies.baselines import next_hops
+
+            dist, hop = next_hops(travel)
+            self.register_buffer("dist", torch.tensor(dist, dtype=torch.float32), persistent=False)
+            self.register_buffer("hop", torch.tensor(hop, dtype=torch.int64), persistent=False)
         self.encoder = nn.Sequential(nn.Linear(n_inputs, encoder), nn.ReLU())
         width = hidden if self.has_cell else encoder     # what each user's embedding holds
         if self.has_cell:
@@ -183,6 +194,8 @@ class PerUserQ(nn.Module):
                 flight = torch.pow(torch.tensor(g), slots_to)
                 q = self.lam + self.b_h * (1.0 - self.lam)                   # q = p + lambda, p = b_H (1 - lambda)
                 inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * q)]
+                if self.route_value:
+                    inputs.append(self._route_values(pos.argmax(dim=-1), belief, g))
         return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
 
     def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:
@@ -222,11 +235,22 @@ class PerUserQ(nn.Module):
         trains both. The universal learner runs one such view per world it trains on."""
         if self.has_cell != other.has_cell:
             raise ConfigError("share_layers: both networks must be of the same kind (with or without the cell)")
-        if self.dueling != other.dueling:
-            raise ConfigError("share_layers: both networks must be dueling or neither")
+        if self.dueling != other.dueling or self.route_value != other.route_value:
+            raise ConfigError("share_layers: both networks must have the same head (dueling, route_value)")
         for name in ("encoder", "head") + (("cell",) if self.has_cell else ("embed",)) + (
                 ("value",) if self.dueling else ()):
             setattr(self, name, getattr(other, name))
+
+    def _route_values(self, z: torch.Tensor, belief: torch.Tensor, g: float) -> torch.Tensor:
+        """``[B, N]``: for each target ``i``, the largest over users ``j`` whose shortest route from the position
+        ``z`` starts with ``i`` of the value of flying to ``j`` and staying for ever, in units of ``R / (1 -
+        gamma)``: ``gamma^d (b_H + (1 - gamma) (T^d(b_j) - b_H) / (1 - gamma lambda))``, ``d = dist(z, j)``
+        (the head-for-best baseline's score, :class:`cw_marl.policies.baselines.HeadForBest`); 0 for a target
+        that starts no shortest route."""
+        d = self.dist[z]                                               # [B, N] slots to every user
+        ahead = self._forward_belief(belief, d)
+        value = torch.pow(torch.tensor(g), d) * (self.b_h + (1.0 - g) * (ahead - self.b_h) / (1.0 - g * self.lam))
+        return torch.zeros_like(value).scatter_reduce(1, self.hop[z], value, "amax", include_self=False)
 
     def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """``T^k(b) = lambda^k (b - b_H) + b_H`` (eqs. 2-3) per user, ``k >= 0`` slots (``0 < lambda < 1``:

@@ -73,6 +73,7 @@ class UniversalConfig(DQNConfig):
     network: str = "belief"
     value_unit: bool = True
     dueling: bool = True
+    route_value: bool = True
     balance_gammas: bool = True             # each discount's TD loss divided by its own running mean
     updates_per_collect: int | None = 4     # gradient steps per collection of the whole pool
     eval_every_frames: int = 500_000

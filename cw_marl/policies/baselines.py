@@ -211,8 +211,8 @@ def next_hops(travel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     dist = shortest_travel(travel)
     t = np.where(travel > 0, travel, np.inf).astype(np.float64)
-    via = t[:, :, None] + dist[None, :, :]  # [z, k, j]: first edge z -> k, then the shortest route k -> j
-    hop = np.argmin(via, axis=1)
+    # per z: [k, j], the first edge z -> k then the shortest route k -> j (a row at a time: N^2 memory, not N^3)
+    hop = np.stack([np.argmin(t[z][:, None] + dist, axis=0) for z in range(len(travel))])
     np.fill_diagonal(hop, np.arange(len(travel)))
     return dist, hop
 
