@@ -420,7 +420,8 @@ def cmd_publish(args: argparse.Namespace) -> None:
                        f"example: {models_manifest.describe(blob)})"),
              "purpose": "zero-shot on a new world (load_policy(..., world=, gamma=), cw-marl compare --policies "
                         "universal), or a start for cw-marl train --init",
-             "made_by": "python train/universal.py train --minutes 65, then python train/universal.py publish",
+             "made_by": (f"python train/universal.py train --minutes {round((info.get('seconds') or 0) / 60)}, then "
+                         "python train/universal.py publish"),
              "trained": {"run": str(run_dir.relative_to(ROOT)) if run_dir.is_relative_to(ROOT) else str(run_dir),
                          "seconds": info.get("seconds"), "frames": blob.get("frames"),
                          "worlds_trained": blob.get("worlds_trained"), "best_eval": blob.get("best_eval")},
