@@ -32,6 +32,14 @@ class Evaluation:
     horizon: int
     returns: np.ndarray
 
+    @classmethod
+    def of_returns(cls, policy: str, returns: np.ndarray, hit_rate: float = float("nan"), horizon: int = 0
+                   ) -> Evaluation:
+        """The evaluation of per-episode ``returns``: their mean and its 95% CI half-width."""
+        r = np.asarray(returns, dtype=np.float64)
+        ci = 1.96 * r.std(ddof=1) / math.sqrt(len(r)) if len(r) > 1 else float("nan")
+        return cls(policy, float(r.mean()), float(ci), float(hit_rate), len(r), horizon, r)
+
     def to_dict(self) -> dict:
         return {"policy": self.policy, "mean_return": self.mean_return, "ci95": self.ci95,
                 "hit_rate": self.hit_rate, "episodes": self.episodes, "horizon": self.horizon}
@@ -91,9 +99,7 @@ def _evaluate(world: WorldConfig, policy, max_user_copies: int | None, gamma: fl
         done += B
     out = []
     for c, name in enumerate(names):
-        r = returns[c]
-        ci = 1.96 * r.std(ddof=1) / math.sqrt(episodes) if episodes > 1 else float("nan")
-        out.append(Evaluation(name, float(r.mean()), float(ci), float(hits[c].mean()), episodes, T, r))
+        out.append(Evaluation.of_returns(name, returns[c], float(hits[c].mean()), T))
     return out
 
 

@@ -93,6 +93,11 @@ def zero_shot_worlds(seed: int = ZERO_SHOT_SEED) -> list[dict]:
     return out
 
 
+def planner_chunk(world) -> int:
+    """Episodes of one planner batch on ``world``: :data:`PLANNER_CHUNK`, a quarter of it above 32 users."""
+    return PLANNER_CHUNK if world.n_users <= 32 else PLANNER_CHUNK // 4
+
+
 def references(w: dict, episodes: int, planner_seconds: float, out: Path) -> dict:
     """What the universal network is measured against on world ``w``, which does not depend on the model:
     every baseline (and with N <= 5 the optimum) on ``episodes`` episodes of seed 0, and the planner on a
@@ -104,29 +109,19 @@ def references(w: dict, episodes: int, planner_seconds: float, out: Path) -> dic
             return {k: z[k] for k in z.files}
     world, gamma = w["world"], w["gamma"]
     settings = registry.PolicySettings(episodes=episodes, seed=0, progress=False).validated()
-    refs, seconds = {}, {}
+    refs = {}
     for name in list(BASELINES) + (["optimal"] if world.n_users <= 5 else []):
-        t = time.perf_counter()
         policy, _ = registry.make_policy(name, world, gamma, settings)
         refs[name] = evaluate(world, policy, gamma, episodes=episodes, seed=0).returns
-        seconds[name] = time.perf_counter() - t
-    chunk = PLANNER_CHUNK if world.n_users <= 32 else PLANNER_CHUNK // 4
+    chunk = planner_chunk(world)
     planner, _ = registry.make_policy("planner", world, gamma, settings)
     t = time.process_time()
     first = evaluate(world, planner, gamma, episodes=chunk, seed=PLANNER_SEED, batch_size=chunk)
     k = max(1, min(episodes // chunk, int(planner_seconds // max(time.process_time() - t, 1e-9))))
     refs["planner"] = (first if k == 1 else evaluate(world, planner, gamma, episodes=chunk * k, seed=PLANNER_SEED,
                                                      batch_size=chunk)).returns
-    refs["seconds"] = np.array([seconds.get(n, np.nan) for n in BASELINES])
     np.savez(path, **refs)
     return refs
-
-
-def as_evaluation(name: str, returns: np.ndarray) -> Evaluation:
-    """Per-episode returns as an :class:`Evaluation` (the mean and its 95% CI), for :func:`paired_ratio`."""
-    r = np.asarray(returns, dtype=np.float64)
-    return Evaluation(name, float(r.mean()), float(1.96 * r.std(ddof=1) / np.sqrt(len(r))), float("nan"), len(r),
-                      0, r)
 
 
 def evaluate_world(w: dict, model: Path, episodes: int, planner_seconds: float, out: Path) -> dict:
@@ -139,16 +134,14 @@ def evaluate_world(w: dict, model: Path, episodes: int, planner_seconds: float, 
         if row.get("model") == str(model):
             return row
     world, gamma = w["world"], w["gamma"]
-    refs = {k: as_evaluation(k, v) for k, v in references(w, episodes, planner_seconds, out).items()
-            if k != "seconds"}
+    refs = {k: Evaluation.of_returns(k, v) for k, v in references(w, episodes, planner_seconds, out).items()}
     t = time.perf_counter()
     universal = checkpoints.load(model, world, gamma).batched
     evals = {"universal": evaluate(world, universal, gamma, episodes=episodes, seed=0)}
     seconds = time.perf_counter() - t
     planner = refs.pop("planner")
-    chunk = PLANNER_CHUNK if world.n_users <= 32 else PLANNER_CHUNK // 4
     on_planner_set = evaluate(world, universal, gamma, episodes=planner.episodes, seed=PLANNER_SEED,
-                              batch_size=chunk)
+                              batch_size=planner_chunk(world))
     evals.update(refs)
     means = {n: evals[n].mean_return for n in BASELINES}
     best = max(means, key=means.get)
@@ -274,7 +267,7 @@ VERSUS_DRAWS = (0, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14)
 
 def study_dqn_returns(i: int, episodes: int, out: Path) -> np.ndarray:
     """The many-users study's 10-minute DQN of draw ``i`` on ``episodes`` episodes of seed 0, per episode
-    (kept in ``out/draw{i}.dqn.npy``: it does not depend on the universal model)."""
+    (kept in ``out/draw{i}.dqn.{episodes}.npy``: it does not depend on the universal model)."""
     from cw_marl.model import draws
 
     path = out / f"draw{i}.dqn.{episodes}.npy"
@@ -303,7 +296,7 @@ def versus_draw(i: int, model: Path | None, episodes: int, minutes: float, out: 
             return row
     d = draws.draw(i)
     world, gamma = draws.world(d), d["gamma"]
-    ev_dqn = as_evaluation("dqn", study_dqn_returns(i, episodes, out))
+    ev_dqn = Evaluation.of_returns("dqn", study_dqn_returns(i, episodes, out))
     if model is None:
         return None
     zero = checkpoints.load(model, world, gamma).batched

@@ -171,7 +171,8 @@ class PerUserQ(nn.Module):
         seen = torch.where(here, 1.0, seen)
         u = torch.where(here, covered[:, None], u)
         k = torch.where(here, 0.0, k)
-        slots_to = self.travel[pos.argmax(dim=-1)]                     # [B, N] from the current position
+        z = pos.argmax(dim=-1)                                         # [B] the current position
+        slots_to = self.travel[z]                                      # [B, N] from the current position
         travel = slots_to / TRAVEL_SCALE
         inputs = [
             pos,
@@ -195,7 +196,7 @@ class PerUserQ(nn.Module):
                 q = self.lam + self.b_h * (1.0 - self.lam)                   # q = p + lambda, p = b_H (1 - lambda)
                 inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * q)]
                 if self.route_value:
-                    inputs.append(self._route_values(pos.argmax(dim=-1), belief, g))
+                    inputs.append(self._route_values(z, belief, g))
         return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
 
     def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:

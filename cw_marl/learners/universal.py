@@ -280,6 +280,7 @@ class UniversalAlgorithm:
         self.replaced_actors = 0
         self.actors: list = []
         self.loss_level: dict[float, float] = {}  # balance_gammas: a running mean of each discount's loss
+        self._references: dict[tuple[int, int], list[float]] = {}  # the validation worlds' by (episodes, seed)
 
     # --------------------------------------------------------------------------------- the pool
     def start(self, env_seed: int, frames: int) -> None:
@@ -401,7 +402,7 @@ class UniversalAlgorithm:
 
     def score(self, module: QNetwork, episodes: int, seed: int) -> tuple[float, float]:
         """Mean over the validation worlds of the return as a fraction of the best baseline's there
-        (:func:`reference_returns`, on the same episodes), and its 95% CI (the worlds' CIs, independent,
+        (:func:`reference_return`, on the same episodes), and its 95% CI (the worlds' CIs, independent,
         combined). What the zero-shot study asks of the network, unlike a mean return in value units, in which
         one world where every policy scores high outweighs a world where the network fails."""
         means, cis = [], []
@@ -416,9 +417,9 @@ class UniversalAlgorithm:
     def references(self, episodes: int, seed: int) -> list[float]:
         """The best baseline's mean return on each validation world (computed once per ``episodes, seed``)."""
         key = (episodes, seed)
-        if getattr(self, "_references", (None,))[0] != key:
-            self._references = (key, [reference_return(w, g, episodes, seed) for w, g, _ in self.validation])
-        return self._references[1]
+        if key not in self._references:
+            self._references[key] = [reference_return(w, g, episodes, seed) for w, g, _ in self.validation]
+        return self._references[key]
 
     def greedy_policy(self, module: QNetwork) -> DQNBatchedPolicy:
         return DQNBatchedPolicy(self.world, module)
