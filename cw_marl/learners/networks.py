@@ -134,12 +134,17 @@ class PerUserQ(nn.Module):
         self.state_shape = (n_users, self.hidden + MEMORY)
         # [N, N] travel slots of each edge, 0 where there is none: the world, not a weight
         self.register_buffer("travel", torch.tensor(np.array(travel, dtype=np.float32)), persistent=False)
+        if self.user_model:  # lambda_j ** travel(z, j): the belief on arrival, eqs. (2)-(3), by a row look-up
+            self._register_powers("lam_travel", correlation(p, q)[None, :], travel)
+            if self.gamma is not None:  # gamma ** travel(z, j): the flight's discount
+                self._register_powers("g_travel", np.float64(self.gamma), travel)
         if self.route_value:  # shortest slots and first hops between users: the world, not weights
             from cw_marl.policies.baselines import next_hops
 
             dist, hop = next_hops(travel)
-            self.register_buffer("dist", torch.tensor(dist, dtype=torch.float32), persistent=False)
             self.register_buffer("hop", torch.tensor(hop, dtype=torch.int64), persistent=False)
+            self._register_powers("lam_dist", correlation(p, q)[None, :], dist)
+            self._register_powers("g_dist", np.float64(self.gamma), dist)
         self.encoder = nn.Sequential(nn.Linear(n_inputs, encoder), nn.ReLU())
         width = hidden if self.has_cell else encoder     # what each user's embedding holds
         if self.has_cell:
@@ -150,6 +155,13 @@ class PerUserQ(nn.Module):
                         activation_class=nn.ReLU)
         if self.dueling:  # the state's value, from the pooled summary of all users
             self.value = MLP(in_features=2 * width, out_features=1, num_cells=[head], activation_class=nn.ReLU)
+
+    def _register_powers(self, name: str, base: np.ndarray, slots: np.ndarray) -> None:
+        """A non-persistent ``[N, N]`` buffer ``base ** slots`` (float64, then float32): the powers of ``lambda``
+        and ``gamma`` over the world's travel and route slots, looked up by the current position's row each
+        decision instead of an element-wise ``pow`` over every copy (the world, not a weight)."""
+        table = np.power(base, np.asarray(slots, dtype=np.float64))
+        self.register_buffer(name, torch.tensor(table, dtype=torch.float32), persistent=False)
 
     # ---------------------------------------------------------------------------------------- inputs
     def _memory_step(self, feats: torch.Tensor, mask: torch.Tensor, memory: torch.Tensor
@@ -188,11 +200,11 @@ class PerUserQ(nn.Module):
         ]
         if self.user_model:
             belief = torch.where(seen > 0.5, self._forward_belief(u, k), self.b_h)   # eqs. (2)-(3), (5)
-            arrival = self._forward_belief(belief, slots_to)
+            arrival = self.lam_travel[z] * (belief - self.b_h) + self.b_h            # T^travel(belief)
             inputs += [belief, arrival, self.b_h.expand_as(belief), self.lam.expand_as(belief)]
             if self.gamma is not None:  # what a slot of the target is worth on arrival, in units of R / (1 - gamma)
                 g = self.gamma
-                flight = torch.pow(torch.tensor(g), slots_to)
+                flight = self.g_travel[z]                                      # gamma ** travel
                 q = self.lam + self.b_h * (1.0 - self.lam)                   # q = p + lambda, p = b_H (1 - lambda)
                 inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * q)]
                 if self.route_value:
@@ -248,9 +260,8 @@ class PerUserQ(nn.Module):
         gamma)``: ``gamma^d (b_H + (1 - gamma) (T^d(b_j) - b_H) / (1 - gamma lambda))``, ``d = dist(z, j)``
         (the head-for-best baseline's score, :class:`cw_marl.policies.baselines.HeadForBest`); 0 for a target
         that starts no shortest route."""
-        d = self.dist[z]                                               # [B, N] slots to every user
-        ahead = self._forward_belief(belief, d)
-        value = torch.pow(torch.tensor(g), d) * (self.b_h + (1.0 - g) * (ahead - self.b_h) / (1.0 - g * self.lam))
+        ahead = self.lam_dist[z] * (belief - self.b_h) + self.b_h      # [B, N] T^d(b_j), d = dist(z, j)
+        value = self.g_dist[z] * (self.b_h + (1.0 - g) * (ahead - self.b_h) / (1.0 - g * self.lam))
         return torch.zeros_like(value).scatter_reduce(1, self.hop[z], value, "amax", include_self=False)
 
     def _forward_belief(self, b: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
