@@ -109,6 +109,22 @@ def test_coupled_bound_is_above_the_optimum_and_below_whittle_travel():
         assert cb.value <= lagrangian_bound(world, gamma).value * (1 + 1e-6) + 1e-7
 
 
+def test_where_the_simplex_runs_out_of_time_the_interior_point_method_gives_the_same_certified_bound(monkeypatch):
+    from cw_marl.bounds import coupled
+
+    for _, world, gamma in world_draws(3, seed=21, sizes=(0.0, 0.5, 0.5, 0.0)):
+        optimum, lower = _optimum(world, gamma)
+        simplex = coupled_bound(world, gamma)
+        assert simplex.method == "highs-ds"
+        with monkeypatch.context() as m:
+            m.setattr(coupled, "SIMPLEX_SECONDS", 1e-7)  # the simplex stops at once
+            ipm = coupled_bound(world, gamma)
+        assert ipm.method == "highs-ipm"
+        # both certified from their own duals, the same program's optimum, and above the exact optimum
+        assert ipm.value == pytest.approx(simplex.value, rel=1e-6, abs=1e-7)
+        assert ipm.value >= lower - 1e-9
+
+
 def test_every_multiplier_gives_a_bound_above_the_optimum():
     # the Lagrangian theorem itself, independent of the program: random multipliers of both signs
     rng = np.random.default_rng(0)

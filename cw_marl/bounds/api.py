@@ -73,7 +73,8 @@ def upper_bounds(world: WorldConfig, gamma: float, full_max_users: int = DEFAULT
             bounds["coupled"] = cb.value
             details["coupled"] = {"window": cb.window, "memory": cb.memory, "program_value": cb.lp_value,
                                   "residual": cb.residual, "variables": cb.variables,
-                                  "constraints": cb.constraints, "nonzeros": cb.nonzeros, "seconds": cb.seconds}
+                                  "constraints": cb.constraints, "nonzeros": cb.nonzeros, "seconds": cb.seconds,
+                                  "method": cb.method}
         except ProgramTooLargeError as exc:
             if asked:
                 raise

@@ -58,9 +58,15 @@ MEMORY_TOLERANCE = 1e-4
 BYTES_PER_NONZERO = 550
 #: the program is refused beyond this many nonzeros: about 8 GiB at BYTES_PER_NONZERO
 MAX_NONZEROS = 16_000_000
-#: HiGHS dual simplex: on the study's N = 128 worlds 3-5x faster than its interior point method here, and its
-#: duals come from a vertex (exact complementary slackness)
+#: HiGHS dual simplex first: on the study's N = 128 ring and line 6-10x faster than its interior point method
+#: here, and its duals come from a vertex (exact complementary slackness)
 _METHOD = "highs-ds"
+#: where the simplex has not finished in this many seconds, the interior point method solves the program from
+#: scratch: on the study's draw 11 (a geometric graph of 64 users, gamma 0.99) the simplex ran past 18 minutes
+#: and the interior point method took 97 s. Its duals need not be a vertex's: the certificate (module
+#: docstring) makes any multipliers a valid bound, and inflates it by their residual
+SIMPLEX_SECONDS = 240.0
+_FALLBACK_METHOD = "highs-ipm"
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,8 @@ class CoupledBound:
     seconds: float
     user_values: np.ndarray = field(repr=False)
     """``W_j`` per user; ``value - user_values.sum()`` is the position term ``U``."""
+    method: str = _METHOD
+    """The HiGHS method whose multipliers were certified (:data:`SIMPLEX_SECONDS`)."""
 
 
 @dataclass(frozen=True)
@@ -236,7 +244,9 @@ def coupled_bound(world: WorldConfig, gamma: float, window: int = DEFAULT_WINDOW
 
     ``window``: slots within which each user sees the UAV's distance exactly; ``memory``: the cap on the
     slots since a user was seen kept exactly (:func:`memory_of`); ``time_limit``: seconds for HiGHS (the
-    duals it has by then are certified all the same: still a valid bound, a looser one)."""
+    duals it has by then are certified all the same: still a valid bound, a looser one). The dual simplex runs
+    first; where it has not finished in :data:`SIMPLEX_SECONDS` (and ``time_limit`` leaves time) the interior
+    point method solves the program instead."""
     gamma = check_real("gamma", gamma, 0.0, 1.0, low_open=True, high_open=True)
     window = check_int("window", window, 1)
     memory = check_int("memory", memory, 1)
@@ -257,7 +267,8 @@ def coupled_bound(world: WorldConfig, gamma: float, window: int = DEFAULT_WINDOW
     if bar is not None:
         bar.set_postfix_str(f"solving the program ({nonzeros:.3g} nonzeros)")
         bar.update()
-    lp_value, lam, V, Upos, n_var, n_con = _solve(users, cls, graph, start, gamma, 2 * window + 2, time_limit)
+    lp_value, lam, V, Upos, n_var, n_con, method = _solve(users, cls, graph, start, gamma, 2 * window + 2,
+                                                          time_limit)
     if bar is not None:
         bar.set_postfix_str("certifying")
         bar.update()
@@ -267,7 +278,7 @@ def coupled_bound(world: WorldConfig, gamma: float, window: int = DEFAULT_WINDOW
         bar.update()
         bar.close()
     return CoupledBound(float(W.sum() + Ub), lp_value, window, memory, max(res_users, res_pos), n_var, n_con,
-                        nonzeros, time.perf_counter() - t0, W)
+                        nonzeros, time.perf_counter() - t0, W, method)
 
 
 def _build(world: WorldConfig, window: int, memory: int):
@@ -348,7 +359,8 @@ def _position_bellman(graph, Lam: np.ndarray, gamma: float):
 
 def _solve(users, cls, graph, start, gamma, n_classes, time_limit):
     """The linear program in occupation measures (maximise the collected reward); returns its value, the
-    multipliers ``lam [N, C]``, the users' value functions and the positions' (from the duals)."""
+    multipliers ``lam [N, C]``, the users' value functions and the positions' (from the duals), its size and
+    the method that solved it (the dual simplex, or after :data:`SIMPLEX_SECONDS` the interior point method)."""
     from scipy.optimize import linprog
 
     N = len(users)
@@ -386,17 +398,26 @@ def _solve(users, cls, graph, start, gamma, n_classes, time_limit):
     for j, u in enumerate(users):
         b[offsets[j]:offsets[j + 1]] = u.init
     b[n_user_rows + start] = 1.0
-    options = {"presolve": True}
-    if time_limit is not None:
-        options["time_limit"] = float(time_limit)
-    res = linprog(np.concatenate(cost), A_eq=A, b_eq=b, bounds=(0, None), method=_METHOD, options=options)
-    if res.status not in (0, 1) or res.eqlin is None:
+    cost = np.concatenate(cost)
+
+    def solve(method: str, seconds: float | None):
+        options = {"presolve": True} if seconds is None else {"presolve": True, "time_limit": float(seconds)}
+        return linprog(cost, A_eq=A, b_eq=b, bounds=(0, None), method=method, options=options)
+
+    t0 = time.perf_counter()
+    method = _METHOD
+    first = SIMPLEX_SECONDS if time_limit is None else min(time_limit, SIMPLEX_SECONDS)
+    res = solve(method, first)
+    if res.status == 1 and (time_limit is None or time_limit > first):  # the simplex ran out of its time
+        method = _FALLBACK_METHOD
+        res = solve(method, None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1.0))
+    if res.status not in (0, 1) or res.eqlin is None or res.eqlin.marginals is None:  # no multipliers yet
         raise RuntimeError(f"the position-coupled program was not solved: {res.message}")
     y = -np.asarray(res.eqlin.marginals)  # duals of the maximisation
     lam = np.zeros((N, n_classes))
     lam[has] = y[link_index[has]]
     V = [y[offsets[j]:offsets[j + 1]] for j in range(N)]
-    return float(-res.fun), lam, V, y[n_user_rows:n_user_rows + Z], n_cols, n_rows
+    return float(-res.fun), lam, V, y[n_user_rows:n_user_rows + Z], n_cols, n_rows, method
 
 
 def _supersolution(v: np.ndarray, apply, start_value, gamma: float) -> tuple[float, float]:
