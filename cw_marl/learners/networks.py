@@ -168,6 +168,14 @@ class PerUserQ(nn.Module):
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """One decision: ``feats [B, D]``, ``mask [B, N]``, ``memory [B, N, 3]`` (seen, u, k before it) ->
         per-user inputs ``[B, N, N_INPUTS (+ N_MODEL_INPUTS)]`` and the memory after this observation."""
+        inputs, memory = self._memory_inputs(feats, mask, memory)
+        return inputs.permute(1, 2, 0), memory
+
+    def _memory_inputs(self, feats: torch.Tensor, mask: torch.Tensor, memory: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_memory_step` with the inputs feature-major, ``[F, B, N]``: each input is one contiguous
+        slab, so stacking them is a block copy (stacked last, every element is a strided write: the largest
+        cost of a decision at N = 128), and the encoder reads them as a transposed matrix."""
         lay = self.layout
         N = self.n_users
         pos = feats[:, lay.position]                                   # [B, N] one-hot current position
@@ -209,7 +217,7 @@ class PerUserQ(nn.Module):
                 inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * q)]
                 if self.route_value:
                     inputs.append(self._route_values(z, belief, g))
-        return torch.stack(inputs, dim=-1), torch.stack([seen, u, k], dim=-1)
+        return torch.stack(inputs), torch.stack([seen, u, k], dim=-1)
 
     def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:
         """``head([h_i, pooled, x_i])`` for every legal target ``i`` (``legal [S, L, N]``), 0 elsewhere:
@@ -284,11 +292,14 @@ class PerUserQ(nn.Module):
         xs, mems = [], []
         for t in range(L):  # the exact memory (seen, u, k): cheap, element-wise
             memory = torch.where(reset[:, t, None, None], 0.0, memory)
-            x, memory = self._memory_step(features[:, t], action_mask[:, t], memory)
+            x, memory = self._memory_inputs(features[:, t], action_mask[:, t], memory)
             xs.append(x)
             mems.append(memory)
-        x = torch.stack(xs, dim=1)                                     # [S, L, N, F]
-        embed = self.encoder(x)                                        # all steps at once
+        x_major = xs[0].unsqueeze(2) if L == 1 else torch.stack(xs, dim=2)  # [F, S, L, N], no copy for one step
+        F = x_major.shape[0]
+        x = x_major.permute(1, 2, 3, 0)                                # [S, L, N, F], a view
+        first = self.encoder[0]                                        # Linear then ReLU, all steps at once
+        embed = torch.relu(torch.addmm(first.bias, x_major.reshape(F, -1).T, first.weight.T)).reshape(S, L, N, -1)
         if self.has_cell:
             hs = []
             for t in range(L):  # the cells: one GRUCell over every (copy, user)
@@ -308,7 +319,7 @@ class PerUserQ(nn.Module):
                 ~action_mask.bool(), 0.0)
         else:
             q = self.score(h_all, pooled, x, action_mask) * self.value_scale  # [S, L, N]
-        mems = torch.stack(mems, dim=1)
+        mems = mems[0].unsqueeze(1) if L == 1 else torch.stack(mems, dim=1)
         next_state = torch.cat([h_all, mems], dim=-1) if self.has_cell else mems
         if single:
             return q[:, 0], next_state[:, 0]
