@@ -571,8 +571,12 @@ def replay_bytes(world, cfg) -> dict:
             "replay_frames": cfg.replay_frames, "opening_replay": cfg.opening_replay if cfg.opening_slices else 0}
 
 
-#: the recipe of the shipped universal network (train/universal.py's RECIPE)
-UNIVERSAL_RECIPE = {"slice_len": 16, "burn_in": 0, "slices_per_batch": 96}
+#: the recipe of the shipped universal network (train/universal.py's RECIPE): shorter slices (the belief
+#: network's memory is exact, so a slice needs no burn-in) and more of them, 6 gradient steps a collection
+#: (collection, not the update, is most of a step's time), and 15 validation worlds of 300 episodes (every
+#: topology at every discount: on 6 the best checkpoint was chosen on too few worlds to see its failures)
+UNIVERSAL_RECIPE = {"slice_len": 16, "burn_in": 0, "slices_per_batch": 96, "updates_per_collect": 6,
+                    "validation_worlds": 15, "eval_episodes": 300}
 
 
 def bench_universal(episodes: int = 1_000, repeats: int = 200) -> dict:

@@ -40,8 +40,8 @@ from cw_marl.model.validation import parse_settings  # noqa: E402
 from cw_marl.viz.results_doc import add_doc_arguments, doc_path, write_study_doc  # noqa: E402
 
 OUT = ROOT / "logs" / "universal"
-#: the recipe of the shipped model: UniversalConfig's defaults with shorter slices (the belief network's
-#: memory is exact, so a slice needs no burn-in) and more of them (one definition, cw_marl/bench.py's)
+#: the recipe of the shipped model: UniversalConfig's defaults with shorter slices and more of them, more
+#: gradient steps a collection and a wider validation set (one definition, cw_marl/bench.py's)
 RECIPE = UNIVERSAL_RECIPE
 
 
