@@ -118,6 +118,11 @@ def test_checkpoint_trained_on_four_users_runs_on_nine_and_on_a_line(tmp_path, c
             assert np.isfinite(q[mask == 1]).all() and np.all(q[mask == 0] < q[mask == 1].min())
             assert q[action["uav_0"]] == q.max()
             obs, *_ = env.step(action)
+        # the env's default action space (stay or a neighbour) is refused in one line that names the flag
+        neighbour = cw_marl.ChaseOrWaitEnv(**{k: v for k, v in pol.env_config.items() if k != "action_space"})
+        obs, _ = neighbour.reset(seed=0)
+        with pytest.raises(ValueError, match="action_space='target'"):
+            pol.act(obs)
     rc = main(["evaluate", "--model", str(res.model_path), "--n-users", "9", "--p", "0.2", "--q", "0.8",
                "--episodes", "256", "--json"])
     out = json.loads(capsys.readouterr().out)

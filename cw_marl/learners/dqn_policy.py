@@ -497,7 +497,8 @@ class ObservationChecker:
         deciding = bool(obs[layout.in_flight] == 0.0) and not charging
         A = self.n_actions
         if mask.shape != (A,) or not np.all((mask == 0) | (mask == 1)):
-            raise ValueError(f"action_mask must be {A} values of 0 or 1, got shape {mask.shape}")
+            raise ValueError(f"action_mask must be {A} values of 0 or 1, one per target (a PettingZoo env for this "
+                             f"policy takes action_space='target'), got shape {mask.shape}")
         mask = mask.astype(np.int8)
         if not mask.any():
             raise ValueError("action_mask must allow at least one action (it has no 1)")
