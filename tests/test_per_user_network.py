@@ -236,7 +236,8 @@ def test_user_model_inputs_are_the_beliefs_of_eqs_2_to_5():
     feats[:, N + 2] = torch.from_numpy(covered).float()
     feats[:, N + 3] = torch.from_numpy(elapsed).float() / n_max_of(world)
     memory = torch.from_numpy(np.stack([seen, u, k], -1)).float()
-    x, after = net._memory_step(feats, torch.ones(B, N, dtype=torch.bool), memory)
+    x, after = net._memory_inputs(feats, torch.ones(B, N, dtype=torch.bool), memory)
+    x = x.permute(1, 2, 0)  # [B, N, F]
     assert x.shape == (B, N, N_INPUTS + 4)
     # the expected memory after the observation, then the beliefs from cw_marl.model.activity
     here = np.eye(N)[pos] > 0
@@ -257,7 +258,8 @@ def test_user_model_inputs_are_the_beliefs_of_eqs_2_to_5():
     g = 0.9
     belief_net = QNetwork(4, DQNConfig(network="belief", gamma=g, encoder=8, head=8), world.obs_mode,
                           travel=world.topology.travel, activity=(p, q)).per_user
-    xb, _ = belief_net._memory_step(feats, torch.ones(B, N, dtype=torch.bool), memory)
+    xb, _ = belief_net._memory_inputs(feats, torch.ones(B, N, dtype=torch.bool), memory)
+    xb = xb.permute(1, 2, 0)
     n = world.topology.travel[pos]
     assert xb.shape == (B, N, N_INPUTS + 4 + 3)
     np.testing.assert_allclose(xb[..., :N_INPUTS + 4].numpy(), x.numpy(), atol=1e-6)

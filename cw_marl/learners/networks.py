@@ -56,7 +56,7 @@ K_LOG = 1000.0
 #: travel slots (to a target, of the previous decision) are divided by this: a fixed unit, not the world's
 #: longest edge, so that a feature means the same number of slots on every world
 TRAVEL_SCALE = 10.0
-#: per-user inputs of a cell (see the module docstring; order in :meth:`PerUserQ._memory_step`)
+#: per-user inputs of a cell (see the module docstring; order in :meth:`PerUserQ._memory_inputs`)
 N_INPUTS = 10
 #: the inputs ``user_model`` adds: belief now, belief on arrival, ``b_H``, ``lambda``
 N_MODEL_INPUTS = 4
@@ -101,7 +101,8 @@ class PerUserQ(nn.Module):
             p, q = (np.asarray(a, dtype=np.float64).reshape(-1) for a in activity)
             if p.shape != (n_users,) or q.shape != (n_users,):
                 raise ConfigError(f"activity must hold p and q of {n_users} users, got {p.shape} and {q.shape}")
-            self.register_buffer("lam", torch.tensor(correlation(p, q), dtype=torch.float32), persistent=False)
+            lam = correlation(p, q)
+            self.register_buffer("lam", torch.tensor(lam, dtype=torch.float32), persistent=False)
             self.register_buffer("b_h", torch.tensor(stationary_belief(p, q), dtype=torch.float32),
                                  persistent=False)
         # the belief network reads the discount too (it has no cell to learn what a flight costs)
@@ -135,7 +136,7 @@ class PerUserQ(nn.Module):
         # [N, N] travel slots of each edge, 0 where there is none: the world, not a weight
         self.register_buffer("travel", torch.tensor(np.array(travel, dtype=np.float32)), persistent=False)
         if self.user_model:  # lambda_j ** travel(z, j): the belief on arrival, eqs. (2)-(3), by a row look-up
-            self._register_powers("lam_travel", correlation(p, q)[None, :], travel)
+            self._register_powers("lam_travel", lam[None, :], travel)
             if self.gamma is not None:  # gamma ** travel(z, j): the flight's discount
                 self._register_powers("g_travel", np.float64(self.gamma), travel)
         if self.route_value:  # shortest slots and first hops between users: the world, not weights
@@ -143,7 +144,7 @@ class PerUserQ(nn.Module):
 
             dist, hop = next_hops(travel)
             self.register_buffer("hop", torch.tensor(hop, dtype=torch.int64), persistent=False)
-            self._register_powers("lam_dist", correlation(p, q)[None, :], dist)
+            self._register_powers("lam_dist", lam[None, :], dist)
             self._register_powers("g_dist", np.float64(self.gamma), dist)
         self.encoder = nn.Sequential(nn.Linear(n_inputs, encoder), nn.ReLU())
         width = hidden if self.has_cell else encoder     # what each user's embedding holds
@@ -164,18 +165,13 @@ class PerUserQ(nn.Module):
         self.register_buffer(name, torch.tensor(table, dtype=torch.float32), persistent=False)
 
     # ---------------------------------------------------------------------------------------- inputs
-    def _memory_step(self, feats: torch.Tensor, mask: torch.Tensor, memory: torch.Tensor
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One decision: ``feats [B, D]``, ``mask [B, N]``, ``memory [B, N, 3]`` (seen, u, k before it) ->
-        per-user inputs ``[B, N, N_INPUTS (+ N_MODEL_INPUTS)]`` and the memory after this observation."""
-        inputs, memory = self._memory_inputs(feats, mask, memory)
-        return inputs.permute(1, 2, 0), memory
-
     def _memory_inputs(self, feats: torch.Tensor, mask: torch.Tensor, memory: torch.Tensor
                        ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`_memory_step` with the inputs feature-major, ``[F, B, N]``: each input is one contiguous
-        slab, so stacking them is a block copy (stacked last, every element is a strided write: the largest
-        cost of a decision at N = 128), and the encoder reads them as a transposed matrix."""
+        """One decision: ``feats [B, D]``, ``mask [B, N]``, ``memory [B, N, 3]`` (seen, u, k before it) ->
+        per-user inputs, feature-major ``[F, B, N]`` (``F = N_INPUTS (+ N_MODEL_INPUTS, + N_DISCOUNT_INPUTS,
+        + 1)``), and the memory after this observation. Feature-major, each input is one contiguous slab, so
+        stacking them is a block copy (stacked last, every element is a strided write: the largest cost of a
+        decision at N = 128), and the encoder reads them as a transposed matrix."""
         lay = self.layout
         N = self.n_users
         pos = feats[:, lay.position]                                   # [B, N] one-hot current position
