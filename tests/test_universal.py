@@ -389,3 +389,29 @@ def test_the_zero_shot_worlds_cover_the_design_and_small_ones_are_solvable():
     # never a validation world
     val = {json.dumps(w.env_kwargs(), sort_keys=True) for w, _, _ in validation_set(UniversalConfig())}
     assert not val & {json.dumps(w["world"].env_kwargs(), sort_keys=True) for w in worlds}
+
+
+def test_a_run_from_init_counts_its_parents_training_time(universal_ckpt, tmp_path, monkeypatch):
+    import argparse
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "train" / "universal.py"
+    spec = importlib.util.spec_from_file_location("universal_publish", script)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    cfg = UniversalConfig(**{**TINY.to_dict(), "n_step": 2, "total_frames": 1536, "eval_every_frames": 1536})
+    child = train_universal(cfg, run="c", logs_dir=tmp_path, progress=False, init=universal_ckpt)
+    parent_dir = Path(universal_ckpt).parent
+    info = json.loads((child.run_dir / "run.json").read_text())
+    assert info["init"] == str(universal_ckpt) and info["training_seconds"] == pytest.approx(child.seconds, abs=0.1)
+    again = train_universal(cfg, run="c", logs_dir=tmp_path, progress=False, resume=True)  # nothing left to train
+    resumed = json.loads((again.run_dir / "run.json").read_text())
+    assert resumed["training_seconds"] == pytest.approx(info["training_seconds"] + again.seconds, abs=0.2)
+    chain = study.lineage(child.run_dir)
+    assert [d for d, _ in chain] == [parent_dir, child.run_dir]
+    command = study.run_command(chain[-1][1])
+    assert f"--init {universal_ckpt}" in command and "--set n_step=2" in command
+    monkeypatch.setattr(study, "TRAINING_BUDGET_SECONDS", 0)
+    with pytest.raises(SystemExit, match="over the budget"):
+        study.cmd_publish(argparse.Namespace(run=str(child.run_dir), out=tmp_path))

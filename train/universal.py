@@ -49,7 +49,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     cfg = UniversalConfig.from_dict({**RECIPE, **parse_settings(args.set)})
     res = train_universal(cfg, run="universal", logs_dir=args.out, minutes=args.minutes,
                           resume=args.resume, progress=not args.quiet, collectors=args.collectors,
-                          address=args.address)
+                          address=args.address, init=args.init)
     print(json.dumps({"run_dir": str(res.run_dir), "frames": res.frames, "updates": res.updates,
                       "best_eval": res.best_eval, "seconds": res.seconds, "stopped_by": res.stopped_by}))
 
@@ -392,15 +392,53 @@ def cmd_ray_check(args: argparse.Namespace) -> None:
     print(json.dumps(out, indent=1))
 
 
+#: the shipped model's training budget (issue 32): the seconds of every run in its lineage, at most this
+TRAINING_BUDGET_SECONDS = 2 * 3600
+
+
+def lineage(run_dir: Path) -> list[tuple[Path, dict]]:
+    """``run_dir`` and the runs its weights came from (``run.json``'s ``init``: a checkpoint inside another run
+    folder), oldest first."""
+    from cw_marl.learners.runs import read_run
+
+    chain: list[tuple[Path, dict]] = []
+    while True:
+        info = read_run(run_dir)
+        chain.append((run_dir, info))
+        init = info.get("init")
+        if init is None:
+            return chain[::-1]
+        parent = Path(init) if Path(init).is_absolute() else ROOT / init
+        if not (parent.parent / "run.json").is_file() or any(parent.parent == d for d, _ in chain):
+            raise SystemExit(f"publish: {run_dir} started from {init}, which is not a checkpoint in a run folder: "
+                             "its training time cannot be counted")
+        run_dir = parent.parent
+
+
+def run_command(info: dict) -> str:
+    """The ``train`` command line that made a run: its minutes, its ``--init`` and the settings in which its
+    learner differs from the recipe."""
+    recipe = json.loads(json.dumps(UniversalConfig.from_dict(RECIPE).to_dict()))  # as run.json holds it
+    sets = " ".join(f"--set {k}={v}" for k, v in info["learner"].items() if recipe.get(k) != v)
+    init = f" --init {info['init']}" if info.get("init") else ""
+    minutes = round(float(info.get("training_seconds", info.get("seconds")) or 0.0) / 60)
+    return f"python train/universal.py train --minutes {minutes}{init}{' ' + sets if sets else ''}"
+
+
 def cmd_publish(args: argparse.Namespace) -> None:
     """The latest run's ``best.pt`` to ``models/universal.pt`` with its manifest entry: what it was trained
-    on, the commands, the run's training time (``run.json``: the last invocation's seconds) and its measured
-    quality (its own world, and where the zero-shot study has run, where its table is)."""
+    on, the commands of its lineage (:func:`lineage`), their training time (``run.json``'s
+    ``training_seconds``, refused over :data:`TRAINING_BUDGET_SECONDS`) and its measured quality (its own
+    world, and where the zero-shot study has run, where its table is)."""
     from cw_marl import models_manifest
-    from cw_marl.learners.runs import find_run, read_run
+    from cw_marl.learners.runs import find_run
 
     run_dir = find_run(args.run, args.out)
-    info = read_run(run_dir)
+    chain = lineage(run_dir)
+    seconds = sum(float(i.get("training_seconds", i.get("seconds")) or 0.0) for _, i in chain)
+    if seconds > TRAINING_BUDGET_SECONDS:
+        raise SystemExit(f"publish: {run_dir}'s lineage trained {seconds / 60:.0f} min, over the budget of "
+                         f"{TRAINING_BUDGET_SECONDS // 60} min")
     blob = checkpoints.read(run_dir / "best.pt")
     checkpoints.publish(run_dir / "best.pt", MODEL, force=True)
     entries = [e for e in models_manifest.read() if e["file"] != MODEL.name]
@@ -413,10 +451,9 @@ def cmd_publish(args: argparse.Namespace) -> None:
                        f"example: {models_manifest.describe(blob)})"),
              "purpose": "zero-shot on a new world (load_policy(..., world=, gamma=), cw-marl compare --policies "
                         "universal), or a start for cw-marl train --init",
-             "made_by": (f"python train/universal.py train --minutes {round((info.get('seconds') or 0) / 60)}, then "
-                         "python train/universal.py publish"),
+             "made_by": ", then ".join([run_command(i) for _, i in chain] + ["python train/universal.py publish"]),
              "trained": {"run": str(run_dir.relative_to(ROOT)) if run_dir.is_relative_to(ROOT) else str(run_dir),
-                         "seconds": info.get("seconds"), "frames": blob.get("frames"),
+                         "seconds": round(seconds, 1), "runs": len(chain), "frames": blob.get("frames"),
                          "worlds_trained": blob.get("worlds_trained"), "best_eval": blob.get("best_eval")},
              "check": {"episodes": 200, "seed": 0, "mean_return": check.mean_return, "ci95": check.ci95,
                        "made_at": "python train/universal.py publish"}}
@@ -449,6 +486,8 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("train", help="train (or --resume) the universal network")
     p.add_argument("--minutes", type=float, default=60.0)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--init", type=Path, default=None,
+                   help="a new run from this universal checkpoint's weights (e.g. with another --set)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--quiet", action="store_true")

@@ -26,7 +26,8 @@ optimiser, counters, RNG, the selection's candidates), ``selection.csv`` with ``
 kernels), on ``clock`` = ``"wall"`` or ``"cpu"`` (this process's CPU time: runs side by side on shared
 cores each get the same work). With ``select_top`` the loop stops early by what the final evaluation and
 the selection would cost (from the last evaluation's time per episode, times :data:`SELECT_MARGIN`), so
-the whole run fits the budget. ``run.json`` records ``seconds`` and ``cpu_seconds``.
+the whole run fits the budget. ``run.json`` records ``seconds`` and ``cpu_seconds`` (this invocation's),
+``training_seconds`` (every invocation of the folder's) and ``init`` (the checkpoint a new run started from).
 
 **Resume** (``resume=True`` or a run folder) continues a run from its ``last.pt``: weights, target,
 optimiser, counters, exploration, RNG and the selection's candidates. The replay is not saved: it refills
@@ -234,10 +235,14 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         if header is not None and header != METRIC_FIELDS:  # none: the run was killed before it wrote one
             raise ConfigError(f"--resume: {run_dir / 'metrics.csv'} has the columns of an older cw-marl ({header}); "
                               f"start a new run")
+        prior_seconds = float(info.get("training_seconds", info.get("seconds")) or 0.0)
     else:
+        prior_seconds = 0.0
         run_dir = new_run_dir(logs_dir, name)
         info = {"name": name, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "kind": algo.kind,
                 "world": world.env_kwargs(), "learner": cfg.to_dict(), "gamma": cfg.gamma, "n_uavs": world.n_uavs}
+        if init is not None:  # where its weights came from: a model's training is the chain of its runs
+            info["init"] = str(init)
     best_path, last_path = run_dir / "best.pt", run_dir / "last.pt"
     info.update(status="running", run_dir=str(run_dir))
     write_json(run_dir / "run.json", info)
@@ -360,7 +365,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         logger.close()
         seconds = time.perf_counter() - t0
         info.update(frames=frames, slots=slots, updates=updates, best_eval=best, stopped_by=stopped_by,
-                    seconds=round(seconds, 1), cpu_seconds=round(time.process_time() - cpu0, 1), clock=clock)
+                    seconds=round(seconds, 1), cpu_seconds=round(time.process_time() - cpu0, 1), clock=clock,
+                    training_seconds=round(prior_seconds + seconds, 1))
         write_json(run_dir / "run.json", info)
         if isinstance(stopped, TrainingError) and best_path.exists():
             from cw_marl.viz.learning_curves import write_learning_curve
@@ -384,7 +390,7 @@ def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
     one-line :class:`ConfigError`: not a checkpoint of this learner, or weights of another network."""
     from cw_marl.learners.dqn_policy import FORMAT, read_checkpoint
 
-    if algo.kind != "dqn":
+    if algo.kind not in ("dqn", "universal"):
         raise ConfigError(f"--init starts the one-UAV DQN from a {FORMAT} checkpoint; this run trains {algo.kind!r}")
     blob = read_checkpoint(path)  # a one-line refusal for anything but a cw-marl-dqn checkpoint
     try:

@@ -455,9 +455,10 @@ def representative_world(cfg: UniversalConfig) -> WorldConfig:
 def train_universal(cfg: UniversalConfig, run: str = "universal", logs_dir: str | Path = "logs",
                     minutes: float | None = None, resume: bool | str | Path = False, progress: bool = True,
                     out: str | Path | None = None, force: bool = False, clock: str = "wall", collectors: int = 0,
-                    address: str | None = None):
+                    address: str | None = None, init: str | Path | None = None):
     """Train the universal network (:func:`cw_marl.learners.offpolicy.run` with :class:`UniversalAlgorithm`);
-    ``collectors`` and ``address``: its collectors as Ray actors (:class:`UniversalAlgorithm`)."""
+    ``collectors`` and ``address``: its collectors as Ray actors (:class:`UniversalAlgorithm`); ``init``: a
+    new run from a universal checkpoint's weights (a recipe change that ``resume`` would refuse)."""
     from cw_marl.learners import offpolicy
 
     cfg = cfg.validated()
@@ -469,7 +470,7 @@ def train_universal(cfg: UniversalConfig, run: str = "universal", logs_dir: str 
 
     try:
         return offpolicy.run(algorithm, representative_world(cfg), cfg, run, logs_dir=logs_dir, minutes=minutes,
-                             resume=resume, progress=progress, out=out, force=force, clock=clock)
+                             resume=resume, progress=progress, out=out, force=force, clock=clock, init=init)
     finally:
         for algo in built:
             algo.close()
