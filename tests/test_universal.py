@@ -415,3 +415,29 @@ def test_a_run_from_init_counts_its_parents_training_time(universal_ckpt, tmp_pa
     monkeypatch.setattr(study, "TRAINING_BUDGET_SECONDS", 0)
     with pytest.raises(SystemExit, match="over the budget"):
         study.cmd_publish(argparse.Namespace(run=str(child.run_dir), out=tmp_path))
+
+
+def test_heldout_scores_each_world_against_its_best_baseline(universal_ckpt, capsys):
+    import importlib.util
+    from dataclasses import replace
+    from pathlib import Path
+
+    from cw_marl.learners.universal import reference_return
+
+    script = Path(__file__).parents[1] / "train" / "universal.py"
+    spec = importlib.util.spec_from_file_location("universal_heldout", script)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    with pytest.raises(SystemExit) as exc:  # the training's own validation seed is not held out
+        study.main(["heldout", "--model", str(universal_ckpt), "--seed", "31337"])
+    assert exc.value.code == 2 and "validation seed" in capsys.readouterr().err
+    study.main(["heldout", "--model", str(universal_ckpt), "--worlds", "2", "--episodes", "8", "--seed", "5", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["worlds"] == 2 and len(out["rows"]) == 2
+    assert out["below_97"] == sum(r["fraction"] < 0.97 for r in out["rows"])
+    cfg = UniversalConfig.from_dict(study.RECIPE)
+    for world, gamma, about in validation_set(replace(cfg, validation_worlds=2), seed=5):
+        row = next(r for r in out["rows"] if r["topology"] == about["topology"] and r["gamma"] == gamma)
+        assert row["best_baseline"] == pytest.approx(reference_return(world, gamma, 8, 5))
+        policy = checkpoints.load(universal_ckpt, world, gamma).batched
+        assert row["universal"] == pytest.approx(evaluate(world, policy, gamma, episodes=8, seed=5).mean_return)

@@ -5,6 +5,7 @@
     python train/universal.py publish                         # its best.pt to models/universal.pt
     python train/universal.py study --write-docs              # zero-shot on 24 fresh worlds (table, worst world)
     python train/universal.py versus --write-docs             # against the many-users study's 10-minute DQNs
+    python train/universal.py heldout --model RUN/best.pt     # 30 worlds the run's selection never saw
 
 ``train`` runs :func:`cw_marl.learners.universal.train_universal` (:class:`UniversalConfig`'s defaults plus
 ``--set KEY=VALUE``) on the wall clock; the training budget of the shipped model is the sum of its runs'
@@ -362,6 +363,45 @@ def cmd_versus(args: argparse.Namespace) -> None:
     write_study_doc(args, md)
 
 
+#: the held-out check's default seed: neither the training's validation seed nor the zero-shot study's
+HELDOUT_SEED = 777
+
+
+def cmd_heldout(args: argparse.Namespace) -> None:
+    """The model on ``--worlds`` validation-style worlds from a seed the run's selection never saw: each
+    world's return over the best baseline's (:func:`cw_marl.learners.universal.reference_return`, the same
+    episodes), worst first; the mean the training scores, and how many worlds are below 97%. A check of
+    the selection: a run's best validation score can rise while these do not."""
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from cw_marl.learners.universal import reference_return, validation_set
+
+    cfg = UniversalConfig.from_dict(RECIPE)
+    worlds = validation_set(replace(cfg, validation_worlds=args.worlds), seed=args.seed)
+    rows = []
+    for world, gamma, about in tqdm(worlds, desc="held-out worlds", disable=None):
+        policy = checkpoints.load(args.model, world, gamma).batched
+        got = evaluate(world, policy, gamma, episodes=args.episodes, seed=args.seed).mean_return
+        ref = reference_return(world, gamma, args.episodes, args.seed)
+        rows.append({**about, "n_users": world.n_users, "universal": got, "best_baseline": ref,
+                     "fraction": got / ref})
+    fr = np.array([r["fraction"] for r in rows])
+    out = {"model": str(args.model), "seed": args.seed, "worlds": args.worlds, "episodes": args.episodes,
+           "mean_fraction": float(fr.mean()), "worst_fraction": float(fr.min()),
+           "below_97": int((fr < 0.97).sum()), "rows": sorted(rows, key=lambda r: r["fraction"])}
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return
+    print(f"{args.model}: mean {out['mean_fraction']:.4f} of the best baseline over {args.worlds} worlds (seed "
+          f"{args.seed}), worst {out['worst_fraction']:.4f}, {out['below_97']} below 0.97")
+    for r in out["rows"]:
+        if r["fraction"] < 0.97:
+            print(f"  {r['fraction']:.4f}  {r['topology']} N={r['n_users']} travel<={r['travel_max']} "
+                  f"{r['recipe']} gamma={r['gamma']}")
+
+
 def cmd_ray_check(args: argparse.Namespace) -> None:
     """``--frames`` decisions of the recipe collected in this process, then by two local Ray actors, for each
     of ``--seeds`` seeds: the final evaluation of every run (validation worlds, fraction of the best
@@ -504,6 +544,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--run", default="universal", help="a run folder or name (default: the latest universal run)")
     p.add_argument("--out", type=Path, default=OUT)
     p.set_defaults(func=cmd_publish)
+    p = sub.add_parser("heldout", help="the model on validation-style worlds of a seed its selection never saw")
+    p.add_argument("--model", type=Path, default=MODEL)
+    p.add_argument("--worlds", type=int, default=30)
+    p.add_argument("--seed", type=int, default=HELDOUT_SEED)
+    p.add_argument("--episodes", type=int, default=300)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_heldout)
     p = study_parser(sub, "study", "zero-shot on the 24 worlds of zero_shot_worlds()", 2_000, "world",
                      "universal_zero_shot", "One network for any world: zero-shot on 24 new worlds (issue 32)")
     p.add_argument("--planner-seconds", type=float, default=20.0, help="CPU seconds of the planner a world")
@@ -517,6 +564,14 @@ def main(argv: list[str] | None = None) -> None:
                    help="only the study DQNs' returns (cached per draw; needs no model)")
     p.set_defaults(func=cmd_versus)
     args = parser.parse_args(argv)
+    if args.command == "heldout":
+        from cw_marl.learners.universal import VALIDATION_SEED
+
+        if args.worlds < 1 or args.episodes < 2:
+            parser.error(f"heldout: --worlds must be >= 1 and --episodes >= 2, got {args.worlds} and {args.episodes}")
+        if args.seed == VALIDATION_SEED:
+            parser.error(f"heldout: --seed {VALIDATION_SEED} is the training's validation seed; a held-out check "
+                         "needs another")
     args.func(args)
 
 
