@@ -458,10 +458,12 @@ def lineage(run_dir: Path) -> list[tuple[Path, dict]]:
 def run_command(info: dict) -> str:
     """The ``train`` command line that made a run: its minutes, its ``--init`` and the settings in which its
     learner differs from the recipe."""
+    from cw_marl.learners.runs import training_seconds
+
     recipe = json.loads(json.dumps(UniversalConfig.from_dict(RECIPE).to_dict()))  # as run.json holds it
     sets = " ".join(f"--set {k}={v}" for k, v in info["learner"].items() if recipe.get(k) != v)
     init = f" --init {info['init']}" if info.get("init") else ""
-    minutes = round(float(info.get("training_seconds", info.get("seconds")) or 0.0) / 60)
+    minutes = round(training_seconds(info) / 60)
     return f"python train/universal.py train --minutes {minutes}{init}{' ' + sets if sets else ''}"
 
 
@@ -471,11 +473,11 @@ def cmd_publish(args: argparse.Namespace) -> None:
     ``training_seconds``, refused over :data:`TRAINING_BUDGET_SECONDS`) and its measured quality (its own
     world, and where the zero-shot study has run, where its table is)."""
     from cw_marl import models_manifest
-    from cw_marl.learners.runs import find_run
+    from cw_marl.learners.runs import find_run, training_seconds
 
     run_dir = find_run(args.run, args.out)
     chain = lineage(run_dir)
-    seconds = sum(float(i.get("training_seconds", i.get("seconds")) or 0.0) for _, i in chain)
+    seconds = sum(training_seconds(i) for _, i in chain)
     if seconds > TRAINING_BUDGET_SECONDS:
         raise SystemExit(f"publish: {run_dir}'s lineage trained {seconds / 60:.0f} min, over the budget of "
                          f"{TRAINING_BUDGET_SECONDS // 60} min")

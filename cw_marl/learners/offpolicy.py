@@ -56,6 +56,7 @@ from cw_marl.learners.runs import (
     new_run_dir,
     publish_file,
     read_run,
+    training_seconds,
     write_json,
 )
 from cw_marl.model.config import WorldConfig
@@ -235,7 +236,7 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         if header is not None and header != METRIC_FIELDS:  # none: the run was killed before it wrote one
             raise ConfigError(f"--resume: {run_dir / 'metrics.csv'} has the columns of an older cw-marl ({header}); "
                               f"start a new run")
-        prior_seconds = float(info.get("training_seconds", info.get("seconds")) or 0.0)
+        prior_seconds = training_seconds(info)
     else:
         prior_seconds = 0.0
         run_dir = new_run_dir(logs_dir, name)

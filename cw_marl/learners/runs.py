@@ -80,6 +80,12 @@ def read_run(run_dir: str | Path) -> dict:
         raise ConfigError(f"{run_dir}: not a training run folder (run.json: {exc})") from None
 
 
+def training_seconds(info: dict) -> float:
+    """The seconds a run folder has trained, every invocation (``run.json``'s ``training_seconds``; a run
+    written before that field, its ``seconds``)."""
+    return float(info.get("training_seconds", info.get("seconds")) or 0.0)
+
+
 def write_json(path: Path, obj: dict) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "w") as f:
