@@ -441,3 +441,33 @@ def test_heldout_scores_each_world_against_its_best_baseline(universal_ckpt, cap
         assert row["best_baseline"] == pytest.approx(reference_return(world, gamma, 8, 5))
         policy = checkpoints.load(universal_ckpt, world, gamma).batched
         assert row["universal"] == pytest.approx(evaluate(world, policy, gamma, episodes=8, seed=5).mean_return)
+
+
+def test_the_final_selection_scores_candidates_on_worlds_of_its_own_capped_at_the_best(tmp_path):
+    # select_top with selection_worlds: the candidates are re-scored on worlds of SELECTION_SEED (not the
+    # validation's), each world's fraction of its best baseline capped at 1; best.pt is the best of them there
+    from cw_marl.learners.offpolicy import SELECT_SEED
+    from cw_marl.learners.world_range import SELECTION_SEED
+    from cw_marl.policies.baselines import AlwaysMove, AlwaysStay, HeadForBest
+    from cw_marl.policies.index import Myopic, Whittle
+
+    cfg = UniversalConfig(**{**TINY.to_dict(), "eval_every_frames": 1536, "select_top": 2, "select_episodes": 16,
+                             "selection_worlds": 3})
+    res = train_universal(cfg, run="sel", logs_dir=tmp_path, progress=False)
+    rows = (res.run_dir / "selection.csv").read_text().splitlines()[1:]
+    scores = [float(r.split(",")[3]) for r in rows]
+    chosen = [int(r.split(",")[-1]) for r in rows]
+    assert len(rows) >= 2 and sum(chosen) == 1 and scores[chosen.index(1)] == max(scores)
+    worlds = validation_set(UniversalConfig(**{**cfg.to_dict(), "validation_worlds": 3}), seed=SELECTION_SEED)
+    assert [w.env_kwargs() for w, _, _ in worlds[:2]] != [w.env_kwargs() for w, _, _ in validation_set(cfg)]
+    fractions = []
+    for world, gamma, _ in worlds:  # the chosen network, scored here from its file and the baselines themselves
+        policy = checkpoints.load(res.model_path, world, gamma).batched
+        got = evaluate(world, policy, gamma, episodes=16, seed=SELECT_SEED).mean_return
+        best = max(evaluate(world, b, gamma, episodes=16, seed=SELECT_SEED).mean_return
+                   for b in (Myopic(gamma), Whittle(gamma), HeadForBest(gamma), AlwaysStay(), AlwaysMove()))
+        fractions.append(min(got / best, 1.0))
+    assert checkpoints.read(res.model_path)["select_return"] == pytest.approx(np.mean(fractions), rel=1e-4)
+    assert max(scores) <= 1.0
+    with pytest.raises(ConfigError, match="selection_worlds"):
+        UniversalConfig(**{**TINY.to_dict(), "selection_worlds": -1}).validated()

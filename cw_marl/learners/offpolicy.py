@@ -40,6 +40,7 @@ import csv
 import math
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Protocol
 
@@ -106,7 +107,8 @@ class Algorithm(Protocol):
         """A ``last.pt`` of this algorithm, checked; the learner config in it as it was trained."""
 
     # optional: ``ready() -> bool`` (updates wait until it holds: the universal learner's pool after a resume),
-    # ``score(module, episodes, seed)`` and ``score_name`` (:func:`score`)
+    # ``score(module, episodes, seed)`` and ``score_name`` (:func:`score`), ``select_score(module, episodes,
+    # seed)`` and ``selection_cost`` (:func:`select_best`)
 
 
 @dataclass
@@ -301,7 +303,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         try:
             while frames < cfg.total_frames:
                 # --- the budget: stop while the final evaluation and the selection still fit
-                after = cfg.eval_episodes + cfg.select_episodes * (len(candidates) + 1)
+                after = cfg.eval_episodes + cfg.select_episodes * (len(candidates) + 1) * getattr(
+                    algo, "selection_cost", 1.0)
                 reserve = SELECT_MARGIN * seconds_per_episode * after if cfg.select_top else 0.0
                 if deadline is not None and now() > deadline - reserve:
                     stopped_by = "minutes"
@@ -449,14 +452,17 @@ def select_best(algo: Algorithm, candidates: list[dict], run_dir: Path, name: st
     Why: every training-time evaluation runs the same episodes, so the maximum over some 30-60 of them
     favours a network that was lucky on those, and on more episodes the order changes (docs/dqn.md,
     "The final selection"). The candidates are re-scored on new episodes, so the choice is not scored on
-    the episodes that made it."""
+    the episodes that made it. An algorithm with its own ``select_score(module, episodes, seed)`` scores
+    them with it (the universal learner: on worlds of their own, :class:`~cw_marl.learners.universal.
+    UniversalAlgorithm`), and its ``selection_cost`` (a candidate's selection over one evaluation, per
+    episode) sizes the budget's reserve for it."""
     cfg = algo.cfg
     scratch = copy_network(algo.online)
     scratch.eval()
     rows = []
     for c in candidates:
         scratch.load_state_dict(c["weights"])
-        mean, ci = score(algo, scratch, cfg.select_episodes, SELECT_SEED)
+        mean, ci = getattr(algo, "select_score", partial(score, algo))(scratch, cfg.select_episodes, SELECT_SEED)
         rows.append({"frames": c["frames"], "updates": c["updates"], "eval_return": c["eval_return"],
                      "select_return": mean, "select_ci95": ci})
     best = max(range(len(rows)), key=lambda i: rows[i]["select_return"])

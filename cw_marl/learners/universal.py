@@ -50,6 +50,7 @@ from cw_marl.learners.dqn import (
 from cw_marl.learners.dqn_policy import DQNBatchedPolicy, read_checkpoint, save_checkpoint
 from cw_marl.learners.world_range import (  # noqa: F401 - the range's names, re-exported for the learner's users
     RECIPES,
+    SELECTION_SEED,
     TOPOLOGIES,
     VALIDATION_SEED,
     ZERO_SHOT_SEED,
@@ -83,6 +84,8 @@ class UniversalConfig(DQNConfig):
     world_frames: int = 60_000              # decisions of one world before a fresh draw replaces it
     validation_worlds: int = 6
     validation_max_users: int = 32          # the validation worlds' N is at most this (evaluations stay cheap)
+    selection_worlds: int = 0               # select_top: 0 re-scores the candidates on the validation worlds;
+                                            # k > 0 on k worlds of SELECTION_SEED by the capped score (score)
     # the range of worlds (WorldRange's fields, its defaults)
     n_min: int = WorldRange.n_min
     n_max: int = WorldRange.n_max
@@ -107,6 +110,7 @@ class UniversalConfig(DQNConfig):
             raise ConfigError(f"learning_starts must be >= batch_envs x (slice_len + steps_per_collect) = {first} "
                               f"for the universal learner, got {self.learning_starts}")
         check_int("validation_worlds", self.validation_worlds, 1)
+        check_int("selection_worlds", self.selection_worlds, 0)
         check_int("validation_max_users", self.validation_max_users, 3)
         self.world_range().validated()
         return self
@@ -281,6 +285,9 @@ class UniversalAlgorithm:
         self.actors: list = []
         self.loss_level: dict[float, float] = {}  # balance_gammas: a running mean of each discount's loss
         self._references: dict[tuple[int, int], list[float]] = {}  # the validation worlds' by (episodes, seed)
+        self.selection = (validation_set(replace(self.cfg, validation_worlds=self.cfg.selection_worlds),
+                                         seed=SELECTION_SEED) if self.cfg.selection_worlds else [])
+        self._selection_refs: dict[tuple[int, int], list[float]] = {}
 
     # --------------------------------------------------------------------------------- the pool
     def start(self, env_seed: int, frames: int) -> None:
@@ -404,15 +411,30 @@ class UniversalAlgorithm:
         """Mean over the validation worlds of the return as a fraction of the best baseline's there
         (:func:`reference_return`, on the same episodes), and its 95% CI (the worlds' CIs, independent,
         combined). What the zero-shot study asks of the network, unlike a mean return in value units, in which
-        one world where every policy scores high outweighs a world where the network fails."""
-        means, cis = [], []
-        for (world, gamma, _), ref in zip(self.validation, self.references(episodes, seed), strict=True):
-            ev = evaluate(world, DQNBatchedPolicy(world, module.on_world(world, gamma)), gamma, episodes=episodes,
-                          seed=seed, batch_size=min(episodes, 4096))
-            means.append(ev.mean_return / ref)
-            cis.append(ev.ci95 / ref)
-        k = len(means)
-        return float(np.mean(means)), float(math.sqrt(sum(c * c for c in cis)) / k)
+        one world where every policy scores high outweighs a world where the network fails. With
+        ``select_top`` and ``selection_worlds``, the first call also computes the selection worlds'
+        references, so that the budget's reserve for the selection (:attr:`selection_cost`) is the
+        candidates' evaluations alone."""
+        if self.cfg.select_top and self.cfg.selection_worlds:
+            self.selection_references()
+        return fraction_of_best(module, self.validation, self.references(episodes, seed), episodes, seed)
+
+    def select_score(self, module: QNetwork, episodes: int, seed: int) -> tuple[float, float]:
+        """The final selection's score of a candidate (:func:`cw_marl.learners.offpolicy.select_best`):
+        :meth:`score` on new episodes where ``selection_worlds`` is 0; otherwise the mean over the
+        ``selection_worlds`` worlds of :data:`SELECTION_SEED` of the fraction of the best baseline **capped at
+        1**. The zero-shot bars ask for every world near its best: capped, a world above its best baseline
+        cannot make up for one below it, and worlds the validation never saw choose among the networks
+        it ranked (the validation's maximum over a run's evaluations favours what those 15 worlds reward)."""
+        if not self.cfg.selection_worlds:
+            return self.score(module, episodes, seed)
+        return fraction_of_best(module, self.selection, self.selection_references(episodes, seed), episodes, seed,
+                                cap=1.0)
+
+    @property
+    def selection_cost(self) -> float:
+        """A candidate's selection over one validation evaluation, per episode: the ratio of the worlds."""
+        return (self.cfg.selection_worlds or self.cfg.validation_worlds) / self.cfg.validation_worlds
 
     def references(self, episodes: int, seed: int) -> list[float]:
         """The best baseline's mean return on each validation world (computed once per ``episodes, seed``)."""
@@ -420,6 +442,15 @@ class UniversalAlgorithm:
         if key not in self._references:
             self._references[key] = [reference_return(w, g, episodes, seed) for w, g, _ in self.validation]
         return self._references[key]
+
+    def selection_references(self, episodes: int | None = None, seed: int | None = None) -> list[float]:
+        """:meth:`references` of the selection worlds (by default on the selection's own episodes)."""
+        from cw_marl.learners.offpolicy import SELECT_SEED
+
+        key = (self.cfg.select_episodes if episodes is None else episodes, SELECT_SEED if seed is None else seed)
+        if key not in self._selection_refs:
+            self._selection_refs[key] = [reference_return(w, g, key[0], key[1]) for w, g, _ in self.selection]
+        return self._selection_refs[key]
 
     def greedy_policy(self, module: QNetwork) -> DQNBatchedPolicy:
         return DQNBatchedPolicy(self.world, module)
@@ -433,6 +464,23 @@ class UniversalAlgorithm:
         if "universal" not in blob:
             raise ConfigError(f"--resume: {path} is not a universal network's checkpoint")
         return {**blob, "learner": dict(blob["universal"])}
+
+
+def fraction_of_best(module: QNetwork, worlds: list[tuple[WorldConfig, float, dict]], references: list[float],
+                     episodes: int, seed: int, cap: float | None = None) -> tuple[float, float]:
+    """The mean over ``worlds`` of ``module``'s return as a fraction of ``references`` (each world's best
+    baseline on the same ``episodes`` of ``seed``), each fraction at most ``cap`` where given, and the 95% CI
+    of that mean (the worlds' CIs, independent, combined; a capped world's counts as 0)."""
+    means, cis = [], []
+    for (world, gamma, _), ref in zip(worlds, references, strict=True):
+        ev = evaluate(world, DQNBatchedPolicy(world, module.on_world(world, gamma)), gamma, episodes=episodes,
+                      seed=seed, batch_size=min(episodes, 4096))
+        fraction, ci = ev.mean_return / ref, ev.ci95 / ref
+        if cap is not None and fraction > cap:
+            fraction, ci = cap, 0.0
+        means.append(fraction)
+        cis.append(ci)
+    return float(np.mean(means)), float(math.sqrt(sum(c * c for c in cis)) / len(means))
 
 
 def reference_return(world: WorldConfig, gamma: float, episodes: int, seed: int) -> float:

@@ -23,9 +23,10 @@ TOPOLOGIES = ("line", "ring", "grid", "geometric", "complete")
 #: the users' recipes: the many-users study's hot/sticky/fast mixture (cw_marl/model/draws.py), and
 #: uniform draws with p < q
 RECIPES = ("mixture", "uniform")
-#: seeds of the validation worlds (the training-time evaluation) and of the zero-shot study's worlds
-#: (train/universal.py): the training's own draws use ``[seed, frames, ...]`` streams, never these
-VALIDATION_SEED, ZERO_SHOT_SEED = 31_337, 4_242
+#: seeds of the validation worlds (the training-time evaluation), of the zero-shot study's worlds
+#: (train/universal.py) and of the final selection's worlds (``UniversalConfig.selection_worlds``): the
+#: training's own draws use ``[seed, frames, ...]`` streams, never these
+VALIDATION_SEED, ZERO_SHOT_SEED, SELECTION_SEED = 31_337, 4_242, 27_182
 
 
 @dataclass(frozen=True)
