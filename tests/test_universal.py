@@ -471,3 +471,67 @@ def test_the_final_selection_scores_candidates_on_worlds_of_its_own_capped_at_th
     assert max(scores) <= 1.0
     with pytest.raises(ConfigError, match="selection_worlds"):
         UniversalConfig(**{**TINY.to_dict(), "selection_worlds": -1}).validated()
+
+
+@pytest.mark.parametrize("topology, n", [("line", 6), ("complete", 5)])
+def test_index_score_inputs_are_the_index_baselines_scores(topology, n):
+    # index_scores: two inputs per target, the myopic and the Whittle baselines' own scores of it
+    # (cw_marl.policies.index, independent code on the core's state), at every decision of real episodes
+    from cw_marl.learners.dqn_policy import DQNBatchedPolicy
+    from cw_marl.learners.networks import PerUserQ
+    from cw_marl.policies.index import Myopic, Whittle
+
+    g = 0.95
+    w = make_world(topology, n, 2, p=[0.1, 0.3, 0.05, 0.2, 0.4, 0.02][:n], q=[0.8, 0.6, 0.95, 0.5, 0.9, 0.99][:n])
+    net = QNetwork(n, DQNConfig(network="belief", value_unit=True, route_value=True, index_scores=True, gamma=g),
+                   travel=w.topology.travel, activity=(w.activity.p, w.activity.q))
+    seen_inputs = []
+    inner = PerUserQ._memory_inputs
+
+    def recording(self, feats, mask, memory):
+        x, mem = inner(self, feats, mask, memory)
+        seen_inputs.append(x[-2:].detach().numpy())
+        return x, mem
+
+    class Probe(DQNBatchedPolicy):
+        checked = 0
+
+        def act(self, core):
+            want = np.stack([Myopic(g).scores(core)[:, 0], Whittle(g).scores(core)[:, 0]])   # [2, B, N]
+            out = super().act(core)
+            deciding = core.remaining[:, 0] == 0
+            legal = np.isfinite(want[0]) & deciding[:, None]
+            got = seen_inputs[-1]
+            np.testing.assert_allclose(got[0][legal], want[0][legal], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(got[1][legal], want[1][legal], rtol=1e-5, atol=1e-6)
+            Probe.checked += int(legal.sum())
+            return out
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(PerUserQ, "_memory_inputs", recording)
+        evaluate(w, Probe(w, net), g, episodes=8, seed=3, horizon=60)
+    assert Probe.checked > 100
+    with pytest.raises(ConfigError, match="index_scores"):
+        DQNConfig(network="gru", index_scores=True).validated()
+
+
+def test_init_into_a_run_with_index_scores_starts_from_the_same_policy(universal_ckpt, tmp_path):
+    # a network without the index inputs, widened by zero columns: the same Q-values on any world, so a run
+    # that adds the inputs (--init) starts where the checkpoint is
+    from cw_marl.learners.networks import with_index_inputs
+
+    blob = checkpoints.read(universal_ckpt)
+    w = make_world("ring", 9, 2, p=0.2, q=0.7)
+    old = checkpoints.load(universal_ckpt, w, 0.95).batched
+    cfg = UniversalConfig(**{**TINY.to_dict(), "index_scores": True})
+    new_net = QNetwork(w.n_users, cfg.dqn_config(0.95), travel=w.topology.travel,
+                       activity=(w.activity.p, w.activity.q))
+    new_net.load_state_dict(with_index_inputs(blob["model"], new_net.state_dict()), strict=True)
+    new = dqn_policy.DQNBatchedPolicy(w, new_net)
+    a = evaluate(w, old, 0.95, episodes=32, seed=5)
+    b = evaluate(w, new, 0.95, episodes=32, seed=5)
+    assert a.mean_return == pytest.approx(b.mean_return, rel=1e-9)
+    np.testing.assert_allclose(new.last_q_values, old.last_q_values, rtol=1e-5, atol=1e-6)
+    res = train_universal(UniversalConfig(**{**cfg.to_dict(), "total_frames": 1536, "eval_every_frames": 1536}),
+                          run="widen", logs_dir=tmp_path, progress=False, init=universal_ckpt)
+    assert checkpoints.read(res.model_path)["learner"]["index_scores"] is True

@@ -109,6 +109,8 @@ class DQNConfig(OffPolicyConfig):
                                           # (networks.py): the action gap keeps its size at any gamma
     route_value: bool = False             # belief only: each target's best head-for-best value among the users a
                                           # shortest route through it reaches, as an input (networks.py)
+    index_scores: bool = False            # belief only: each target's myopic and Whittle scores as inputs
+                                          # (the index baselines' rankings, networks.py)
 
     def __post_init__(self) -> None:
         # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
@@ -159,6 +161,11 @@ class DQNConfig(OffPolicyConfig):
             raise ConfigError(f"route_value must be true or false, got {self.route_value!r}")
         if self.route_value and self.network not in ("belief", "auto"):
             raise ConfigError(f"route_value = true needs network = 'belief' (it reads the discount), got network = "
+                              f"{self.network!r}")
+        if not isinstance(self.index_scores, bool):
+            raise ConfigError(f"index_scores must be true or false, got {self.index_scores!r}")
+        if self.index_scores and self.network not in ("belief", "auto"):
+            raise ConfigError(f"index_scores = true needs network = 'belief' (it reads the discount), got network = "
                               f"{self.network!r}")
         if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
@@ -249,6 +256,9 @@ class QNetwork(nn.Module):
         if cfg.route_value and cfg.network != "belief":
             raise ConfigError(f"route_value = true needs network = 'belief', and this world resolves network = "
                               f"'auto' to {cfg.network!r}: give network = 'belief'")
+        if cfg.index_scores and cfg.network != "belief":
+            raise ConfigError(f"index_scores = true needs network = 'belief', and this world resolves network = "
+                              f"'auto' to {cfg.network!r}: give network = 'belief'")
         if cfg.dueling and cfg.network not in PER_USER:
             raise ConfigError(f"dueling = true needs a per-user network, and this world resolves network = 'auto' "
                               f"to {cfg.network!r}: give network = 'belief' or 'per_user'")
@@ -306,7 +316,7 @@ class QNetwork(nn.Module):
                                  gamma=float(cfg.gamma),
                                  value_scale=self.reward / (1.0 - cfg.gamma) if cfg.value_unit else 1.0,
                                  dueling=cfg.dueling, advantage_scale=self.reward if cfg.value_unit else 1.0,
-                                 route_value=cfg.route_value)
+                                 route_value=cfg.route_value, index_scores=cfg.index_scores)
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(

@@ -101,6 +101,7 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("value_unit", False)  # and with Q-values in reward units
     learner.setdefault("dueling", False)  # and with one output per target
     learner.setdefault("route_value", False)  # and without the route values
+    learner.setdefault("index_scores", False)  # and without the index baselines' scores
     learner.setdefault("network", "gru")  # and, from before "auto" and the other networks, with the GRU
     learner.setdefault("select_top", 0)  # and without the final selection
     learner.setdefault("select_episodes", 4_000)

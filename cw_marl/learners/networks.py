@@ -24,6 +24,14 @@ two layers instead, and three more inputs carry the discount: ``gamma``, the fli
 arriving at the user and staying while it is active is worth, in units of ``R / (1 - gamma)``). The
 recurrent state is then the memory alone, ``[B, N, 3]``.
 
+With ``index_scores = true`` (``DQNConfig.index_scores``, belief only) each target also gets the scores the
+two index baselines rank it by (:mod:`cw_marl.policies.index`): the myopic score ``gamma^d T^d(b)`` and the
+Whittle score ``gamma^d W(u, k + d)``, ``d`` the slots to its first collectable slot (the travel; for the
+current user 0 if active, else 1), ``W`` the user's Whittle index table (its ``b_H`` column where never
+seen). Each baseline's choice is then the argmax of one input, which the head can follow where that
+baseline is right and leave where it is not; without them it must form the products of ``gamma^d`` and a
+belief itself, more precisely than two targets' gap, at every discount.
+
 The Q-value of target ``i`` comes from cell ``i``'s output, those inputs (the travel to ``i`` among them)
 and a pooled summary of all cells (mean and max over users); "stay" is the current position's target.
 Nothing sized by ``N`` is a parameter, so one checkpoint runs on any topology and any ``N``
@@ -63,6 +71,8 @@ N_MODEL_INPUTS = 4
 #: the inputs the ``belief`` network adds, from the discount: ``gamma``, the flight's discount
 #: ``gamma ** n`` and the travel-discounted index ``(1 - gamma) gamma ** n T^n(b) / (1 - gamma q)``
 N_DISCOUNT_INPUTS = 3
+#: the inputs ``index_scores`` adds: the myopic and the Whittle score of each target
+N_INDEX_INPUTS = 2
 #: memory channels after the GRU state: seen, u, k
 MEMORY = 3
 
@@ -88,7 +98,8 @@ class PerUserQ(nn.Module):
     def __init__(self, n_users: int, obs_mode: str, travel: np.ndarray, encoder: int, hidden: int, head: int,
                  previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None,
                  cell: bool = True, gamma: float | None = None, value_scale: float = 1.0,
-                 dueling: bool = False, advantage_scale: float = 1.0, route_value: bool = False):
+                 dueling: bool = False, advantage_scale: float = 1.0, route_value: bool = False,
+                 index_scores: bool = False):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
@@ -114,8 +125,12 @@ class PerUserQ(nn.Module):
         self.route_value = bool(route_value)
         if self.route_value and self.gamma is None:
             raise ConfigError("route_value needs the belief network (it reads the discount)")
+        self.index_scores = bool(index_scores)
+        if self.index_scores and self.gamma is None:
+            raise ConfigError("index_scores needs the belief network (it reads the discount)")
         n_inputs = (N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
-                    + (N_DISCOUNT_INPUTS if self.gamma is not None else 0) + (1 if self.route_value else 0))
+                    + (N_DISCOUNT_INPUTS if self.gamma is not None else 0) + (1 if self.route_value else 0)
+                    + (N_INDEX_INPUTS if self.index_scores else 0))
         self.n_users = n_users
         # what the head's output is multiplied by: 1, or R / (1 - gamma) for a network whose head learns
         # values in units of the largest return (DQNConfig.value_unit: one output scale for every gamma)
@@ -146,6 +161,18 @@ class PerUserQ(nn.Module):
             self.register_buffer("hop", torch.tensor(hop, dtype=torch.int64), persistent=False)
             self._register_powers("lam_dist", lam[None, :], dist)
             self._register_powers("g_dist", np.float64(self.gamma), dist)
+        if self.index_scores:  # each user's Whittle table, flat: row (j, u) holds W(u, 0..K), padded with b_H's
+            from cw_marl.policies.index import index_memory, whittle_index_table
+
+            memories = [index_memory(float(a), float(b)) for a, b in zip(p, q, strict=True)]
+            k_max = max(memories)
+            table = np.empty((n_users, 2, k_max + 1))
+            for j, (a, b) in enumerate(zip(p, q, strict=True)):
+                w = whittle_index_table(float(a), float(b), float(self.gamma), memories[j])
+                table[j, :, : w.shape[1]] = w
+                table[j, :, w.shape[1]:] = w[:, -1:]
+            self.register_buffer("whittle", torch.tensor(table.reshape(-1), dtype=torch.float32), persistent=False)
+            self.whittle_k = k_max
         self.encoder = nn.Sequential(nn.Linear(n_inputs, encoder), nn.ReLU())
         width = hidden if self.has_cell else encoder     # what each user's embedding holds
         if self.has_cell:
@@ -213,7 +240,25 @@ class PerUserQ(nn.Module):
                 inputs += [torch.full_like(belief, g), flight, (1.0 - g) * flight * arrival / (1.0 - g * q)]
                 if self.route_value:
                     inputs.append(self._route_values(z, belief, g))
+                if self.index_scores:
+                    inputs += self._index_scores(here, covered, seen, u, k, slots_to, belief, arrival, flight, g)
         return torch.stack(inputs), torch.stack([seen, u, k], dim=-1)
+
+    def _index_scores(self, here, covered, seen, u, k, slots_to, belief, arrival, flight, g
+                      ) -> list[torch.Tensor]:
+        """``[B, N]`` each: the myopic score ``gamma^d T^d(b)`` and the Whittle score ``gamma^d W(u, k + d)``
+        of every target (:class:`cw_marl.policies.index.Myopic` and ``Whittle``'s ``scores``), ``d`` the
+        slots to its first collectable slot: the travel, and for the current user 0 if it is active, else 1."""
+        active = covered[:, None] > 0.5
+        stay_discount = torch.where(active, 1.0, g)                     # gamma^d at the current user
+        flight_d = torch.where(here, stay_discount, flight)
+        forward_one = self.lam * (belief - self.b_h) + self.b_h         # T^1(b): an idle current user's next slot
+        myopic = flight_d * torch.where(here, torch.where(active, belief, forward_one), arrival)
+        d = torch.where(here, torch.where(active, 0.0, 1.0), slots_to)
+        col = torch.where(seen > 0.5, (k + d).clamp(max=self.whittle_k), float(self.whittle_k)).long()
+        row = torch.arange(self.n_users, device=u.device) * 2 + torch.where(seen > 0.5, u, 0.0).long()
+        whittle = flight_d * self.whittle.take(row * (self.whittle_k + 1) + col)
+        return [myopic, whittle]
 
     def score(self, h: torch.Tensor, pooled: torch.Tensor, x: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:
         """``head([h_i, pooled, x_i])`` for every legal target ``i`` (``legal [S, L, N]``), 0 elsewhere:
@@ -252,8 +297,10 @@ class PerUserQ(nn.Module):
         trains both. The universal learner runs one such view per world it trains on."""
         if self.has_cell != other.has_cell:
             raise ConfigError("share_layers: both networks must be of the same kind (with or without the cell)")
-        if self.dueling != other.dueling or self.route_value != other.route_value:
-            raise ConfigError("share_layers: both networks must have the same head (dueling, route_value)")
+        if (self.dueling, self.route_value, self.index_scores) != (other.dueling, other.route_value,
+                                                                    other.index_scores):
+            raise ConfigError("share_layers: both networks must have the same head and inputs (dueling, "
+                              "route_value, index_scores)")
         for name in ("encoder", "head") + (("cell",) if self.has_cell else ("embed",)) + (
                 ("value",) if self.dueling else ()):
             setattr(self, name, getattr(other, name))
@@ -320,6 +367,22 @@ class PerUserQ(nn.Module):
         if single:
             return q[:, 0], next_state[:, 0]
         return q, next_state
+
+
+def with_index_inputs(state: dict, target: dict) -> dict:
+    """``state`` (weights of a belief network without ``index_scores``) for ``target``'s network with them:
+    the weight matrices that read the per-user inputs (the encoder's, and the head's first layer, whose last
+    block they are) get :data:`N_INDEX_INPUTS` zero columns at the end, where the two inputs go. The network
+    then computes the same values as before, and training starts from there (``--init`` into a run that
+    adds the inputs). Every other tensor is kept as it is; one that does not fit is left for the strict load
+    to refuse."""
+    out = dict(state)
+    for name, want in target.items():
+        have = state.get(name)
+        if (have is not None and have.dim() == 2 and want.dim() == 2 and have.shape[0] == want.shape[0]
+                and want.shape[1] == have.shape[1] + N_INDEX_INPUTS):
+            out[name] = torch.cat([have, have.new_zeros(have.shape[0], N_INDEX_INPUTS)], dim=1)
+    return out
 
 
 def n_parameters(module: nn.Module) -> int:

@@ -397,8 +397,13 @@ def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
     if algo.kind not in ("dqn", "universal"):
         raise ConfigError(f"--init starts the one-UAV DQN from a {FORMAT} checkpoint; this run trains {algo.kind!r}")
     blob = read_checkpoint(path)  # a one-line refusal for anything but a cw-marl-dqn checkpoint
+    state = blob["model"]
+    if getattr(algo.cfg, "index_scores", False) and not dict(blob.get("learner", {})).get("index_scores", False):
+        from cw_marl.learners.networks import with_index_inputs
+
+        state = with_index_inputs(state, algo.online.state_dict())
     try:
-        algo.online.load_state_dict(blob["model"], strict=True)
+        algo.online.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0]
         raise ConfigError(f"--init: {path}'s weights do not fit this run's network ({first}); a gru or mlp "
