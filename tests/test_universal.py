@@ -515,18 +515,18 @@ def test_index_score_inputs_are_the_index_baselines_scores(topology, n):
         DQNConfig(network="gru", index_scores=True).validated()
 
 
-def test_init_into_a_run_with_index_scores_starts_from_the_same_policy(universal_ckpt, tmp_path):
-    # a network without the index inputs, widened by zero columns: the same Q-values on any world, so a run
-    # that adds the inputs (--init) starts where the checkpoint is
-    from cw_marl.learners.networks import with_index_inputs
+def test_init_into_a_run_with_new_inputs_starts_from_the_same_policy(universal_ckpt, tmp_path):
+    # a network without the index inputs and the current user's embedding in its value, widened by zero
+    # columns: the same Q-values on any world, so a run that adds them (--init) starts where the checkpoint is
+    from cw_marl.learners.networks import with_new_inputs
 
     blob = checkpoints.read(universal_ckpt)
     w = make_world("ring", 9, 2, p=0.2, q=0.7)
     old = checkpoints.load(universal_ckpt, w, 0.95).batched
-    cfg = UniversalConfig(**{**TINY.to_dict(), "index_scores": True})
+    cfg = UniversalConfig(**{**TINY.to_dict(), "index_scores": True, "value_here": True})
     new_net = QNetwork(w.n_users, cfg.dqn_config(0.95), travel=w.topology.travel,
                        activity=(w.activity.p, w.activity.q))
-    new_net.load_state_dict(with_index_inputs(blob["model"], new_net.state_dict()), strict=True)
+    new_net.load_state_dict(with_new_inputs(blob["model"], new_net.state_dict()), strict=True)
     new = dqn_policy.DQNBatchedPolicy(w, new_net)
     a = evaluate(w, old, 0.95, episodes=32, seed=5)
     b = evaluate(w, new, 0.95, episodes=32, seed=5)
@@ -534,4 +534,8 @@ def test_init_into_a_run_with_index_scores_starts_from_the_same_policy(universal
     np.testing.assert_allclose(new.last_q_values, old.last_q_values, rtol=1e-5, atol=1e-6)
     res = train_universal(UniversalConfig(**{**cfg.to_dict(), "total_frames": 1536, "eval_every_frames": 1536}),
                           run="widen", logs_dir=tmp_path, progress=False, init=universal_ckpt)
-    assert checkpoints.read(res.model_path)["learner"]["index_scores"] is True
+    learner = checkpoints.read(res.model_path)["learner"]
+    assert learner["index_scores"] is True and learner["value_here"] is True
+    assert new_net.per_user.value[0].weight.shape[1] == 3 * new_net.per_user.embed[0].out_features
+    with pytest.raises(ConfigError, match="value_here"):
+        DQNConfig(network="belief", value_here=True).validated()

@@ -111,6 +111,8 @@ class DQNConfig(OffPolicyConfig):
                                           # shortest route through it reaches, as an input (networks.py)
     index_scores: bool = False            # belief only: each target's myopic and Whittle scores as inputs
                                           # (the index baselines' rankings, networks.py)
+    value_here: bool = False              # dueling only: the state's value also reads the current user's
+                                          # embedding (networks.py)
 
     def __post_init__(self) -> None:
         # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
@@ -167,6 +169,10 @@ class DQNConfig(OffPolicyConfig):
         if self.index_scores and self.network not in ("belief", "auto"):
             raise ConfigError(f"index_scores = true needs network = 'belief' (it reads the discount), got network = "
                               f"{self.network!r}")
+        if not isinstance(self.value_here, bool):
+            raise ConfigError(f"value_here must be true or false, got {self.value_here!r}")
+        if self.value_here and not self.dueling:
+            raise ConfigError("value_here = true needs dueling = true (it is an input of the state's value)")
         if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
@@ -316,7 +322,8 @@ class QNetwork(nn.Module):
                                  gamma=float(cfg.gamma),
                                  value_scale=self.reward / (1.0 - cfg.gamma) if cfg.value_unit else 1.0,
                                  dueling=cfg.dueling, advantage_scale=self.reward if cfg.value_unit else 1.0,
-                                 route_value=cfg.route_value, index_scores=cfg.index_scores)
+                                 route_value=cfg.route_value, index_scores=cfg.index_scores,
+                                 value_here=cfg.value_here)
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(

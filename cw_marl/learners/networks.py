@@ -99,7 +99,7 @@ class PerUserQ(nn.Module):
                  previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None,
                  cell: bool = True, gamma: float | None = None, value_scale: float = 1.0,
                  dueling: bool = False, advantage_scale: float = 1.0, route_value: bool = False,
-                 index_scores: bool = False):
+                 index_scores: bool = False, value_here: bool = False):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
@@ -141,6 +141,12 @@ class PerUserQ(nn.Module):
         # the gap that decides between staying and leaving is 1% of the output's range, below the head's
         # error (docs/dqn.md, "The universal network")
         self.dueling = bool(dueling)
+        # value_here: the state's value also reads the embedding of the user under the UAV. What it collects
+        # next is most of a state's value, and in the pooled mean and max over N users that one user is
+        # 1 / N of the mean: at an idle sticky user (p 0.02, q 0.98) the value stayed that of its b_H
+        self.value_here = bool(value_here)
+        if self.value_here and not self.dueling:
+            raise ConfigError("value_here needs dueling = true (it is an input of the state's value)")
         self.advantage_scale = float(advantage_scale)
         self.layout = ObservationLayout(n_users, obs_mode)
         self.n_max = max(1, int(travel.max()))  # features() divides the previous decision's slots by it
@@ -182,7 +188,8 @@ class PerUserQ(nn.Module):
         self.head = MLP(in_features=3 * width + n_inputs, out_features=1, num_cells=[head],
                         activation_class=nn.ReLU)
         if self.dueling:  # the state's value, from the pooled summary of all users
-            self.value = MLP(in_features=2 * width, out_features=1, num_cells=[head], activation_class=nn.ReLU)
+            self.value = MLP(in_features=(3 if self.value_here else 2) * width, out_features=1, num_cells=[head],
+                             activation_class=nn.ReLU)
 
     def _register_powers(self, name: str, base: np.ndarray, slots: np.ndarray) -> None:
         """A non-persistent ``[N, N]`` buffer ``base ** slots`` (float64, then float32): the powers of ``lambda``
@@ -297,10 +304,10 @@ class PerUserQ(nn.Module):
         trains both. The universal learner runs one such view per world it trains on."""
         if self.has_cell != other.has_cell:
             raise ConfigError("share_layers: both networks must be of the same kind (with or without the cell)")
-        if (self.dueling, self.route_value, self.index_scores) != (other.dueling, other.route_value,
-                                                                    other.index_scores):
+        if (self.dueling, self.route_value, self.index_scores, self.value_here) != (
+                other.dueling, other.route_value, other.index_scores, other.value_here):
             raise ConfigError("share_layers: both networks must have the same head and inputs (dueling, "
-                              "route_value, index_scores)")
+                              "route_value, index_scores, value_here)")
         for name in ("encoder", "head") + (("cell",) if self.has_cell else ("embed",)) + (
                 ("value",) if self.dueling else ()):
             setattr(self, name, getattr(other, name))
@@ -358,7 +365,12 @@ class PerUserQ(nn.Module):
             a = self.score(h_all, pooled, x, action_mask)              # [S, L, N] advantages, reward units
             legal = action_mask.float()
             a_mean = (a * legal).sum(-1, keepdim=True) / legal.sum(-1, keepdim=True).clamp(min=1.0)
-            q = (self.value(pooled) * self.value_scale + (a - a_mean) * self.advantage_scale).masked_fill(
+            summary = pooled
+            if self.value_here:  # [S, L, W]: the embedding of the current position's user
+                z = features[..., self.layout.position].argmax(dim=-1)
+                here = h_all.gather(2, z[..., None, None].expand(S, L, 1, h_all.shape[-1])).squeeze(2)
+                summary = torch.cat([pooled, here], dim=-1)
+            q = (self.value(summary) * self.value_scale + (a - a_mean) * self.advantage_scale).masked_fill(
                 ~action_mask.bool(), 0.0)
         else:
             q = self.score(h_all, pooled, x, action_mask) * self.value_scale  # [S, L, N]
@@ -369,19 +381,24 @@ class PerUserQ(nn.Module):
         return q, next_state
 
 
-def with_index_inputs(state: dict, target: dict) -> dict:
-    """``state`` (weights of a belief network without ``index_scores``) for ``target``'s network with them:
-    the weight matrices that read the per-user inputs (the encoder's, and the head's first layer, whose last
-    block they are) get :data:`N_INDEX_INPUTS` zero columns at the end, where the two inputs go. The network
-    then computes the same values as before, and training starts from there (``--init`` into a run that
-    adds the inputs). Every other tensor is kept as it is; one that does not fit is left for the strict load
-    to refuse."""
+#: the options a run may add to an ``--init`` checkpoint without them (:func:`with_new_inputs`)
+ADDED_INPUTS = ("index_scores", "value_here")
+
+
+def with_new_inputs(state: dict, target: dict) -> dict:
+    """``state`` (weights of a belief network without some of :data:`ADDED_INPUTS`) for ``target``'s network
+    with them: each weight matrix that reads the new inputs gets zero columns at its end, where they go (the
+    index scores are the last per-user inputs, so the last columns of the encoder and of the head's first
+    layer, whose last block the inputs are; the current user's embedding is the last block of the value
+    head's input). The network then computes the same values as before, and training starts from there
+    (``--init`` into a run that adds them). Every other tensor is kept as it is; one that does not fit is
+    left for the strict load to refuse."""
     out = dict(state)
     for name, want in target.items():
         have = state.get(name)
         if (have is not None and have.dim() == 2 and want.dim() == 2 and have.shape[0] == want.shape[0]
-                and want.shape[1] == have.shape[1] + N_INDEX_INPUTS):
-            out[name] = torch.cat([have, have.new_zeros(have.shape[0], N_INDEX_INPUTS)], dim=1)
+                and want.shape[1] > have.shape[1]):
+            out[name] = torch.cat([have, have.new_zeros(have.shape[0], want.shape[1] - have.shape[1])], dim=1)
     return out
 
 

@@ -398,10 +398,11 @@ def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
         raise ConfigError(f"--init starts the one-UAV DQN from a {FORMAT} checkpoint; this run trains {algo.kind!r}")
     blob = read_checkpoint(path)  # a one-line refusal for anything but a cw-marl-dqn checkpoint
     state = blob["model"]
-    if getattr(algo.cfg, "index_scores", False) and not dict(blob.get("learner", {})).get("index_scores", False):
-        from cw_marl.learners.networks import with_index_inputs
+    from cw_marl.learners.networks import ADDED_INPUTS, with_new_inputs
 
-        state = with_index_inputs(state, algo.online.state_dict())
+    had = dict(blob.get("learner", {}))
+    if any(getattr(algo.cfg, k, False) and not had.get(k, False) for k in ADDED_INPUTS):
+        state = with_new_inputs(state, algo.online.state_dict())
     try:
         algo.online.load_state_dict(state, strict=True)
     except RuntimeError as exc:
