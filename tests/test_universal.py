@@ -2,6 +2,7 @@
 
 import json
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -526,7 +527,8 @@ def test_init_into_a_run_with_new_inputs_starts_from_the_same_policy(universal_c
     cfg = UniversalConfig(**{**TINY.to_dict(), "index_scores": True, "value_here": True})
     new_net = QNetwork(w.n_users, cfg.dqn_config(0.95), travel=w.topology.travel,
                        activity=(w.activity.p, w.activity.q))
-    new_net.load_state_dict(with_new_inputs(blob["model"], new_net.state_dict()), strict=True)
+    added = {"index_scores", "value_here"}
+    new_net.load_state_dict(with_new_inputs(blob["model"], new_net.state_dict(), added), strict=True)
     new = dqn_policy.DQNBatchedPolicy(w, new_net)
     a = evaluate(w, old, 0.95, episodes=32, seed=5)
     b = evaluate(w, new, 0.95, episodes=32, seed=5)
@@ -539,3 +541,8 @@ def test_init_into_a_run_with_new_inputs_starts_from_the_same_policy(universal_c
     assert new_net.per_user.value[0].weight.shape[1] == 3 * new_net.per_user.embed[0].out_features
     with pytest.raises(ConfigError, match="value_here"):
         DQNConfig(network="belief", value_here=True).validated()
+    # another difference (here route_value, an input in the middle) is not padded over: the strict load refuses
+    other = QNetwork(w.n_users, replace(cfg.dqn_config(0.95), route_value=False), travel=w.topology.travel,
+                     activity=(w.activity.p, w.activity.q))
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        other.load_state_dict(with_new_inputs(blob["model"], other.state_dict(), added), strict=True)

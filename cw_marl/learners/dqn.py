@@ -66,6 +66,10 @@ def updates_for_gamma(gamma: float) -> int:
     return UPDATES_LONG_HORIZON if gamma >= LONG_HORIZON_GAMMA else 2
 
 
+#: the belief network's inputs that read the discount (DQNConfig's flags of them: belief only)
+READS_DISCOUNT = ("route_value", "index_scores")
+
+
 @dataclass(frozen=True)
 class DQNConfig(OffPolicyConfig):
     """Every hyper-parameter of the one-UAV learner (a ``[learner]`` table in the TOML configs). A frame is
@@ -159,16 +163,13 @@ class DQNConfig(OffPolicyConfig):
         if self.dueling and self.network not in ("per_user", "belief", "auto"):
             raise ConfigError(f"dueling = true needs network = 'per_user' or 'belief' (the per-user head), got "
                               f"network = {self.network!r}")
-        if not isinstance(self.route_value, bool):
-            raise ConfigError(f"route_value must be true or false, got {self.route_value!r}")
-        if self.route_value and self.network not in ("belief", "auto"):
-            raise ConfigError(f"route_value = true needs network = 'belief' (it reads the discount), got network = "
-                              f"{self.network!r}")
-        if not isinstance(self.index_scores, bool):
-            raise ConfigError(f"index_scores must be true or false, got {self.index_scores!r}")
-        if self.index_scores and self.network not in ("belief", "auto"):
-            raise ConfigError(f"index_scores = true needs network = 'belief' (it reads the discount), got network = "
-                              f"{self.network!r}")
+        for name in READS_DISCOUNT:
+            value = getattr(self, name)
+            if not isinstance(value, bool):
+                raise ConfigError(f"{name} must be true or false, got {value!r}")
+            if value and self.network not in ("belief", "auto"):
+                raise ConfigError(f"{name} = true needs network = 'belief' (it reads the discount), got network = "
+                                  f"{self.network!r}")
         if not isinstance(self.value_here, bool):
             raise ConfigError(f"value_here must be true or false, got {self.value_here!r}")
         if self.value_here and not self.dueling:
@@ -259,12 +260,10 @@ class QNetwork(nn.Module):
         if cfg.value_unit and cfg.network != "belief":
             raise ConfigError(f"value_unit = true needs network = 'belief', and this world resolves "
                               f"network = 'auto' to {cfg.network!r}: give network = 'belief'")
-        if cfg.route_value and cfg.network != "belief":
-            raise ConfigError(f"route_value = true needs network = 'belief', and this world resolves network = "
-                              f"'auto' to {cfg.network!r}: give network = 'belief'")
-        if cfg.index_scores and cfg.network != "belief":
-            raise ConfigError(f"index_scores = true needs network = 'belief', and this world resolves network = "
-                              f"'auto' to {cfg.network!r}: give network = 'belief'")
+        for name in READS_DISCOUNT:
+            if getattr(cfg, name) and cfg.network != "belief":
+                raise ConfigError(f"{name} = true needs network = 'belief', and this world resolves network = "
+                                  f"'auto' to {cfg.network!r}: give network = 'belief'")
         if cfg.dueling and cfg.network not in PER_USER:
             raise ConfigError(f"dueling = true needs a per-user network, and this world resolves network = 'auto' "
                               f"to {cfg.network!r}: give network = 'belief' or 'per_user'")

@@ -167,18 +167,12 @@ class PerUserQ(nn.Module):
             self.register_buffer("hop", torch.tensor(hop, dtype=torch.int64), persistent=False)
             self._register_powers("lam_dist", lam[None, :], dist)
             self._register_powers("g_dist", np.float64(self.gamma), dist)
-        if self.index_scores:  # each user's Whittle table, flat: row (j, u) holds W(u, 0..K), padded with b_H's
-            from cw_marl.policies.index import index_memory, whittle_index_table
+        if self.index_scores:  # the Whittle rule's own tables, flat: row (j, u) holds W(u, 0..K)
+            from cw_marl.policies.index import whittle_tables
 
-            memories = [index_memory(float(a), float(b)) for a, b in zip(p, q, strict=True)]
-            k_max = max(memories)
-            table = np.empty((n_users, 2, k_max + 1))
-            for j, (a, b) in enumerate(zip(p, q, strict=True)):
-                w = whittle_index_table(float(a), float(b), float(self.gamma), memories[j])
-                table[j, :, : w.shape[1]] = w
-                table[j, :, w.shape[1]:] = w[:, -1:]
+            table = whittle_tables(p, q, self.gamma)
             self.register_buffer("whittle", torch.tensor(table.reshape(-1), dtype=torch.float32), persistent=False)
-            self.whittle_k = k_max
+            self.whittle_k = table.shape[2] - 1
         self.encoder = nn.Sequential(nn.Linear(n_inputs, encoder), nn.ReLU())
         width = hidden if self.has_cell else encoder     # what each user's embedding holds
         if self.has_cell:
@@ -385,20 +379,28 @@ class PerUserQ(nn.Module):
 ADDED_INPUTS = ("index_scores", "value_here")
 
 
-def with_new_inputs(state: dict, target: dict) -> dict:
-    """``state`` (weights of a belief network without some of :data:`ADDED_INPUTS`) for ``target``'s network
-    with them: each weight matrix that reads the new inputs gets zero columns at its end, where they go (the
-    index scores are the last per-user inputs, so the last columns of the encoder and of the head's first
-    layer, whose last block the inputs are; the current user's embedding is the last block of the value
-    head's input). The network then computes the same values as before, and training starts from there
-    (``--init`` into a run that adds them). Every other tensor is kept as it is; one that does not fit is
-    left for the strict load to refuse."""
+def with_new_inputs(state: dict, target: dict, added: set[str]) -> dict:
+    """``state`` (weights of a belief network without the options ``added``, some of :data:`ADDED_INPUTS`) for
+    ``target``'s network with them: each weight matrix that reads the new inputs gets exactly their zero
+    columns at its end, where they go. The index scores are the last per-user inputs, so
+    :data:`N_INDEX_INPUTS` columns at the end of the encoder's and of the head's first layer (whose last
+    block the inputs are); the current user's embedding is the last block of the value's input, one
+    embedding width of columns. The network then computes the same values as before, and training starts
+    from there (``--init`` into a run that adds them). Every other tensor is kept as it is, so any other
+    difference (another width, ``route_value``) is left for the strict load to refuse."""
+    grow = {}
+    if "index_scores" in added:
+        grow.update({"encoder.0.weight": N_INDEX_INPUTS, "head.0.weight": N_INDEX_INPUTS})
     out = dict(state)
     for name, want in target.items():
         have = state.get(name)
-        if (have is not None and have.dim() == 2 and want.dim() == 2 and have.shape[0] == want.shape[0]
-                and want.shape[1] > have.shape[1]):
-            out[name] = torch.cat([have, have.new_zeros(have.shape[0], want.shape[1] - have.shape[1])], dim=1)
+        if have is None or have.dim() != 2:
+            continue
+        extra = next((n for suffix, n in grow.items() if name.endswith(suffix)), 0)
+        if "value_here" in added and name.endswith("value.0.weight"):
+            extra = have.shape[1] // 2  # the pooled mean and max were two embeddings wide
+        if extra and tuple(want.shape) == (have.shape[0], have.shape[1] + extra):
+            out[name] = torch.cat([have, have.new_zeros(have.shape[0], extra)], dim=1)
     return out
 
 

@@ -401,8 +401,9 @@ def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
     from cw_marl.learners.networks import ADDED_INPUTS, with_new_inputs
 
     had = dict(blob.get("learner", {}))
-    if any(getattr(algo.cfg, k, False) and not had.get(k, False) for k in ADDED_INPUTS):
-        state = with_new_inputs(state, algo.online.state_dict())
+    added = {k for k in ADDED_INPUTS if getattr(algo.cfg, k, False) and not had.get(k, False)}
+    if added:
+        state = with_new_inputs(state, algo.online.state_dict(), added)
     try:
         algo.online.load_state_dict(state, strict=True)
     except RuntimeError as exc:

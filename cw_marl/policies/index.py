@@ -228,6 +228,19 @@ def whittle_index_table(p: float, q: float, gamma: float, memory: int | None = N
     return _whittle_closed_cached(float(p), float(q), float(gamma), K).copy()
 
 
+def whittle_tables(p, q, gamma: float) -> np.ndarray:
+    """``[N, 2, K + 1]``: each user's :func:`whittle_index_table` at its own :func:`index_memory`, padded to
+    the largest ``K`` with its last (``b_H``) column, so that ``[j, u, min(k, K)]`` reads any user's index
+    (never seen: ``[j, 0, K]``). What the Whittle rule and the network's index inputs look up."""
+    memories = [index_memory(float(a), float(b)) for a, b in zip(p, q, strict=True)]
+    table = np.empty((len(memories), 2, max(memories) + 1))
+    for j, (a, b) in enumerate(zip(p, q, strict=True)):
+        w = _whittle_closed_cached(float(a), float(b), float(gamma), memories[j])
+        table[j, :, : w.shape[1]] = w
+        table[j, :, w.shape[1]:] = w[:, -1:]
+    return table
+
+
 # ------------------------------------------------------------------------------------- policies
 @numba.njit(cache=True)
 def _index_act_kernel(position, remaining, covered, last_seen, k_since_seen, targets, degree, travel, gpow,
@@ -373,14 +386,7 @@ class Whittle(_IndexPolicy):
     def reset(self, core: BatchedCore) -> None:
         self._prepare(core)
         act = core.world.activity
-        self.K = np.array([index_memory(p, q) for p, q in zip(act.p, act.q, strict=True)])
-        Kmax = int(self.K.max())
-        # [N, 2, Kmax+1]: each user's table padded with its b_H value
-        self.table = np.empty((act.n_users, 2, Kmax + 1))
-        for j, (p, q) in enumerate(zip(act.p, act.q, strict=True)):
-            W = _whittle_closed_cached(float(p), float(q), self.gamma, int(self.K[j]))
-            self.table[j, :, : W.shape[1]] = W
-            self.table[j, :, W.shape[1]:] = W[:, -1:]
+        self.table = whittle_tables(act.p, act.q, self.gamma)  # [N, 2, Kmax+1], padded with each b_H value
         self._table = self.table
 
     def index_ahead(self, core: BatchedCore, d: np.ndarray) -> np.ndarray:
