@@ -88,6 +88,74 @@ def test_the_final_selection_works_for_both_learners(learner, tmp_path):
 
 
 @LEARNERS
+def test_weight_average_keeps_the_exponential_average_of_the_online_weights(learner, tmp_path, monkeypatch):
+    """``weight_average = w``: after update ``U`` the kept network is ``w^U theta_0 + sum_k (1 - w) w^(U - k)
+    theta_k`` of the online weights ``theta_k`` after each step, recomputed here from those weights; best.pt
+    holds it at the update its evaluation was made, last.pt both networks, and evaluating best.pt gives the
+    evaluation it recorded. A resume of a run recorded before the setting existed is accepted."""
+    world, cfg, fit = learner
+    w = 0.9
+    cfg = type(cfg)(**{**cfg.to_dict(), "weight_average": w})
+    assert 1.0 - w != cfg.tau  # the recorder below tells the target's update from the average's by its rate
+    thetas: list[dict] = []
+    real_copy, real_update = offpolicy.copy_network, offpolicy.soft_update
+
+    def copy_first(net):
+        if not thetas:
+            thetas.append({k: v.detach().double().clone() for k, v in net.state_dict().items()})
+        return real_copy(net)
+
+    def record(target, online, tau):
+        if tau == cfg.tau:  # the target's update, right after each optimiser step
+            thetas.append({k: v.detach().double().clone() for k, v in online.state_dict().items()})
+        real_update(target, online, tau)
+
+    monkeypatch.setattr(offpolicy, "copy_network", copy_first)
+    monkeypatch.setattr(offpolicy, "soft_update", record)
+    res = fit(world, cfg, "a", logs_dir=tmp_path, progress=False)
+
+    def average(updates: int) -> dict:
+        out = {k: v.clone() for k, v in thetas[0].items()}
+        for theta in thetas[1:updates + 1]:
+            for k in out:
+                if out[k].is_floating_point():
+                    out[k] = w * out[k] + (1.0 - w) * theta[k]
+        return out
+
+    last = torch.load(res.run_dir / "last.pt", weights_only=True)
+    assert last["updates"] == len(thetas) - 1 > 0
+    for k, v in average(last["updates"]).items():
+        torch.testing.assert_close(last["averaged"][k].double(), v, rtol=1e-5, atol=1e-6)
+    moved = [k for k, v in last["model"].items() if v.is_floating_point() and not torch.allclose(
+        v.double(), last["averaged"][k].double(), atol=1e-4)]
+    assert moved  # the online network is not the average
+    best_blob = torch.load(res.run_dir / "best.pt", weights_only=True)
+    for k, v in average(best_blob["updates"]).items():
+        torch.testing.assert_close(best_blob["model"][k].double(), v, rtol=1e-5, atol=1e-6)
+    best = checkpoints.load(res.run_dir / "best.pt")
+    again = evaluate(best.world, best.batched, cfg.gamma, episodes=cfg.eval_episodes, seed=offpolicy.EVAL_SEED,
+                     batch_size=cfg.eval_episodes)
+    assert again.mean_return == pytest.approx(best_blob["best_eval"], abs=1e-9)
+
+    # a run recorded before weight_average existed resumes (as an average-free run), not "another config"
+    plain = type(cfg)(**{**cfg.to_dict(), "weight_average": 0.0, "total_frames": 2048})
+    monkeypatch.setattr(offpolicy, "copy_network", real_copy)
+    monkeypatch.setattr(offpolicy, "soft_update", real_update)
+    first = fit(world, plain, "old", logs_dir=tmp_path, progress=False)
+    info = json.loads((first.run_dir / "run.json").read_text())
+    blob = torch.load(first.run_dir / "last.pt", weights_only=True)
+    for recorded in (info["learner"], blob["learner"]):
+        del recorded["weight_average"]
+    (first.run_dir / "run.json").write_text(json.dumps(info))
+    torch.save(blob, first.run_dir / "last.pt")
+    longer = type(cfg)(**{**plain.to_dict(), "total_frames": 3072})
+    with pytest.raises(ConfigError, match="another env or learner config"):  # total_frames differs
+        fit(world, longer, "old", logs_dir=tmp_path, resume=True, progress=False)
+    again = fit(world, plain, "old", logs_dir=tmp_path, resume=True, progress=False)
+    assert again.run_dir == first.run_dir
+
+
+@LEARNERS
 def test_run_json_records_the_budget_for_both_learners(learner, tmp_path):
     """Both learners record wall and CPU seconds and the clock; ``minutes`` stops either of them."""
     world, cfg, fit = learner

@@ -17,12 +17,13 @@ from cw_marl.model.validation import ConfigError, check_int, check_real
 
 
 def check_optimiser(cfg) -> None:
-    """The optimiser and exploration settings (``lr``, ``lr_end``, ``grad_clip``, ``tau``, ``eps_start``,
-    ``eps_end``): one-line ConfigErrors naming the field."""
+    """The optimiser and exploration settings (``lr``, ``lr_end``, ``grad_clip``, ``tau``, ``weight_average``,
+    ``eps_start``, ``eps_end``): one-line ConfigErrors naming the field."""
     check_real("lr", cfg.lr, 0.0, 1.0, low_open=True)
     check_real("lr_end", cfg.lr_end, 0.0, cfg.lr, low_open=True)
     check_real("grad_clip", cfg.grad_clip, 0.0, 1e9, low_open=True)
     check_real("tau", cfg.tau, 0.0, 1.0, low_open=True)
+    check_real("weight_average", cfg.weight_average, 0.0, 1.0, high_open=True)
     check_real("eps_start", cfg.eps_start, 0.0, 1.0)
     check_real("eps_end", cfg.eps_end, 0.0, cfg.eps_start)
 
@@ -50,6 +51,9 @@ class OffPolicyConfig:
     lr_end: float = 1e-4                  # linear decay to this over the run (frames or --minutes, first to end)
     grad_clip: float = 10.0
     tau: float = 0.02                     # soft target update per gradient step
+    weight_average: float = 0.0           # > 0: evaluations, checkpoints and the selection use an exponential
+                                          # average of the online weights, avg <- w avg + (1 - w) online after
+                                          # every gradient step (Polyak averaging; acting still uses online)
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_frames: int = 200_000

@@ -19,8 +19,13 @@ folder and the checkpoint handling are shared, so every feature works for both.
 A run folder ``<logs>/runs/<name>-<UTC time>/`` (:mod:`cw_marl.learners.runs`) holds ``metrics.csv``
 (one row per collection), ``evaluations.csv`` (one row per evaluation: the learning curve),
 ``csv/scalars/`` (torchrl's loggers), ``best.pt``, ``last.pt`` (the resumable state: weights, target,
-optimiser, counters, RNG, the selection's candidates), ``selection.csv`` with ``select_top``,
-``run.json`` and ``learning_curve.png``.
+optimiser, counters, RNG, the selection's candidates, the weight average), ``selection.csv`` with
+``select_top``, ``run.json`` and ``learning_curve.png``.
+
+**Weight average** (``weight_average = w > 0``): the loop keeps ``avg <- w avg + (1 - w) online`` after
+every gradient step (Polyak averaging), and evaluates, keeps (``best.pt``) and selects that network; the
+online one acts and learns. The average is over about ``1 / (1 - w)`` steps, so what is scored moves less
+from one evaluation to the next than the online weights do.
 
 **Budget.** ``minutes`` counts from the call, set-up included (building the network, the env and its
 kernels), on ``clock`` = ``"wall"`` or ``"cpu"`` (this process's CPU time: runs side by side on shared
@@ -71,6 +76,9 @@ SELECT_MARGIN = 1.25
 EVAL_FIELDS = ["frames", "slots", "updates", "seconds", "eval_return", "eval_ci95", "best_eval"]
 #: what a ``last.pt`` must hold to be resumed
 RESUME_KEYS = ("model", "target", "optimizer", "frames", "slots", "updates", "best_eval", "rng")
+#: the shared settings added since runs were first written, as runs from before them trained (a resume
+#: compares a run's recorded learner config with the new one)
+ADDED_SETTINGS = {"weight_average": 0.0}
 METRIC_FIELDS = ["frames", "slots", "updates", "seconds", "frames_per_s", "slots_per_s", "epsilon", "lr", "loss",
                  "q_mean", "eval_return", "eval_ci95"]
 
@@ -199,6 +207,9 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
     algo = algo_cls(world, cfg)
     cfg = algo.cfg  # as the algorithm resolved it for the world (the one-UAV network "auto"): what is recorded
     target = copy_network(algo.online)
+    # weight_average: what is evaluated, kept and selected is the weights' exponential average; the online
+    # network acts and learns (it is the one a resume continues)
+    averaged = copy_network(algo.online) if cfg.weight_average else None
     optim = torch.optim.Adam(algo.online.parameters(), lr=cfg.lr)
     frames = slots = updates = 0
     best = -math.inf
@@ -208,6 +219,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
             raise ConfigError("--init starts a new run from a checkpoint's weights; --resume continues a run: "
                               "give one of them")
         load_init(algo, target, init)
+        if averaged is not None:
+            averaged.load_state_dict(algo.online.state_dict())
     if resume:
         run_dir = find_run(name if resume is True else resume, logs_dir)
         last_path = run_dir / "last.pt"
@@ -218,10 +231,12 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         if missing:
             raise ConfigError(f"--resume: {last_path} lacks {missing} (written by an older cw-marl); it cannot be "
                               f"resumed, start a new run")
-        if blob["world"] != world.env_kwargs() or blob["learner"] != cfg.to_dict():
+        if blob["world"] != world.env_kwargs() or {**ADDED_SETTINGS, **blob["learner"]} != cfg.to_dict():
             raise ConfigError(f"--resume: {last_path} was trained with another env or learner config")
         algo.online.load_state_dict(blob["model"])
         target.load_state_dict(blob["target"])
+        if averaged is not None:
+            averaged.load_state_dict(blob["averaged"])
         optim.load_state_dict(blob["optimizer"])
         frames, slots, updates, best = (int(blob["frames"]), int(blob["slots"]), int(blob["updates"]),
                                         float(blob["best_eval"]))
@@ -272,19 +287,21 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
     loss_value = q_mean = lr_now = eval_return = eval_ci = float("nan")
     stopped_by = "total_frames"
 
+    evaluated = algo.online if averaged is None else averaged  # the network evaluations score and keep
+
     def evaluation() -> None:
         nonlocal eval_return, eval_ci, best, seconds_per_episode, evaluated_at
-        algo.online.eval()
+        evaluated.eval()
         c = now()
-        mean, ci = score(algo, algo.online, cfg.eval_episodes, EVAL_SEED)
+        mean, ci = score(algo, evaluated, cfg.eval_episodes, EVAL_SEED)
         seconds_per_episode = (now() - c) / cfg.eval_episodes
-        algo.online.train()
+        evaluated.train()
         eval_return, eval_ci, evaluated_at = mean, ci, frames
         if cfg.select_top:
-            remember(candidates, cfg.select_top, algo.online, eval_return, frames, updates)
+            remember(candidates, cfg.select_top, evaluated, eval_return, frames, updates)
         if eval_return > best or not best_path.exists():
             best = max(best, eval_return)
-            algo.save(best_path, algo.online, frames=frames, slots=slots, updates=updates, best_eval=best,
+            algo.save(best_path, evaluated, frames=frames, slots=slots, updates=updates, best_eval=best,
                       eval_ci95=eval_ci, run=name, score=score_name(algo))
         eval_writer.writerow([frames, slots, updates, round(time.perf_counter() - t0, 2), eval_return, eval_ci, best])
         evals.flush()
@@ -292,9 +309,10 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         checkpoint_last()
 
     def checkpoint_last() -> None:
+        extra = {} if averaged is None else {"averaged": averaged.state_dict()}
         algo.save(last_path, algo.online, target=target.state_dict(), optimizer=optim.state_dict(), frames=frames,
                   slots=slots, updates=updates, best_eval=best, rng=torch.get_rng_state(), candidates=candidates,
-                  score=score_name(algo))
+                  score=score_name(algo), **extra)
 
     stopped: BaseException | None = None
     try:
@@ -333,6 +351,8 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
                             group["lr"] = lr_now
                         optim.step()
                         soft_update(target, algo.online, cfg.tau)
+                        if averaged is not None:
+                            soft_update(averaged, algo.online, 1.0 - cfg.weight_average)
                         updates += 1
                 # --- evaluate, keep the best and the resumable state
                 if frames >= next_eval or frames >= cfg.total_frames:
@@ -356,7 +376,7 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         if cfg.select_top:
             if all(c["frames"] != frames for c in candidates):  # the last network, if not among the top
                 candidates.append({"frames": frames, "updates": updates, "eval_return": eval_return,
-                                   "weights": weights_of(algo.online)})
+                                   "weights": weights_of(evaluated)})
             info["selection"] = select_best(algo, candidates, run_dir, name)
         info["status"] = "finished"
     except BaseException as exc:
