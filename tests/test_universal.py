@@ -440,8 +440,19 @@ def test_heldout_scores_each_world_against_its_best_baseline(universal_ckpt, cap
     for world, gamma, about in validation_set(replace(cfg, validation_worlds=2), seed=5):
         row = next(r for r in out["rows"] if r["topology"] == about["topology"] and r["gamma"] == gamma)
         assert row["best_baseline"] == pytest.approx(reference_return(world, gamma, 8, 5))
+        assert row["baselines"][row["best_name"]] == row["best_baseline"] == max(row["baselines"].values())
+        assert sorted(row["baselines"]) == ["always_move", "always_stay", "head_for_best", "myopic", "whittle"]
         policy = checkpoints.load(universal_ckpt, world, gamma).batched
         assert row["universal"] == pytest.approx(evaluate(world, policy, gamma, episodes=8, seed=5).mean_return)
+        # the start value through the PettingZoo path: the loaded policy's Q-values at the env's first step
+        from cw_marl.envs.pettingzoo_env import parallel_env
+
+        loaded = cw_marl.load_policy(universal_ckpt, world=world, gamma=gamma)
+        env = parallel_env(**{**world.env_kwargs(), **loaded.env_config})
+        obs, _ = env.reset(seed=0)
+        loaded.reset()
+        loaded.act(obs)
+        assert row["start_value"] == pytest.approx(float(np.max(loaded.last_q_values)), rel=1e-5)
 
 
 def test_the_final_selection_scores_candidates_on_worlds_of_its_own_capped_at_the_best(tmp_path):

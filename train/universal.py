@@ -376,7 +376,8 @@ def cmd_heldout(args: argparse.Namespace) -> None:
 
     from tqdm import tqdm
 
-    from cw_marl.learners.universal import reference_return, validation_set
+    from cw_marl.core import BatchedCore
+    from cw_marl.learners.universal import reference_returns, validation_set
 
     cfg = UniversalConfig.from_dict(RECIPE)
     worlds = validation_set(replace(cfg, validation_worlds=args.worlds), seed=args.seed)
@@ -384,9 +385,16 @@ def cmd_heldout(args: argparse.Namespace) -> None:
     for world, gamma, about in tqdm(worlds, desc="held-out worlds", disable=None):
         policy = checkpoints.load(args.model, world, gamma).batched
         got = evaluate(world, policy, gamma, episodes=args.episodes, seed=args.seed).mean_return
-        ref = reference_return(world, gamma, args.episodes, args.seed)
-        rows.append({**about, "n_users": world.n_users, "universal": got, "best_baseline": ref,
-                     "fraction": got / ref})
+        refs = reference_returns(world, gamma, args.episodes, args.seed)
+        best = max(refs, key=refs.get)
+        # the network's own value of the standard start (its largest Q at the first decision, every episode's
+        # first state): against its measured return, how far its values are off on this world
+        policy.reset(start := BatchedCore(world, 1, np.random.default_rng(0)))
+        policy.act(start)
+        start_value = float(policy.last_q_values[0].max())
+        rows.append({**about, "n_users": world.n_users, "universal": got, "best_baseline": refs[best],
+                     "best_name": best, "baselines": refs, "start_value": start_value,
+                     "fraction": got / refs[best]})
     fr = np.array([r["fraction"] for r in rows])
     out = {"model": str(args.model), "seed": args.seed, "worlds": args.worlds, "episodes": args.episodes,
            "mean_fraction": float(fr.mean()), "worst_fraction": float(fr.min()),
@@ -398,8 +406,11 @@ def cmd_heldout(args: argparse.Namespace) -> None:
           f"{args.seed}), worst {out['worst_fraction']:.4f}, {out['below_97']} below 0.97")
     for r in out["rows"]:
         if r["fraction"] < 0.97:
+            same = [k for k, v in r["baselines"].items() if abs(v - r["universal"]) <= 1e-9 * abs(v)]
             print(f"  {r['fraction']:.4f}  {r['topology']} N={r['n_users']} travel<={r['travel_max']} "
-                  f"{r['recipe']} gamma={r['gamma']}")
+                  f"{r['recipe']} gamma={r['gamma']}: best {r['best_name']}; start value "
+                  f"{r['start_value']:.2f} for a return of {r['universal']:.2f}"
+                  + (f"; returns what {', '.join(same)} returns" if same else ""))
 
 
 def cmd_ray_check(args: argparse.Namespace) -> None:

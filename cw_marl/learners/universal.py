@@ -484,15 +484,20 @@ def fraction_of_best(module: QNetwork, worlds: list[tuple[WorldConfig, float, di
 
 
 def reference_return(world: WorldConfig, gamma: float, episodes: int, seed: int) -> float:
-    """The best mean return of the index and rule baselines (myopic, Whittle, head-for-best, always stay,
-    always move) on ``world`` over ``episodes`` episodes of ``seed``: what a validation world's return is
-    measured against."""
+    """The best mean return of the index and rule baselines (:func:`reference_returns`) on ``world`` over
+    ``episodes`` episodes of ``seed``: what a validation world's return is measured against."""
+    return max(reference_returns(world, gamma, episodes, seed).values())
+
+
+def reference_returns(world: WorldConfig, gamma: float, episodes: int, seed: int) -> dict[str, float]:
+    """Each index and rule baseline's mean return (myopic, Whittle, head-for-best, always stay, always
+    move, by policy name) on ``world`` over ``episodes`` episodes of ``seed``."""
     from cw_marl.policies.baselines import AlwaysMove, AlwaysStay, HeadForBest
     from cw_marl.policies.index import Myopic, Whittle
 
     baselines = (Myopic(gamma), Whittle(gamma), HeadForBest(gamma), AlwaysStay(), AlwaysMove())
-    return max(evaluate(world, b, gamma, episodes=episodes, seed=seed, batch_size=min(episodes, 4096)).mean_return
-               for b in baselines)
+    return {b.name: evaluate(world, b, gamma, episodes=episodes, seed=seed,
+                             batch_size=min(episodes, 4096)).mean_return for b in baselines}
 
 
 def representative_world(cfg: UniversalConfig) -> WorldConfig:
