@@ -557,3 +557,53 @@ def test_init_into_a_run_with_new_inputs_starts_from_the_same_policy(universal_c
                      activity=(w.activity.p, w.activity.q))
     with pytest.raises(RuntimeError, match="size mismatch"):
         other.load_state_dict(with_new_inputs(blob["model"], other.state_dict(), added), strict=True)
+
+
+@pytest.mark.parametrize(("topology", "n"), [("line", 6), ("complete", 5), ("ring", 5)])
+def test_an_untrained_route_prior_network_is_the_head_for_best_rule(topology, n):
+    # route_prior: Q = R / (1 - gamma) x each target's route value + the layers' part, which starts at 0. Before
+    # any update the network therefore acts as HeadForBest (cw_marl.policies.baselines: independent code on
+    # the core's state, float64), on the same episodes, and its Q of a target is that rule's value of it
+    from cw_marl.learners.dqn_policy import DQNBatchedPolicy
+    from cw_marl.policies.baselines import HeadForBest
+
+    g = 0.95
+    w = make_world(topology, n, 2, p=[0.1, 0.3, 0.05, 0.2, 0.4, 0.02][:n], q=[0.8, 0.6, 0.95, 0.5, 0.9, 0.99][:n])
+    cfg = DQNConfig(network="belief", value_unit=True, dueling=True, value_here=True, route_value=True,
+                    route_prior=True, gamma=g)
+    net = QNetwork(n, cfg.validated(), travel=w.topology.travel, activity=(w.activity.p, w.activity.q))
+    rule = HeadForBest(g)
+    got = evaluate(w, DQNBatchedPolicy(w, net), g, episodes=64, seed=11, horizon=120)
+    want = evaluate(w, rule, g, episodes=64, seed=11, horizon=120)
+    assert got.mean_return == pytest.approx(want.mean_return, abs=1e-9)
+    from cw_marl.policies.baselines import AlwaysStay
+
+    assert got.mean_return != pytest.approx(evaluate(w, AlwaysStay(), g, episodes=64, seed=11,
+                                                     horizon=120).mean_return, abs=1e-6)
+    # the Q-values at the standard start: the rule's value of flying to the best user through each target
+    from cw_marl.core import BatchedCore
+    from cw_marl.policies.base import belief
+    from cw_marl.policies.baselines import next_hops
+
+    core = BatchedCore(w, 1, np.random.default_rng(0))
+    policy = DQNBatchedPolicy(w, net)
+    policy.reset(core)
+    policy.act(core)
+    dist, hop = next_hops(w.topology.travel)
+    z = int(core.position[0, 0])
+    b, a = belief(core)[0, 0], w.activity
+    rho = a.q - a.p
+    value = g ** dist[z] * (a.b_H / (1 - g) + (a.b_H + rho ** dist[z] * (b - a.b_H) - a.b_H) / (1 - g * rho))
+    legal = core.action_mask()[0, 0]
+    for i in np.flatnonzero(legal):
+        through = [j for j in range(n) if hop[z, j] == i]
+        assert policy.last_q_values[0, i] == pytest.approx(max(value[through]), rel=1e-5)
+    with pytest.raises(ConfigError, match="route_prior"):
+        DQNConfig(network="belief", value_unit=True, route_prior=True, gamma=g).validated()
+
+
+def test_init_refuses_to_add_or_take_away_the_route_prior(universal_ckpt, tmp_path):
+    # the same weights with and without the prior compute other values: --init across it is refused
+    cfg = UniversalConfig(**{**TINY.to_dict(), "route_prior": not TINY.route_prior})
+    with pytest.raises(ConfigError, match="route_prior"):
+        train_universal(cfg, run="p", logs_dir=tmp_path, progress=False, init=universal_ckpt)

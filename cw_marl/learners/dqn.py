@@ -117,6 +117,8 @@ class DQNConfig(OffPolicyConfig):
                                           # (the index baselines' rankings, networks.py)
     value_here: bool = False              # dueling only: the state's value also reads the current user's
                                           # embedding (networks.py)
+    route_prior: bool = False             # route_value only: Q = the route value (head-for-best's value of
+                                          # each target) + what the layers learn, from 0 (networks.py)
 
     def __post_init__(self) -> None:
         # the default is resolved here, so a config (and the checkpoint's copy of it) always holds a number;
@@ -174,6 +176,10 @@ class DQNConfig(OffPolicyConfig):
             raise ConfigError(f"value_here must be true or false, got {self.value_here!r}")
         if self.value_here and not self.dueling:
             raise ConfigError("value_here = true needs dueling = true (it is an input of the state's value)")
+        if not isinstance(self.route_prior, bool):
+            raise ConfigError(f"route_prior must be true or false, got {self.route_prior!r}")
+        if self.route_prior and not self.route_value:
+            raise ConfigError("route_prior = true needs route_value = true (the prior is that input)")
         if self.user_model and self.network != "per_user":
             raise ConfigError(f"user_model = true needs network = 'per_user' (its per-user inputs), got network = "
                               f"{self.network!r}")
@@ -322,7 +328,7 @@ class QNetwork(nn.Module):
                                  value_scale=self.reward / (1.0 - cfg.gamma) if cfg.value_unit else 1.0,
                                  dueling=cfg.dueling, advantage_scale=self.reward if cfg.value_unit else 1.0,
                                  route_value=cfg.route_value, index_scores=cfg.index_scores,
-                                 value_here=cfg.value_here)
+                                 value_here=cfg.value_here, route_prior=cfg.route_prior)
         self.state_shape = self.per_user.state_shape
         self.hidden_size = cfg.hidden
         self.values = TensorDictSequential(TensorDictModule(

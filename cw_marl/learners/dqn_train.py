@@ -118,7 +118,7 @@ def load_config(path: str | Path) -> tuple[str, WorldConfig, DQNConfig]:
 
 #: the network fields a run started from a checkpoint (``--init``) takes from it: its weights fit only them
 INIT_NETWORK_KEYS = ("network", "encoder", "hidden", "head", "previous_position", "user_model", "value_unit", "dueling",
-                     "route_value", "index_scores", "value_here")
+                     "route_value", "index_scores", "value_here", "route_prior")
 #: what a fine-tuning run (``--init``) changes from the defaults where the [learner] table does not set them:
 #: it starts from a network that already acts well, so little exploration, a lower rate and an early start
 FINE_TUNE = {"eps_start": 0.1, "eps_end": 0.02, "eps_frames": 100_000, "lr": 3e-4, "lr_end": 5e-5,

@@ -99,7 +99,7 @@ class PerUserQ(nn.Module):
                  previous_position: bool = True, activity: tuple[np.ndarray, np.ndarray] | None = None,
                  cell: bool = True, gamma: float | None = None, value_scale: float = 1.0,
                  dueling: bool = False, advantage_scale: float = 1.0, route_value: bool = False,
-                 index_scores: bool = False, value_here: bool = False):
+                 index_scores: bool = False, value_here: bool = False, route_prior: bool = False):
         super().__init__()
         travel = np.asarray(travel)
         if travel.shape != (n_users, n_users):
@@ -125,12 +125,21 @@ class PerUserQ(nn.Module):
         self.route_value = bool(route_value)
         if self.route_value and self.gamma is None:
             raise ConfigError("route_value needs the belief network (it reads the discount)")
+        # route_prior: Q_i = value_scale * route value_i + what the layers compute, their last layers zero at
+        # the start. The route value is the head-for-best rule's value of committing to the best user a route
+        # through i reaches (a lower bound on Q* there, the value of one policy), so the network starts as
+        # that rule and learns what not committing is worth, not the whole value of every world
+        self.route_prior = bool(route_prior)
+        if self.route_prior and not self.route_value:
+            raise ConfigError("route_prior needs route_value (the prior is that input)")
         self.index_scores = bool(index_scores)
         if self.index_scores and self.gamma is None:
             raise ConfigError("index_scores needs the belief network (it reads the discount)")
         n_inputs = (N_INPUTS + (N_MODEL_INPUTS if self.user_model else 0)
                     + (N_DISCOUNT_INPUTS if self.gamma is not None else 0) + (1 if self.route_value else 0)
                     + (N_INDEX_INPUTS if self.index_scores else 0))
+        # where the route value sits among the per-user inputs (_memory_inputs' order)
+        self.route_input = N_INPUTS + N_MODEL_INPUTS + N_DISCOUNT_INPUTS if self.route_value else None
         self.n_users = n_users
         # what the head's output is multiplied by: 1, or R / (1 - gamma) for a network whose head learns
         # values in units of the largest return (DQNConfig.value_unit: one output scale for every gamma)
@@ -184,6 +193,10 @@ class PerUserQ(nn.Module):
         if self.dueling:  # the state's value, from the pooled summary of all users
             self.value = MLP(in_features=(3 if self.value_here else 2) * width, out_features=1, num_cells=[head],
                              activation_class=nn.ReLU)
+        if self.route_prior:  # the layers' part starts at 0: the network starts as the head-for-best rule
+            for mlp in (self.head, self.value) if self.dueling else (self.head,):
+                nn.init.zeros_(mlp[-1].weight)
+                nn.init.zeros_(mlp[-1].bias)
 
     def _register_powers(self, name: str, base: np.ndarray, slots: np.ndarray) -> None:
         """A non-persistent ``[N, N]`` buffer ``base ** slots`` (float64, then float32): the powers of ``lambda``
@@ -298,10 +311,10 @@ class PerUserQ(nn.Module):
         trains both. The universal learner runs one such view per world it trains on."""
         if self.has_cell != other.has_cell:
             raise ConfigError("share_layers: both networks must be of the same kind (with or without the cell)")
-        if (self.dueling, self.route_value, self.index_scores, self.value_here) != (
-                other.dueling, other.route_value, other.index_scores, other.value_here):
+        if (self.dueling, self.route_value, self.index_scores, self.value_here, self.route_prior) != (
+                other.dueling, other.route_value, other.index_scores, other.value_here, other.route_prior):
             raise ConfigError("share_layers: both networks must have the same head and inputs (dueling, "
-                              "route_value, index_scores, value_here)")
+                              "route_value, index_scores, value_here, route_prior)")
         for name in ("encoder", "head") + (("cell",) if self.has_cell else ("embed",)) + (
                 ("value",) if self.dueling else ()):
             setattr(self, name, getattr(other, name))
@@ -368,6 +381,8 @@ class PerUserQ(nn.Module):
                 ~action_mask.bool(), 0.0)
         else:
             q = self.score(h_all, pooled, x, action_mask) * self.value_scale  # [S, L, N]
+        if self.route_prior:  # the route value (units of R / (1 - gamma)) under what the layers learn
+            q = q + (x[..., self.route_input] * self.value_scale).masked_fill(~action_mask.bool(), 0.0)
         mems = mems[0].unsqueeze(1) if L == 1 else torch.stack(mems, dim=1)
         next_state = torch.cat([h_all, mems], dim=-1) if self.has_cell else mems
         if single:

@@ -421,6 +421,11 @@ def load_init(algo: Algorithm, target: nn.Module, path: str | Path) -> None:
     from cw_marl.learners.networks import ADDED_INPUTS, with_new_inputs
 
     had = dict(blob.get("learner", {}))
+    if bool(had.get("route_prior", False)) != bool(getattr(algo.cfg, "route_prior", False)):
+        # the same weights, another function (the prior added or taken away): refused, never a silent change
+        raise ConfigError(f"--init: {path} was trained with route_prior = {bool(had.get('route_prior', False))}; "
+                          f"this run has route_prior = {bool(getattr(algo.cfg, 'route_prior', False))}, and the "
+                          f"same weights would compute other values")
     added = {k for k in ADDED_INPUTS if getattr(algo.cfg, k, False) and not had.get(k, False)}
     if added:
         state = with_new_inputs(state, algo.online.state_dict(), added)
