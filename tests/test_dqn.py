@@ -479,16 +479,17 @@ def test_the_default_gradient_steps_per_collection_follow_the_horizon():
         DQNConfig(updates_per_collect=0).validated()
 
 
-@pytest.mark.parametrize("n_step", [1, 3])
-def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
+@pytest.mark.parametrize(("n_step", "clip"), [(1, False), (3, False), (3, True)])
+def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step, clip):
     """``n_step`` decision-level targets (eq. 12 per decision): decision t's target is
     ``sum_i gamma^(slots of decisions t..t+i-1) r_{t+i}`` over ``i < n`` plus the slots of all ``n`` decisions
     discounting the double-DQN value at ``t + n`` (the online net's greedy legal action, valued by the target
-    net), recomputed here element by element from the batch."""
+    net), recomputed here element by element from the batch. ``clip_targets`` clamps each target to
+    ``[0, R / (1 - gamma)]``: here the target net's values are pushed far above it."""
     from cw_marl.learners.dqn import sequence_q_values, td_loss
     from cw_marl.model.validation import ConfigError
 
-    cfg = DQNConfig(**{**TINY.to_dict(), "n_step": n_step, "gamma": 0.8})
+    cfg = DQNConfig(**{**TINY.to_dict(), "n_step": n_step, "gamma": 0.8, "clip_targets": clip})
     net, rb = _filled_replay(cfg)
     torch.manual_seed(1)
     batch = training_batch(rb, None, cfg)
@@ -497,13 +498,15 @@ def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
     with torch.no_grad():
         for w in target.parameters():
             w.add_(0.05 * torch.randn_like(w))
+        if clip:
+            list(target.parameters())[-1].add_(20.0)  # the last layer's bias: every value 20 higher
     loss, _ = td_loss(net, target, batch, cfg)
     with torch.no_grad():
         q = sequence_q_values(net, batch)
         q_target = sequence_q_values(target, batch)
         assert not torch.allclose(q, q_target)
     S, L = batch["reward"].shape
-    errors = []
+    errors, clipped = [], 0
     for s in range(S):
         for t in range(L - n_step):
             if t < cfg.burn_in and not bool(batch["episode_start"][s, 0]):
@@ -515,8 +518,12 @@ def test_n_step_targets_discount_each_decision_by_the_slots_before_it(n_step):
             legal = batch["action_mask"][s, t + n_step]
             a = int(q[s, t + n_step].masked_fill(~legal, -math.inf).argmax())
             y += cfg.gamma ** elapsed * float(q_target[s, t + n_step, a])
+            if clip:
+                clipped += y > 1.0 / (1.0 - cfg.gamma)
+                y = min(max(y, 0.0), 1.0 / (1.0 - cfg.gamma))
             errors.append((float(q[s, t, int(batch["action"][s, t])]) - y) ** 2)
     assert loss.item() == pytest.approx(sum(errors) / len(errors), rel=1e-4)
+    assert (clipped > 0) == clip
     with pytest.raises(ConfigError, match="^n_step"):
         DQNConfig(n_step=0).validated()
     with pytest.raises(ConfigError, match="^burn_in"):

@@ -117,6 +117,8 @@ class DQNConfig(OffPolicyConfig):
                                           # (the index baselines' rankings, networks.py)
     value_here: bool = False              # dueling only: the state's value also reads the current user's
                                           # embedding (networks.py)
+    clip_targets: bool = False            # TD targets clamped to [0, R / (1 - gamma)], where every return lies
+                                          # (td_loss)
     route_prior: bool = False             # route_value only: Q = the route value (head-for-best's value of
                                           # each target) + what the layers learn, from 0 (networks.py)
 
@@ -176,6 +178,8 @@ class DQNConfig(OffPolicyConfig):
             raise ConfigError(f"value_here must be true or false, got {self.value_here!r}")
         if self.value_here and not self.dueling:
             raise ConfigError("value_here = true needs dueling = true (it is an input of the state's value)")
+        if not isinstance(self.clip_targets, bool):
+            raise ConfigError(f"clip_targets must be true or false, got {self.clip_targets!r}")
         if not isinstance(self.route_prior, bool):
             raise ConfigError(f"route_prior must be true or false, got {self.route_prior!r}")
         if self.route_prior and not self.route_value:
@@ -478,6 +482,11 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
         v_boot = q_boot_target.gather(-1, a_star).squeeze(-1)
         ret, boot_discount = n_step_return(batch["reward"], batch["slots"], cfg.gamma, n)
         y = ret + boot_discount * v_boot
+        if cfg.clip_targets:
+            # R > 0 and a slot pays 0 or R, so every return, Q* included, lies in [0, R / (1 - gamma)]: a
+            # bootstrap value outside it is the network's error, which the max over targets feeds back into
+            # every earlier decision (values of 1.5-2 R / (1 - gamma) were measured, docs/dqn.md)
+            y = y.clamp(0.0, net.reward / (1.0 - cfg.gamma))
     q_taken = q[:, :L - n].gather(-1, batch["action"][:, :L - n].unsqueeze(-1)).squeeze(-1)
     # burn-in only where the state is a stored one: a slice that starts an episode starts from the exact
     # (zero) state, and its first decisions, the route out of the standard start, must be trained on

@@ -104,6 +104,7 @@ def learner_as_trained(learner: dict) -> dict:
     learner.setdefault("index_scores", False)  # and without the index baselines' scores
     learner.setdefault("value_here", False)  # and with the state's value from the pooled users alone
     learner.setdefault("route_prior", False)  # and with Q from the layers alone
+    learner.setdefault("clip_targets", False)  # and with unclamped TD targets
     learner.setdefault("network", "gru")  # and, from before "auto" and the other networks, with the GRU
     learner.setdefault("select_top", 0)  # and without the final selection
     learner.setdefault("select_episodes", 4_000)
