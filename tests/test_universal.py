@@ -453,6 +453,16 @@ def test_heldout_scores_each_world_against_its_best_baseline(universal_ckpt, cap
         loaded.reset()
         loaded.act(obs)
         assert row["start_value"] == pytest.approx(float(np.max(loaded.last_q_values)), rel=1e-5)
+    # a rule in place of the model, on the validation seed itself: its fraction of the best of the five
+    study.main(["heldout", "--policy", "myopic", "--worlds", "2", "--episodes", "8", "--seed", "31337", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["model"] == "myopic" and len(out["rows"]) == 2
+    for row in out["rows"]:
+        assert row["universal"] == row["baselines"]["myopic"] and row["start_value"] is None
+        assert row["fraction"] == pytest.approx(row["baselines"]["myopic"] / max(row["baselines"].values()))
+    with pytest.raises(SystemExit) as exc:
+        study.main(["heldout", "--policy", "nope"])
+    assert exc.value.code == 2 and "--policy" in capsys.readouterr().err
 
 
 def test_the_final_selection_scores_candidates_on_worlds_of_its_own_capped_at_the_best(tmp_path):

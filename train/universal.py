@@ -6,6 +6,7 @@
     python train/universal.py study --write-docs              # zero-shot on 24 fresh worlds (table, worst world)
     python train/universal.py versus --write-docs             # against the many-users study's 10-minute DQNs
     python train/universal.py heldout --model RUN/best.pt     # 30 worlds the run's selection never saw
+    python train/universal.py heldout --policy myopic --seed 31337 --worlds 15   # a rule on the validation set
 
 ``train`` runs :func:`cw_marl.learners.universal.train_universal` (:class:`UniversalConfig`'s defaults plus
 ``--set KEY=VALUE``) on the wall clock; the training budget of the shipped model is the sum of its runs'
@@ -371,7 +372,9 @@ def cmd_heldout(args: argparse.Namespace) -> None:
     """The model on ``--worlds`` validation-style worlds from a seed the run's selection never saw: each
     world's return over the best baseline's (:func:`cw_marl.learners.universal.reference_return`, the same
     episodes), worst first; the mean the training scores, and how many worlds are below 97%. A check of
-    the selection: a run's best validation score can rise while these do not."""
+    the selection: a run's best validation score can rise while these do not. ``--policy NAME`` scores a
+    registered policy instead (a rule's score on the same worlds; the validation seed is allowed there, so
+    a rule's score says what a run's validation scores are worth)."""
     from dataclasses import replace
 
     from tqdm import tqdm
@@ -383,20 +386,25 @@ def cmd_heldout(args: argparse.Namespace) -> None:
     worlds = validation_set(replace(cfg, validation_worlds=args.worlds), seed=args.seed)
     rows = []
     for world, gamma, about in tqdm(worlds, desc="held-out worlds", disable=None):
-        policy = checkpoints.load(args.model, world, gamma).batched
+        if args.policy is not None:
+            policy = registry.make_policy(args.policy, world, gamma)[0]
+        else:
+            policy = checkpoints.load(args.model, world, gamma).batched
         got = evaluate(world, policy, gamma, episodes=args.episodes, seed=args.seed).mean_return
         refs = reference_returns(world, gamma, args.episodes, args.seed)
         best = max(refs, key=refs.get)
-        # the network's own value of the standard start (its largest Q at the first decision, every episode's
-        # first state): against its measured return, how far its values are off on this world
-        policy.reset(start := BatchedCore(world, 1, np.random.default_rng(0)))
-        policy.act(start)
-        start_value = float(policy.last_q_values[0].max())
+        start_value = None
+        if args.policy is None:
+            # the network's own value of the standard start (its largest Q at the first decision, every
+            # episode's first state): against its measured return, how far its values are off on this world
+            policy.reset(start := BatchedCore(world, 1, np.random.default_rng(0)))
+            policy.act(start)
+            start_value = float(policy.last_q_values[0].max())
         rows.append({**about, "n_users": world.n_users, "universal": got, "best_baseline": refs[best],
                      "best_name": best, "baselines": refs, "start_value": start_value,
                      "fraction": got / refs[best]})
     fr = np.array([r["fraction"] for r in rows])
-    out = {"model": str(args.model), "seed": args.seed, "worlds": args.worlds, "episodes": args.episodes,
+    out = {"model": args.policy or str(args.model), "seed": args.seed, "worlds": args.worlds, "episodes": args.episodes,
            "mean_fraction": float(fr.mean()), "worst_fraction": float(fr.min()),
            "below_97": int((fr < 0.97).sum()), "rows": sorted(rows, key=lambda r: r["fraction"])}
     if args.json:
@@ -408,8 +416,9 @@ def cmd_heldout(args: argparse.Namespace) -> None:
         if r["fraction"] < 0.97:
             same = [k for k, v in r["baselines"].items() if abs(v - r["universal"]) <= 1e-9 * abs(v)]
             print(f"  {r['fraction']:.4f}  {r['topology']} N={r['n_users']} travel<={r['travel_max']} "
-                  f"{r['recipe']} gamma={r['gamma']}: best {r['best_name']}; start value "
-                  f"{r['start_value']:.2f} for a return of {r['universal']:.2f}"
+                  f"{r['recipe']} gamma={r['gamma']}: best {r['best_name']}"
+                  + ("" if r["start_value"] is None else
+                     f"; start value {r['start_value']:.2f} for a return of {r['universal']:.2f}")
                   + (f"; returns what {', '.join(same)} returns" if same else ""))
 
 
@@ -559,6 +568,8 @@ def main(argv: list[str] | None = None) -> None:
     p.set_defaults(func=cmd_publish)
     p = sub.add_parser("heldout", help="the model on validation-style worlds of a seed its selection never saw")
     p.add_argument("--model", type=Path, default=MODEL)
+    p.add_argument("--policy", default=None,
+                   help="a registered policy (e.g. myopic) in place of the model: a rule's score on the same worlds")
     p.add_argument("--worlds", type=int, default=30)
     p.add_argument("--seed", type=int, default=HELDOUT_SEED)
     p.add_argument("--episodes", type=int, default=300)
@@ -582,7 +593,12 @@ def main(argv: list[str] | None = None) -> None:
 
         if args.worlds < 1 or args.episodes < 2:
             parser.error(f"heldout: --worlds must be >= 1 and --episodes >= 2, got {args.worlds} and {args.episodes}")
-        if args.seed == VALIDATION_SEED:
+        if args.policy is not None:
+            try:
+                registry.check_names([args.policy], "--policy")
+            except ValueError as exc:
+                parser.error(str(exc))
+        elif args.seed == VALIDATION_SEED:  # a rule may be scored there: what the validation scores mean
             parser.error(f"heldout: --seed {VALIDATION_SEED} is the training's validation seed; a held-out check "
                          "needs another")
     args.func(args)
