@@ -174,14 +174,11 @@ class DQNConfig(OffPolicyConfig):
             if value and self.network not in ("belief", "auto"):
                 raise ConfigError(f"{name} = true needs network = 'belief' (it reads the discount), got network = "
                                   f"{self.network!r}")
-        if not isinstance(self.value_here, bool):
-            raise ConfigError(f"value_here must be true or false, got {self.value_here!r}")
+        for name in ("value_here", "clip_targets", "route_prior"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.value_here and not self.dueling:
             raise ConfigError("value_here = true needs dueling = true (it is an input of the state's value)")
-        if not isinstance(self.clip_targets, bool):
-            raise ConfigError(f"clip_targets must be true or false, got {self.clip_targets!r}")
-        if not isinstance(self.route_prior, bool):
-            raise ConfigError(f"route_prior must be true or false, got {self.route_prior!r}")
         if self.route_prior and not self.route_value:
             raise ConfigError("route_prior = true needs route_value = true (the prior is that input)")
         if self.user_model and self.network != "per_user":
@@ -485,7 +482,7 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
         if cfg.clip_targets:
             # R > 0 and a slot pays 0 or R, so every return, Q* included, lies in [0, R / (1 - gamma)]: a
             # bootstrap value outside it is the network's error, which the max over targets feeds back into
-            # every earlier decision (values of 1.5-2 R / (1 - gamma) were measured, docs/dqn.md)
+            # every earlier decision
             y = y.clamp(0.0, net.reward / (1.0 - cfg.gamma))
     q_taken = q[:, :L - n].gather(-1, batch["action"][:, :L - n].unsqueeze(-1)).squeeze(-1)
     # burn-in only where the state is a stored one: a slice that starts an episode starts from the exact
