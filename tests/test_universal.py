@@ -137,11 +137,11 @@ def test_balanced_loss_divides_each_discount_by_its_own_running_mean(tmp_path):
     for _ in range(12):
         before = dict(algo.loss_level)
         loss, info = algo.loss(target)
-        (gamma,) = [g for g in algo.loss_level if algo.loss_level[g] != before.get(g)]
+        (key,) = [k for k in algo.loss_level if algo.loss_level[k] != before.get(k)]
         now = info["loss_unbalanced"]
-        level[gamma] = now if gamma not in level else 0.99 * level[gamma] + 0.01 * now
-        assert float(loss.detach()) == pytest.approx(now / level[gamma], rel=1e-5)
-    assert set(level) <= set(cfg.gammas)
+        level[key] = now if key not in level else 0.99 * level[key] + 0.01 * now
+        assert float(loss.detach()) == pytest.approx(now / level[key], rel=1e-5)
+    assert {g for g, _ in level} <= set(cfg.gammas) and {e for _, e in level} == {False}
 
 
 def test_value_unit_q_values_scale_with_the_reward_and_keep_the_greedy_action(universal_ckpt):
@@ -617,3 +617,96 @@ def test_init_refuses_to_add_or_take_away_the_route_prior(universal_ckpt, tmp_pa
     cfg = UniversalConfig(**{**TINY.to_dict(), "route_prior": not TINY.route_prior})
     with pytest.raises(ConfigError, match="route_prior"):
         train_universal(cfg, run="p", logs_dir=tmp_path, progress=False, init=universal_ckpt)
+
+
+@pytest.mark.parametrize("graph", ["ring", "line", "complete"])
+def test_exact_target_q_values_are_value_iterations_by_target_user(graph):
+    """At the decisions of a random walk, the solver's Q of each target (``exact_target_states``' rows) is
+    -inf exactly where the core's action mask is 0, its max over targets is value iteration's V of the
+    capped state, and its argmax is the optimal table's target (TablePolicy, the policy of the sweeps)."""
+    from cw_marl.core import BatchedCore
+    from cw_marl.model import topology
+    from cw_marl.policies.optimal import TablePolicy
+    from cw_marl.solvers.value_iteration import solve
+
+    made = {"ring": topology.ring(4, 2), "line": topology.line(3, 1),
+            "complete": topology.complete(4, [1, 2, 3, 1, 2, 1])}[graph]
+    n = made.n_users
+    world = make_world(made, p=[0.1, 0.3, 0.05, 0.5][:n], q=[0.8, 0.6, 0.9, 0.7][:n])
+    sol = solve(world, 0.95, 10, tolerance=1e-10)
+    table = TablePolicy(sol)
+    core = BatchedCore(world, 64)
+    core.rng = np.random.default_rng(3)
+    core.reset()
+    rng = np.random.default_rng(4)
+    for _ in range(25):
+        pos, cov = core.position[:, 0], core.covered[:, 0]
+        q = sol.target_q_values(pos, cov, core.last_seen[:, 0], core.k_since_seen[:, 0])
+        mask = core.action_mask()[:, 0].astype(bool)
+        assert (np.isfinite(q) == mask).all()
+        flat = sol.state_of(pos, cov, core.last_seen[:, 0], core.k_since_seen[:, 0])
+        np.testing.assert_allclose(q.max(axis=1), sol.V[pos, flat, cov], atol=1e-8)
+        best = table.act(core)[:, 0]
+        np.testing.assert_allclose(q[np.arange(64), best], q.max(axis=1), atol=1e-8)
+        legal = [np.flatnonzero(m) for m in mask]
+        core.step_decision(np.array([rng.choice(m) for m in legal])[:, None])
+
+
+def test_exact_targets_solve_the_small_worlds_and_regress_on_their_q():
+    """With ``exact_target_states`` a drawn world small enough is solved, its rows hold each target's Q*
+    and its batches are trained by the regression on it: zero where the network's Q is Q*, and the mean
+    squared gap over legal targets, in units of R / (1 - gamma), otherwise."""
+    from cw_marl.learners.dqn import EXACT_SLICE_KEYS, exact_q_loss, sequence_q_values, training_batch
+    from cw_marl.learners.universal import UniversalAlgorithm, exact_solution, representative_world
+
+    cfg = replace(TINY, n_max=4, exact_target_states=200_000).validated()
+    with pytest.raises(ConfigError, match="exact_target_states"):
+        replace(TINY, exact_target_states=-1).validated()
+    algo = UniversalAlgorithm(representative_world(cfg), cfg)
+    algo.start(env_seed=0, frames=0)
+    while min((r.steps for r in algo.replays.values()), default=0) < cfg.slice_len + cfg.steps_per_collect:
+        algo.collect(0)
+    exact = [r for r in algo.replays.values() if r.exact]
+    assert exact and all(r.world.n_users <= 4 for r in exact)
+    for r in algo.replays.values():  # solved exactly where it fits, and only there
+        assert r.exact == (exact_solution(r.world, r.gamma, cfg.exact_target_states) is not None)
+    rw = exact[0]
+    batch = training_batch(rw.replay, rw.openings, rw.cfg, EXACT_SLICE_KEYS)
+    legal = batch["action_mask"]
+    assert torch.isfinite(batch["exact_q"][legal]).all() and (batch["exact_q"][legal] > 0).all()
+    with torch.no_grad():
+        q = sequence_q_values(rw.online, batch)
+    scale = rw.online.per_user.value_scale
+    assert scale == pytest.approx(rw.world.reward / (1 - rw.gamma))
+    same = batch.clone()
+    same["exact_q"] = torch.where(legal, q, -torch.inf)
+    assert float(exact_q_loss(rw.online, same, rw.cfg)[0].detach()) == pytest.approx(0.0, abs=1e-10)
+    off = batch.clone()
+    off["exact_q"] = torch.where(legal, q + 0.5 * scale, -torch.inf)
+    assert float(exact_q_loss(rw.online, off, rw.cfg)[0].detach()) == pytest.approx(0.25, rel=1e-5)
+    expected = ((q - batch["exact_q"]) / scale)[legal].pow(2).mean()  # burn_in = 0: every step is trained
+    assert float(exact_q_loss(rw.online, batch, rw.cfg)[0].detach()) == pytest.approx(float(expected), rel=1e-5)
+    target = QNetwork(algo.world.n_users, cfg.dqn_config(), travel=algo.world.topology.travel,
+                      activity=(algo.world.activity.p, algo.world.activity.q))
+    seen = set()
+    for _ in range(30):
+        algo.loss(target)
+        seen |= {e for _, e in algo.loss_level}
+    assert seen == {True, False}  # both kinds of batch trained, each with its own level
+
+
+def test_an_exact_solve_leaves_the_training_process_threads_as_they_were():
+    """numba's first parallel use starts the OpenMP runtime torch shares with every core; a training process
+    on one torch thread must stay on one after a world is solved (in a fresh process: the first use)."""
+    import subprocess
+    import sys
+
+    script = ("import torch; torch.set_num_threads(1)\n"
+              "from cw_marl.learners.universal import exact_solution\n"
+              "from cw_marl.model import make_world, topology\n"
+              "w = make_world(topology.ring(3, 1), p=[0.1, 0.3, 0.2], q=[0.8, 0.6, 0.9])\n"
+              "assert exact_solution(w, 0.9, 100_000) is not None\n"
+              "print(torch.get_num_threads())\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["1"]

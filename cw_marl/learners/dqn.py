@@ -511,6 +511,31 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
     return loss, {"q_mean": float(q_taken[trained].detach().mean())}
 
 
+def exact_q_loss(net: QNetwork, batch: TensorDict, cfg: DQNConfig) -> tuple[torch.Tensor, dict]:
+    """The squared error of the network's Q-value of **every legal target** against the exact optimum's
+    (``exact_q``, :attr:`Collector.exact`), over the same steps :func:`td_loss` trains (after ``burn_in``, or
+    all of a slice that starts an episode), in units of ``R / (1 - gamma)`` with ``value_unit``.
+
+    A regression on ``Q*`` itself (distillation from the solver): no bootstrap, no noise from the next
+    observation, and every target's value at once rather than the one action taken. That is what the TD
+    target only reaches in expectation, and what decides the greedy choice where two targets differ by less
+    than one reward."""
+    q = sequence_q_values(net, batch)                                    # [S, L, N]
+    L = q.shape[1]
+    steps = torch.arange(L).expand(q.shape[0], L)
+    trained = (steps >= cfg.burn_in) | batch["episode_start"][:, :1]
+    legal = batch["action_mask"] & trained.unsqueeze(-1)
+    exact = batch["exact_q"]
+    if not bool(torch.isfinite(exact[legal]).all()):
+        raise ValueError("exact_q: a legal target without an exact value (the solution is not of this world)")
+    q_taken = q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)[trained]
+    if cfg.value_unit:
+        scale = net.per_user.value_scale
+        q, exact, q_taken = q / scale, exact / scale, q_taken / scale
+    loss = nn.functional.mse_loss(q[legal], exact[legal])
+    return loss, {"q_mean": float(q_taken.detach().mean())}
+
+
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     with torch.no_grad():
         for pt, po in zip(target.parameters(), online.parameters(), strict=True):
@@ -543,6 +568,8 @@ def make_replay(cfg: DQNConfig) -> ReplayBuffer:
 
 SLICE_KEYS = ("features", "action_mask", "action", "reward", "slots", "recurrent_state", "episode_start", "traj",
               "terminated")
+#: a world solved exactly (:attr:`Collector.exact`) also keeps each decision's optimal Q-values
+EXACT_SLICE_KEYS = (*SLICE_KEYS, "exact_q")
 
 
 def make_opening_replay(cfg: DQNConfig) -> ReplayBuffer:
@@ -550,11 +577,12 @@ def make_opening_replay(cfg: DQNConfig) -> ReplayBuffer:
     return ReplayBuffer(storage=LazyTensorStorage(cfg.opening_replay), batch_size=max(1, cfg.opening_slices))
 
 
-def training_batch(replay: ReplayBuffer, openings: ReplayBuffer | None, cfg: DQNConfig) -> TensorDict:
+def training_batch(replay: ReplayBuffer, openings: ReplayBuffer | None, cfg: DQNConfig,
+                   keys: tuple[str, ...] = SLICE_KEYS) -> TensorDict:
     """``[S, L]`` slices from the replay plus, once there are enough, ``opening_slices`` episode openings."""
-    batch = reshape_slices(replay.sample(), cfg).select(*SLICE_KEYS)
+    batch = reshape_slices(replay.sample(), cfg).select(*keys)
     if openings is not None and cfg.opening_slices and len(openings) >= cfg.opening_slices:
-        batch = torch.cat([batch, openings.sample().select(*SLICE_KEYS)], dim=0)
+        batch = torch.cat([batch, openings.sample().select(*keys)], dim=0)
     batch["is_init"] = batch["episode_start"].unsqueeze(-1)
     return batch
 
@@ -581,9 +609,13 @@ class Collector:
     n_max: int
     obs_mode: str = "local"
     opening_len: int = 0  # keep each episode's first this-many decisions as one slice (0 = none)
+    # the world's exact solution (a BeliefMDPSolution of the env's world and discount), or None: with it every
+    # row also holds ``exact_q [N]``, the optimal Q-value of each target at that decision (-inf: not legal)
+    exact: object = None
 
     def __post_init__(self) -> None:
         B = self.env.batch_size[0]
+        self.keys = EXACT_SLICE_KEYS if self.exact is not None else SLICE_KEYS
         td = self.env.reset()
         self.obs = td["uav", "observation"][:, 0]
         self.mask = td["uav", "action_mask"][:, 0]
@@ -621,6 +653,7 @@ class Collector:
         for _ in range(steps):
             feats = features(self.obs, self.elapsed, self.n_max, self.obs_mode,
                              self.previous if self.net.previous_position else None, self.net.mission)
+            exact_q = self._exact_q() if self.exact is not None else None
             action, next_state = self.act(feats)
             step_in = TensorDict({("uav", "action"): action.unsqueeze(-1)}, batch_size=[B])
             out = self.env.step(step_in)["next"]
@@ -628,12 +661,15 @@ class Collector:
             slots = out["slots"][:, 0]
             done = out["done"][:, 0]
             terminated = out["terminated"][:, 0]  # a finite mission's end (no value after it)
-            rows.append(TensorDict({"features": feats, "action_mask": self.mask, "action": action,
-                                    "reward": reward, "slots": slots, "recurrent_state": self.state,
-                                    "episode_start": self.start[:, 0], "traj": self.episode.clone(),
-                                    "terminated": terminated,
-                                    ("next", "done"): done.unsqueeze(-1),
-                                    ("next", "truncated"): (done & ~terminated).unsqueeze(-1)}, batch_size=[B]))
+            row = TensorDict({"features": feats, "action_mask": self.mask, "action": action,
+                              "reward": reward, "slots": slots, "recurrent_state": self.state,
+                              "episode_start": self.start[:, 0], "traj": self.episode.clone(),
+                              "terminated": terminated,
+                              ("next", "done"): done.unsqueeze(-1),
+                              ("next", "truncated"): (done & ~terminated).unsqueeze(-1)}, batch_size=[B])
+            if exact_q is not None:
+                row["exact_q"] = exact_q
+            rows.append(row)
             if self.opening_len:
                 self._keep_opening(rows[-1])
             self.state = next_state
@@ -657,8 +693,16 @@ class Collector:
             self.episode_step += 1
         return torch.stack(rows, dim=1)  # [B, T]
 
+    def _exact_q(self) -> torch.Tensor:
+        """``[B, N]`` optimal Q-values at the current decisions, read off the core's memory (the capped state
+        of the solver, :meth:`~cw_marl.solvers.value_iteration.BeliefMDPSolution.target_q_values`)."""
+        core = self.env.core
+        q = self.exact.target_q_values(core.position[:, 0], core.covered[:, 0], core.last_seen[:, 0],
+                                       core.k_since_seen[:, 0])
+        return torch.from_numpy(q).to(torch.float32)
+
     def _keep_opening(self, row: TensorDict) -> None:
-        row = row.select(*SLICE_KEYS)
+        row = row.select(*self.keys)
         if self.opening is None:
             self.opening = row.unsqueeze(1).expand(row.batch_size[0], self.opening_len).clone()
         early = self.episode_step < self.opening_len

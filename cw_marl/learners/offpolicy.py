@@ -78,7 +78,7 @@ EVAL_FIELDS = ["frames", "slots", "updates", "seconds", "eval_return", "eval_ci9
 RESUME_KEYS = ("model", "target", "optimizer", "frames", "slots", "updates", "best_eval", "rng")
 #: the shared settings added since runs were first written, as runs from before them trained (a resume
 #: compares a run's recorded learner config with the new one)
-ADDED_SETTINGS = {"weight_average": 0.0}
+ADDED_SETTINGS = {"weight_average": 0.0, "exact_target_states": 0}
 METRIC_FIELDS = ["frames", "slots", "updates", "seconds", "frames_per_s", "slots_per_s", "epsilon", "lr", "loss",
                  "q_mean", "eval_return", "eval_ci95"]
 

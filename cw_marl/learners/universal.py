@@ -16,6 +16,12 @@ one world at a time is new. Each gradient step takes its batch from one world of
 data, drawn uniformly. The training-time evaluation is the mean, over ``validation_worlds`` worlds of
 the range drawn with a seed the training never uses, of the return as a fraction of the best baseline's.
 
+With ``exact_target_states = S`` a drawn world whose capped belief MDP has at most ``S`` states (users 3 to
+5) is solved by value iteration when drawn (:func:`exact_solution`), every decision collected there keeps
+the optimal Q of each target (``exact_q``) and that world's batches regress the network's Q of every legal
+target on it (:func:`~cw_marl.learners.dqn.exact_q_loss`) instead of the TD target: the solver teaches the
+small worlds, where two targets' values differ by less than the TD targets' noise.
+
 The checkpoint is an ordinary ``cw-marl-dqn`` one (:func:`cw_marl.learners.dqn_policy.save_checkpoint`):
 its ``world`` is the first validation world (what it flies where no world is given), its ``learner`` the
 :class:`~cw_marl.learners.dqn.DQNConfig` part, and ``universal`` the whole :class:`UniversalConfig`, which
@@ -31,16 +37,19 @@ import math
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 
 from cw_marl.envs.torchrl_env import ChaseOrWaitTorchEnv
 from cw_marl.evaluate import evaluate
 from cw_marl.learners.dqn import (
+    EXACT_SLICE_KEYS,
     Collector,
     DQNConfig,
     QNetwork,
     epsilon_at,
+    exact_q_loss,
     make_opening_replay,
     make_replay,
     n_max_of,
@@ -60,9 +69,19 @@ from cw_marl.learners.world_range import (  # noqa: F401 - the range's names, re
 )
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_int
+from cw_marl.solvers.belief_mdp import cap_error, memory_cap_for
+from cw_marl.solvers.memory import belief_state_count
+from cw_marl.solvers.value_iteration import solve
 
 #: balance_gammas: the weight of a new batch in its discount's running mean loss is 1 - this
 LOSS_LEVEL_DECAY = 0.99
+#: exact_target_states: the memory cap of a world solved for its targets is cw-marl solve's (cap error
+#: <= 1e-3), lowered to fit the states allowed while its cap error stays <= EXACT_CAP_ERROR (a belief off
+#: by at most that for a user unseen longer than the cap); the value-iteration tolerance; the largest
+#: setting (about 20 s of value iteration at gamma 0.99)
+EXACT_CAP_ERROR = 0.05
+EXACT_TOLERANCE = 1e-4
+EXACT_MAX_STATES = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -86,6 +105,10 @@ class UniversalConfig(DQNConfig):
     validation_max_users: int = 32          # the validation worlds' N is at most this (evaluations stay cheap)
     selection_worlds: int = 0               # select_top: 0 re-scores the candidates on the validation worlds;
                                             # k > 0 on k worlds of SELECTION_SEED by the capped score (score)
+    # a drawn world whose capped belief MDP (the oracle's, cap_error <= EXACT_CAP_ERROR) has at most this many
+    # states is solved by value iteration when drawn, and its batches regress every legal target's Q on
+    # the exact Q* (exact_q_loss) instead of the TD target; 0: every world learns by TD
+    exact_target_states: int = 0
     # the range of worlds (WorldRange's fields, its defaults)
     n_min: int = WorldRange.n_min
     n_max: int = WorldRange.n_max
@@ -111,6 +134,7 @@ class UniversalConfig(DQNConfig):
                               f"for the universal learner, got {self.learning_starts}")
         check_int("validation_worlds", self.validation_worlds, 1)
         check_int("selection_worlds", self.selection_worlds, 0)
+        check_int("exact_target_states", self.exact_target_states, 0, EXACT_MAX_STATES)
         check_int("validation_max_users", self.validation_max_users, 3)
         self.world_range().validated()
         return self
@@ -144,6 +168,30 @@ def validation_set(cfg: UniversalConfig, seed: int = VALIDATION_SEED) -> list[tu
                     gammas=(base.gammas[i % len(base.gammas)],))
         out.append(r.draw(rng, cfg.max_slots))
     return out
+
+
+def exact_solution(world: WorldConfig, gamma: float, max_states: int):
+    """The world's exact solution (value iteration on the capped belief MDP, ``cap_error <= 1e-3`` or, to
+    fit ``max_states`` states, ``<=`` :data:`EXACT_CAP_ERROR`), or None where none fits
+    (``exact_target_states``)."""
+    if max_states <= 0 or world.n_uavs != 1 or world.horizon or world.has_battery:
+        return None
+    K, shortest = memory_cap_for(world, 1e-3), int(world.topology.travel.max()) + 1
+    while K > shortest and belief_state_count(world.n_users, K) > max_states:
+        K -= 1
+    if belief_state_count(world.n_users, K) > max_states or cap_error(world, K) > EXACT_CAP_ERROR:
+        return None
+    # on one thread: the sweeps' parallel loops beside a training process's own threads oversubscribe the
+    # cores (a 0.2 s solve took minutes). numba's OpenMP layer and torch share one OpenMP runtime, and
+    # numba's first use starts it with every core: torch's count is read before and put back after
+    torch_threads = torch.get_num_threads()
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        return solve(world, gamma, K, tolerance=EXACT_TOLERANCE)
+    finally:
+        numba.set_num_threads(threads)
+        torch.set_num_threads(torch_threads)
 
 
 def world_config(cfg: UniversalConfig, gamma: float) -> DQNConfig:
@@ -192,6 +240,8 @@ class WorldCollector:
     def _new_world(self, frames: int) -> CollectedWorld:
         cfg = self.cfg
         world, gamma, about = cfg.world_range().draw(self.rng, cfg.max_slots)
+        exact = exact_solution(world, gamma, cfg.exact_target_states)
+        about = {**about, "exact": exact is not None}
         dcfg = world_config(cfg, gamma)
         view = self.network.on_world(world, gamma)
         env = ChaseOrWaitTorchEnv(batch_size=dcfg.batch_envs, seed=int(self.rng.integers(0, 2**31 - 1)),
@@ -199,7 +249,7 @@ class WorldCollector:
         policy, egreedy = view.exploring(dcfg)
         egreedy.eps.fill_(epsilon_at(cfg, frames))
         collector = Collector(env, view, policy, cfg.hidden, n_max_of(world), world.obs_mode,
-                              opening_len=cfg.slice_len if cfg.opening_slices else 0)
+                              opening_len=cfg.slice_len if cfg.opening_slices else 0, exact=exact)
         self.count += 1
         return CollectedWorld(f"{self.name}:{self.count}", world, gamma, about, egreedy, collector)
 
@@ -257,6 +307,7 @@ class ReplayWorld:
     steps: int = 0          # decisions per copy in the replay
     target: QNetwork | None = None
     target_of: object = None
+    exact: bool = False     # its rows hold exact_q (exact_target_states): trained by exact_q_loss
 
 
 class UniversalAlgorithm:
@@ -283,7 +334,7 @@ class UniversalAlgorithm:
         self.drawn: list[dict] = []  # every world trained on, in order
         self.replaced_actors = 0
         self.actors: list = []
-        self.loss_level: dict[float, float] = {}  # balance_gammas: a running mean of each discount's loss
+        self.loss_level: dict[tuple[float, bool], float] = {}  # balance_gammas: running mean loss by (gamma, exact)
         self._references: dict[tuple[int, int], list[float]] = {}  # the validation worlds' by (episodes, seed)
         self.selection = (validation_set(replace(self.cfg, validation_worlds=self.cfg.selection_worlds),
                                          seed=SELECTION_SEED) if self.cfg.selection_worlds else [])
@@ -343,7 +394,8 @@ class UniversalAlgorithm:
         dcfg = world_config(self.cfg, gamma)
         self.drawn.append(about)
         self.replays[key] = ReplayWorld(world, gamma, about, dcfg, self.online.on_world(world, gamma),
-                                        make_replay(dcfg), make_opening_replay(dcfg) if dcfg.opening_slices else None)
+                                        make_replay(dcfg), make_opening_replay(dcfg) if dcfg.opening_slices else None,
+                                        exact=bool(about.get("exact", False)))
 
     def _collect_remote(self, frames: int) -> list[dict]:
         import ray
@@ -389,16 +441,22 @@ class UniversalAlgorithm:
         rw = ready[int(torch.randint(len(ready), (1,), generator=self.gen))]
         if rw.target_of is not target:
             rw.target, rw.target_of = target.on_world(rw.world, rw.gamma), target
-        loss, info = td_loss(rw.online, rw.target, training_batch(rw.replay, rw.openings, rw.cfg), rw.cfg)
+        if rw.exact:
+            loss, info = exact_q_loss(rw.online, training_batch(rw.replay, rw.openings, rw.cfg, EXACT_SLICE_KEYS),
+                                      rw.cfg)
+        else:
+            loss, info = td_loss(rw.online, rw.target, training_batch(rw.replay, rw.openings, rw.cfg), rw.cfg)
         if self.cfg.balance_gammas:
             # in units of R / (1 - gamma) the TD error of one slot's reward is about (1 - gamma) R: a batch of a
             # gamma-0.9 world weighs 100 times one of gamma 0.99 in the squared loss, and the shared layers
             # learn the short horizons only. Divided by its discount's running mean, every discount's loss
             # is O(1), and the gradient a target's advantage gets is in units of R at every gamma
-            level = self.loss_level.get(rw.gamma)
+            # (the exact regression, noise-free, keeps a level of its own)
+            level_key = (rw.gamma, rw.exact)
+            level = self.loss_level.get(level_key)
             now = float(loss.detach())
             level = now if level is None else LOSS_LEVEL_DECAY * level + (1.0 - LOSS_LEVEL_DECAY) * now
-            self.loss_level[rw.gamma] = level
+            self.loss_level[level_key] = level
             info["loss_unbalanced"] = now
             loss = loss / max(level, 1e-12)
         return loss, info

@@ -232,6 +232,24 @@ class BeliefMDPSolution:
         """Map action indices (0 = stay, ``1 + a``) to target users."""
         return self.space.world.topology.action_targets[np.asarray(z), np.asarray(action_index)]
 
+    def target_q_values(self, position: np.ndarray, covered: np.ndarray, last_seen: np.ndarray,
+                        k_since_seen: np.ndarray) -> np.ndarray:
+        """``[B, N]`` optimal Q-values of flying to (or, at the position, staying over) each user, at the
+        decisions of ``B`` hovering UAVs given the core's memory arrays (``position [B]``, ``covered [B]``,
+        ``last_seen`` and ``k_since_seen [B, N]``); ``-inf`` where a user is not a legal target (not a
+        neighbour). The same capped state and backup as :meth:`q_values`, indexed by target user."""
+        pos = np.asarray(position, dtype=np.int64)
+        if (np.asarray(covered) < 0).any():
+            raise ValueError("target_q_values: every UAV must hover over a user (covered >= 0)")
+        flat = self.state_of(pos, covered, last_seen, k_since_seen)
+        q = self.q_values(pos, np.asarray(covered, dtype=np.int64), flat)   # [B, 1 + max degree]
+        out = np.full((pos.shape[0], self.space.world.n_users), -np.inf)
+        rows = np.arange(pos.shape[0])
+        for a in range(q.shape[1]):
+            legal = np.isfinite(q[:, a])
+            out[rows[legal], self.action_targets(pos[legal], a)] = q[legal, a]
+        return out
+
     def state_of(self, position: np.ndarray, covered: np.ndarray, last_seen: np.ndarray,
                  k_since_seen: np.ndarray) -> np.ndarray:
         """Flat memory indices of UAV states given the core's memory arrays (``[..., N]``)."""
