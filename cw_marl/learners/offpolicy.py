@@ -76,8 +76,8 @@ SELECT_MARGIN = 1.25
 EVAL_FIELDS = ["frames", "slots", "updates", "seconds", "eval_return", "eval_ci95", "best_eval"]
 #: what a ``last.pt`` must hold to be resumed
 RESUME_KEYS = ("model", "target", "optimizer", "frames", "slots", "updates", "best_eval", "rng")
-#: the shared settings added since runs were first written, as runs from before them trained (a resume
-#: compares a run's recorded learner config with the new one)
+#: the settings added since runs were first written, as runs from before them trained (a resume compares a
+#: run's recorded learner config with the new one; each learner's config holds those of them it has)
 ADDED_SETTINGS = {"weight_average": 0.0, "exact_target_states": 0}
 METRIC_FIELDS = ["frames", "slots", "updates", "seconds", "frames_per_s", "slots_per_s", "epsilon", "lr", "loss",
                  "q_mean", "eval_return", "eval_ci95"]
@@ -231,7 +231,9 @@ def run(algo_cls, world: WorldConfig, cfg: OffPolicyConfig, name: str, logs_dir:
         if missing:
             raise ConfigError(f"--resume: {last_path} lacks {missing} (written by an older cw-marl); it cannot be "
                               f"resumed, start a new run")
-        if blob["world"] != world.env_kwargs() or {**ADDED_SETTINGS, **blob["learner"]} != cfg.to_dict():
+        current = cfg.to_dict()
+        added = {k: v for k, v in ADDED_SETTINGS.items() if k in current}  # the learner's own settings
+        if blob["world"] != world.env_kwargs() or {**added, **blob["learner"]} != current:
             raise ConfigError(f"--resume: {last_path} was trained with another env or learner config")
         algo.online.load_state_dict(blob["model"])
         target.load_state_dict(blob["target"])
