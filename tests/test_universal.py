@@ -658,6 +658,7 @@ def test_exact_targets_solve_the_small_worlds_and_regress_on_their_q():
     squared gap over legal targets, in units of R / (1 - gamma), otherwise."""
     from cw_marl.learners.dqn import EXACT_SLICE_KEYS, exact_q_loss, sequence_q_values, training_batch
     from cw_marl.learners.universal import UniversalAlgorithm, exact_solution, representative_world
+    from cw_marl.model import topology
 
     cfg = replace(TINY, n_max=4, exact_target_states=200_000).validated()
     with pytest.raises(ConfigError, match="exact_target_states"):
@@ -670,6 +671,9 @@ def test_exact_targets_solve_the_small_worlds_and_regress_on_their_q():
     assert exact and all(r.world.n_users <= 4 for r in exact)
     for r in algo.replays.values():  # solved exactly where it fits, and only there
         assert r.exact == (exact_solution(r.world, r.gamma, cfg.exact_target_states) is not None)
+    # a world of 9 users small enough in states is beyond the solver's N: learnt by TD, not a crash
+    many = make_world(topology.ring(9, 1), p=[0.3] * 9, q=[0.45] * 9)
+    assert exact_solution(many, 0.9, 2_000_000) is None
     rw = exact[0]
     batch = training_batch(rw.replay, rw.openings, rw.cfg, EXACT_SLICE_KEYS)
     legal = batch["action_mask"]
@@ -706,7 +710,10 @@ def test_an_exact_solve_leaves_the_training_process_threads_as_they_were():
               "from cw_marl.model import make_world, topology\n"
               "w = make_world(topology.ring(3, 1), p=[0.1, 0.3, 0.2], q=[0.8, 0.6, 0.9])\n"
               "assert exact_solution(w, 0.9, 100_000) is not None\n"
-              "print(torch.get_num_threads())\n")
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+              "import numba; print(numba.threading_layer(), torch.get_num_threads())\n")
+    import os
+
+    env = {**os.environ, "NUMBA_THREADING_LAYER": "omp"}  # the layer that shares torch's OpenMP runtime
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["1"]
+    assert out.stdout.split() == ["omp", "1"]

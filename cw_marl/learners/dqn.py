@@ -513,8 +513,9 @@ def td_loss(net: QNetwork, target: QNetwork, batch: TensorDict, cfg: DQNConfig) 
 
 def exact_q_loss(net: QNetwork, batch: TensorDict, cfg: DQNConfig) -> tuple[torch.Tensor, dict]:
     """The squared error of the network's Q-value of **every legal target** against the exact optimum's
-    (``exact_q``, :attr:`Collector.exact`), over the same steps :func:`td_loss` trains (after ``burn_in``, or
-    all of a slice that starts an episode), in units of ``R / (1 - gamma)`` with ``value_unit``.
+    (``exact_q``, :attr:`Collector.exact`), over every step after ``burn_in`` (or all of a slice that starts an
+    episode; no bootstrap step is needed, so the last ``n_step`` too), in units of ``R / (1 - gamma)`` with
+    ``value_unit``; a mean over (decision, legal target) pairs.
 
     A regression on ``Q*`` itself (distillation from the solver): no bootstrap, no noise from the next
     observation, and every target's value at once rather than the one action taken. That is what the TD

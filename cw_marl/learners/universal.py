@@ -16,11 +16,12 @@ one world at a time is new. Each gradient step takes its batch from one world of
 data, drawn uniformly. The training-time evaluation is the mean, over ``validation_worlds`` worlds of
 the range drawn with a seed the training never uses, of the return as a fraction of the best baseline's.
 
-With ``exact_target_states = S`` a drawn world whose capped belief MDP has at most ``S`` states (users 3 to
-5) is solved by value iteration when drawn (:func:`exact_solution`), every decision collected there keeps
-the optimal Q of each target (``exact_q``) and that world's batches regress the network's Q of every legal
-target on it (:func:`~cw_marl.learners.dqn.exact_q_loss`) instead of the TD target: the solver teaches the
-small worlds, where two targets' values differ by less than the TD targets' noise.
+With ``exact_target_states = S`` a drawn world whose capped belief MDP has at most ``S`` states (at most
+:data:`~cw_marl.solvers.belief_mdp.MAX_EXACT_USERS` users) is solved by value iteration when drawn
+(:func:`exact_solution`), every decision collected there keeps the optimal Q of each target
+(``exact_q``) and that world's batches regress the network's Q of every legal target on it
+(:func:`~cw_marl.learners.dqn.exact_q_loss`) instead of the TD target: the solver teaches the small
+worlds, where two targets' values differ by less than the TD targets' noise.
 
 The checkpoint is an ordinary ``cw-marl-dqn`` one (:func:`cw_marl.learners.dqn_policy.save_checkpoint`):
 its ``world`` is the first validation world (what it flies where no world is given), its ``learner`` the
@@ -69,7 +70,7 @@ from cw_marl.learners.world_range import (  # noqa: F401 - the range's names, re
 )
 from cw_marl.model.config import WorldConfig, make_world
 from cw_marl.model.validation import ConfigError, check_int
-from cw_marl.solvers.belief_mdp import cap_error, memory_cap_for
+from cw_marl.solvers.belief_mdp import MAX_EXACT_USERS, cap_error, memory_cap_for
 from cw_marl.solvers.memory import belief_state_count
 from cw_marl.solvers.value_iteration import solve
 
@@ -78,7 +79,7 @@ LOSS_LEVEL_DECAY = 0.99
 #: exact_target_states: the memory cap of a world solved for its targets is cw-marl solve's (cap error
 #: <= 1e-3), lowered to fit the states allowed while its cap error stays <= EXACT_CAP_ERROR (a belief off
 #: by at most that for a user unseen longer than the cap); the value-iteration tolerance; the largest
-#: setting (about 20 s of value iteration at gamma 0.99)
+#: setting (the solve blocks the collection of the local path while it runs)
 EXACT_CAP_ERROR = 0.05
 EXACT_TOLERANCE = 1e-4
 EXACT_MAX_STATES = 2_000_000
@@ -174,7 +175,8 @@ def exact_solution(world: WorldConfig, gamma: float, max_states: int):
     """The world's exact solution (value iteration on the capped belief MDP, ``cap_error <= 1e-3`` or, to
     fit ``max_states`` states, ``<=`` :data:`EXACT_CAP_ERROR`), or None where none fits
     (``exact_target_states``)."""
-    if max_states <= 0 or world.n_uavs != 1 or world.horizon or world.has_battery:
+    if (max_states <= 0 or world.n_uavs != 1 or world.horizon or world.has_battery
+            or world.n_users > MAX_EXACT_USERS):
         return None
     K, shortest = memory_cap_for(world, 1e-3), int(world.topology.travel.max()) + 1
     while K > shortest and belief_state_count(world.n_users, K) > max_states:
@@ -242,6 +244,8 @@ class WorldCollector:
         world, gamma, about = cfg.world_range().draw(self.rng, cfg.max_slots)
         exact = exact_solution(world, gamma, cfg.exact_target_states)
         about = {**about, "exact": exact is not None}
+        if exact is not None:  # the cap its targets were solved with, to audit
+            about.update(memory_cap=exact.memory_cap, cap_error=float(exact.cap_error))
         dcfg = world_config(cfg, gamma)
         view = self.network.on_world(world, gamma)
         env = ChaseOrWaitTorchEnv(batch_size=dcfg.batch_envs, seed=int(self.rng.integers(0, 2**31 - 1)),
