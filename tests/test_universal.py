@@ -702,6 +702,7 @@ def test_exact_targets_solve_the_small_worlds_and_regress_on_their_q():
 def test_an_exact_solve_leaves_the_training_process_threads_as_they_were():
     """numba's first parallel use starts the OpenMP runtime torch shares with every core; a training process
     on one torch thread must stay on one after a world is solved (in a fresh process: the first use)."""
+    import os
     import subprocess
     import sys
 
@@ -711,8 +712,6 @@ def test_an_exact_solve_leaves_the_training_process_threads_as_they_were():
               "w = make_world(topology.ring(3, 1), p=[0.1, 0.3, 0.2], q=[0.8, 0.6, 0.9])\n"
               "assert exact_solution(w, 0.9, 100_000) is not None\n"
               "import numba; print(numba.threading_layer(), torch.get_num_threads())\n")
-    import os
-
     env = {**os.environ, "NUMBA_THREADING_LAYER": "omp"}  # the layer that shares torch's OpenMP runtime
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]

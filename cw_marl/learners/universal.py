@@ -183,9 +183,10 @@ def exact_solution(world: WorldConfig, gamma: float, max_states: int):
         K -= 1
     if belief_state_count(world.n_users, K) > max_states or cap_error(world, K) > EXACT_CAP_ERROR:
         return None
-    # on one thread: the sweeps' parallel loops beside a training process's own threads oversubscribe the
-    # cores (a 0.2 s solve took minutes). numba's OpenMP layer and torch share one OpenMP runtime, and
-    # numba's first use starts it with every core: torch's count is read before and put back after
+    # on one thread: the sweeps' parallel loops beside the training processes' own threads oversubscribe
+    # the cores, and OpenMP workers that wait on each other make a solve of seconds take minutes. numba's
+    # OpenMP layer and torch share one runtime, and numba's first use starts it with every core: torch's
+    # count is read before and put back after
     torch_threads = torch.get_num_threads()
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
